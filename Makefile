@@ -1,0 +1,38 @@
+# econsg: `make scene` runs the demo end to end, `make test` runs the suite (both set up .venv).
+SCENE ?= demo
+PY := .venv/bin/python
+STAMP := .venv/.econsg-installed
+RASTER_STAMP := build/raster_ext/.built
+
+.PHONY: setup scene test bench ablation clean-cache help
+
+help:
+	@echo "make scene [SCENE=demo|room0|lego]  set up .venv if needed, run configs/\$$SCENE.yaml"
+	@echo "make test                           set up .venv if needed, run the test suite"
+	@echo "make bench                          benchmarks: a table, and outputs/bench.json"
+	@echo "make ablation [SCENE=demo]          the paper's Table 4/5 rows on one scene"
+
+$(STAMP): pyproject.toml scripts/setup_venv.sh
+	@scripts/setup_venv.sh
+	@touch $@
+
+$(RASTER_STAMP): $(STAMP) $(wildcard raster/csrc/*) raster/build.py
+	@$(PY) -m raster.build
+	@mkdir -p $(dir $@) && touch $@
+
+setup: $(STAMP) $(RASTER_STAMP)
+
+scene: setup
+	$(PY) -m pipeline.cli run configs/$(SCENE).yaml
+
+test: setup
+	$(PY) -m pytest
+
+bench: setup
+	$(PY) -m bench
+
+ablation: setup
+	$(PY) -m apps.ablation configs/$(SCENE).yaml
+
+clean-cache:
+	rm -rf cache/$(SCENE) outputs/$(SCENE)

@@ -1,0 +1,260 @@
+"""`econsg`: run a scene config through the stage graph, inspect what it made, clean the cache."""
+
+from __future__ import annotations
+
+import importlib
+import os
+import shutil
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+import numpy as np
+import typer
+from rich.console import Console
+
+from .config import ConfigError, param_docs
+from .graph import Graph, GraphError
+from .progress import ProgressUI, format_table
+from .runner import RunError, Session
+from .stage import FRAME_DIMS
+from .store import Store, cache_root, dir_size
+
+app = typer.Typer(
+    help="econSG: open-vocabulary 3D semantic Gaussians as a staged, cached pipeline.",
+    no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]})
+err = Console(stderr=True, soft_wrap=True)
+out = Console(soft_wrap=True)
+
+ConfigArg = typer.Argument(..., help="A scene config, e.g. configs/demo.yaml.", exists=False)
+SetOpt = typer.Option(None, "--set", help="Override a param: stage.param=value (repeatable).")
+
+
+def fail(msg: str, code: int = 1) -> None:
+    err.print(f"[bold red]error:[/] {msg}", highlight=False)
+    raise typer.Exit(code)
+
+
+def _session(config: Path, overrides: Optional[List[str]]) -> Session:
+    try:
+        return Session(config, overrides or [])
+    except (ConfigError, GraphError, RunError) as exc:
+        fail(str(exc), 2)
+    raise AssertionError
+
+
+@app.command()
+def run(config: Path = ConfigArg,
+        until: Optional[str] = typer.Option(None, "--until", help="Run this stage and what it needs."),
+        only: Optional[str] = typer.Option(None, "--only", help="Run only this stage, from cached inputs."),
+        force: Optional[List[str]] = typer.Option(None, "--force", help="Rerun this stage and its descendants."),
+        set_: Optional[List[str]] = SetOpt,
+        no_wait: bool = typer.Option(False, "--no-wait", help="Fail instead of waiting for a run on the same scene."),
+        device: str = typer.Option("auto", "--device", help="auto, cpu or cuda (not part of any key)."),
+        variant: str = typer.Option("", "--variant", help="Name the pointers of this run latest.<variant> (ablations)."),
+        quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress display.")) -> None:
+    """Run the stale stages of a scene config, in order, and print what ran."""
+    if until and only:
+        fail("--until and --only exclude each other", 2)
+    s = _session(config, set_)
+    ui = ProgressUI(console=err, enabled=not quiet)
+    try:
+        result = s.run(until=until, only=only, force=force or [], variant=variant, wait=not no_wait,
+                       ui=ui, device=device)
+    except (RunError, GraphError) as exc:
+        fail(str(exc), 1)
+    except KeyboardInterrupt:
+        fail("interrupted; finished stages are cached, the interrupted one left no artifact", 130)
+    if not result.ran:
+        err.print(f"all {len(result.results)} stages are cached for scene {s.scene!r}; nothing to run")
+    out.print(result.table(), highlight=False)
+
+
+@app.command()
+def status(config: Path = ConfigArg, set_: Optional[List[str]] = SetOpt) -> None:
+    """Each stage: fresh, stale or missing, and why."""
+    s = _session(config, set_)
+    rows = []
+    for st in s.status():
+        rows.append([st.name, st.state, st.key[:12], "; ".join(st.reasons)])
+    out.print(format_table(rows, ["stage", "state", "key", "why"]), highlight=False)
+    for name, why in s.graph.skipped.items():
+        out.print(f"{name}: not in the graph ({why})", highlight=False)
+
+
+@app.command()
+def dag(mermaid: bool = typer.Option(False, "--mermaid", help="Print a Mermaid flowchart.")) -> None:
+    """The stage graph: each stage and what it reads."""
+    try:
+        g = Graph.load(os.environ.get("ECONSG_STAGES", "stages"))
+    except GraphError as exc:
+        fail(str(exc), 2)
+    out.print(g.mermaid() if mermaid else g.text(), highlight=False, markup=False)
+
+
+@app.command()
+def params(config: Path = ConfigArg, stage: Optional[str] = typer.Argument(None, help="One stage."),
+           set_: Optional[List[str]] = SetOpt) -> None:
+    """Every param of every stage (or one): resolved value, default and help."""
+    s = _session(config, set_)
+    names = [stage] if stage else s.graph.names
+    for name in names:
+        try:
+            spec = s.graph[name]
+        except GraphError as exc:
+            fail(str(exc), 2)
+        section = "scene" if name == "ingest" else name
+        out.print(f"[bold]{section}[/]  ({spec.summary})")
+        resolved = s.params[name]
+        for fname, tname, default, doc in param_docs(spec.params_cls):
+            value = getattr(resolved, fname)
+            mark = "" if value == default else f"  (default {default!r})"
+            out.print(f"  {section}.{fname}: {tname} = {value!r}{mark}\n      {doc}", highlight=False)
+
+
+def _stats(arr) -> str:
+    if arr.dtype.kind not in "biuf" or arr.size == 0:
+        return ""
+    lo, hi, total, count = np.inf, -np.inf, 0.0, 0
+    step = max(1, arr.chunks[0] if arr.ndim else 1)
+    n = arr.shape[0] if arr.ndim else 1
+    for i in range(0, n, step):
+        block = np.asarray(arr[i:i + step] if arr.ndim else arr[...], dtype=np.float64)
+        finite = block[np.isfinite(block)]
+        if finite.size:
+            lo, hi = min(lo, finite.min()), max(hi, finite.max())
+            total += finite.sum()
+            count += finite.size
+    if not count:
+        return "all NaN"
+    return f"min {lo:.4g}  max {hi:.4g}  mean {total / count:.4g}"
+
+
+@app.command()
+def show(config: Path = ConfigArg, stage: str = typer.Argument(..., help="The stage whose artifact to show."),
+         array: Optional[str] = typer.Argument(None, help="One array of it."),
+         png: bool = typer.Option(False, "--png", help="Write a picture of the array (frames side by side)."),
+         frame: Optional[List[int]] = typer.Option(None, "--frame", help="Frame(s) to draw (default: up to 8, evenly spaced)."),
+         out_path: Optional[Path] = typer.Option(None, "--out", help="Where to write the PNG."),
+         set_: Optional[List[str]] = SetOpt) -> None:
+    """An artifact: its zarr tree, attributes and array statistics; `--png` draws an array."""
+    s = _session(config, set_)
+    try:
+        art = s.open_latest(stage)
+    except (RunError, GraphError) as exc:
+        fail(str(exc), 1)
+    path = s.store.artifact_path(stage, art.key)
+    if png:
+        if not array:
+            fail("--png needs an ARRAY (see `econsg show CONFIG STAGE` for the names)", 2)
+        _show_png(s, art, array, frame, out_path)
+        return
+    names = [array] if array else art.names()
+    out.print(f"[bold]{stage}[/] {path}  ({dir_size(path) / 2 ** 20:.2f} MiB)", highlight=False)
+    for name in names:
+        try:
+            a = art[name]
+        except KeyError as exc:
+            fail(str(exc.args[0]), 2)
+        dims = a.metadata.dimension_names
+        out.print(f"  {name}: shape {a.shape} {a.dtype} chunks {a.chunks} dims {dims}  {_stats(a)}",
+                  highlight=False)
+    if not array:
+        attrs = {k: v for k, v in art.attrs.items() if k not in ("params", "libraries", "key_params")}
+        out.print("  attributes:", highlight=False)
+        for k, v in attrs.items():
+            text = repr(v)
+            out.print(f"    {k}: {text[:200] + ' ...' if len(text) > 200 else text}", highlight=False, markup=False)
+        out.print(f"    params: {art.attrs.get('params')}", highlight=False, markup=False)
+
+
+def _show_png(s: Session, art, array: str, frames: Optional[List[int]], out_path: Optional[Path]) -> None:
+    from .visual import grid, save_png, to_rgb
+
+    try:
+        a = art[array]
+    except KeyError as exc:
+        fail(str(exc.args[0]), 2)
+    dims = a.metadata.dimension_names or ()
+    num_classes = None
+    if "ingest" in s.graph and s.store.exists("ingest", s.plan["ingest"].key):
+        ing = s.store.open("ingest", s.plan["ingest"].key)
+        if "class_names" in ing:
+            num_classes = len(ing.strings("class_names"))
+    beside = (art.attrs.get("show_beside") or {}).get(array, [])
+    companions = []
+    for ref in beside:
+        st, arr_name = ref.split("/", 1)
+        if st in s.plan and s.store.exists(st, s.plan[st].key):
+            companions.append((ref, s.store.open(st, s.plan[st].key)[arr_name]))
+    framed = dims and dims[0] in FRAME_DIMS and a.ndim >= 3 or (a.ndim == 4)
+    if framed:
+        n = a.shape[0]
+        picks = frames or sorted(set(np.linspace(0, n - 1, min(n, 8)).round().astype(int).tolist()))
+        bad = [i for i in picks if not 0 <= i < n]
+        if bad:
+            fail(f"--frame {bad[0]}: {array} has frames 0..{n - 1}", 2)
+        rows = [[to_rgb(np.asarray(a[i]), num_classes)] + [to_rgb(np.asarray(c[i]), num_classes) for _, c in companions]
+                for i in picks]
+    else:
+        rows = [[to_rgb(np.asarray(a[...]), num_classes)]]
+    img = grid(rows)
+    target = out_path or (s.outputs_dir / "show" / f"{art.stage}_{array}.png")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    save_png(img, target)
+    cols = " | ".join([f"{art.stage}/{array}"] + [r for r, _ in companions])
+    out.print(f"wrote {target} ({img.shape[1]}x{img.shape[0]}; columns: {cols})", highlight=False)
+
+
+@app.command()
+def gc(dry_run: bool = typer.Option(False, "--dry-run", help="List what would go, delete nothing."),
+       scene: Optional[str] = typer.Option(None, "--scene", help="Only this scene.")) -> None:
+    """Delete artifacts that no `latest` pointer names (and leftovers of killed runs)."""
+    root = cache_root()
+    if not root.exists():
+        out.print(f"no cache at {root}")
+        return
+    scenes = [scene] if scene else sorted(p.name for p in root.iterdir() if p.is_dir())
+    freed, count = 0, 0
+    for sc in scenes:
+        store = Store(root, sc)
+        if not dry_run:
+            store.clean_stale_temporaries()
+        named = store.pointers()
+        for stage, key, path in store.artifacts():
+            if key in named.get(stage, set()):
+                continue
+            size = dir_size(path)
+            freed += size
+            count += 1
+            out.print(f"{'would delete' if dry_run else 'deleted'} {path} ({size / 2 ** 20:.2f} MiB)", highlight=False)
+            if not dry_run:
+                shutil.rmtree(path, ignore_errors=True)
+    out.print(f"{'would free' if dry_run else 'freed'} {freed / 2 ** 20:.2f} MiB in {count} artifacts", highlight=False)
+
+
+def _register_commands() -> None:
+    try:
+        registry = importlib.import_module(os.environ.get("ECONSG_STAGES", "stages"))
+    except ImportError:
+        return
+    for mod_name in getattr(registry, "COMMANDS", ()):
+        try:
+            mod = importlib.import_module(mod_name)
+        except ModuleNotFoundError as exc:
+            if exc.name and mod_name.startswith(exc.name):
+                continue  # the command's module is not written yet
+            raise
+        mod.register(app)
+
+
+_register_commands()
+
+
+def main() -> None:  # pragma: no cover - console entry
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(app())

@@ -1,0 +1,137 @@
+"""The stage graph: which stages exist, what each reads, in which order they run."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import importlib.util
+from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType
+from typing import Callable
+
+from .keys import file_source_hash
+
+
+class GraphError(Exception):
+    pass
+
+
+@dataclass
+class StageSpec:
+    name: str
+    module: ModuleType
+    version: int
+    inputs: tuple[str, ...]
+    params_cls: type
+    source_path: Path
+    source_hash: str
+
+    @property
+    def run(self) -> Callable:
+        return self.module.run
+
+    def raw_inputs(self, params) -> list[Path]:
+        fn = getattr(self.module, "raw_inputs", None)
+        return [Path(p) for p in fn(params)] if fn else []
+
+    @property
+    def summary(self) -> str:
+        doc = (self.module.__doc__ or "").strip().splitlines()
+        return doc[0] if doc else ""
+
+
+def _load_stage(package: str, name: str) -> StageSpec:
+    module = importlib.import_module(f"{package}.{name}")
+    missing = [attr for attr in ("VERSION", "INPUTS", "Params", "run") if not hasattr(module, attr)]
+    if missing:
+        raise GraphError(f"stage module {module.__file__} lacks {', '.join(missing)} (see pipeline/stage.py)")
+    if not dataclasses.is_dataclass(module.Params):
+        raise GraphError(f"{module.__file__}: Params must be a frozen dataclass")
+    path = Path(module.__file__)
+    return StageSpec(name, module, int(module.VERSION), tuple(module.INPUTS), module.Params,
+                     path, file_source_hash(path))
+
+
+class Graph:
+    def __init__(self, stages: dict[str, StageSpec], skipped: dict[str, str] | None = None):
+        self.stages = stages  # in topological order
+        self.skipped = skipped or {}
+
+    @classmethod
+    def load(cls, package: str = "stages") -> "Graph":
+        registry = importlib.import_module(package)
+        order = tuple(getattr(registry, "ORDER"))
+        stages: dict[str, StageSpec] = {}
+        skipped: dict[str, str] = {}
+        for name in order:
+            if importlib.util.find_spec(f"{package}.{name}") is None:
+                skipped[name] = "module not written yet"
+                continue
+            spec = _load_stage(package, name)
+            absent = [i for i in spec.inputs if i not in stages]
+            if absent:
+                unknown = [i for i in absent if i not in order]
+                if unknown:
+                    raise GraphError(f"stage {name} reads unknown stage(s) {unknown}; known: {list(order)}")
+                late = [i for i in absent if i not in skipped]
+                if late:
+                    raise GraphError(f"stage {name} reads {late}, which come later in {package}.ORDER")
+                skipped[name] = f"needs {', '.join(absent)}"
+                continue
+            stages[name] = spec
+        return cls(stages, skipped)
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.stages
+
+    def __getitem__(self, name: str) -> StageSpec:
+        if name not in self.stages:
+            why = self.skipped.get(name)
+            if why:
+                raise GraphError(f"stage {name!r} is not available: {why}")
+            raise GraphError(f"unknown stage {name!r}; stages: {', '.join(self.stages)}")
+        return self.stages[name]
+
+    @property
+    def names(self) -> list[str]:
+        return list(self.stages)
+
+    def ancestors(self, name: str) -> list[str]:
+        seen: set[str] = set()
+        todo = list(self[name].inputs)
+        while todo:
+            n = todo.pop()
+            if n not in seen:
+                seen.add(n)
+                todo.extend(self.stages[n].inputs)
+        return [n for n in self.stages if n in seen]
+
+    def descendants(self, name: str) -> list[str]:
+        self[name]
+        out: list[str] = []
+        marked = {name}
+        for n, spec in self.stages.items():
+            if n != name and any(i in marked for i in spec.inputs):
+                marked.add(n)
+                out.append(n)
+        return out
+
+    def text(self) -> str:
+        lines = []
+        width = max(len(n) for n in self.stages) if self.stages else 0
+        for n, spec in self.stages.items():
+            src = ", ".join(spec.inputs) if spec.inputs else "-"
+            lines.append(f"{n:<{width}}  <- {src:<40} {spec.summary}")
+        for n, why in self.skipped.items():
+            lines.append(f"{n:<{width}}  (not in the graph: {why})")
+        return "\n".join(lines)
+
+    def mermaid(self) -> str:
+        lines = ["graph LR"]
+        for n, spec in self.stages.items():
+            if not spec.inputs:
+                lines.append(f"  {n}")
+            for i in spec.inputs:
+                lines.append(f"  {i} --> {n}")
+        return "\n".join(lines)

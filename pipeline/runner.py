@@ -1,0 +1,356 @@
+"""The runner: keys every stage, runs the stale ones in order, and owns all I/O around them.
+
+A stage runs when no artifact exists under its key (or `--force` names it or an ancestor of it).
+Its inputs are opened read-only at their current keys; what it returns is written atomically with
+provenance; its published files go to `outputs/<scene>/`. A lock per scene serialises runs on
+the same scene; different scenes run in parallel.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import datetime as _dt
+import fcntl
+import importlib.metadata
+import os
+import subprocess
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from .config import Config, load_config, resolve_params
+from .graph import Graph
+from .keys import FileFingerprints, canonical_json, stage_key
+from .progress import ProgressUI, format_table
+from .stage import Context, Inputs, Outputs, StageError, key_params
+from .store import Store, cache_root, outputs_root
+
+PUBLISHED_PREFIX = "published__"
+LIBRARIES = ("numpy", "torch", "zarr", "open3d-cpu", "pycolmap", "opencv-python-headless", "scipy",
+             "transformers", "gsplat")
+
+
+class RunError(Exception):
+    """A run that cannot go on; the message says which stage and why."""
+
+
+@dataclass
+class Planned:
+    name: str
+    key: str
+    params: Any
+    key_params: dict
+    input_keys: dict[str, str]
+    files: list[str]
+
+
+@dataclass
+class StageStatus:
+    name: str
+    state: str  # fresh | stale | missing
+    key: str
+    reasons: list[str] = field(default_factory=list)
+
+
+@dataclass
+class StageResult:
+    name: str
+    action: str  # cached | ran
+    seconds: float
+    key: str
+
+
+@dataclass
+class RunResult:
+    scene: str
+    results: list[StageResult]
+
+    def table(self) -> str:
+        rows = [[r.name, r.action, f"{r.seconds:.2f}"] for r in self.results]
+        return format_table(rows, ["stage", "cached or ran", "seconds"])
+
+    @property
+    def ran(self) -> list[str]:
+        return [r.name for r in self.results if r.action == "ran"]
+
+
+def _library_versions() -> dict[str, str]:
+    out = {}
+    for lib in LIBRARIES:
+        try:
+            out[lib] = importlib.metadata.version(lib)
+        except importlib.metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def _code_version() -> str:
+    try:
+        version = importlib.metadata.version("econsg")
+    except importlib.metadata.PackageNotFoundError:
+        version = "0+unknown"
+    try:
+        sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                             cwd=Path(__file__).resolve().parent, timeout=5).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain"], capture_output=True, text=True,
+                               cwd=Path(__file__).resolve().parent, timeout=5).stdout.strip()
+        if sha:
+            version += f"+g{sha}" + (".dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return version
+
+
+class _PeakRSS:
+    """Samples this process's resident memory while a stage runs."""
+
+    def __init__(self, interval: float = 0.05):
+        import psutil
+
+        self._proc = psutil.Process()
+        self.interval = interval
+        self.peak = self._proc.memory_info().rss
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.interval):
+            self.peak = max(self.peak, self._proc.memory_info().rss)
+
+    def __enter__(self) -> "_PeakRSS":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, self._proc.memory_info().rss)
+
+
+def _fmt(value: Any) -> str:
+    return canonical_json(value) if not isinstance(value, str) else value
+
+
+class Session:
+    """A config resolved against the graph: params and keys of every stage, and the store."""
+
+    def __init__(self, config_path: str | Path, overrides: Iterable[str] = (), package: str | None = None,
+                 cache: Path | None = None, outputs: Path | None = None):
+        self.graph = Graph.load(package or os.environ.get("ECONSG_STAGES", "stages"))
+        self.config: Config = load_config(config_path)
+        self.overrides = list(overrides)
+        self.params = resolve_params(self.graph, self.config, self.overrides)
+        self.cache = Path(cache) if cache else cache_root()
+        self.outputs_dir = (Path(outputs) if outputs else outputs_root()) / self.config.name
+        self.store = Store(self.cache, self.config.name)
+        self.fingerprints = FileFingerprints(self.cache / ".fingerprints.json")
+        self.plan: dict[str, Planned] = {}
+        for name, spec in self.graph.stages.items():
+            params = self.params[name]
+            kp = key_params(params)
+            inputs = {i: self.plan[i].key for i in spec.inputs}
+            files = []
+            for p in spec.raw_inputs(params):
+                try:
+                    files.append(self.fingerprints.content_hash(p))
+                except OSError as exc:
+                    raise RunError(f"{name}: cannot read raw input {p}: {exc.strerror or exc}") from None
+            key = stage_key(name, spec.version, spec.source_hash, kp, inputs, files)
+            self.plan[name] = Planned(name, key, params, kp, inputs, files)
+        self.fingerprints.save()
+
+    @property
+    def scene(self) -> str:
+        return self.config.name
+
+    # status ----------------------------------------------------------------------------------
+    def status(self) -> list[StageStatus]:
+        out: list[StageStatus] = []
+        for name, planned in self.plan.items():
+            if self.store.exists(name, planned.key):
+                out.append(StageStatus(name, "fresh", planned.key))
+                continue
+            latest = self.store.latest(name)
+            if latest is None or not self.store.exists(name, latest):
+                out.append(StageStatus(name, "missing", planned.key, ["never run"]))
+                continue
+            out.append(StageStatus(name, "stale", planned.key, self._reasons(name, latest)))
+        return out
+
+    def _reasons(self, name: str, old_key: str) -> list[str]:
+        spec = self.graph[name]
+        planned = self.plan[name]
+        old = self.store.read_attrs(name, old_key)
+        section = "scene" if name == "ingest" else name
+        reasons = []
+        if old.get("version") != spec.version:
+            reasons.append(f"VERSION {old.get('version')} -> {spec.version}")
+        if old.get("source_hash") != spec.source_hash:
+            rel = os.path.relpath(spec.source_path, Path.cwd())
+            reasons.append(f"source of {rel} changed")
+        old_params = old.get("key_params", {})
+        for k in sorted(set(old_params) | set(planned.key_params)):
+            a, b = old_params.get(k, "<absent>"), planned.key_params.get(k, "<absent>")
+            if canonical_json(a if not isinstance(a, tuple) else list(a)) != canonical_json(b):
+                reasons.append(f"params changed: {section}.{k} {_fmt(a)} -> {_fmt(b)}")
+        old_inputs = old.get("input_keys", {})
+        for i, k in planned.input_keys.items():
+            if old_inputs.get(i) != k:
+                reasons.append(f"input {i} changed")
+        if old.get("files", []) != planned.files:
+            reasons.append("raw input files changed")
+        if old.get("key_scheme") not in (None, 1) or not reasons:
+            reasons.append("key scheme changed")
+        return reasons
+
+    # running ---------------------------------------------------------------------------------
+    def select(self, until: str | None = None, only: str | None = None) -> list[str]:
+        if only:
+            self.graph[only]
+            return [only]
+        if until:
+            return self.graph.ancestors(until) + [until]
+        return self.graph.names
+
+    @contextlib.contextmanager
+    def lock(self, wait: bool, log) -> Any:
+        self.store.scene_dir.mkdir(parents=True, exist_ok=True)
+        path = self.store.scene_dir / ".lock"
+        with open(path, "a+") as fh:
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                fh.seek(0)
+                holder = fh.read().strip() or "another process"
+                if not wait:
+                    raise RunError(f"scene {self.scene!r} is being run by {holder} (lock {path}); "
+                                   "try again later or drop --no-wait to wait") from None
+                log(f"waiting for {holder} to finish running scene {self.scene!r} (lock {path}) ...")
+                fcntl.flock(fh, fcntl.LOCK_EX)
+            fh.seek(0)
+            fh.truncate()
+            fh.write(f"pid {os.getpid()}\n")
+            fh.flush()
+            try:
+                yield
+            finally:
+                fh.seek(0)
+                fh.truncate()
+                fcntl.flock(fh, fcntl.LOCK_UN)
+
+    def run(self, until: str | None = None, only: str | None = None, force: Iterable[str] = (),
+            variant: str = "", wait: bool = True, ui: ProgressUI | None = None,
+            device: str = "auto", threads: int | None = None) -> RunResult:
+        ui = ui or ProgressUI(enabled=False)
+        selected = self.select(until, only)
+        forced: set[str] = set()
+        for f in force:
+            forced.add(self.graph[f].name)
+            forced.update(self.graph.descendants(f))
+        results: list[StageResult] = []
+        with self.lock(wait, ui.log):
+            self.store.clean_stale_temporaries()
+            with ui:
+                for name in selected:
+                    planned = self.plan[name]
+                    t0 = time.perf_counter()
+                    if self.store.exists(name, planned.key) and name not in forced:
+                        self.store.set_latest(name, planned.key, variant)
+                        self._republish(name, planned.key)
+                        results.append(StageResult(name, "cached", time.perf_counter() - t0, planned.key))
+                        continue
+                    self._run_stage(name, planned, ui, variant, device, threads)
+                    results.append(StageResult(name, "ran", time.perf_counter() - t0, planned.key))
+        return RunResult(self.scene, results)
+
+    def _open_inputs(self, name: str) -> Inputs:
+        artifacts = {}
+        for a in self.graph.ancestors(name):
+            key = self.plan[a].key
+            if not self.store.exists(a, key):
+                raise RunError(f"{name}: its input {a} is missing for this config "
+                               f"(run `econsg run {self.config.path} --until {a}` first)")
+            artifacts[a] = self.store.open(a, key)
+        return Inputs(artifacts)
+
+    def _resolve_device(self, device: str) -> str:
+        if device != "auto":
+            return device
+        try:
+            import torch
+
+            return "cuda" if torch.cuda.is_available() else "cpu"
+        except ImportError:
+            return "cpu"
+
+    def _run_stage(self, name: str, planned: Planned, ui: ProgressUI, variant: str, device: str,
+                   threads: int | None) -> None:
+        spec = self.graph[name]
+        inputs = self._open_inputs(name)
+        ui.stage = name
+        ui.log(f"[bold cyan]>[/] {name} running (key {planned.key[:12]})")
+        ctx = Context(device=self._resolve_device(device), threads=threads, progress_factory=ui.factory,
+                      log=lambda msg: ui.log(f"  {name}: {msg}"), scene=self.scene)
+        started = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+        t0 = time.perf_counter()
+        with _PeakRSS() as rss:
+            try:
+                outputs = spec.run(planned.params, inputs, ctx)
+            except StageError as exc:
+                raise RunError(f"stage {name} failed: {exc}") from None
+            if not isinstance(outputs, Outputs):
+                raise RunError(f"stage {name}: run() returned {type(outputs).__name__}, expected Outputs")
+            for fname, data in outputs.files.items():
+                outputs.add(PUBLISHED_PREFIX + fname, np.frombuffer(data, dtype=np.uint8), ("byte",))
+            attrs = {
+                "stage": name, "key": planned.key, "key_scheme": 1, "version": spec.version,
+                "params": dataclasses.asdict(planned.params), "key_params": planned.key_params,
+                "input_keys": planned.input_keys, "files": planned.files,
+                "source_hash": spec.source_hash, "code_version": _code_version(),
+                "libraries": _library_versions(), "device": ctx.device, "started": started,
+                "published": sorted(outputs.files),
+            }
+            # the stage's own figures first, provenance on top so a stage cannot overwrite it
+            self.store.write(name, planned.key, outputs, attrs={**attrs, "duration_s": 0.0,
+                                                                "peak_rss_gb": 0.0},
+                             progress=ui.factory, replace=True, finalize=lambda: {
+                                 "duration_s": round(time.perf_counter() - t0, 3),
+                                 "peak_rss_gb": round(rss.peak / 2 ** 30, 3)})
+        self.store.set_latest(name, planned.key, variant)
+        self._publish(outputs.files)
+        seconds = time.perf_counter() - t0
+        ui.log(f"[bold green]+[/] {name} ran in {seconds:.1f} s")
+
+    def _publish(self, files: dict[str, bytes]) -> None:
+        if not files:
+            return
+        self.outputs_dir.mkdir(parents=True, exist_ok=True)
+        for fname, data in files.items():
+            target = self.outputs_dir / fname
+            target.parent.mkdir(parents=True, exist_ok=True)
+            tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+            tmp.write_bytes(data)
+            os.replace(tmp, target)
+
+    def _republish(self, name: str, key: str) -> None:
+        attrs = self.store.read_attrs(name, key)
+        names = attrs.get("published") or []
+        missing = [f for f in names if not (self.outputs_dir / f).exists()]
+        if not missing:
+            return
+        art = self.store.open(name, key)
+        self._publish({f: art.np(PUBLISHED_PREFIX + f).tobytes() for f in missing})
+
+    def open_latest(self, stage: str) -> Any:
+        """The artifact of `stage` for this config, or a clear error naming what to run."""
+        self.graph[stage]
+        key = self.plan[stage].key
+        if not self.store.exists(stage, key):
+            raise RunError(f"stage {stage} has not been run for {self.config.path} with these params "
+                           f"(run `econsg run {self.config.path} --until {stage}`)")
+        return self.store.open(stage, key)
