@@ -6,7 +6,7 @@ from typer.testing import CliRunner
 
 from pipeline.cli import app
 
-from .toy import make_package
+from toy import make_package
 
 runner = CliRunner()
 

@@ -12,7 +12,7 @@ import pytest
 from pipeline.config import ConfigError
 from pipeline.runner import RunError, Session
 
-from .toy import make_package
+from toy import make_package
 
 ROOT = Path(__file__).resolve().parents[2]
 
