@@ -155,7 +155,11 @@ class Session:
             kp = key_params(params)
             inputs = {i: self.plan[i].key for i in spec.inputs}
             files = []
-            for p in spec.raw_inputs(params):
+            try:
+                raw = spec.raw_inputs(params)
+            except StageError as exc:
+                raise RunError(str(exc)) from None
+            for p in raw:
                 try:
                     files.append(self.fingerprints.content_hash(p))
                 except OSError as exc:

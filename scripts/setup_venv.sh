@@ -12,7 +12,8 @@ fi
 if ! .venv/bin/python -c "import torch" 2>/dev/null; then
   .venv/bin/pip install -q torch==2.13.0
 fi
-.venv/bin/pip install -q -e '.[test]'
+# compat mode: a .pth puts the project root on sys.path, so every top-level package imports
+.venv/bin/pip install -q -e '.[test]' --config-settings editable_mode=compat
 # open3d-cpu needs Debian's libusb at import time
 if ! .venv/bin/python -c "import open3d" 2>/dev/null; then
   if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
