@@ -195,8 +195,12 @@ def _show_png(s: Session, art, array: str, frames: Optional[List[int]], out_path
         bad = [i for i in picks if not 0 <= i < n]
         if bad:
             fail(f"--frame {bad[0]}: {array} has frames 0..{n - 1}", 2)
-        rows = [[to_rgb(np.asarray(a[i]), num_classes)] + [to_rgb(np.asarray(c[i]), num_classes) for _, c in companions]
-                for i in picks]
+        if companions:  # one row per frame: the array, then its companions beside it
+            rows = [[to_rgb(np.asarray(a[i]), num_classes)] + [to_rgb(np.asarray(c[i]), num_classes) for _, c in companions]
+                    for i in picks]
+        else:  # a contact sheet, four frames a row
+            tiles = [to_rgb(np.asarray(a[i]), num_classes) for i in picks]
+            rows = [tiles[j:j + 4] for j in range(0, len(tiles), 4)]
     else:
         rows = [[to_rgb(np.asarray(a[...]), num_classes)]]
     img = grid(rows)

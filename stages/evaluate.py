@@ -1,0 +1,165 @@
+"""Evaluation (paper §5): how well the novel views are segmented and rendered, and what it cost.
+
+On the test views: the global confusion matrix of the rendered labels against the ground truth
+over the classes present in the ground truth, unlabelled pixels ignored (`protocols.metrics`),
+giving per-class IoU / accuracy, `miou`, `macc`; `psnr` of the rendered colour. From upstream
+attributes: `miou_2d_raw` / `miou_2d_crr` (train views, `assign`), `num_gaussians`, `latent_dim`,
+and `timings_s`, the recorded duration of every upstream stage. Published as `metrics.json` with
+exactly DESIGN.md's keys (ratios in [0, 1]) plus `class_iou` {class name: IoU} for the classes
+present. A metric that needs what the scene lacks (labels) is left out, never zero, and the
+`metrics_absent` attribute says why.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+from pipeline.stage import Context, Inputs, Outputs, StageError
+from protocols.metrics import confusion_matrix, psnr, scores_from_confusion
+
+VERSION = 1
+INPUTS = ("ingest", "features", "assign", "splat_rgb", "splat_semantic", "render")
+PSNR_CAP_DB = 100.0
+METRIC_KEYS = ("miou", "macc", "psnr", "miou_2d_raw", "miou_2d_crr", "timings_s", "num_gaussians", "latent_dim")
+
+
+@dataclass(frozen=True)
+class Params:
+    psnr_source: str = "render"
+    """"render": PSNR of render's colour against the ingest images of the test views;
+    "splat_rgb": the test_psnr that splat_rgb recorded."""
+
+
+def _name_key(name: str) -> str:
+    return " ".join(str(name).lower().replace("_", " ").split())
+
+
+def prediction_to_gt_index(pred_names: list[str], gt_names: list[str]) -> np.ndarray:
+    """Lookup [K] from the vocabulary's class index to the ground truth's, -1 where the predicted
+    class is not a ground-truth class (its pixels then count as misses)."""
+    gt_index = {_name_key(n): i for i, n in enumerate(gt_names)}
+    return np.array([gt_index.get(_name_key(n), -1) for n in pred_names], dtype=np.int64)
+
+
+def _fit(stack: np.ndarray, shape: tuple[int, int], interpolation: int) -> np.ndarray:
+    if stack.shape[:2] == shape:
+        return stack
+    return cv2.resize(stack, (shape[1], shape[0]), interpolation=interpolation)
+
+
+def confusion_on_test_views(ingest, render, pred_names: list[str], gt_names: list[str], ctx: Context):
+    """Accumulate the confusion of render's labels against ingest's over the test views."""
+    test = np.asarray(ingest["test"][...], dtype=np.int64)
+    if render["labels"].shape[0] != len(test):
+        raise StageError(f"render.labels: {render['labels'].shape[0]} views, but ingest has {len(test)} test views")
+    lookup = prediction_to_gt_index(pred_names, gt_names)
+    C = len(gt_names)
+    conf = np.zeros((C, C), dtype=np.int64)
+    missed = np.zeros(C, dtype=np.int64)
+    for t, view in enumerate(ctx.progress(test, total=len(test), desc="confusion")):
+        pred = np.asarray(render["labels"][t], dtype=np.int64)
+        gt = _fit(np.asarray(ingest["labels"][int(view)], dtype=np.int16), pred.shape, cv2.INTER_NEAREST)
+        valid = (pred >= 0) & (pred < len(lookup))
+        pred_gt = np.where(valid, lookup[np.clip(pred, 0, len(lookup) - 1)], -1)
+        c, m = confusion_matrix(gt, pred_gt, C)
+        conf += c
+        missed += m
+    return conf, missed
+
+
+def psnr_on_test_views(ingest, render) -> tuple[float, np.ndarray]:
+    """Mean over test views of per-view PSNR (each capped at PSNR_CAP_DB), and the per-view values."""
+    test = np.asarray(ingest["test"][...], dtype=np.int64)
+    if render["rgb"].shape[0] != len(test):
+        raise StageError(f"render.rgb: {render['rgb'].shape[0]} views, but ingest has {len(test)} test views")
+    values = []
+    for t, view in enumerate(test):
+        rendered = np.asarray(render["rgb"][t])
+        reference = _fit(np.asarray(ingest["images"][int(view)]), rendered.shape[:2], cv2.INTER_AREA)
+        # an identical view has infinite PSNR, which JSON cannot hold: cap it
+        values.append(min(psnr(rendered, reference), PSNR_CAP_DB))
+    values = np.asarray(values, dtype=np.float64)
+    return float(np.mean(values)), values
+
+
+def timings(inputs: Inputs) -> dict[str, float]:
+    """The recorded duration (seconds) of every upstream stage, ancestors included."""
+    out = {}
+    for name in inputs:
+        d = inputs[name].attrs.get("duration_s")
+        if d is not None:
+            out[name] = round(float(d), 3)
+    return out
+
+
+def _has_labels(ingest) -> bool:
+    if not bool(ingest.attrs.get("has_labels", True)):
+        return False
+    test = np.asarray(ingest["test"][...], dtype=np.int64)
+    return any(bool((np.asarray(ingest["labels"][int(v)]) >= 0).any()) for v in test)
+
+
+def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
+    if params.psnr_source not in ("render", "splat_rgb"):
+        raise StageError(f"evaluate.psnr_source: expected 'render' or 'splat_rgb', got {params.psnr_source!r}")
+    ingest, features, assign, splat_rgb, splat_sem, render = (inputs[s] for s in INPUTS)
+    gt_names = ingest.strings("class_names")
+    pred_names = features.strings("class_names") if "class_names" in features else gt_names
+    out = Outputs()
+    metrics: dict[str, Any] = {}
+    absent: dict[str, str] = {}
+
+    if _has_labels(ingest):
+        conf, missed = confusion_on_test_views(ingest, render, pred_names, gt_names, ctx)
+        scores = scores_from_confusion(conf, missed)
+        metrics["miou"] = scores.miou
+        metrics["macc"] = scores.macc
+        metrics["class_iou"] = {gt_names[c]: float(scores.class_iou[c]) for c in np.flatnonzero(scores.present)}
+        out.add("confusion", conf, ("class", "pred_class"))
+        out.add("unpredicted", missed, ("class",))
+        out.add("class_iou", scores.class_iou.astype(np.float32), ("class",))
+        out.add("class_acc", scores.class_acc.astype(np.float32), ("class",))
+        out.add("class_names", np.asarray(gt_names, dtype=object), ("class",))
+        out.attrs["class_acc"] = {gt_names[c]: float(scores.class_acc[c]) for c in np.flatnonzero(scores.present)}
+        out.attrs["pixel_acc"] = scores.pixel_acc
+    else:
+        for k in ("miou", "macc", "class_iou"):
+            absent[k] = "ingest has no ground-truth labels on the test views"
+
+    if params.psnr_source == "render":
+        metrics["psnr"], per_view = psnr_on_test_views(ingest, render)
+        out.add("view_psnr", per_view.astype(np.float32), ("test_view",))
+    elif splat_rgb.attrs.get("test_psnr") is not None:
+        metrics["psnr"] = float(splat_rgb.attrs["test_psnr"])
+    else:
+        absent["psnr"] = "splat_rgb recorded no test_psnr"
+
+    for k in ("miou_2d_raw", "miou_2d_crr"):
+        if assign.attrs.get(k) is not None:
+            metrics[k] = float(assign.attrs[k])
+        else:
+            absent[k] = "assign recorded none (no ground-truth labels on the train views)"
+
+    if "latents" in splat_sem:
+        metrics["num_gaussians"] = int(splat_sem["latents"].shape[0])
+        metrics["latent_dim"] = int(splat_sem.attrs.get("latent_dim", splat_sem["latents"].shape[1]))
+    else:
+        metrics["num_gaussians"] = int(splat_rgb.attrs.get("num_gaussians", splat_rgb["means"].shape[0]))
+        metrics["latent_dim"] = int(splat_sem.attrs["latent_dim"])
+    metrics["timings_s"] = timings(inputs)
+
+    for k, v in metrics.items():
+        if isinstance(v, float) and not math.isfinite(v):
+            raise StageError(f"evaluate: metric {k} is {v}; expected a finite number")
+    out.attrs.update({k: v for k, v in metrics.items() if k != "class_iou"})
+    out.attrs["metrics_absent"] = absent
+    out.attrs["render_ms"] = render.attrs.get("render_ms")
+    payload = {k: metrics[k] for k in (*METRIC_KEYS, "class_iou") if k in metrics}
+    out.files["metrics.json"] = (json.dumps(payload, indent=2, sort_keys=True) + "\n").encode()
+    return out

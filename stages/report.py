@@ -1,0 +1,468 @@
+"""The report a person opens: what the method did to this scene, in pictures and numbers.
+
+`outputs/<scene>/report.html`, self-contained (every image an inline base64 PNG, no external
+file, script or style): a header that says plainly whether the 2D features were simulated; the
+metrics; per test view a strip GT image | rendering | GT labels | predicted labels | relevancy of
+one query, with a colour legend; per-class IoU; the training curves; a train-view strip raw VLM
+labels | CRR labels | GT; stage timings (cached or ran, where the runner says); and the ablation
+table when there is one. `build_report` is the whole page as a function of the artifacts, so the
+ablation driver can regenerate the page with its table without rerunning the stage.
+"""
+
+from __future__ import annotations
+
+import base64
+import colorsys
+import html
+import io
+from dataclasses import dataclass
+from typing import Any, Mapping, Sequence
+
+import cv2
+import numpy as np
+
+from pipeline.stage import ArtifactView, Context, Inputs, Outputs, StageError
+
+VERSION = 1
+INPUTS = ("ingest", "features", "assign", "splat_rgb", "splat_semantic", "render", "evaluate")
+
+FURNITURE = ("chair", "sofa", "couch", "table", "bed", "desk", "cabinet", "shelf", "bookshelf",
+             "stool", "bench", "nightstand", "dresser", "tv-stand", "counter", "lamp")
+# tab20's colours, reordered so neighbouring class indices contrast; beyond 20, golden-ratio hues
+_BASE_PALETTE = (
+    (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
+    (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207), (174, 199, 232), (255, 187, 120),
+    (152, 223, 138), (255, 152, 150), (197, 176, 213), (196, 156, 148), (247, 182, 210), (199, 199, 199),
+    (219, 219, 141), (158, 218, 229),
+)
+UNLABELLED_RGB = (0, 0, 0)
+
+
+@dataclass(frozen=True)
+class Params:
+    query: str = ""
+    """Class whose relevancy the test-view strips show; empty: the first furniture class of the
+    vocabulary (else the most common non-structural class in the test views)."""
+    max_test_views: int = 6
+    """At most this many test views get a strip (evenly spaced)."""
+    train_views_shown: int = 2
+    """Train views in the raw VLM | CRR | GT strip."""
+    panel_width: int = 320
+    """Images are stored at most this wide (px): the page stays a few MB even for 1200 px views."""
+
+
+# -- colours and images ---------------------------------------------------------------------------
+
+def class_colour(index: int) -> tuple[int, int, int]:
+    """The fixed colour of class `index` (RGB 0..255); black for unlabelled (< 0)."""
+    if index < 0:
+        return UNLABELLED_RGB
+    if index < len(_BASE_PALETTE):
+        return _BASE_PALETTE[index]
+    h = (index * 0.618033988749895) % 1.0
+    r, g, b = colorsys.hsv_to_rgb(h, 0.65, 0.9)
+    return int(r * 255), int(g * 255), int(b * 255)
+
+
+def palette(num_classes: int) -> np.ndarray:
+    """[C + 1, 3] u8: row c is class c, the last row unlabelled (so index -1 picks it)."""
+    return np.array([class_colour(c) for c in range(num_classes)] + [UNLABELLED_RGB], dtype=np.uint8)
+
+
+def colourise_labels(labels: np.ndarray, num_classes: int) -> np.ndarray:
+    """[H, W] class indices (-1 or out of range = unlabelled) -> [H, W, 3] u8."""
+    lab = np.asarray(labels, dtype=np.int64)
+    lab = np.where((lab >= 0) & (lab < num_classes), lab, -1)
+    return palette(num_classes)[lab]
+
+
+def colourise_scalar(values: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """[H, W] float -> turbo-coloured [H, W, 3] u8, min-max scaled; returns (image, min, max)."""
+    from matplotlib import colormaps
+
+    v = np.nan_to_num(np.asarray(values, dtype=np.float64))
+    lo, hi = float(v.min()), float(v.max())
+    scaled = (v - lo) / (hi - lo) if hi > lo else np.zeros_like(v)
+    rgb = colormaps["turbo"](scaled)[..., :3]
+    return (rgb * 255).round().astype(np.uint8), lo, hi
+
+
+def fit_width(image: np.ndarray, width: int, nearest: bool = False) -> np.ndarray:
+    h, w = image.shape[:2]
+    if w <= width:
+        return image
+    size = (width, max(1, round(h * width / w)))
+    return cv2.resize(image, size, interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
+
+
+def resize_to(image: np.ndarray, shape: tuple[int, int], nearest: bool) -> np.ndarray:
+    if image.shape[:2] == tuple(shape):
+        return image
+    return cv2.resize(image, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
+
+
+def png_data_uri(rgb: np.ndarray) -> str:
+    """An [H, W, 3] (or [H, W]) u8 image as a data: URI of a PNG."""
+    img = np.ascontiguousarray(np.asarray(rgb, dtype=np.uint8))
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise StageError("report: PNG encoding failed")
+    return "data:image/png;base64," + base64.b64encode(buf.tobytes()).decode("ascii")
+
+
+def figure_data_uri(fig) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+# -- html pieces ----------------------------------------------------------------------------------
+
+def esc(value: Any) -> str:
+    return html.escape(str(value), quote=True)
+
+
+def img_tag(uri: str, alt: str, caption: str = "") -> str:
+    cap = f"<figcaption>{esc(caption)}</figcaption>" if caption else ""
+    return f'<figure><img src="{uri}" alt="{esc(alt)}">{cap}</figure>'
+
+
+def table(headers: Sequence[str], rows: Sequence[Sequence[Any]], raw: bool = False) -> str:
+    """An HTML table; cells are escaped unless `raw` (for cells that are already HTML)."""
+    cell = (lambda v: str(v)) if raw else esc
+    head = "".join(f"<th>{esc(h)}</th>" for h in headers)
+    body = "".join("<tr>" + "".join(f"<td>{cell(v)}</td>" for v in row) + "</tr>" for row in rows)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def swatch(index: int) -> str:
+    r, g, b = class_colour(index)
+    return f'<span class="swatch" style="background:rgb({r},{g},{b})"></span>'
+
+
+def legend(names: Sequence[str], indices: Sequence[int]) -> str:
+    items = "".join(f'<span class="legend-item">{swatch(i)}{esc(names[i])}</span>' for i in indices)
+    return f'<div class="legend">{items}<span class="legend-item">{swatch(-1)}unlabelled</span></div>'
+
+
+def markdown_table_to_html(markdown: str) -> str:
+    """The pipe tables of a markdown text as HTML tables; other lines as paragraphs."""
+    parts, rows = [], []
+
+    def flush():
+        if rows:
+            parts.append(table(rows[0], rows[1:]))
+            rows.clear()
+
+    for line in markdown.splitlines():
+        s = line.strip()
+        if s.startswith("|"):
+            cells = [c.strip() for c in s.strip("|").split("|")]
+            if all(set(c) <= set("-: ") and c for c in cells):
+                continue  # the header separator
+            rows.append(cells)
+        else:
+            flush()
+            if s:
+                parts.append(f"<p>{esc(s.lstrip('#').strip())}</p>")
+    flush()
+    return "\n".join(parts)
+
+
+def fmt_ratio(v: Any) -> str:
+    return "—" if v is None else f"{100.0 * float(v):.1f} %"
+
+
+# -- sections -------------------------------------------------------------------------------------
+
+def simulated_notice(features: ArtifactView | None) -> str:
+    if features is None:
+        return '<p class="notice">No features artifact: where the 2D features came from is unknown.</p>'
+    backend = features.attrs.get("backend", "?")
+    if features.attrs.get("simulated"):
+        return (
+            '<div class="notice simulated"><strong>The 2D VLM features of this run were SIMULATED.</strong> '
+            f"Backend <code>{esc(backend)}</code>: no vision-language model ran. Per-pixel features were "
+            "built from the ground-truth labels' class embeddings and then corrupted on purpose, with a "
+            "fixed seed, in the ways real VLM features fail: blurred boundaries at feature resolution, "
+            "whole regions confused with another class per view, missing regions and noise. What the "
+            "numbers below measure is how well the method (CRR, the 3D latent space, the semantic "
+            "Gaussians) repairs those corruptions and carries labels to unseen views — <em>not</em> how "
+            "well OpenSeg, LSeg or CLIP would segment these images.</div>")
+    return (f'<div class="notice">2D features from the <code>{esc(backend)}</code> backend '
+            "(a real model; not simulated).</div>")
+
+
+def metrics_section(evaluate: ArtifactView | None) -> str:
+    if evaluate is None:
+        return "<p>No evaluation artifact.</p>"
+    a = evaluate.attrs
+    rows = [
+        ["mIoU (test views)", fmt_ratio(a.get("miou"))],
+        ["mAcc (test views)", fmt_ratio(a.get("macc"))],
+        ["PSNR (test views)", "—" if a.get("psnr") is None else f"{float(a['psnr']):.2f} dB"],
+        ["mIoU 2D, raw VLM labels (train views)", fmt_ratio(a.get("miou_2d_raw"))],
+        ["mIoU 2D, CRR labels (train views)", fmt_ratio(a.get("miou_2d_crr"))],
+        ["Gaussians", a.get("num_gaussians", "—")],
+        ["latent dimension d", a.get("latent_dim", "—")],
+    ]
+    if a.get("render_ms") is not None:
+        rows.append(["render time per test view", f"{float(a['render_ms']):.1f} ms"])
+    absent = a.get("metrics_absent") or {}
+    note = ""
+    if absent:
+        note = "<p>Not measured: " + "; ".join(f"{esc(k)} ({esc(v)})" for k, v in sorted(absent.items())) + ".</p>"
+    return table(["metric", "value"], rows) + note
+
+
+def class_iou_section(evaluate: ArtifactView | None) -> str:
+    if evaluate is None or "class_iou" not in evaluate:
+        return "<p>No per-class scores (the scene has no ground-truth labels).</p>"
+    names = evaluate.strings("class_names")
+    iou = evaluate.np("class_iou")
+    acc = evaluate.np("class_acc") if "class_acc" in evaluate else np.full(len(iou), np.nan)
+    conf = evaluate.np("confusion") if "confusion" in evaluate else None
+    rows = []
+    for c, name in enumerate(names):
+        if not np.isfinite(iou[c]):
+            continue
+        pixels = int(conf[c].sum()) if conf is not None else ""
+        rows.append([f"{swatch(c)}{esc(name)}", f"{100 * iou[c]:.1f}", f"{100 * acc[c]:.1f}", pixels])
+    return table(["class", "IoU %", "accuracy %", "GT pixels"], rows, raw=True)
+
+
+def pick_query(vocabulary: Sequence[str], test_labels: Sequence[np.ndarray], wanted: str) -> int:
+    """Index into the vocabulary of the class whose relevancy is shown."""
+    keys = [v.lower().strip() for v in vocabulary]
+    if wanted:
+        if wanted.lower().strip() not in keys:
+            raise StageError(f"report.query: {wanted!r} is not in the vocabulary {list(vocabulary)}")
+        return keys.index(wanted.lower().strip())
+    for i, k in enumerate(keys):
+        if k in FURNITURE:
+            return i
+    counts = np.zeros(len(vocabulary), dtype=np.int64)
+    for lab in test_labels:
+        lab = np.asarray(lab, dtype=np.int64)
+        counts += np.bincount(lab[(lab >= 0) & (lab < len(vocabulary))], minlength=len(vocabulary))
+    for structural in ("wall", "floor", "ceiling"):
+        if structural in keys:
+            counts[keys.index(structural)] = -1
+    return int(np.argmax(counts)) if counts.max() > 0 else 0
+
+
+def vocabulary_colours(gt_names: Sequence[str], vocab: Sequence[str]) -> np.ndarray:
+    """[K] colour index of each vocabulary class: its GT class's where the names agree (so GT and
+    predictions share colours), else a colour after the GT's."""
+    gt_index = {n.lower().strip(): i for i, n in enumerate(gt_names)}
+    return np.array([gt_index.get(n.lower().strip(), len(gt_names) + i) for i, n in enumerate(vocab)], dtype=np.int64)
+
+
+def to_colour_index(labels: np.ndarray, lookup: np.ndarray) -> np.ndarray:
+    """Vocabulary labels [H, W] -> colour indices, -1 where unlabelled or out of range."""
+    lab = np.asarray(labels, dtype=np.int64)
+    valid = (lab >= 0) & (lab < len(lookup))
+    return np.where(valid, lookup[np.clip(lab, 0, max(len(lookup) - 1, 0))], -1)
+
+
+def spaced(items: Sequence[int], k: int) -> list[int]:
+    if len(items) <= k:
+        return list(items)
+    return [items[i] for i in np.linspace(0, len(items) - 1, k).round().astype(int)]
+
+
+def novel_view_section(inputs: Mapping[str, ArtifactView], params: Params) -> str:
+    ingest, render = inputs.get("ingest"), inputs.get("render")
+    if ingest is None or render is None:
+        return "<p>No rendering of the test views.</p>"
+    gt_names = ingest.strings("class_names")
+    features = inputs.get("features")
+    vocab = features.strings("class_names") if features is not None and "class_names" in features else gt_names
+    test = [int(v) for v in ingest.np("test")]
+    has_labels = bool(ingest.attrs.get("has_labels", True))
+    shown = spaced(list(range(len(test))), params.max_test_views)
+    query = pick_query(vocab, [render["labels"][t] for t in shown], params.query) if "labels" in render else 0
+    vocab_to_colour = vocabulary_colours(gt_names, vocab)
+    num_colours = len(gt_names) + len(vocab)
+    strips, present = [], set()
+    for t in shown:
+        view = test[t]
+        pw = params.panel_width
+        panels = []
+        image = np.asarray(ingest["images"][view])
+        panels.append(img_tag(png_data_uri(fit_width(image, pw)), f"GT image, view {view}", "GT image"))
+        shape = image.shape[:2]
+        if "rgb" in render:
+            rgb = resize_to(np.asarray(render["rgb"][t]), shape, nearest=False)
+            panels.append(img_tag(png_data_uri(fit_width(rgb, pw)), f"rendering, view {view}", "rendering"))
+        if has_labels:
+            gt = np.asarray(ingest["labels"][view])
+            present.update(int(c) for c in np.unique(gt) if c >= 0)
+            panels.append(img_tag(png_data_uri(fit_width(colourise_labels(gt, num_colours), pw, True)),
+                                  f"GT labels, view {view}", "GT labels"))
+        if "labels" in render:
+            pred_c = to_colour_index(np.asarray(render["labels"][t]), vocab_to_colour)
+            present.update(int(c) for c in np.unique(pred_c) if c >= 0)
+            pred_img = resize_to(colourise_labels(pred_c, num_colours), shape, nearest=True)
+            panels.append(img_tag(png_data_uri(fit_width(pred_img, pw, True)), f"predicted labels, view {view}",
+                                  "predicted labels"))
+        if "relevancy" in render:
+            rel_img, lo, hi = colourise_scalar(np.asarray(render["relevancy"][t, query], dtype=np.float32))
+            rel_img = resize_to(rel_img, shape, nearest=False)
+            panels.append(img_tag(png_data_uri(fit_width(rel_img, pw)), f"relevancy of {vocab[query]}, view {view}",
+                                  f"relevancy “{vocab[query]}” ({lo:.2f}–{hi:.2f})"))
+        strips.append(f'<div class="strip"><h3>test view {view}</h3><div class="panels">{"".join(panels)}</div></div>')
+    names = list(gt_names) + [f"{n} (not in GT)" for n in vocab]
+    head = (f"<p>Relevancy query: <strong>{esc(vocab[query])}</strong> (LERF relevancy against the canonical "
+            "negatives, turbo colour map, min–max scaled per view).</p>")
+    return head + legend(names, sorted(present)) + "".join(strips)
+
+
+def train_view_section(inputs: Mapping[str, ArtifactView], params: Params) -> str:
+    ingest, features, assign = inputs.get("ingest"), inputs.get("features"), inputs.get("assign")
+    if ingest is None or features is None or assign is None or "labels" not in features:
+        return "<p>No CRR artifacts to show.</p>"
+    gt_names = ingest.strings("class_names")
+    vocab = features.strings("class_names") if "class_names" in features else gt_names
+    lookup = vocabulary_colours(gt_names, vocab)
+    num = len(gt_names) + len(vocab)
+    train = [int(v) for v in ingest.np("train")]
+    has_labels = bool(ingest.attrs.get("has_labels", True))
+    strips = []
+    for view in spaced(train, params.train_views_shown):
+        shape = tuple(ingest["images"].shape[1:3])
+        pw = params.panel_width
+        raw_c = to_colour_index(np.asarray(features["labels"][view]), lookup)
+        crr_c = to_colour_index(np.asarray(assign["labels"][view]), lookup)
+        raw = resize_to(colourise_labels(raw_c, num), shape, nearest=True)
+        crr = resize_to(colourise_labels(crr_c, num), shape, nearest=True)
+        panels = [img_tag(png_data_uri(fit_width(raw, pw, True)), f"raw VLM labels, view {view}", "raw VLM labels"),
+                  img_tag(png_data_uri(fit_width(crr, pw, True)), f"CRR labels, view {view}", "CRR labels")]
+        if has_labels:
+            gt = colourise_labels(np.asarray(ingest["labels"][view]), num)
+            panels.append(img_tag(png_data_uri(fit_width(gt, pw, True)), f"GT labels, view {view}", "GT labels"))
+        strips.append(f'<div class="strip"><h3>train view {view}</h3><div class="panels">{"".join(panels)}</div></div>')
+    names = list(gt_names) + [f"{n} (not in GT)" for n in vocab]
+    return legend(names, sorted(set(lookup.tolist()))) + "".join(strips)
+
+
+def curves_section(inputs: Mapping[str, ArtifactView]) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    series = []
+    for stage, title in (("splat_rgb", "splat_rgb: colour loss"), ("splat_semantic", "splat_semantic: semantic loss")):
+        art = inputs.get(stage)
+        if art is not None and "loss" in art and art["loss"].shape[0] > 0:
+            series.append((title, np.asarray(art["loss"][...], dtype=np.float64)))
+    ae = inputs.get("autoencoder")
+    if ae is not None and "loss" in ae and ae["loss"].shape[0] > 0:
+        series.append(("autoencoder: loss per epoch", np.asarray(ae["loss"][...], dtype=np.float64)))
+    if not series:
+        return "<p>No training curves recorded.</p>"
+    fig, axes = plt.subplots(1, len(series), figsize=(4.2 * len(series), 3.0), squeeze=False)
+    for ax, (title, y) in zip(axes[0], series):
+        ax.plot(np.arange(1, len(y) + 1), y, lw=1.2)
+        if np.all(y > 0) and y.max() / max(y.min(), 1e-12) > 20:
+            ax.set_yscale("log")
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("iteration" if "epoch" not in title else "epoch")
+        ax.grid(alpha=0.3)
+    uri = figure_data_uri(fig)
+    plt.close(fig)
+    return img_tag(uri, "training curves")
+
+
+def timings_section(inputs: Mapping[str, ArtifactView], stage_actions: Mapping[str, str] | None) -> str:
+    try:
+        from stages import ORDER
+    except ImportError:
+        ORDER = ()
+    names = sorted(inputs, key=lambda n: (ORDER.index(n) if n in ORDER else len(ORDER), n))
+    rows, total = [], 0.0
+    for name in names:
+        a = inputs[name].attrs
+        d = a.get("duration_s")
+        total += float(d or 0.0)
+        action = (stage_actions or {}).get(name) or ("cached" if a.get("cached") is True else
+                                                     "ran" if a.get("cached") is False else "—")
+        rows.append([name, "—" if d is None else f"{float(d):.2f}", action,
+                     "—" if a.get("peak_rss_gb") is None else f"{float(a['peak_rss_gb']):.2f}"])
+    rows.append(["total", f"{total:.2f}", "", ""])
+    return (table(["stage", "seconds (when it ran)", "this run", "peak memory GB"], rows)
+            + "<p>Seconds are the recorded duration of the run that produced each artifact; a cached stage "
+              "cost nothing this time.</p>")
+
+
+CSS = """
+body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:24px;color:#222;max-width:1800px}
+h1{margin-bottom:4px} h2{border-bottom:1px solid #ddd;padding-bottom:4px;margin-top:32px}
+.notice{padding:10px 14px;border-radius:6px;background:#eef4fb;border:1px solid #b8d0ea;margin:12px 0}
+.notice.simulated{background:#fff4e0;border-color:#f0b95a}
+table{border-collapse:collapse;margin:8px 0} th,td{border:1px solid #ccc;padding:4px 10px;text-align:left}
+th{background:#f3f3f3} .panels{display:flex;flex-wrap:wrap;gap:8px}
+figure{margin:0} figure img{display:block;width:210px;image-rendering:pixelated;border:1px solid #ccc}
+figcaption{font-size:12px;color:#555;max-width:210px} .strip h3{font-size:14px;margin:14px 0 4px}
+.legend{display:flex;flex-wrap:wrap;gap:10px;margin:8px 0;font-size:13px}
+.swatch{display:inline-block;width:12px;height:12px;margin-right:4px;border:1px solid #888;vertical-align:middle}
+.curves img{width:auto;max-width:100%} #image-check{font-size:12px;color:#777}
+"""
+
+# Marks, once the page has loaded, how many images decoded: for a person (the footer) and for
+# headless checks (`data-images-ok` on <body>).
+CHECK_SCRIPT = """
+window.addEventListener('load', function () {
+  var imgs = Array.prototype.slice.call(document.images);
+  var ok = imgs.filter(function (im) { return im.complete && im.naturalWidth > 0; }).length;
+  document.body.setAttribute('data-images-ok', ok + '/' + imgs.length);
+  var el = document.getElementById('image-check');
+  if (el) { el.textContent = 'images decoded: ' + ok + ' of ' + imgs.length; }
+});
+"""
+
+
+def build_report(inputs: Mapping[str, ArtifactView], params: Params = Params(),
+                 ablation_markdown: str | None = None, stage_actions: Mapping[str, str] | None = None,
+                 scene: str = "") -> str:
+    """The whole report page as HTML text, from the artifacts (any subset of INPUTS).
+
+    ablation_markdown: the ablation table (markdown) to include, when the ablation driver has one.
+    stage_actions: stage name -> "cached" or "ran" for the run that produced the page.
+    """
+    ingest = inputs.get("ingest")
+    scene = scene or (ingest.attrs.get("scene", "") if ingest is not None else "")
+    title = f"econsg report — {scene}" if scene else "econsg report"
+    summary = ""
+    if ingest is not None:
+        a = ingest.attrs
+        summary = (f"<p>{esc(a.get('format', '?'))} scene, {esc(a.get('num_views', '?'))} views of "
+                   f"{esc(a.get('width', '?'))} × {esc(a.get('height', '?'))} px: "
+                   f"{len(ingest.np('train'))} train, {len(ingest.np('test'))} test (novel) views.</p>")
+    sections = [
+        f"<h1>{esc(title)}</h1>", summary, simulated_notice(inputs.get("features")),
+        "<h2>Metrics</h2>", metrics_section(inputs.get("evaluate")),
+        "<h2>Test views: GT | rendering | GT labels | prediction | relevancy</h2>", novel_view_section(inputs, params),
+        "<h2>Per-class IoU (test views)</h2>", class_iou_section(inputs.get("evaluate")),
+        "<h2>CRR on train views: raw VLM labels | CRR labels | GT</h2>", train_view_section(inputs, params),
+        '<h2>Training curves</h2><div class="curves">', curves_section(inputs), "</div>",
+        "<h2>Stage timings</h2>", timings_section(inputs, stage_actions),
+    ]
+    if ablation_markdown:
+        sections += ["<h2>Ablation</h2>", markdown_table_to_html(ablation_markdown)]
+    sections.append('<p id="image-check">images not checked (scripts disabled)</p>')
+    body = "\n".join(s for s in sections if s)
+    return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>{esc(title)}</title>'
+            f"<style>{CSS}</style></head>\n<body>\n{body}\n<script>{CHECK_SCRIPT}</script>\n</body></html>\n")
+
+
+def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
+    if params.max_test_views < 1 or params.train_views_shown < 0 or params.panel_width < 16:
+        raise StageError("report: expected max_test_views >= 1, train_views_shown >= 0, panel_width >= 16")
+    actions = getattr(ctx, "stage_actions", None)
+    out = Outputs()
+    out.files["report.html"] = build_report(inputs, params, stage_actions=actions, scene=ctx.scene).encode("utf-8")
+    return out

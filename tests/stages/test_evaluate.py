@@ -1,0 +1,103 @@
+import json
+import math
+
+import numpy as np
+import pytest
+
+from pipeline.stage import Context, Inputs, StageError
+from stages import evaluate
+from tests.stages import _eval_scene as scene
+
+
+def run(params=evaluate.Params(), **kw):
+    return evaluate.run(params, scene.inputs(**kw), Context())
+
+
+def expected_scores():
+    """Per-class IoU / accuracy computed independently from pixel sets."""
+    gt = scene.gt_labels()[scene.TEST]
+    pred = scene.predicted_labels()
+    labelled = gt >= 0
+    ious, accs = [], []
+    for c in range(3):
+        g, p = (gt == c) & labelled, (pred == c) & labelled
+        ious.append((g & p).sum() / (g | p).sum())
+        accs.append((g & p).sum() / g.sum())
+    return np.array(ious), np.array(accs)
+
+
+def test_metrics_json_has_exactly_the_design_keys_and_exact_values():
+    out = run()
+    metrics = json.loads(out.files["metrics.json"])
+    assert set(metrics) == {"miou", "macc", "psnr", "miou_2d_raw", "miou_2d_crr", "timings_s",
+                            "num_gaussians", "latent_dim", "class_iou"}
+    ious, accs = expected_scores()
+    # chair: 240 GT px, 40 lost to wall, 20 floor px gained -> 200 / 260
+    assert ious[2] == pytest.approx(200 / 260)
+    assert metrics["miou"] == pytest.approx(ious.mean())
+    assert metrics["macc"] == pytest.approx(accs.mean())
+    assert metrics["class_iou"] == pytest.approx(dict(zip(scene.CLASSES, ious)))
+    assert 60.0 < metrics["psnr"] < 70.0  # (~28 dB + 100 dB cap) / 2; exact in test_psnr_per_view
+    assert metrics["miou_2d_raw"] == 0.61 and metrics["miou_2d_crr"] == 0.83
+    assert metrics["num_gaussians"] == 50 and metrics["latent_dim"] == 6
+    assert metrics["timings_s"] == {"ingest": 0.5, "features": 1.25, "assign": 2.0, "splat_rgb": 10.0,
+                                    "splat_semantic": 4.0, "autoencoder": 3.0, "render": 0.75}
+    for k in ("miou", "macc", "miou_2d_raw", "miou_2d_crr"):
+        assert 0.0 <= metrics[k] <= 1.0
+
+
+def test_psnr_per_view():
+    out = run()
+    imgs = scene.images()[scene.TEST].astype(np.float64)
+    shifted = np.clip(imgs[0] + 10, 0, 255)
+    expect = 10 * math.log10(255**2 / np.mean((shifted - imgs[0]) ** 2))
+    np.testing.assert_allclose(out.arrays["view_psnr"].data, [expect, 100.0], rtol=1e-5)
+    assert json.loads(out.files["metrics.json"])["psnr"] == pytest.approx((expect + 100.0) / 2)
+
+
+def test_confusion_array_ignores_unlabelled_pixels():
+    out = run()
+    conf = out.arrays["confusion"].data
+    assert conf.sum() == (scene.gt_labels()[scene.TEST] >= 0).sum()
+    assert conf[2, 0] == 40 and conf[1, 2] == 20
+
+
+def test_scene_without_labels_leaves_label_metrics_absent_and_says_why():
+    out = run(has_labels=False)
+    metrics = json.loads(out.files["metrics.json"])
+    for k in ("miou", "macc", "class_iou", "miou_2d_raw", "miou_2d_crr"):
+        assert k not in metrics
+        assert k in out.attrs["metrics_absent"]
+    assert "psnr" in metrics and "confusion" not in out.arrays
+
+
+def test_psnr_from_splat_rgb_and_bad_param():
+    out = run(evaluate.Params(psnr_source="splat_rgb"))
+    assert json.loads(out.files["metrics.json"])["psnr"] == 27.5
+    with pytest.raises(StageError, match="evaluate.psnr_source"):
+        run(evaluate.Params(psnr_source="nope"))
+
+
+def test_prediction_vocabulary_is_matched_to_gt_by_name():
+    arts = scene.upstream()
+    from pipeline.stage import ArtifactView
+    feats = arts["features"]
+    names = np.asarray(["floor", "wall", "chair"], dtype=object)
+    arrays = {n: feats[n] for n in feats.names()}
+    arrays["class_names"] = names
+    arts["features"] = ArtifactView("features", "m", arrays, feats.attrs)
+    out = evaluate.run(evaluate.Params(), Inputs(arts), Context())
+    # render's label 0 now means "floor": wall and floor swap, so both score 0
+    iou = json.loads(out.files["metrics.json"])["class_iou"]
+    assert iou["wall"] == 0.0 and iou["floor"] == 0.0
+
+
+def test_mismatched_view_count_is_an_error():
+    arts = scene.upstream()
+    from pipeline.stage import ArtifactView
+    r = arts["render"]
+    arrays = {n: r[n] for n in r.names()}
+    arrays["labels"] = arrays["labels"][:1]
+    arts["render"] = ArtifactView("render", "m", arrays, r.attrs)
+    with pytest.raises(StageError, match="render.labels"):
+        evaluate.run(evaluate.Params(), Inputs(arts), Context())

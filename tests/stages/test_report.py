@@ -1,0 +1,107 @@
+import re
+import shutil
+import subprocess
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.stage import Context, Inputs, memory_artifact
+from stages import evaluate, report
+from tests.stages import _eval_scene as scene
+
+ABLATION_MD = "| row | mIoU | mAcc |\n|---|---:|---:|\n| w/o CRR | 41.0 | 60.2 |\n| full | 80.5 | 90.1 |\n"
+
+
+def full_inputs(**kw) -> Inputs:
+    arts = scene.upstream(**kw)
+    arts["evaluate"] = memory_artifact("evaluate", evaluate.run(evaluate.Params(), Inputs(arts), Context()))
+    return Inputs(arts)
+
+
+def img_srcs(page: str) -> list[str]:
+    return re.findall(r'<img src="([^"]*)"', page)
+
+
+def test_page_is_self_contained_and_has_every_section():
+    page = report.build_report(full_inputs(), ablation_markdown=ABLATION_MD, scene="demo",
+                               stage_actions={"ingest": "cached", "render": "ran"})
+    srcs = img_srcs(page)
+    # 2 test views x 5 panels + 1 train view x 3 panels (train_views_shown=2 of 2) x 2 + 1 curves figure
+    assert len(srcs) == 2 * 5 + 2 * 3 + 1
+    assert all(s.startswith("data:image/png;base64,") for s in srcs)
+    assert not re.search(r'(src|href)="(https?:|file:|//)', page) and "<link" not in page
+    for text in ("SIMULATED", "GT image", "rendering", "GT labels", "predicted labels", "relevancy “chair”",
+                 "raw VLM labels", "CRR labels", "Per-class IoU", "Stage timings", "Ablation", "w/o CRR"):
+        assert text in page, text
+    assert "<td>cached</td>" in page and "<td>ran</td>" in page
+    assert "89.0 %" in page  # the fake scene's mIoU (see test_evaluate)
+
+
+def test_real_features_are_not_called_simulated_and_unlabelled_scene_still_renders():
+    page = report.build_report(full_inputs(has_labels=False, simulated=False))
+    assert "SIMULATED" not in page and "a real model; not simulated" in page
+    assert "<figcaption>GT labels</figcaption>" not in page
+    assert len(img_srcs(page)) == 2 * 4 + 2 * 2 + 1
+    assert "no ground-truth labels" in page
+
+
+def test_stage_publishes_report_html():
+    out = report.run(report.Params(max_test_views=1, train_views_shown=1), full_inputs(), Context(scene="demo"))
+    page = out.files["report.html"].decode()
+    assert page.startswith("<!DOCTYPE html>") and "econsg report — demo" in page
+    assert len(img_srcs(page)) == 5 + 3 + 1
+
+
+def test_fixed_palette_and_png_round_trip():
+    assert report.class_colour(0) == (31, 119, 180) and report.class_colour(-1) == (0, 0, 0)
+    assert len({report.class_colour(i) for i in range(60)}) == 60
+    labels = np.array([[0, 1], [2, -1]])
+    rgb = report.colourise_labels(labels, 3)
+    uri = report.png_data_uri(rgb)
+    import base64
+    decoded = cv2.imdecode(np.frombuffer(base64.b64decode(uri.split(",", 1)[1]), np.uint8), cv2.IMREAD_COLOR)
+    np.testing.assert_array_equal(decoded[..., ::-1], rgb)
+
+
+def test_query_choice():
+    assert report.pick_query(["wall", "floor", "sofa", "chair"], [], "") == 2  # the vocabulary's first furniture class
+    assert report.pick_query(["wall", "mug", "vase"], [np.array([[0, 2, 2, 1]])], "") == 2
+    assert report.pick_query(["wall", "mug"], [], "MUG") == 1
+    with pytest.raises(Exception, match="report.query"):
+        report.pick_query(["wall"], [], "dragon")
+
+
+def test_markdown_table_to_html():
+    h = report.markdown_table_to_html("# Ablation\n" + ABLATION_MD)
+    assert h.count("<tr>") == 3 and "<th>mIoU</th>" in h and "<td>80.5</td>" in h and "---" not in h
+
+
+def _chromium() -> str | None:
+    for name in ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable"):
+        path = shutil.which(name)
+        if path:
+            return path
+    return None
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(_chromium() is None, reason="no chromium binary on PATH (apt-get install -y chromium)")
+def test_report_opens_in_headless_chromium(tmp_path):
+    page = report.build_report(full_inputs(), ablation_markdown=ABLATION_MD, scene="demo")
+    path = tmp_path / "report.html"
+    path.write_text(page, encoding="utf-8")
+    flags = [_chromium(), "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+             "--disable-background-networking", "--disable-component-update", "--disable-sync",
+             f"--user-data-dir={tmp_path / 'profile'}"]
+    shot = tmp_path / "shot.png"
+    subprocess.run(flags + [f"--screenshot={shot}", "--window-size=1200,2000", path.as_uri()],
+                   capture_output=True, timeout=120, check=False)
+    image = cv2.imread(str(shot), cv2.IMREAD_COLOR)
+    assert image is not None, "chromium wrote no screenshot"
+    assert image.shape[:2] == (2000, 1200)
+    # not blank: many distinct colours and real contrast
+    assert image.std() > 20 and len(np.unique(image.reshape(-1, 3), axis=0)) > 50
+    dom = subprocess.run(flags + ["--dump-dom", path.as_uri()], capture_output=True, text=True, timeout=120).stdout
+    n = len(img_srcs(page))
+    assert f'data-images-ok="{n}/{n}"' in dom, re.findall(r'data-images-ok="[^"]*"', dom)
