@@ -268,7 +268,8 @@ class Session:
                         self._republish(name, planned.key)
                         results.append(StageResult(name, "cached", time.perf_counter() - t0, planned.key))
                         continue
-                    self._run_stage(name, planned, ui, variant, device, threads)
+                    self._run_stage(name, planned, ui, variant, device, threads,
+                                    {r.name: r.action for r in results})
                     results.append(StageResult(name, "ran", time.perf_counter() - t0, planned.key))
         return RunResult(self.scene, results)
 
@@ -293,13 +294,14 @@ class Session:
             return "cpu"
 
     def _run_stage(self, name: str, planned: Planned, ui: ProgressUI, variant: str, device: str,
-                   threads: int | None) -> None:
+                   threads: int | None, actions: dict[str, str]) -> None:
         spec = self.graph[name]
         inputs = self._open_inputs(name)
         ui.stage = name
         ui.log(f"[bold cyan]>[/] {name} running (key {planned.key[:12]})")
         ctx = Context(device=self._resolve_device(device), threads=threads, progress_factory=ui.factory,
                       log=lambda msg: ui.log(f"  {name}: {msg}"), scene=self.scene)
+        ctx.stage_actions = dict(actions)
         started = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
         t0 = time.perf_counter()
         with _PeakRSS() as rss:

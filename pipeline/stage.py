@@ -159,6 +159,8 @@ class Context:
         self.device = device
         self.threads = threads
         self.scene = scene
+        # stage -> "cached" | "ran" for the stages of this run so far (the report shows it)
+        self.stage_actions: dict[str, str] = {}
         self._progress_factory = progress_factory
         self._log = log or (lambda msg: None)
 
