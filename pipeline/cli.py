@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import importlib
 import os
+
+# Idle OpenMP workers of torch spin by default and starve the busy threads on a small shared
+# machine; must be set before the OpenMP runtime starts (before torch is imported).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import shutil
 import sys
 from pathlib import Path
