@@ -1,5 +1,6 @@
 # econsg: `make scene` runs the demo end to end, `make test` runs the suite (both set up .venv).
 SCENE ?= demo
+export OMP_WAIT_POLICY ?= PASSIVE
 PY := .venv/bin/python
 STAMP := .venv/.econsg-installed
 RASTER_STAMP := build/raster_ext/.built
@@ -16,7 +17,7 @@ $(STAMP): pyproject.toml scripts/setup_venv.sh
 	@scripts/setup_venv.sh
 	@touch $@
 
-$(RASTER_STAMP): $(STAMP) $(wildcard raster/csrc/*) raster/build.py
+$(RASTER_STAMP): $(STAMP) $(wildcard raster/csrc/*) raster/build.py raster/_ext.py
 	@$(PY) -m raster.build
 	@mkdir -p $(dir $@) && touch $@
 

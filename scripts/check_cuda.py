@@ -17,7 +17,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests" / "raster"))
 
 from raster import render  # noqa: E402
-from scenes import PARAMS, mixed_scene, with_grad  # noqa: E402
+from raster_scenes import PARAMS, mixed_scene, with_grad  # noqa: E402
 
 
 def main() -> int:

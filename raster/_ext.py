@@ -1,0 +1,123 @@
+"""The C++ tile rasteriser: build-on-first-use loader and its autograd.Function.
+
+Build with `python -m raster.build` (what `make` calls); the library lands in
+build/raster_ext/<cpu tag>/ and registers torch.ops.econsg_raster.{forward,backward}.
+If the compiler is missing or the build fails, `rasterize_tiles` falls back to the PyTorch tile
+rasteriser after a one-line warning.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import pathlib
+import platform
+import time
+import warnings
+
+import torch
+from torch import Tensor
+
+from raster.reference import rasterize_torch_tiles
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+SOURCES = [ROOT / "raster" / "csrc" / "rasterize.cpp"]
+NAME = "econsg_raster_ext"
+
+
+def _cpu_tag() -> str:
+    """Names the build after the CPU's features: it is compiled with -march=native, so a build
+    directory carried to another machine must not be reused there."""
+    flags = platform.machine()
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                flags += line
+                break
+    except OSError:
+        flags += platform.processor()
+    return hashlib.sha1(f"{flags} torch {torch.__version__}".encode()).hexdigest()[:10]
+
+
+BUILD_DIR = ROOT / "build" / "raster_ext" / _cpu_tag()
+
+
+def build(verbose: bool = False):
+    """Compile (or load the cached build of) the extension module; raises on failure."""
+    from torch.utils.cpp_extension import load
+
+    BUILD_DIR.mkdir(parents=True, exist_ok=True)
+    lock = BUILD_DIR / "lock"
+    if lock.exists() and time.time() - lock.stat().st_mtime > 600:
+        lock.unlink(missing_ok=True)  # left by a build that was killed; torch would wait forever
+    load(
+        name=NAME,
+        sources=[str(s) for s in SOURCES],
+        build_directory=str(BUILD_DIR),
+        extra_cflags=["-O3", "-march=native", "-pthread"],
+        extra_ldflags=["-pthread"],
+        is_python_module=False,
+        verbose=verbose,
+    )
+    return torch.ops.econsg_raster
+
+
+@functools.cache
+def module():
+    """The loaded extension, or None (with one warning) when it cannot be built."""
+    if os.environ.get("ECONSG_RASTER_NO_EXT"):
+        return None
+    try:
+        return build()
+    except Exception as err:  # any build failure falls back to the torch tiles
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        warnings.warn(f"raster: C++ extension unavailable ({first}); using the slower PyTorch tile rasteriser", stacklevel=2)
+        return None
+
+
+class _RasterizeTiles(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, means2d, conics, opacities, features, tile_rect, order, width, height):
+        ext = module()
+        means2d, conics, opacities, features = (t.detach().contiguous() for t in (means2d, conics, opacities, features))
+        out, t_final, n_contrib, tile_offsets, tile_ids, boxes = ext.forward(
+            means2d, conics, opacities, features, tile_rect, order, width, height
+        )
+        ctx.save_for_backward(means2d, conics, opacities, features, tile_offsets, tile_ids, boxes, t_final, n_contrib)
+        ctx.size = (width, height)
+        return out, t_final
+
+    @staticmethod
+    def backward(ctx, grad_out, grad_t_final):
+        ext = module()
+        means2d, conics, opacities, features, tile_offsets, tile_ids, boxes, t_final, n_contrib = ctx.saved_tensors
+        width, height = ctx.size
+        g_means2d, g_conics, g_opacities, g_features = ext.backward(
+            means2d, conics, opacities, features, tile_offsets, tile_ids, boxes, t_final, n_contrib,
+            grad_out.contiguous(), grad_t_final.contiguous(), width, height,
+        )
+        return g_means2d, g_conics, g_opacities, g_features, None, None, None, None
+
+
+def rasterize_tiles(
+    means2d: Tensor,  # [N, 2]
+    conics: Tensor,  # [N, 3]
+    opacities: Tensor,  # [N]
+    features: Tensor,  # [N, D]
+    depths: Tensor,  # [N]
+    radii: Tensor,  # [N]
+    tile_rect: Tensor,  # [N, 4] int32
+    width: int,
+    height: int,
+) -> tuple[Tensor, Tensor]:
+    """-> (features [H, W, D], T_final [H, W]) via the C++ extension, else the torch tiles."""
+    if module() is None or means2d.is_cuda:
+        return rasterize_torch_tiles(means2d, conics, opacities, features, depths, radii, tile_rect, width, height)
+    visible = torch.nonzero(radii > 0).squeeze(1)
+    order = visible[torch.argsort(depths.detach()[visible], stable=True)]
+    dtype = torch.promote_types(means2d.dtype, features.dtype)
+    return _RasterizeTiles.apply(
+        means2d.to(dtype), conics.to(dtype), opacities.to(dtype), features.to(dtype),
+        tile_rect.to(torch.int32).contiguous(), order.contiguous(), width, height,
+    )

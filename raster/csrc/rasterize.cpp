@@ -1,0 +1,420 @@
+// Tile rasteriser for 3D Gaussian splatting on the CPU: forward and exact backward.
+//
+// Inputs are the projected Gaussians (raster/project.py). Per 16x16 tile a list of Gaussian ids in
+// depth order is built once in forward and reused by backward. Tiles run in parallel
+// (torch.get_num_threads() threads, each taking the next tile). Rules as 3DGS:
+// alpha = min(0.99, o * exp(power)), alpha below 1/255 skipped, a pixel stops before the
+// Gaussian that would take T below 1e-4. The backward walks
+// each pixel's list back to front, recovering T by division, as the 3DGS CUDA backward does.
+//
+// Within a tile only rows inside the box where o * exp(power) >= 1/255 is possible are visited;
+// the box is the bounding box of that ellipse plus one pixel, so this changes no result.
+
+// Registered as torch.ops.econsg_raster.{forward,backward} rather than a pybind11 module:
+// torch/extension.h alone costs three times the compile time of the rest of the file.
+#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+#include <atomic>
+#include <thread>
+
+#include <algorithm>
+#include <cmath>
+#include <type_traits>
+#include <vector>
+
+namespace {
+
+int num_threads_() { return std::max(1, at::get_num_threads()); }
+
+// Runs worker(thread_index) on nt threads (the caller is thread 0) and joins them. Plain threads
+// rather than OpenMP: idle OpenMP workers spin, and on a machine shared by many processes the
+// spinning starves the thread that still has work (measured 10x slower than passive waiting).
+template <typename F>
+void run_threads(int nt, F&& worker) {
+  std::vector<std::thread> pool;
+  for (int t = 1; t < nt; ++t) pool.emplace_back(worker, t);
+  worker(0);
+  for (auto& th : pool) th.join();
+}
+
+}  // namespace
+
+namespace {
+
+constexpr int TILE = 16;
+constexpr int TILE_PIX = TILE * TILE;
+
+// One tile row of 16 pixels is one GCC vector (AVX-512 register for float where available, split
+// into narrower registers elsewhere); every pixel of a row is composited independently, so the
+// row update is branch-free vector code. The double instantiation (tests, gradcheck) is the same
+// code with std::exp per lane.
+template <typename T>
+struct Lanes;
+template <>
+struct Lanes<float> {
+  typedef float V __attribute__((vector_size(16 * sizeof(float))));
+  typedef int32_t L;
+  typedef int32_t I __attribute__((vector_size(16 * sizeof(int32_t))));
+};
+template <>
+struct Lanes<double> {
+  typedef double V __attribute__((vector_size(16 * sizeof(double))));
+  typedef int64_t L;
+  typedef int64_t I __attribute__((vector_size(16 * sizeof(int64_t))));
+};
+
+// exp for power <= 0 (Cody-Waite range reduction and the Cephes expf polynomial, about 1 ulp).
+// Forward and backward both use it, so the recovered transmittances match the forward pass.
+inline Lanes<float>::V exp_nonpos(Lanes<float>::V x) {
+  typedef Lanes<float>::V V;
+  typedef Lanes<float>::I I;
+  const V lo = V{} - 87.0f;
+  x = x < lo ? lo : x;
+  const V n = (x * 1.44269504088896341f + 12582912.0f) - 12582912.0f;  // round to nearest
+  V r = x - n * 0.693359375f;
+  r = r + n * 2.12194440e-4f;
+  V p = V{} + 1.9875691500e-4f;
+  p = p * r + 1.3981999507e-3f;
+  p = p * r + 8.3334519073e-3f;
+  p = p * r + 4.1665795894e-2f;
+  p = p * r + 1.6666665459e-1f;
+  p = p * r + 5.0000001201e-1f;
+  const V y = p * r * r + r + 1.0f;
+  const I bits = (__builtin_convertvector(n, I) + 127) << 23;
+  return y * reinterpret_cast<const V&>(bits);
+}
+inline Lanes<double>::V exp_nonpos(Lanes<double>::V x) {
+  for (int i = 0; i < TILE; ++i) x[i] = std::exp(x[i]);
+  return x;
+}
+
+template <typename I>
+inline bool any_lane(I m) {
+  // pairwise halving, as in sum_lanes, instead of 15 lane extractions
+  m |= __builtin_shuffle(m, I{8, 9, 10, 11, 12, 13, 14, 15, 0, 1, 2, 3, 4, 5, 6, 7});
+  m |= __builtin_shuffle(m, I{4, 5, 6, 7, 0, 1, 2, 3, 12, 13, 14, 15, 8, 9, 10, 11});
+  m |= __builtin_shuffle(m, I{2, 3, 0, 1, 6, 7, 4, 5, 10, 11, 8, 9, 14, 15, 12, 13});
+  m |= __builtin_shuffle(m, I{1, 0, 3, 2, 5, 4, 7, 6, 9, 8, 11, 10, 13, 12, 15, 14});
+  return m[0] != 0;
+}
+
+template <typename T, typename V, typename I>
+inline T sum_lanes(V v) {
+  // pairwise halving: 4 vector adds instead of 15 dependent scalar ones
+  v += __builtin_shuffle(v, I{8, 9, 10, 11, 12, 13, 14, 15, 0, 1, 2, 3, 4, 5, 6, 7});
+  v += __builtin_shuffle(v, I{4, 5, 6, 7, 0, 1, 2, 3, 12, 13, 14, 15, 8, 9, 10, 11});
+  v += __builtin_shuffle(v, I{2, 3, 0, 1, 6, 7, 4, 5, 10, 11, 8, 9, 14, 15, 12, 13});
+  v += __builtin_shuffle(v, I{1, 0, 3, 2, 5, 4, 7, 6, 9, 8, 11, 10, 13, 12, 15, 14});
+  return v[0];
+}
+
+// Per Gaussian, the pixel box outside which o * exp(power) < 1/255 for sure: the bounding box
+// of that ellipse plus one pixel. Pixels outside it would be skipped by the 1/255 rule anyway.
+template <typename T>
+void reach_boxes(const T* conics, const T* means2d, const T* opac, const int64_t* order, int64_t M,
+                 int32_t* boxes /* [N, 4] x0, x1, y0, y1 */) {
+  for (int64_t k = 0; k < M; ++k) {
+    const int64_t g = order[k];
+    int32_t* b = boxes + 4 * g;
+    const double thr = std::log(255.0 * double(opac[g]));
+    const double ca = conics[3 * g], cb = conics[3 * g + 1], cc = conics[3 * g + 2];
+    const double det = ca * cc - cb * cb;
+    if (!(thr >= 0)) {  // opacity below 1/255: never drawn, an empty box
+      b[0] = 1 << 30; b[1] = -(1 << 30); b[2] = 1 << 30; b[3] = -(1 << 30);
+      continue;
+    }
+    const double hx = std::sqrt(2.0 * thr * cc / det) + 1.0;
+    const double hy = std::sqrt(2.0 * thr * ca / det) + 1.0;
+    if (!(det > 0) || !(hx < 1e7) || !(hy < 1e7)) {
+      b[0] = -(1 << 30); b[1] = 1 << 30; b[2] = -(1 << 30); b[3] = 1 << 30;
+      continue;
+    }
+    const double mx = means2d[2 * g], my = means2d[2 * g + 1];
+    auto to_int = [](double v) { return int32_t(std::min(1e9, std::max(-1e9, v))); };
+    b[0] = to_int(std::ceil(mx - hx));
+    b[1] = to_int(std::floor(mx + hx));
+    b[2] = to_int(std::ceil(my - hy));
+    b[3] = to_int(std::floor(my + hy));
+  }
+}
+
+// Per-tile lists: Gaussians visited in depth order, so every list comes out sorted.
+void build_lists(const int32_t* rect, const int64_t* order, int64_t M, int n_tx, int n_ty,
+                 std::vector<int64_t>& offsets, std::vector<int32_t>& ids) {
+  const int n_tiles = n_tx * n_ty;
+  offsets.assign(n_tiles + 1, 0);
+  for (int64_t k = 0; k < M; ++k) {
+    const int32_t* r = rect + 4 * order[k];
+    for (int ty = r[2]; ty <= r[3]; ++ty)
+      for (int tx = r[0]; tx <= r[1]; ++tx) offsets[ty * n_tx + tx + 1]++;
+  }
+  for (int t = 0; t < n_tiles; ++t) offsets[t + 1] += offsets[t];
+  ids.resize(offsets[n_tiles]);
+  std::vector<int64_t> fill(offsets.begin(), offsets.end() - 1);
+  for (int64_t k = 0; k < M; ++k) {
+    const int64_t g = order[k];
+    const int32_t* r = rect + 4 * g;
+    for (int ty = r[2]; ty <= r[3]; ++ty)
+      for (int tx = r[0]; tx <= r[1]; ++tx) ids[fill[ty * n_tx + tx]++] = int32_t(g);
+  }
+}
+
+// Tile state: one vector per tile row (16 rows), features as [D][row].
+template <typename T>
+void forward_impl(const T* means2d, const T* conics, const T* opac, const T* feat, int D,
+                  const int64_t* offsets, const int32_t* ids, const int32_t* boxes, int W, int H,
+                  int n_tx, int n_ty, T* out, T* t_final, int32_t* n_contrib) {
+  typedef typename Lanes<T>::V V;
+  typedef typename Lanes<T>::I I;
+  const int n_tiles = n_tx * n_ty;
+  const T alpha_min = T(1.0 / 255.0);
+  V iota;
+  for (int i = 0; i < TILE; ++i) iota[i] = T(i);
+  std::atomic<int> next_tile{0};
+  run_threads(num_threads_(), [&](int) {
+    std::vector<V> acc(size_t(TILE) * D);
+    V trans[TILE];
+    I last[TILE], done[TILE];
+    for (int tile; (tile = next_tile.fetch_add(1)) < n_tiles;) {
+      const int tx = tile % n_tx, ty = tile / n_tx;
+      const int x0 = tx * TILE, y0 = ty * TILE;
+      const int x1 = std::min(W, x0 + TILE) - 1, y1 = std::min(H, y0 + TILE) - 1;
+      std::fill(acc.begin(), acc.end(), V{});
+      const I outside_cols = iota > T(x1 - x0);
+      for (int r = 0; r < TILE; ++r) {
+        trans[r] = V{} + T(1);
+        last[r] = I{};
+        done[r] = (y0 + r > y1) ? I{} - 1 : outside_cols;  // pixels outside the image never draw
+      }
+      int alive = (x1 - x0 + 1) * (y1 - y0 + 1);
+      const V px = iota + T(x0);
+      const int64_t beg = offsets[tile], end = offsets[tile + 1];
+      for (int64_t k = beg; k < end && alive > 0; ++k) {
+        const int32_t g = ids[k];
+        const int32_t* b = boxes + 4 * g;
+        if (b[1] < x0 || b[0] > x1) continue;
+        const int ry0 = std::max(y0, b[2]) - y0, ry1 = std::min(y1, b[3]) - y0;
+        const T mx = means2d[2 * g], my = means2d[2 * g + 1];
+        const T ca = conics[3 * g], cb = conics[3 * g + 1], cc = conics[3 * g + 2];
+        const T o = opac[g];
+        const T* f = feat + int64_t(g) * D;
+        const V dx = mx - px;
+        const V qx = ca * dx * dx;
+        for (int r = ry0; r <= ry1; ++r) {
+          const T dy = my - T(y0 + r);
+          const V power = T(-0.5) * (qx + cc * dy * dy) - cb * dx * dy;
+          V alpha = o * exp_nonpos(power < T(0) ? power : V{});
+          alpha = alpha < T(0.99) ? alpha : V{} + T(0.99);
+          const V tr = trans[r];
+          const V next_t = tr * (T(1) - alpha);
+          const I hit = (done[r] == 0) & (power <= T(0)) & (alpha >= alpha_min);
+          if (!any_lane(hit)) continue;
+          const I stop = hit & (next_t < T(1e-4));
+          const I ok = hit & ~stop;
+          if (any_lane(stop)) {
+            done[r] |= stop;
+            for (int i = 0; i < TILE; ++i) alive -= stop[i] != 0;
+          }
+          const V w = ok ? alpha * tr : V{};
+          trans[r] = ok ? next_t : tr;
+          last[r] = ok ? I{} + typename Lanes<T>::L(k - beg + 1) : last[r];
+          V* a = acc.data() + r;
+          for (int d = 0; d < D; ++d) a[size_t(d) * TILE] += w * f[d];
+        }
+      }
+      for (int py = y0; py <= y1; ++py)
+        for (int px_ = x0; px_ <= x1; ++px_) {
+          const int r = py - y0, i = px_ - x0;
+          const int64_t q = int64_t(py) * W + px_;
+          for (int d = 0; d < D; ++d) out[q * D + d] = acc[size_t(d) * TILE + r][i];
+          t_final[q] = trans[r][i];
+          n_contrib[q] = int32_t(last[r][i]);
+        }
+    }
+  });
+}
+
+template <typename T>
+void backward_impl(const T* means2d, const T* conics, const T* opac, const T* feat, int D, int64_t N,
+                   const int64_t* offsets, const int32_t* ids, const int32_t* boxes, const T* t_final,
+                   const int32_t* n_contrib, const T* g_out, const T* g_t, int W, int H, int n_tx, int n_ty,
+                   T* g_means2d, T* g_conics, T* g_opac, T* g_feat) {
+  typedef typename Lanes<T>::V V;
+  typedef typename Lanes<T>::I I;
+  const int n_tiles = n_tx * n_ty;
+  const int S = 6 + D;  // per-Gaussian gradient slots: mx, my, a, b, c, o, features
+  const int nt = num_threads_();
+  std::vector<T> grads(size_t(nt) * N * S, T(0));
+  const T alpha_min = T(1.0 / 255.0);
+  V iota;
+  for (int i = 0; i < TILE; ++i) iota[i] = T(i);
+  std::atomic<int> next_tile{0};
+  run_threads(nt, [&](int thread) {
+    T* mine = grads.data() + size_t(thread) * N * S;
+    std::vector<V> behind(size_t(TILE) * D), gout(size_t(TILE) * D), gf(D);
+    V trans[TILE], gt_tfin[TILE];  // gt_tfin = dL/dT_final * T_final
+    I last[TILE];
+    for (int tile; (tile = next_tile.fetch_add(1)) < n_tiles;) {
+      const int tx = tile % n_tx, ty = tile / n_tx;
+      const int x0 = tx * TILE, y0 = ty * TILE;
+      const int x1 = std::min(W, x0 + TILE) - 1, y1 = std::min(H, y0 + TILE) - 1;
+      int max_last = 0;
+      std::fill(behind.begin(), behind.end(), V{});
+      std::fill(gout.begin(), gout.end(), V{});
+      for (int r = 0; r < TILE; ++r) {
+        trans[r] = V{} + T(1);
+        gt_tfin[r] = V{};
+        last[r] = I{};  // pixels outside the image have no contributors
+      }
+      for (int py = y0; py <= y1; ++py)
+        for (int px_ = x0; px_ <= x1; ++px_) {
+          const int r = py - y0, i = px_ - x0;
+          const int64_t q = int64_t(py) * W + px_;
+          trans[r][i] = t_final[q];
+          gt_tfin[r][i] = g_t[q] * t_final[q];
+          last[r][i] = n_contrib[q];
+          max_last = std::max(max_last, int(n_contrib[q]));
+          for (int d = 0; d < D; ++d) gout[size_t(d) * TILE + r][i] = g_out[q * D + d];
+        }
+      const V px = iota + T(x0);
+      const int64_t beg = offsets[tile];
+      for (int64_t k = beg + max_last - 1; k >= beg; --k) {
+        const int32_t g = ids[k];
+        const int32_t* b = boxes + 4 * g;
+        if (b[1] < x0 || b[0] > x1) continue;
+        const int ry0 = std::max(y0, b[2]) - y0, ry1 = std::min(y1, b[3]) - y0;
+        const typename Lanes<T>::L pos = typename Lanes<T>::L(k - beg);
+        const T mx = means2d[2 * g], my = means2d[2 * g + 1];
+        const T ca = conics[3 * g], cb = conics[3 * g + 1], cc = conics[3 * g + 2];
+        const T o = opac[g];
+        const T* f = feat + int64_t(g) * D;
+        const V dx = mx - px;
+        const V qx = ca * dx * dx;
+        V gmx{}, gmy{}, ga{}, gb{}, gc{}, go{};
+        bool touched = false;
+        for (int r = ry0; r <= ry1; ++r) {
+          const T dy = my - T(y0 + r);
+          const V power = T(-0.5) * (qx + cc * dy * dy) - cb * dx * dy;
+          const V gauss = exp_nonpos(power < T(0) ? power : V{});
+          const V raw = o * gauss;
+          const V alpha = raw < T(0.99) ? raw : V{} + T(0.99);
+          const I ok = (last[r] > pos) & (power <= T(0)) & (alpha >= alpha_min);
+          if (!any_lane(ok)) continue;
+          if (!touched) {
+            touched = true;
+            std::fill(gf.begin(), gf.end(), V{});
+          }
+          const V inv = ok ? T(1) / (T(1) - alpha) : V{};
+          const V t_before = trans[r] * inv;
+          trans[r] = ok ? t_before : trans[r];
+          const V w = alpha * t_before;  // 0 where not ok
+          V g_alpha = -gt_tfin[r] * inv;
+          V* bh = behind.data() + r;
+          const V* gd = gout.data() + r;
+          for (int d = 0; d < D; ++d) {
+            const V gdd = gd[size_t(d) * TILE];
+            const V bhd = bh[size_t(d) * TILE];
+            gf[d] += w * gdd;
+            g_alpha += gdd * (f[d] * t_before - bhd * inv);
+            bh[size_t(d) * TILE] = bhd + w * f[d];
+          }
+          // where alpha was clamped to 0.99 it does not depend on o or the shape
+          const V ga_i = (ok & (raw <= T(0.99))) ? g_alpha : V{};
+          const V g_power = raw * ga_i;
+          go += gauss * ga_i;
+          gmx -= g_power * (ca * dx + cb * dy);
+          gmy -= g_power * (cc * dy + cb * dx);
+          ga -= T(0.5) * g_power * dx * dx;
+          gb -= g_power * dx * dy;
+          gc -= T(0.5) * g_power * dy * dy;
+        }
+        if (!touched) continue;
+        T* s = mine + int64_t(g) * S;
+        s[0] += sum_lanes<T, V, I>(gmx);
+        s[1] += sum_lanes<T, V, I>(gmy);
+        s[2] += sum_lanes<T, V, I>(ga);
+        s[3] += sum_lanes<T, V, I>(gb);
+        s[4] += sum_lanes<T, V, I>(gc);
+        s[5] += sum_lanes<T, V, I>(go);
+        for (int d = 0; d < D; ++d) s[6 + d] += sum_lanes<T, V, I>(gf[d]);
+      }
+    }
+  });
+  run_threads(nt, [&](int thread) {
+    for (int64_t g = thread; g < N; g += nt) {
+      for (int j = 0; j < S; ++j) {
+        T v = 0;
+        for (int t = 0; t < nt; ++t) v += grads[(size_t(t) * N + g) * S + j];
+        if (j < 2) g_means2d[2 * g + j] = v;
+        else if (j < 5) g_conics[3 * g + j - 2] = v;
+        else if (j == 5) g_opac[g] = v;
+        else g_feat[g * D + j - 6] = v;
+      }
+    }
+  });
+}
+
+void check_cpu(const at::Tensor& t, const char* name) {
+  TORCH_CHECK(!t.is_cuda(), "raster ext: ", name, " must be a CPU tensor");
+  TORCH_CHECK(t.is_contiguous(), "raster ext: ", name, " must be contiguous");
+}
+
+}  // namespace
+
+std::vector<at::Tensor> forward(at::Tensor means2d, at::Tensor conics, at::Tensor opac,
+                                   at::Tensor feat, at::Tensor rect, at::Tensor order,
+                                   int64_t W, int64_t H) {
+  for (auto* t : {&means2d, &conics, &opac, &feat, &rect, &order}) check_cpu(*t, "input");
+  TORCH_CHECK(rect.scalar_type() == at::kInt && order.scalar_type() == at::kLong,
+              "raster ext: rect must be int32 and order int64");
+  const int n_tx = int((W + TILE - 1) / TILE), n_ty = int((H + TILE - 1) / TILE);
+  const int D = int(feat.size(1));
+  std::vector<int64_t> offsets;
+  std::vector<int32_t> ids;
+  build_lists(rect.data_ptr<int32_t>(), order.data_ptr<int64_t>(), order.numel(), n_tx, n_ty, offsets, ids);
+  auto opts = feat.options();
+  auto out = at::empty({H, W, D}, opts);
+  auto t_final = at::empty({H, W}, opts);
+  auto n_contrib = at::empty({H, W}, opts.dtype(at::kInt));
+  auto off_t = at::from_blob(offsets.data(), {int64_t(offsets.size())}, at::kLong).clone();
+  auto ids_t = at::from_blob(ids.data(), {int64_t(ids.size())}, at::kInt).clone();
+  auto boxes = at::zeros({means2d.size(0), 4}, opts.dtype(at::kInt));
+  AT_DISPATCH_FLOATING_TYPES(feat.scalar_type(), "raster_forward", [&] {
+    reach_boxes<scalar_t>(conics.data_ptr<scalar_t>(), means2d.data_ptr<scalar_t>(), opac.data_ptr<scalar_t>(),
+                          order.data_ptr<int64_t>(), order.numel(), boxes.data_ptr<int32_t>());
+    forward_impl<scalar_t>(means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(), opac.data_ptr<scalar_t>(),
+                           feat.data_ptr<scalar_t>(), D, off_t.data_ptr<int64_t>(), ids_t.data_ptr<int32_t>(),
+                           boxes.data_ptr<int32_t>(), int(W), int(H), n_tx, n_ty, out.data_ptr<scalar_t>(),
+                           t_final.data_ptr<scalar_t>(), n_contrib.data_ptr<int32_t>());
+  });
+  return {out, t_final, n_contrib, off_t, ids_t, boxes};
+}
+
+std::vector<at::Tensor> backward(at::Tensor means2d, at::Tensor conics, at::Tensor opac,
+                                    at::Tensor feat, at::Tensor offsets, at::Tensor ids,
+                                    at::Tensor boxes, at::Tensor t_final, at::Tensor n_contrib, at::Tensor g_out,
+                                    at::Tensor g_t, int64_t W, int64_t H) {
+  const int n_tx = int((W + TILE - 1) / TILE), n_ty = int((H + TILE - 1) / TILE);
+  const int64_t N = means2d.size(0);
+  const int D = int(feat.size(1));
+  auto g_means2d = at::empty_like(means2d);
+  auto g_conics = at::empty_like(conics);
+  auto g_opac = at::empty_like(opac);
+  auto g_feat = at::empty_like(feat);
+  AT_DISPATCH_FLOATING_TYPES(feat.scalar_type(), "raster_backward", [&] {
+    backward_impl<scalar_t>(means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(), opac.data_ptr<scalar_t>(),
+                            feat.data_ptr<scalar_t>(), D, N, offsets.data_ptr<int64_t>(), ids.data_ptr<int32_t>(),
+                            boxes.data_ptr<int32_t>(), t_final.data_ptr<scalar_t>(), n_contrib.data_ptr<int32_t>(),
+                            g_out.to(feat.scalar_type()).contiguous().data_ptr<scalar_t>(),
+                            g_t.to(feat.scalar_type()).contiguous().data_ptr<scalar_t>(), int(W), int(H), n_tx, n_ty,
+                            g_means2d.data_ptr<scalar_t>(), g_conics.data_ptr<scalar_t>(), g_opac.data_ptr<scalar_t>(),
+                            g_feat.data_ptr<scalar_t>());
+  });
+  return {g_means2d, g_conics, g_opac, g_feat};
+}
+
+TORCH_LIBRARY(econsg_raster, m) {
+  m.def("forward", &forward);
+  m.def("backward", &backward);
+}
