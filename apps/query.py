@@ -1,0 +1,203 @@
+"""`econsg query CONFIG TEXT... [--view N] [--out DIR] [--ply PATH] [--threshold T]`.
+
+Each text is embedded once by the vocabulary's text encoder and g, then compared with the fitted
+field in latent space: relevancy and mask PNGs per chosen view (default: the test views; their
+rendered fields come from the `render` artifact, other views are rendered on the spot), and the
+Gaussians whose own latent is relevant (count and bounding box printed; `--ply` writes them).
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, List, Optional
+
+import numpy as np
+import typer
+
+GEOMETRY = ("means", "log_scales", "quats", "opacity_logits", "sh")
+
+
+@dataclass
+class LoadedScene:
+    """The artifacts a query or an edit reads, opened once."""
+
+    session: Any
+    ingest: Any
+    render: Any | None  # None when `render` has not run
+    arrays: dict  # GEOMETRY arrays of the fitted scene
+    latents: np.ndarray  # [N, k]
+    space: Any  # semantic.query.FieldSpace
+    vocabulary_text: np.ndarray  # [C, D] T
+    vocabulary_field: Any  # [C, k] tensor, T in the field's space
+
+    def scorer(self, negatives: str = "vocabulary"):
+        """text -> (query [k], negatives [K', k]) in the field's space; the text encoder loads once.
+
+        "vocabulary": LERF's canonical phrases + the scene classes the text is not
+        (`semantic.query.contrast_set`); "canonical": LERF's phrases alone."""
+        from semantic.query import contrast_set
+
+        if negatives not in ("vocabulary", "canonical"):
+            raise ValueError(f"--negatives: expected 'vocabulary' or 'canonical', got {negatives!r}")
+        canonical = self.space.negatives()
+
+        def score(text: str):
+            q_text = self.space.text_features([text])
+            q = self.space.embed_features(q_text)[0]
+            if negatives == "canonical":
+                return q, canonical
+            return q, contrast_set(q_text[0], self.vocabulary_text, self.vocabulary_field, canonical)
+        return score
+
+
+def load_scene(config: Path, overrides: list[str]) -> LoadedScene:
+    """Open ingest, splat_rgb, splat_semantic, autoencoder, features (and render if present);
+    a RunError naming the stage to run when one is missing."""
+    import torch
+
+    from pipeline.api import RunError, session
+    from pipeline.graph import GraphError
+    from semantic.query import FieldSpace
+    from stages.render import scene_arrays
+
+    s = session(config, overrides)
+    ingest, rgb, sem = s.open_latest("ingest"), s.open_latest("splat_rgb"), s.open_latest("splat_semantic")
+    full = sem.attrs.get("latent_mode", "autoencoder") == "full"
+    ae = None if full else s.open_latest("autoencoder")
+    features = s.open_latest("features")
+    try:
+        render = s.open_latest("render")
+    except (RunError, GraphError, KeyError):
+        render = None
+    text_encoder = s.params["render"].text_encoder if "render" in s.params else "auto"
+    space = FieldSpace.from_artifacts(sem, ae, features, text_encoder)
+    T = features.np("text_embeddings").astype(np.float32)
+    vocab_field = space.embed_features(T) if ae is None else torch.as_tensor(ae.np("text_latents").astype(np.float32))
+    return LoadedScene(s, ingest, render, scene_arrays(rgb, sem), sem.np("latents").astype(np.float32), space,
+                       T, vocab_field)
+
+
+def view_field(scene: LoadedScene, view: int):  # -> [H, W, k] tensor
+    """The rendered field of ingest view `view`: from the render artifact for a test view, else drawn now."""
+    import torch
+
+    from semantic.rendering import Camera, Geometry, render_channels
+
+    test = scene.ingest.np("test").tolist()
+    if scene.render is not None and view in test:
+        return torch.as_tensor(np.asarray(scene.render["latent_maps"][test.index(view)], np.float32))
+    a = {n: torch.as_tensor(scene.arrays[n]) for n in GEOMETRY}
+    geom = Geometry.from_raw(a["means"], a["log_scales"], a["quats"], a["opacity_logits"])
+    with torch.no_grad():
+        return render_channels(geom, torch.as_tensor(scene.latents), Camera.from_ingest(scene.ingest, view))
+
+
+def view_rgb(scene: LoadedScene, view: int) -> np.ndarray:  # [H, W, 3] u8, the picture under the mask
+    test = scene.ingest.np("test").tolist()
+    if scene.render is not None and view in test:
+        return np.asarray(scene.render["rgb"][test.index(view)])
+    return np.asarray(scene.ingest["images"][view])
+
+
+def since_start() -> float:
+    """Seconds since this process started (the figure the < 1 s target is about)."""
+    import psutil
+
+    return time.time() - psutil.Process().create_time()
+
+
+def slug(text: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "_", text.lower()).strip("_")[:60] or "query"
+
+
+def write_pngs(out_dir: Path, view: int, relevancy: np.ndarray, mask: np.ndarray, rgb: np.ndarray) -> list[Path]:
+    """relevancy (turbo colour map), mask (white = selected) and the mask over the picture."""
+    import cv2
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rel8 = np.clip(relevancy * 255.0, 0, 255).astype(np.uint8)
+    heat = cv2.applyColorMap(rel8, cv2.COLORMAP_TURBO)
+    overlay = rgb[..., ::-1].astype(np.float32)
+    overlay[mask] = 0.45 * overlay[mask] + 0.55 * np.array([0, 0, 255], np.float32)
+    paths = [out_dir / f"view{view:03d}_{n}.png" for n in ("relevancy", "mask", "overlay")]
+    for p, img in zip(paths, (heat, mask.astype(np.uint8) * 255, overlay.astype(np.uint8))):
+        cv2.imwrite(str(p), img)
+    return paths
+
+
+def selection_arrays(scene: LoadedScene, selected: np.ndarray) -> dict:
+    return {**{n: scene.arrays[n][selected] for n in GEOMETRY}, "latents": scene.latents[selected]}
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("query")
+    def query_command(
+        config: Path = typer.Argument(..., help="A scene config, e.g. configs/demo.yaml."),
+        texts: List[str] = typer.Argument(..., help="One or more free-text queries, e.g. \"a soft couch\"."),
+        view: Optional[List[int]] = typer.Option(None, "--view", help="Ingest view index (repeatable; default: the test views)."),
+        out: Optional[Path] = typer.Option(None, "--out", help="PNG folder (default outputs/<scene>/queries/<text>)."),
+        ply: Optional[Path] = typer.Option(None, "--ply", help="Write the selected Gaussians to this PLY (one query only)."),
+        threshold: float = typer.Option(0.5, "--threshold", help="Relevancy above which a pixel / Gaussian matches."),
+        min_opacity: float = typer.Option(0.1, "--min-opacity", help="Ignore Gaussians more transparent than this."),
+        negatives: str = typer.Option("vocabulary", "--negatives", help="'vocabulary': LERF's canonical phrases + the scene classes the text is not; 'canonical': LERF's alone."),
+        set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a param: stage.param=value."),
+    ) -> None:
+        """Open-vocabulary query of a fitted scene: relevancy/mask PNGs and the matching Gaussians."""
+        t_start = time.perf_counter()
+        import torch
+
+        from pipeline.api import RunError
+        from pipeline.graph import GraphError
+        from pipeline.stage import StageError
+        from semantic.query import answer_query, check_query
+
+        try:
+            texts = [check_query(t) for t in texts]
+        except ValueError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2) from None
+        if negatives not in ("vocabulary", "canonical"):
+            typer.echo(f"error: --negatives: expected 'vocabulary' or 'canonical', got {negatives!r}", err=True)
+            raise typer.Exit(2)
+        if ply is not None and len(texts) != 1:
+            typer.echo("error: --ply writes one selection; give exactly one query text", err=True)
+            raise typer.Exit(2)
+        try:
+            scene = load_scene(config, set_ or [])
+            score = scene.scorer(negatives)  # loads the text encoder, once for every query
+        except (RunError, GraphError, StageError) as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(1) from None
+        t_ready = time.perf_counter()
+        all_views = list(range(int(scene.ingest.attrs["num_views"])))
+        views = list(view) if view else scene.ingest.np("test").tolist()
+        bad = [v for v in views if v not in all_views]
+        if bad:
+            typer.echo(f"error: --view {bad[0]}: expected an ingest view index in 0..{len(all_views) - 1}", err=True)
+            raise typer.Exit(2)
+        fields = {v: view_field(scene, v) for v in views}
+        latents = torch.as_tensor(scene.latents)
+        means = torch.as_tensor(scene.arrays["means"])
+        opac = torch.sigmoid(torch.as_tensor(scene.arrays["opacity_logits"]))
+        for text in texts:
+            t0 = time.perf_counter()
+            q, negs = score(text)
+            ans = answer_query(q, negs, latents, means, opac, fields, threshold, min_opacity)
+            base = out or scene.session.outputs_dir / "queries"
+            folder = base if out is not None and len(texts) == 1 else base / slug(text)
+            for v in views:
+                write_pngs(folder, v, ans.relevancy[v].numpy(), ans.masks[v].numpy(), view_rgb(scene, v))
+            n = int(ans.selected.sum())
+            box = "none" if ans.bbox is None else " .. ".join("(" + ", ".join(f"{c:.3f}" for c in b) + ")" for b in ans.bbox)
+            typer.echo(f"{text!r}: {n} of {len(latents)} Gaussians, bounding box {box}; "
+                       f"pixels above {threshold}: " + ", ".join(f"view {v} {float(ans.masks[v].float().mean()):.1%}" for v in views))
+            if ply is not None:
+                from gaussians.ply import export_ply
+                export_ply(selection_arrays(scene, ans.selected.numpy()), ply)
+                typer.echo(f"wrote {ply}")
+            typer.echo(f"PNGs in {folder}; answered in {time.perf_counter() - t0:.3f} s "
+                       f"(process up {since_start():.2f} s, of which {t_ready - t_start:.2f} s opening the scene "
+                       f"and loading the text encoder)")

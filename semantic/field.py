@@ -1,0 +1,123 @@
+"""The 3DGS semantic field: one vector per Gaussian, alpha-blended like colour, fitted to CRR.
+
+L = lambda_2d * CE(cos(F, T_z) / temperature, Y) + lambda_sem * L2(F, g(F2D_crr)) [+ L_color]
+with F the rendered field, T_z = g(T), Y the CRR labels (-1 ignored) and g(F2D_crr) the encoded CRR
+feature of each pixel (pixels without one skipped). The same code fits the full-dimension
+baseline: then the vectors live in D, T_z = T and the target is F2D_crr itself.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from scipy.spatial import cKDTree
+from torch import Tensor
+
+from semantic.autoencoder import cosine_logits, masked_cross_entropy
+from semantic.rendering import Camera, Geometry, render_channels, view_colors
+
+
+def nearest_point_init(means: np.ndarray,  # [N, 3] Gaussian centres
+                       points: np.ndarray,  # [P, 3] SfM points
+                       point_values: np.ndarray,  # [P, k] g(M) (or M for the full baseline)
+                       usable: np.ndarray | None = None,  # [P] bool: points that saw a feature
+                       ) -> np.ndarray:  # [N, k]
+    """Each Gaussian starts from the value of its nearest (usable) SfM point."""
+    pts, vals = np.asarray(points, np.float64), np.asarray(point_values, np.float32)
+    if usable is not None and usable.any():
+        pts, vals = pts[usable], vals[usable]
+    _, idx = cKDTree(pts).query(np.asarray(means, np.float64), k=1)
+    return vals[idx].copy()
+
+
+def field_loss(rendered: Tensor,  # [H, W, k] F
+               labels: Tensor,  # [H, W] i64 Y, -1 ignored
+               target: Tensor,  # [H, W, k] g(F2D_crr)
+               target_valid: Tensor,  # [H, W] bool
+               text: Tensor,  # [C, k] T_z
+               temperature: float, lambda_2d: float, lambda_sem: float,
+               ) -> tuple[Tensor, Tensor, Tensor]:
+    """(total, ce, l2); L2 is the squared distance per pixel, averaged over pixels with a target."""
+    k = rendered.shape[-1]
+    flat = rendered.reshape(-1, k)
+    ce = masked_cross_entropy(cosine_logits(flat, text, temperature), labels.reshape(-1))
+    valid = target_valid.reshape(-1)
+    if bool(valid.any()):
+        l2 = ((flat[valid] - target.reshape(-1, k)[valid]) ** 2).sum(-1).mean()
+    else:
+        l2 = flat.sum() * 0.0
+    return lambda_2d * ce + lambda_sem * l2, ce, l2
+
+
+@dataclass
+class TrainView:
+    camera: Camera
+    labels: Tensor  # [H, W] i64 CRR labels Y, -1 none
+    feature_index: Tensor  # [H, W] i64 row of the target table, -1 none
+    image: Tensor | None = None  # [H, W, 3] in [0, 1], only for L_color
+
+
+@dataclass
+class FitResult:
+    values: Tensor  # [N, k] fitted field
+    loss: list[float]
+    loss_ce: list[float]
+    loss_sem: list[float]
+    step_ms: float  # median wall time of one step (render + loss + backward + Adam)
+    geometry: dict[str, Tensor] | None = None  # raw geometry + sh when refined jointly
+
+
+def fit_field(geometry_raw: dict[str, Tensor],  # means, log_scales, quats, opacity_logits, sh
+              init: Tensor,  # [N, k]
+              views: Sequence[TrainView],
+              target_table: Tensor,  # [rows, k] g(F2D_crr) rows (or F2D_crr for the full baseline)
+              text: Tensor,  # [C, k] T_z
+              iterations: int, lr: float = 0.0025, temperature: float = 0.1,
+              lambda_2d: float = 1.0, lambda_sem: float = 1.0, refine_geometry: bool = False,
+              seed: int = 0, progress: Callable[[Iterable], Iterable] = iter,
+              background_rgb: Tensor | None = None,  # [3]
+              ) -> FitResult:
+    """Adam on the field (and, with `refine_geometry`, on geometry and SH with L_color = L1)."""
+    gen = torch.Generator().manual_seed(seed)
+    values = init.detach().clone().float().requires_grad_(True)
+    groups: list[dict] = [{"params": [values], "lr": lr}]
+    raw = {n: t.detach().clone().float() for n, t in geometry_raw.items()}
+    if refine_geometry:
+        # 3DGS learning rates for geometry and colour (position scaled by the scene extent).
+        extent = float((raw["means"] - raw["means"].mean(0)).norm(dim=-1).max()) or 1.0
+        geo_lr = {"means": 1.6e-4 * extent, "log_scales": 5e-3, "quats": 1e-3, "opacity_logits": 5e-2, "sh": 2.5e-3}
+        for n, r in geo_lr.items():
+            raw[n].requires_grad_(True)
+            groups.append({"params": [raw[n]], "lr": r})
+    opt = torch.optim.Adam(groups)
+    frozen = None if refine_geometry else Geometry.from_raw(raw["means"], raw["log_scales"], raw["quats"], raw["opacity_logits"])
+    k = values.shape[1]
+    losses, ces, sems, times = [], [], [], []
+    for _ in progress(range(iterations)):
+        t0 = time.perf_counter()
+        view = views[int(torch.randint(len(views), (1,), generator=gen))]
+        geom = frozen or Geometry.from_raw(raw["means"], raw["log_scales"], raw["quats"], raw["opacity_logits"])
+        if refine_geometry:
+            colors = torch.cat([view_colors(raw["sh"], geom.means, view.camera.center), values], 1)
+            bg = torch.cat([background_rgb if background_rgb is not None else torch.zeros(3), torch.zeros(k)])
+            out = render_channels(geom, colors, view.camera, bg)
+            rgb, rendered = out[..., :3], out[..., 3:]
+        else:
+            rendered = render_channels(geom, values, view.camera)
+        fi = view.feature_index
+        target = target_table[fi.clamp(min=0)]
+        loss, ce, l2 = field_loss(rendered, view.labels, target, fi >= 0, text, temperature, lambda_2d, lambda_sem)
+        if refine_geometry and view.image is not None:
+            loss = loss + (rgb - view.image).abs().mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        times.append((time.perf_counter() - t0) * 1000.0)
+        losses.append(float(loss.detach())); ces.append(float(ce.detach())); sems.append(float(l2.detach()))
+    geometry_out = {n: raw[n].detach() for n in raw} if refine_geometry else None
+    return FitResult(values.detach(), losses, ces, sems, float(np.median(times)) if times else 0.0, geometry_out)

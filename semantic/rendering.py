@@ -1,0 +1,91 @@
+"""The bridge from a Gaussian scene to `raster.render`: geometry in its activated form, cameras,
+and view-dependent colour from SH. Latents are rendered as extra colour channels, with a zero
+background so that empty pixels carry no semantics."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+import raster
+from gaussians.sh import sh_colors
+from pipeline.stage import ArtifactView
+
+# Which `raster.render` backend draws the field ("auto": gsplat on CUDA, else the C++ CPU tiles).
+# Tests set "reference" (dense, exact, small scenes).
+RENDER_BACKEND = "auto"
+
+
+@dataclass
+class Geometry:
+    """Activated Gaussian geometry, what `raster.render` takes."""
+
+    means: Tensor  # [N, 3]
+    quats: Tensor  # [N, 4] wxyz, unit
+    scales: Tensor  # [N, 3] exp(log_scales)
+    opacities: Tensor  # [N] sigmoid(opacity_logits)
+
+    @classmethod
+    def from_raw(cls, means: Tensor, log_scales: Tensor, quats: Tensor, opacity_logits: Tensor) -> "Geometry":
+        return cls(means, torch.nn.functional.normalize(quats, dim=-1), torch.exp(log_scales),
+                   torch.sigmoid(opacity_logits))
+
+    @classmethod
+    def from_artifact(cls, a: ArtifactView) -> "Geometry":
+        t = lambda n: torch.as_tensor(np.asarray(a[n][...], np.float32))  # noqa: E731
+        return cls.from_raw(t("means"), t("log_scales"), t("quats"), t("opacity_logits"))
+
+    def subset(self, keep: Tensor) -> "Geometry":  # keep: [N] bool
+        return Geometry(self.means[keep], self.quats[keep], self.scales[keep], self.opacities[keep])
+
+
+@dataclass
+class Camera:
+    viewmat: Tensor  # [4, 4] world-to-camera
+    K: Tensor  # [3, 3] pixels, OpenCV centres
+    width: int
+    height: int
+
+    @classmethod
+    def from_ingest(cls, ingest: ArtifactView, view: int, downsample: int = 1) -> "Camera":
+        """Camera of ingest view `view`; `downsample` s keeps every s-th pixel starting at 0, so a
+        pixel centre (u, v) of the small image is (s*u, s*v) of the full one."""
+        c2w = np.asarray(ingest["c2w"][view], np.float64)
+        K = np.asarray(ingest["K"][view], np.float64).copy()
+        W, H = int(ingest.attrs["width"]), int(ingest.attrs["height"])
+        if downsample > 1:
+            K[:2] /= downsample
+            W, H = (W + downsample - 1) // downsample, (H + downsample - 1) // downsample
+        return cls(torch.as_tensor(np.linalg.inv(c2w), dtype=torch.float32),
+                   torch.as_tensor(K, dtype=torch.float32), W, H)
+
+    @property
+    def center(self) -> Tensor:  # [3] camera position in world
+        R, t = self.viewmat[:3, :3], self.viewmat[:3, 3]
+        return -R.T @ t
+
+
+def render_channels(geom: Geometry, colors: Tensor,  # [N, C] any channels: rgb, latents, both
+                    cam: Camera, background: Tensor | None = None,  # [C]
+                    ) -> Tensor:  # [H, W, C]
+    return raster.render(geom.means, geom.quats, geom.scales, geom.opacities, colors, cam.viewmat, cam.K,
+                         cam.width, cam.height, background, backend=RENDER_BACKEND).image
+
+
+def view_colors(sh: Tensor,  # [N, coeff, 3], coeff = (degree+1)^2
+                means: Tensor,  # [N, 3]
+                cam_center: Tensor,  # [3]
+                ) -> Tensor:  # [N, 3]
+    """The 3DGS colour of every Gaussian seen from `cam_center`, at the degree the SH array holds."""
+    degree = int(round(math.sqrt(sh.shape[1]))) - 1
+    return sh_colors(degree, sh, means, cam_center)
+
+
+def render_rgb(geom: Geometry, sh: Tensor,  # [N, coeff, 3]
+               cam: Camera, background: Tensor | None = None) -> Tensor:  # [H, W, 3] in [0, 1]
+    bg = torch.zeros(3) if background is None else background
+    return render_channels(geom, view_colors(sh, geom.means, cam.center), cam, bg).clamp(0, 1)

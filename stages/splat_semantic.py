@@ -1,0 +1,126 @@
+"""3DGS semantic fields (paper §4.4): a latent f in R^d on every Gaussian of `splat_rgb`.
+
+f starts from g(M) of the nearest SfM point, is alpha-blended like colour into F, and is fitted on
+the train views with L = lambda_2d * CE(cos(F, g(T)) / t, Y) + lambda_sem * L2(F, g(F2D_crr))
+(+ L_color when `refine_geometry`), Adam lr 0.0025 on the latents. Geometry stays frozen by default.
+
+`latent_mode` "full" is the Feature-3DGS-like baseline: no autoencoder, the field lives in D,
+starts from M, and is fitted against T and F2D_crr directly; its time and memory per step are
+recorded, and it stops with a StageError when its estimated memory exceeds `max_memory_gb`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import psutil
+import torch
+
+from pipeline.stage import Context, Inputs, Outputs, StageError
+from semantic.field import TrainView, fit_field, nearest_point_init
+from semantic.rendering import Camera
+
+VERSION = 1
+INPUTS = ("ingest", "splat_rgb", "sfm", "autoencoder", "assign")
+GEOMETRY = ("means", "log_scales", "quats", "opacity_logits", "sh")
+
+
+@dataclass(frozen=True)
+class Params:
+    iterations: int = 2000
+    """Adam steps, one random train view each (the paper gives no count; the field starts from g(M),
+    so it needs far fewer than the 30k of RGB fitting)."""
+    lr: float = 0.0025
+    """Adam learning rate of the latents (paper)."""
+    lambda_2d: float = 1.0
+    """Weight of CE(cos(F, g(T)), Y) (paper)."""
+    lambda_sem: float = 1.0
+    """Weight of L2(F, g(F2D_crr)) (paper)."""
+    temperature: float = 0.1
+    """Cosines are divided by it inside the CE (not in the paper; raw cosines give a flat softmax)."""
+    latent_mode: str = "autoencoder"
+    """"autoencoder": the d-dim field of econSG; "full": the field at the VLM's D, no autoencoder
+    (Feature-3DGS-like baseline)."""
+    refine_geometry: bool = False
+    """Also optimise geometry and SH with L_color (L1), the paper's joint loss; off: geometry of
+    `splat_rgb` frozen."""
+    downsample: int = 1
+    """Fit at every downsample-th pixel (1 = full resolution), for CPU budgets."""
+    max_memory_gb: float = field(default=16.0, metadata={"key": False})
+    """Refuse (StageError) when the estimated memory of one step exceeds this."""
+    seed: int = 0
+    """Seed of the view order."""
+
+
+def estimate_step_bytes(num_gaussians: int, channels: int, pixels: int) -> int:
+    """Field + grad + 2 Adam moments per Gaussian, and ~8 per-pixel buffers of the rendered field
+    (forward, backward, logits, target) — the terms that grow with the channel count."""
+    return 4 * channels * (4 * num_gaussians + 8 * pixels)
+
+
+def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
+    if params.latent_mode not in ("autoencoder", "full"):
+        raise StageError(f"splat_semantic.latent_mode: expected 'autoencoder' or 'full', got {params.latent_mode!r}")
+    if params.downsample < 1:
+        raise StageError(f"splat_semantic.downsample: expected >= 1, got {params.downsample}")
+    ingest, rgb, sfm, ae, assign = (inputs[s] for s in INPUTS)
+    raw = {n: torch.as_tensor(np.asarray(rgb[n][...], np.float32)) for n in GEOMETRY}
+    N = raw["means"].shape[0]
+    points = np.asarray(sfm["points"][...], np.float64)
+    usable = np.asarray(inputs["fuse"]["observed"][...], bool) if "fuse" in inputs else None
+    if params.latent_mode == "autoencoder":
+        point_values = np.asarray(ae["point_latents"][...], np.float32)
+        text = torch.as_tensor(np.asarray(ae["text_latents"][...], np.float32))
+        table = torch.as_tensor(np.asarray(ae["feature_latents"][...], np.float32))
+    else:
+        if "fuse" not in inputs or "features" not in inputs:
+            raise StageError("splat_semantic.latent_mode: 'full' needs the fuse and features artifacts upstream")
+        point_values = np.asarray(inputs["fuse"]["features"][...], np.float32)
+        text = torch.as_tensor(np.asarray(inputs["features"]["text_embeddings"][...], np.float32))
+        table = torch.as_tensor(np.asarray(assign["features"][...], np.float32))
+    if len(point_values) != len(points):
+        raise StageError(f"autoencoder.point_latents: {len(point_values)} rows but sfm has {len(points)} points")
+    k = point_values.shape[1]
+    s = params.downsample
+    W, H = (int(ingest.attrs["width"]) + s - 1) // s, (int(ingest.attrs["height"]) + s - 1) // s
+    need_gb = estimate_step_bytes(N, k + (3 if params.refine_geometry else 0), W * H) / 2**30
+    if need_gb > params.max_memory_gb:
+        raise StageError(f"splat_semantic.max_memory_gb: a {params.latent_mode} field of {N} Gaussians x {k} channels "
+                         f"at {W}x{H} needs ~{need_gb:.1f} GB per step, above the limit {params.max_memory_gb}")
+    init = torch.as_tensor(nearest_point_init(raw["means"].numpy(), points, point_values, usable))
+    train = np.asarray(ingest["train"][...], np.int64)
+    if len(train) == 0:
+        raise StageError("ingest.train: no train views to fit the semantic field on")
+    views = []
+    for v in train.tolist():
+        image = None
+        if params.refine_geometry:
+            image = torch.as_tensor(np.asarray(ingest["images"][v])[::s, ::s].astype(np.float32) / 255.0)
+        views.append(TrainView(Camera.from_ingest(ingest, v, s),
+                               torch.as_tensor(np.asarray(assign["labels"][v])[::s, ::s].astype(np.int64)),
+                               torch.as_tensor(np.asarray(assign["feature_index"][v])[::s, ::s].astype(np.int64)),
+                               image))
+    bg = ingest.attrs.get("background")
+    rss0 = psutil.Process().memory_info().rss
+    result = fit_field(raw, init, views, table, text, params.iterations, params.lr, params.temperature,
+                       params.lambda_2d, params.lambda_sem, params.refine_geometry, params.seed,
+                       progress=lambda it: ctx.progress(it, total=params.iterations, desc="splat_semantic"),
+                       background_rgb=torch.tensor(bg, dtype=torch.float32) if bg is not None else None)
+    rss1 = psutil.Process().memory_info().rss
+    out = Outputs()
+    out.add("latents", result.values.numpy().astype(np.float32), ("gaussian", "latent"))
+    out.add("init_latents", init.numpy().astype(np.float32), ("gaussian", "latent"))
+    out.add("loss", np.asarray(result.loss, np.float32), ("iteration",))
+    out.add("loss_ce", np.asarray(result.loss_ce, np.float32), ("iteration",))
+    out.add("loss_sem", np.asarray(result.loss_sem, np.float32), ("iteration",))
+    if result.geometry is not None:
+        dims = {"means": ("gaussian", "xyz"), "log_scales": ("gaussian", "xyz"), "quats": ("gaussian", "wxyz"),
+                "opacity_logits": ("gaussian",), "sh": ("gaussian", "coeff", "rgb")}
+        for n in GEOMETRY:
+            out.add(n, result.geometry[n].numpy(), dims[n])
+    out.attrs.update(latent_dim=int(k), latent_mode=params.latent_mode, step_ms=result.step_ms,
+                     iterations=params.iterations, num_gaussians=int(N), refined_geometry=params.refine_geometry,
+                     estimated_step_memory_gb=float(need_gb), rss_growth_mb=float(max(rss1 - rss0, 0) / 2**20),
+                     fit_width=W, fit_height=H)
+    return out

@@ -1,0 +1,162 @@
+"""`econsg query` / `econsg edit` on the toy two-class scene, through the typer commands, with the
+pipeline's session replaced by in-memory artifacts and a fixed toy text encoder."""
+
+import numpy as np
+import pytest
+import torch
+import typer
+from typer.testing import CliRunner
+
+import pipeline.api
+import semantic.query as query
+import semantic.rendering as rendering
+from apps import edit as edit_app
+from apps import query as query_app
+from pipeline.stage import Context, Inputs, memory_artifact
+from semantic.toy import gaussian_classes, two_class_scene
+from stages import autoencoder, fuse, render, splat_semantic
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny tensors: threads only contend on a shared CPU."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def toy_text_table(T: np.ndarray) -> dict:
+    rng = np.random.default_rng(3)
+    unit = lambda v: (v / np.linalg.norm(v)).astype(np.float32)  # noqa: E731
+    table = {"sofa": unit(T[0]), "couch": unit(T[0] + 0.3 * rng.normal(size=T.shape[1]) / np.sqrt(T.shape[1])),
+             "lamp": unit(T[1])}
+    for neg in ("object", "things", "stuff", "texture"):
+        table[neg] = unit(T[0] + T[1] + 0.5 * rng.normal(size=T.shape[1]))
+    return table
+
+
+@pytest.fixture(scope="module")
+def scene():
+    saved_backend, saved_encode = rendering.RENDER_BACKEND, query.encode_texts
+    s = two_class_scene(feature_dim=16)
+    table = toy_text_table(s["features"].np("text_embeddings"))
+    rendering.RENDER_BACKEND = "reference"
+    query.encode_texts = lambda texts, name="minilm", checkpoint="": np.stack([table[t] for t in texts])
+    try:
+        s["fuse"] = memory_artifact("fuse", fuse.run(fuse.Params(), Inputs(s), Context()))
+        s["autoencoder"] = memory_artifact("autoencoder", autoencoder.run(autoencoder.Params(epochs=25), Inputs(s), Context()))
+        s["splat_semantic"] = memory_artifact("splat_semantic", splat_semantic.run(splat_semantic.Params(iterations=40), Inputs(s), Context()))
+        s["render"] = memory_artifact("render", render.run(render.Params(), Inputs(s), Context()))
+    finally:
+        rendering.RENDER_BACKEND, query.encode_texts = saved_backend, saved_encode
+    return s, table
+
+
+class FakeSession:
+    def __init__(self, artifacts, outputs_dir, missing=()):
+        self.artifacts, self.outputs_dir, self.missing = artifacts, outputs_dir, set(missing)
+        self.params = {"render": render.Params()}
+
+    def open_latest(self, stage):
+        if stage in self.missing:
+            raise pipeline.api.RunError(f"stage {stage} has not been run for demo.yaml (run `econsg run demo.yaml --until {stage}`)")
+        return self.artifacts[stage]
+
+
+@pytest.fixture
+def cli(scene, monkeypatch, tmp_path):
+    artifacts, table = scene
+    monkeypatch.setattr(rendering, "RENDER_BACKEND", "reference")
+    monkeypatch.setattr(query, "encode_texts", lambda texts, name="minilm", checkpoint="": np.stack([table[t] for t in texts]))
+    state = {"missing": ()}
+    monkeypatch.setattr(pipeline.api, "session", lambda config, overrides=(): FakeSession(artifacts, tmp_path, state["missing"]))
+    app = typer.Typer()
+    app.callback()(lambda: None)
+    query_app.register(app)
+    edit_app.register(app)
+    runner = CliRunner()
+    return lambda *args: runner.invoke(app, list(args)), tmp_path, artifacts, state
+
+
+def test_query_selects_the_sofa_gaussians_and_writes_masks(cli):
+    invoke, tmp, s, _ = cli
+    res = invoke("query", "demo.yaml", "couch", "--ply", str(tmp / "couch.ply"))
+    assert res.exit_code == 0, res.output
+    cls = gaussian_classes(s)
+    from gaussians.ply import read_ply
+    sel = read_ply(tmp / "couch.ply")["means"]
+    assert len(sel) >= 0.9 * (cls == 0).sum()
+    assert (sel[:, 0] <= 0).mean() > 0.95  # the sofa is the x <= 0 half
+    assert f"{len(sel)} of 221 Gaussians" in res.output
+    import cv2
+    for v in s["ingest"].np("test"):
+        mask = cv2.imread(str(tmp / "queries" / "couch" / f"view{v:03d}_mask.png"), cv2.IMREAD_GRAYSCALE) > 0
+        gt = s["ingest"].np("labels")[v]
+        assert mask[gt == 0].mean() > 0.9 and mask[gt == 1].mean() < 0.05
+        assert (tmp / "queries" / "couch" / f"view{v:03d}_relevancy.png").is_file()
+
+
+def test_query_of_a_train_view_renders_it_and_several_texts_share_one_load(cli):
+    invoke, tmp, s, _ = cli
+    res = invoke("query", "demo.yaml", "sofa", "lamp", "--view", "0")
+    assert res.exit_code == 0, res.output
+    import cv2
+    gt = s["ingest"].np("labels")[0]
+    lamp = cv2.imread(str(tmp / "queries" / "lamp" / "view000_mask.png"), cv2.IMREAD_GRAYSCALE) > 0
+    assert lamp[gt == 1].mean() > 0.9 and lamp[gt == 0].mean() < 0.05
+
+
+@pytest.mark.parametrize("args, code, text", [
+    (("query", "demo.yaml", "  "), 2, "empty"),
+    (("query", "demo.yaml", "sofa", "--view", "99"), 2, "--view 99"),
+    (("edit", "demo.yaml", "--recolor", "sofa", "--color", "300,0,0"), 2, "0..255"),
+    (("edit", "demo.yaml", "--recolor", "sofa", "--color", "red"), 2, "R,G,B"),
+    (("edit", "demo.yaml", "--recolor", "sofa"), 2, "--color"),
+    (("edit", "demo.yaml"), 2, "exactly one"),
+])
+def test_bad_input_is_a_clear_error(cli, args, code, text):
+    invoke, *_ = cli
+    res = invoke(*args)
+    assert res.exit_code == code
+    assert text in res.output
+
+
+def test_missing_stage_names_the_stage_to_run(cli):
+    invoke, _, _, state = cli
+    state["missing"] = ("splat_semantic",)
+    res = invoke("query", "demo.yaml", "sofa")
+    assert res.exit_code == 1 and "--until splat_semantic" in res.output
+
+
+def test_edit_removes_the_lamp(cli):
+    invoke, tmp, s, _ = cli
+    res = invoke("edit", "demo.yaml", "--remove", "lamp", "--out", str(tmp / "e"))
+    assert res.exit_code == 0, res.output
+    from gaussians.ply import read_ply
+    kept = read_ply(tmp / "e" / "edited.ply")
+    cls = gaussian_classes(s)
+    assert len(kept["means"]) <= (cls == 0).sum() + 5 and (kept["means"][:, 0] <= 0).all()
+    assert kept["latents"].shape[1] == 6
+    import cv2
+    v = int(s["ingest"].np("test")[0])
+    img = cv2.imread(str(tmp / "e" / f"view{v:03d}.png"))[..., ::-1]
+    gt = s["ingest"].np("labels")[v]
+    assert img[gt == 1].mean() < 30  # lamp gone: black background there
+    assert img[gt == 0][:, 0].mean() > 150  # the red sofa stays
+
+
+def test_edit_recolors_the_sofa(cli):
+    invoke, tmp, s, _ = cli
+    res = invoke("edit", "demo.yaml", "--recolor", "sofa", "--color", "0,255,0", "--out", str(tmp / "r"))
+    assert res.exit_code == 0, res.output
+    import cv2
+    v = int(s["ingest"].np("test")[0])
+    img = cv2.imread(str(tmp / "r" / f"view{v:03d}.png"))[..., ::-1].astype(float)
+    gt = s["ingest"].np("labels")[v]
+    inner = gt.copy()
+    inner[:, :3] = -1; inner[:, -3:] = -1; inner[:3] = -1; inner[-3:] = -1
+    sofa = img[(inner == 0)]
+    assert sofa[:, 1].mean() > 180 and sofa[:, 0].mean() < 60
+    lamp = img[(inner == 1)]
+    assert lamp[:, 2].mean() > 150  # lamp still blue

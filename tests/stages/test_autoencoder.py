@@ -1,0 +1,65 @@
+import numpy as np
+import pytest
+import torch
+
+from pipeline.stage import Context, Inputs, StageError, memory_artifact
+from semantic.autoencoder import LatentAutoencoder
+from semantic.toy import two_class_scene
+from stages import autoencoder, fuse
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny tensors: threads only contend on a shared CPU (25x slower with 2 here)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    s = two_class_scene(feature_dim=16)
+    s["fuse"] = memory_artifact("fuse", fuse.run(fuse.Params(), Inputs(s), Context()))
+    return s
+
+
+def latent_accuracy(z, tz, y):
+    pred = (torch.nn.functional.normalize(torch.as_tensor(z), dim=-1)
+            @ torch.nn.functional.normalize(torch.as_tensor(tz), dim=-1).T).argmax(1).numpy()
+    keep = y >= 0
+    return (pred[keep] == y[keep]).mean()
+
+
+@pytest.mark.parametrize("mode", ["3d", "2d"])
+def test_outputs_separate_the_classes_in_latent_space(scene, mode):
+    out = autoencoder.run(autoencoder.Params(epochs=25, mode=mode, max_samples=400), Inputs(scene), Context())
+    a = memory_artifact("autoencoder", out)
+    z, tz, fz = a.np("point_latents"), a.np("text_latents"), a.np("feature_latents")
+    assert z.shape == (221, 6) and tz.shape == (2, 6) and fz.shape == (2, 6)
+    observed = scene["fuse"].np("observed")
+    y = np.where(observed, scene["fuse"].np("labels"), -1)
+    assert latent_accuracy(z, tz, y) == 1.0
+    assert latent_accuracy(fz, tz, np.array([0, 1])) == 1.0
+    assert a.attrs["encoder_dims"] == [16, 256, 128, 64, 32, 6]
+    assert a.attrs["decoder_dims"] == [6, 16, 32, 64, 128, 256, 256, 16]
+    assert a.attrs["mode"] == mode
+    # the stored weights are the model that made the latents
+    model = LatentAutoencoder.from_arrays(a)
+    M = scene["fuse"].np("features")
+    assert np.allclose(model.encode(torch.from_numpy(M)).detach().numpy(), z, atol=1e-5)
+    if mode == "2d":
+        assert a.attrs["num_train_rows"] == 400
+    else:
+        assert a.attrs["num_train_rows"] == int(observed.sum())
+
+
+def test_assign_rows_join_the_training_set(scene):
+    out = autoencoder.run(autoencoder.Params(epochs=1, include_assign_rows=True), Inputs(scene), Context())
+    assert out.attrs["num_train_rows"] == int(scene["fuse"].np("observed").sum()) + 2
+
+
+@pytest.mark.parametrize("bad, match", [(dict(latent_dim=5), "latent_dim"), (dict(mode="xyz"), "mode")])
+def test_bad_params_are_clear_errors(scene, bad, match):
+    with pytest.raises(StageError, match=f"autoencoder.{match}"):
+        autoencoder.run(autoencoder.Params(epochs=1, **bad), Inputs(scene), Context())

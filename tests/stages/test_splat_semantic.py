@@ -1,0 +1,82 @@
+import numpy as np
+import pytest
+import torch
+
+import semantic.rendering as rendering
+from pipeline.stage import Context, Inputs, Outputs, StageError, memory_artifact
+from semantic.rendering import Camera, Geometry, render_channels
+from semantic.toy import two_class_scene
+from stages import autoencoder, fuse, splat_semantic
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny tensors: threads only contend on a shared CPU (25x slower with 2 here)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(autouse=True)
+def dense_reference_renderer(monkeypatch):
+    monkeypatch.setattr(rendering, "RENDER_BACKEND", "reference")
+
+
+@pytest.fixture(scope="module")
+def scene():
+    s = two_class_scene(feature_dim=16)
+    s["fuse"] = memory_artifact("fuse", fuse.run(fuse.Params(), Inputs(s), Context()))
+    s["autoencoder"] = memory_artifact("autoencoder", autoencoder.run(autoencoder.Params(epochs=25), Inputs(s), Context()))
+    return s
+
+
+def test_latents_start_at_the_nearest_point(scene):
+    out = splat_semantic.run(splat_semantic.Params(iterations=0), Inputs(scene), Context())
+    init = out.arrays["init_latents"].data
+    # toy SfM points are the Gaussian centres (jittered by 1 cm): point i is Gaussian i's nearest
+    assert np.allclose(init, scene["autoencoder"].np("point_latents"))
+
+
+def test_field_fitted_from_swapped_init_renders_the_right_labels(scene):
+    """Start every Gaussian at the other class's latent; the fit must undo that on unseen views."""
+    ae = scene["autoencoder"]
+    tz = ae.np("text_latents")
+    wrong = tz[1 - scene["fuse"].np("labels").clip(0, 1)]
+    o = Outputs()
+    for n in ae.names():
+        a = np.asarray(ae[n])
+        o.add(n, wrong if n == "point_latents" else a, tuple(f"d{i}" for i in range(a.ndim)))
+    o.attrs.update(ae.attrs)
+    s = {**scene, "autoencoder": memory_artifact("autoencoder", o)}
+    out = splat_semantic.run(splat_semantic.Params(iterations=80, lr=0.02), Inputs(s), Context())
+    latents = torch.as_tensor(out.arrays["latents"].data)
+    loss = out.arrays["loss"].data
+    assert loss[-5:].mean() < 0.5 * loss[:5].mean()
+    assert out.attrs["latent_dim"] == 6 and out.attrs["step_ms"] > 0
+    ingest, rgb = s["ingest"], s["splat_rgb"]
+    geom = Geometry.from_raw(*(torch.as_tensor(rgb.np(n)) for n in ("means", "log_scales", "quats", "opacity_logits")))
+    for v in ingest.np("test"):
+        with torch.no_grad():
+            F = render_channels(geom, latents, Camera.from_ingest(ingest, int(v)))
+        pred = (torch.nn.functional.normalize(F, dim=-1) @ torch.nn.functional.normalize(torch.as_tensor(tz), dim=-1).T).argmax(-1).numpy()
+        gt = ingest.np("labels")[v]
+        assert (pred[gt >= 0] == gt[gt >= 0]).mean() > 0.95
+
+
+def test_full_dimension_baseline_runs_at_D(scene):
+    out = splat_semantic.run(splat_semantic.Params(iterations=5, latent_mode="full"), Inputs(scene), Context())
+    assert out.arrays["latents"].data.shape == (221, 16)
+    assert out.attrs["latent_dim"] == 16 and out.attrs["latent_mode"] == "full"
+    assert out.attrs["estimated_step_memory_gb"] > 0
+
+
+def test_full_dimension_over_the_memory_limit_is_a_stage_error(scene):
+    with pytest.raises(StageError, match="splat_semantic.max_memory_gb"):
+        splat_semantic.run(splat_semantic.Params(iterations=5, latent_mode="full", max_memory_gb=1e-6), Inputs(scene), Context())
+
+
+def test_joint_refinement_outputs_geometry(scene):
+    out = splat_semantic.run(splat_semantic.Params(iterations=3, refine_geometry=True, downsample=2), Inputs(scene), Context())
+    assert out.arrays["means"].data.shape == (221, 3) and out.arrays["sh"].data.shape == (221, 1, 3)
+    assert out.attrs["fit_width"] == 16 and out.attrs["fit_height"] == 12
