@@ -1,0 +1,221 @@
+"""2D VLM features (paper §4.1): per-pixel features F2D and the vocabulary's text embeddings T.
+
+F2D lives in the text space, so a pixel's label is argmax_k cos(F2D, T_k) and its confidence is
+max_k softmax(cos(F2D, T) / temperature) — the quantity step a thresholds with tau1.
+
+Back-ends (`backend`): `simulated` (offline default; features built from the ground-truth labels
+with seeded corruptions, backends/vlm_simulated.py), `clip` (dense MaskCLIP features from a local
+CLIP checkpoint, backends/vlm_clip.py), `precomputed` (per-frame files, backends/vlm_precomputed.py).
+Features are produced one view at a time and streamed out as float16.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from backends.scoring import classify
+from backends.text import check_vocabulary, checkpoint_files, make_text_encoder, prompts_for
+from backends.vlm_simulated import SimulatedVLM, feature_shape, simulate_view
+from pipeline.stage import Context, Inputs, Outputs, StageError
+
+VERSION = 1
+INPUTS = ("ingest",)
+
+
+@dataclass(frozen=True)
+class Params:
+    backend: str = "simulated"
+    """'simulated' (needs ingest labels), 'clip' (local CLIP checkpoint) or 'precomputed' (feature files)."""
+    feature_scale: int = 4
+    """Image pixels per feature pixel along each axis (the VLM's output stride; OpenSeg/LSeg work at 1/4..1/2)."""
+    text_encoder: str = "auto"
+    """'minilm' (all-MiniLM-L6-v2, 384-d), 'clip' (the checkpoint's text tower) or 'auto' (clip for the
+    clip backend, minilm otherwise; precomputed reads its own text_embeddings file)."""
+    prompt_template: str = "{}"
+    """Text embedded per class, '{}' = the class name. The plain name: with MiniLM, 'a photo of a {}'
+    raises the mean inter-class cosine from 0.38 to 0.55 and so blurs the classes together."""
+    vocabulary: tuple[str, ...] = ()
+    """Class names to embed; empty = ingest's class_names (the simulated backend always uses those)."""
+    temperature: float = 0.15
+    """Softmax temperature of confidence = max softmax(cos(F, T) / temperature). 0.15 for 384-d MiniLM
+    class names (inter-class cosine ~0.4): with the demo's 12 classes a clean pixel scores ~0.85 while a
+    50/50 boundary mix, or a feature mostly replaced by noise, falls below tau1 = 0.45 (on the demo 0.1
+    keeps too many hesitant pixels for step a to matter, 0.2 drops too many good ones).
+    Use ~0.01 for CLIP (its logit scale is 100)."""
+    checkpoint: str = field(default="", metadata={"key": False})
+    """Local CLIP checkpoint directory (clip backend / clip text encoder); its files enter the key."""
+    clip_short_side: int = 336
+    """Short image side fed to CLIP (rounded to whole patches; position embeddings are interpolated)."""
+    features_dir: str = field(default="", metadata={"key": False})
+    """Precomputed backend: folder of per-view .npy/.npz files (sorted = ingest order); files enter the key."""
+    text_embeddings: str = field(default="", metadata={"key": False})
+    """Precomputed backend: [K, D] .npy of the vocabulary's embeddings; default features_dir/text_embeddings.npy."""
+    seed: int = 0
+    """Seed of the simulated corruptions (each view draws from (seed, view))."""
+    boundary_blur: float = 1.5
+    """Simulated: Gaussian sigma, in feature pixels, smoothing class fractions across boundaries (bleeding)."""
+    confusion_prob: float = 0.35
+    """Simulated: probability that an object (connected class component) is given a confusable class, per view."""
+    confusion_strength: float = 0.75
+    """Simulated: a confused object moves U(confusion_strength, 1) of its mass to the other class."""
+    confusion_top_k: int = 3
+    """Simulated: the confusable class is drawn from the k nearest classes in text space."""
+    confusion_max_area: float = 0.35
+    """Simulated: objects covering more than this fraction of the image are never confused."""
+    min_object_px: int = 64
+    """Simulated: objects smaller than this many image pixels are never confused."""
+    missed_per_view: float = 1.0
+    """Simulated: mean (Poisson) number of missed rectangles per view."""
+    missed_size: float = 0.3
+    """Simulated: side of a missed rectangle, U(0.5, 1) times this fraction of the shorter side."""
+    missed_background_prob: float = 0.5
+    """Simulated: a missed rectangle becomes the view's dominant class with this probability, else noise."""
+    lowconf_fraction: float = 0.5
+    """Simulated: fraction of each view on which features are mixed with a random direction."""
+    lowconf_strength: float = 0.9
+    """Simulated: the largest weight of the distractor mixed in there (1 = the distractor alone)."""
+    lowconf_class_weight: float = 0.6
+    """Simulated: how much the distractor leans to one random class (per view) rather than a random direction."""
+    noise_std: float = 0.05
+    """Simulated: norm of the additive i.i.d. Gaussian noise per feature (features are unit vectors)."""
+
+
+def raw_inputs(params: Params) -> list[Path]:
+    """Checkpoint and precomputed files: their content, not their path, identifies the features."""
+    files: list[Path] = []
+    if params.backend == "clip" or params.text_encoder == "clip":
+        files += checkpoint_files(params.checkpoint)
+    if params.backend == "precomputed" and params.features_dir and Path(params.features_dir).is_dir():
+        from backends.vlm_precomputed import PrecomputedFeatures
+
+        files += [f for f in PrecomputedFeatures(params.features_dir, params.text_embeddings).files() if f.is_file()]
+    return files
+
+
+def _simulator(params: Params) -> SimulatedVLM:
+    return SimulatedVLM(
+        feature_scale=params.feature_scale, boundary_blur=params.boundary_blur,
+        confusion_prob=params.confusion_prob, confusion_strength=params.confusion_strength,
+        confusion_top_k=params.confusion_top_k, confusion_max_area=params.confusion_max_area,
+        min_object_px=params.min_object_px,
+        missed_per_view=params.missed_per_view, missed_size=params.missed_size,
+        missed_background_prob=params.missed_background_prob, lowconf_fraction=params.lowconf_fraction,
+        lowconf_strength=params.lowconf_strength,
+        lowconf_class_weight=params.lowconf_class_weight, noise_std=params.noise_std, seed=params.seed)
+
+
+class _Frames:
+    """Computes one view's features on demand; keeps only the small label/confidence maps.
+
+    The features stream is usually written first, filling labels and confidence as it goes, so no
+    view is computed twice; a consumer asking for labels first still gets correct frames.
+    """
+
+    def __init__(self, compute, num_views: int, text: np.ndarray, temperature: float):
+        self.compute, self.num_views, self.text, self.temperature = compute, num_views, text, temperature
+        self.labels: dict[int, np.ndarray] = {}
+        self.confidence: dict[int, np.ndarray] = {}
+
+    def features(self, view: int) -> np.ndarray:  # -> [fh, fw, D] float16
+        f = self.compute(view).astype(np.float16)
+        self.labels[view], self.confidence[view] = classify(f, self.text, self.temperature)
+        return f
+
+    def iter_features(self, progress):
+        for v in progress(range(self.num_views), total=self.num_views, desc="features"):
+            yield self.features(v)
+
+    def iter_small(self, which: str):
+        store = self.labels if which == "labels" else self.confidence
+        for v in range(self.num_views):
+            if v not in store:
+                self.features(v)
+            yield store.pop(v)
+
+
+def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
+    ingest = inputs["ingest"]
+    images = ingest["images"]  # [N, H, W, 3] u8, read per frame
+    N, H, W = int(images.shape[0]), int(images.shape[1]), int(images.shape[2])
+    if params.feature_scale < 1:
+        raise StageError(f"features.feature_scale: expected an integer >= 1, got {params.feature_scale}")
+    if params.temperature <= 0:
+        raise StageError(f"features.temperature: expected > 0, got {params.temperature}")
+    class_names = ingest.strings("class_names")
+    scale = int(params.feature_scale)
+
+    if params.backend == "simulated":
+        if not ingest.attrs.get("has_labels", False):
+            raise StageError("features.backend: 'simulated' builds features from ground-truth labels, and this scene "
+                             "has none (ingest has_labels is false); set features.backend=clip with "
+                             "features.checkpoint=PATH, or features.backend=precomputed")
+        names = check_vocabulary(class_names, "ingest.class_names")
+        encoder = make_text_encoder("minilm" if params.text_encoder == "auto" else params.text_encoder,
+                                    params.checkpoint)
+        text = encoder.encode(prompts_for(names, params.prompt_template))
+        sim = _simulator(params)
+        labels_gt = ingest["labels"]
+        fh, fw = feature_shape(H, W, scale)
+
+        def compute(v: int) -> np.ndarray:
+            return simulate_view(np.asarray(labels_gt[v]).astype(np.int64), text, v, sim)
+
+    elif params.backend == "clip":
+        from backends.vlm_clip import MaskCLIPFeatures
+
+        names = check_vocabulary(list(params.vocabulary) or class_names, "features.vocabulary")
+        extractor = MaskCLIPFeatures(params.checkpoint, "features.checkpoint", params.clip_short_side)
+        encoder = make_text_encoder("clip" if params.text_encoder == "auto" else params.text_encoder, params.checkpoint)
+        text = encoder.encode(prompts_for(names, params.prompt_template))
+        if text.shape[1] != extractor.dim:
+            raise StageError(f"features.text_encoder: {encoder.name} gives {text.shape[1]}-d embeddings but the CLIP "
+                             f"image features are {extractor.dim}-d; use text_encoder=clip")
+        fh, fw = feature_shape(H, W, scale)
+
+        def compute(v: int) -> np.ndarray:
+            return extractor(np.asarray(images[v]), (fh, fw))
+
+    elif params.backend == "precomputed":
+        from backends.vlm_precomputed import PrecomputedFeatures
+
+        names = check_vocabulary(list(params.vocabulary) or class_names, "features.vocabulary")
+        source = PrecomputedFeatures(params.features_dir, params.text_embeddings, N)
+        text = source.text_embeddings()
+        if text.shape[0] != len(names):
+            raise StageError(f"features.text_embeddings: {source.text_path} has {text.shape[0]} rows; the vocabulary "
+                             f"has {len(names)} classes")
+        fh, fw, D0 = source.shape(0)
+        # The stride is whatever the files were made with; it must be one integer for both axes.
+        scale = int(round(H / fh))
+        if scale < 1 or feature_shape(H, W, scale) != (fh, fw):
+            raise StageError(f"features.features_dir: {source.frames[0].name} is {fh}x{fw} features for {H}x{W} images; "
+                             f"expected ceil(H/s) x ceil(W/s) for one integer stride s")
+        if D0 != text.shape[1]:
+            raise StageError(f"features.features_dir: features are {D0}-d but text embeddings are {text.shape[1]}-d")
+
+        def compute(v: int) -> np.ndarray:
+            f = source.load(v)
+            if f.shape != (fh, fw, D0):
+                raise StageError(f"features.features_dir: {source.frames[v].name} has shape {f.shape}; "
+                                 f"expected {(fh, fw, D0)} like the first file")
+            return f
+    else:
+        raise StageError(f"features.backend: unknown backend {params.backend!r}; expected simulated, clip or precomputed")
+
+    D = int(text.shape[1])
+    frames = _Frames(compute, N, text, params.temperature)
+    out = Outputs()
+    out.stream("features", (N, fh, fw, D), np.float16, ("view", "fy", "fx", "feat"),
+               frames.iter_features(ctx.progress))
+    out.stream("labels", (N, fh, fw), np.int16, ("view", "fy", "fx"), frames.iter_small("labels"))
+    out.stream("confidence", (N, fh, fw), np.float32, ("view", "fy", "fx"), frames.iter_small("confidence"))
+    out.add("text_embeddings", text.astype(np.float32), ("class", "feat"))
+    out.add("class_names", np.asarray(names, dtype=object), ("class",))
+    out.attrs.update(backend=params.backend, simulated=params.backend == "simulated", feature_dim=D,
+                     feature_scale=scale, temperature=float(params.temperature),
+                     text_encoder=encoder.name if params.backend != "precomputed" else "precomputed",
+                     num_classes=len(names))
+    return out
