@@ -15,8 +15,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable, Iterable, Sequence
 
+# open3d is imported inside the functions that need it: a cached `econsg run` never pays for it
 import numpy as np
-import open3d as o3d
 
 from pipeline.stage import StageError
 from readers.common import Scene, intrinsics, no_progress
@@ -59,22 +59,28 @@ class _Builder:
         self.rng = rng
         self.parts: list[Part] = []
 
-    def _add(self, mesh: o3d.geometry.TriangleMesh, cls: str, color, pattern: str) -> None:
+    def _add(self, mesh: "o3d.geometry.TriangleMesh", cls: str, color, pattern: str) -> None:
         self.parts.append(Part(np.asarray(mesh.vertices, np.float32), np.asarray(mesh.triangles, np.uint32),
                                CLASS_NAMES.index(cls), np.clip(np.asarray(color, np.float64), 0, 1), pattern,
                                int(self.rng.integers(1 << 30))))
 
     def box(self, lo, hi, cls: str, color, pattern: str) -> None:
+        import open3d as o3d
+
         lo, hi = np.asarray(lo, float), np.asarray(hi, float)
         size = hi - lo
         mesh = o3d.geometry.TriangleMesh.create_box(*size).translate(lo)
         self._add(mesh, cls, color, pattern)
 
     def cylinder(self, center_xy, z0: float, z1: float, radius: float, cls: str, color, pattern: str) -> None:
+        import open3d as o3d
+
         mesh = o3d.geometry.TriangleMesh.create_cylinder(radius=radius, height=z1 - z0, resolution=28, split=1)
         self._add(mesh.translate((center_xy[0], center_xy[1], (z0 + z1) / 2)), cls, color, pattern)
 
     def sphere(self, center, radius: float, cls: str, color, pattern: str) -> None:
+        import open3d as o3d
+
         mesh = o3d.geometry.TriangleMesh.create_sphere(radius=radius, resolution=16).translate(center)
         self._add(mesh, cls, color, pattern)
 
@@ -316,7 +322,9 @@ def camera_path(num_views: int, seed: int = 0) -> np.ndarray:
     return out
 
 
-def _scene(parts: list[Part]) -> o3d.t.geometry.RaycastingScene:
+def _scene(parts: list[Part]) -> "o3d.t.geometry.RaycastingScene":
+    import open3d as o3d
+
     scene = o3d.t.geometry.RaycastingScene()
     for k, part in enumerate(parts):
         gid = scene.add_triangles(o3d.core.Tensor(part.vertices), o3d.core.Tensor(part.triangles))
@@ -326,6 +334,8 @@ def _scene(parts: list[Part]) -> o3d.t.geometry.RaycastingScene:
 
 
 def _cast(scene, c2w: np.ndarray, K: np.ndarray, uv: np.ndarray) -> dict[str, np.ndarray]:
+    import open3d as o3d
+
     """Cast camera rays through image points uv [M, 2]; the direction has unit z in the camera,
     so t_hit is the z-depth."""
     d_cam = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))], 1)
@@ -338,6 +348,8 @@ def _cast(scene, c2w: np.ndarray, K: np.ndarray, uv: np.ndarray) -> dict[str, np
 
 
 def _shade(scene, parts: list[Part], hit: dict[str, np.ndarray]) -> np.ndarray:
+    import open3d as o3d
+
     """Albedo x (ambient + Lambert from the point light, shadowed)."""
     n_rays = len(hit["t"])
     rgb = np.zeros((n_rays, 3))
