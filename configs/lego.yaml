@@ -7,3 +7,6 @@ scene:
   path: ../shared/data/lego
   white_background: true
   test_every: 8
+  classes: ["lego bulldozer", "background"]
+features:
+  backend: clip          # needs --set features.checkpoint=PATH (a local CLIP checkpoint)

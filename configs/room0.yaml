@@ -8,3 +8,5 @@ scene:
   path: ../shared/data/replica/room0
   downscale: 4
   test_every: 5
+features:
+  backend: clip          # needs --set features.checkpoint=PATH (a local CLIP checkpoint)

@@ -151,7 +151,9 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     out.add("feature_index", index, ("view", "y", "x"))
     out.add("features", table, ("row", "feat"))
     out.attrs.update(crr=bool(params.crr), tau2=float(params.tau2), num_kept_regions=num_kept,
-                     num_masks_used=num_masks_used, fallback=params.fallback)
+                     num_masks_used=num_masks_used, fallback=params.fallback,
+                     # `econsg show CONFIG assign labels --png`: raw VLM labels and GT beside Y
+                     show_beside={"labels": ["features/labels", "ingest/labels"]})
     if ingest.attrs.get("has_labels", False) and train:
         gt = ingest["labels"]
         gt_train = np.stack([np.asarray(gt[v]) for v in train])
