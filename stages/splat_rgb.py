@@ -1,0 +1,170 @@
+"""RGB 3D Gaussian Splatting (Kerbl et al. 2023): fit the scene's geometry and colour once.
+
+Gaussians start at the SfM points (kNN scales, the point colours as SH DC) and are fitted to the
+training views with L1 + 0.2 D-SSIM, 3DGS's learning rates and adaptive density control (clone,
+split, prune, opacity reset); every schedule is 3DGS's 30k-iteration schedule stretched to
+`iterations`. Later stages take this geometry as fixed: a change to a semantic parameter never
+refits colour. The test views are rendered and scored (PSNR, SSIM) but never fitted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from gaussians.model import GaussianModel
+from gaussians.train import NonFiniteError, TrainConfig, evaluate, fit
+from pipeline.stage import Context, Inputs, Outputs, StageError
+
+VERSION = 1
+INPUTS = ("ingest", "sfm")
+
+_REF = 30_000  # the 3DGS reference run length; the *_frac defaults are its schedule
+
+
+@dataclass(frozen=True)
+class Params:
+    iterations: int = 600
+    """Optimisation steps (one training view each). 3DGS uses 30000; the CPU default keeps the
+    demo inside its 5-minute budget. Raise it for quality: every schedule below scales with it."""
+    sh_degree: int = 3
+    """Highest SH degree of the view-dependent colour (0..3)."""
+    sh_increase_frac: float = 1_000 / _REF
+    """Raise the active SH degree by one every this fraction of the run (3DGS: every 1000 of 30000)."""
+    lr_means_init: float = 1.6e-4
+    """Initial position learning rate, times the scene extent (1.1 x camera-centre radius)."""
+    lr_means_final: float = 1.6e-6
+    """Final position learning rate, times the scene extent; log-linear decay over the run."""
+    lr_sh_dc: float = 1e-2
+    """Learning rate of the SH DC (base colour) coefficients. 3DGS: 2.5e-3 over 30000 steps; a
+    run of a few hundred steps needs the faster rate (demo, 400 steps: +0.5 dB over 800 at 3DGS's)."""
+    lr_sh_rest: float = 2.5e-3 / 20.0
+    """Learning rate of the higher SH bands (3DGS: 2.5e-3 / 20)."""
+    lr_opacity: float = 0.05
+    """Learning rate of the opacity logits."""
+    lr_scales: float = 1e-2
+    """Learning rate of the log scales (3DGS: 5e-3 over 30000 steps; doubled for short runs)."""
+    lr_quats: float = 1e-3
+    """Learning rate of the rotation quaternions."""
+    lambda_dssim: float = 0.2
+    """Weight of D-SSIM in the loss (1 - lambda) L1 + lambda D-SSIM."""
+    init_opacity: float = 0.1
+    """Opacity of every Gaussian at initialisation."""
+    densify_from_frac: float = 500 / _REF
+    """Density control starts after this fraction of the run (3DGS: iteration 500 of 30000)."""
+    densify_until_frac: float = 15_000 / _REF
+    """Density control and opacity resets stop after this fraction (3DGS: 15000 of 30000)."""
+    densify_interval_frac: float = 100 / _REF
+    """Density control runs every this fraction of the run (3DGS: every 100 iterations)."""
+    densify_min_interval: int = 10
+    """Lower bound on the densification interval in iterations, so the gradient statistics of a
+    short run still average over several views."""
+    opacity_reset_frac: float = 0.0
+    """Opacities are reset to 0.01 every this fraction of the run; 0 disables. 3DGS: 0.1 (every
+    3000 of 30000); a short run has too few steps between resets to recover, so it is off."""
+    densify_grad_threshold: float = 2e-4
+    """Mean view-space positional gradient (NDC units) above which a Gaussian is cloned or split."""
+    percent_dense: float = 0.01
+    """Gaussians larger than this fraction of the scene extent are split, smaller ones cloned."""
+    min_opacity: float = 0.005
+    """Gaussians less opaque than this are pruned at each density-control step."""
+    max_world_size: float = 0.1
+    """After the first opacity reset, Gaussians larger than this fraction of the extent are pruned."""
+    max_gaussians: int = 30_000
+    """Cap on the number of Gaussians (0 = none); growth keeps the highest-gradient candidates."""
+    random_background: bool = False
+    """Render training views over a random colour (only for scenes whose images have no
+    background, i.e. ingest's `background` is null): it penalises see-through regions."""
+    seed: int = 0
+    """Seed of the view order, the split samples and the random backgrounds."""
+
+
+def _train_config(p: Params) -> TrainConfig:
+    return TrainConfig(
+        iterations=p.iterations, lr_means_init=p.lr_means_init, lr_means_final=p.lr_means_final,
+        lr_sh_dc=p.lr_sh_dc, lr_sh_rest=p.lr_sh_rest, lr_opacity=p.lr_opacity, lr_scales=p.lr_scales,
+        lr_quats=p.lr_quats, lambda_dssim=p.lambda_dssim, sh_degree=p.sh_degree, sh_increase_frac=p.sh_increase_frac,
+        densify_from_frac=p.densify_from_frac, densify_until_frac=p.densify_until_frac,
+        densify_interval_frac=p.densify_interval_frac, densify_min_interval=p.densify_min_interval,
+        opacity_reset_frac=p.opacity_reset_frac, densify_grad_threshold=p.densify_grad_threshold,
+        percent_dense=p.percent_dense, min_opacity=p.min_opacity, max_world_size=p.max_world_size,
+        max_gaussians=p.max_gaussians, random_background=p.random_background, seed=p.seed,
+    )
+
+
+def _check_params(p: Params) -> None:
+    if p.iterations < 1:
+        raise StageError(f"splat_rgb.iterations: expected a positive count, got {p.iterations}")
+    if not 0 <= p.sh_degree <= 3:
+        raise StageError(f"splat_rgb.sh_degree: expected 0..3, got {p.sh_degree}")
+    if not 0.0 <= p.lambda_dssim <= 1.0:
+        raise StageError(f"splat_rgb.lambda_dssim: expected a weight in [0, 1], got {p.lambda_dssim}")
+    if not 0.0 < p.init_opacity < 1.0:
+        raise StageError(f"splat_rgb.init_opacity: expected a value in (0, 1), got {p.init_opacity}")
+
+
+def _views(ingest, index: np.ndarray, device: str):
+    """Images [V, H, W, 3] float, viewmats [V, 4, 4], K [V, 3, 3] of the given ingest views."""
+    images = np.stack([np.asarray(ingest["images"][int(i)]) for i in index]) if len(index) else None
+    c2w = np.asarray(ingest["c2w"][...], dtype=np.float64)[index]
+    K = np.asarray(ingest["K"][...], dtype=np.float64)[index]
+    if images is None:
+        h, w = int(ingest.attrs["height"]), int(ingest.attrs["width"])
+        images = np.zeros((0, h, w, 3), np.uint8)
+    viewmats = np.linalg.inv(c2w) if len(index) else np.zeros((0, 4, 4))
+    as_t = lambda a: torch.as_tensor(a, dtype=torch.float32, device=device)  # noqa: E731
+    return as_t(images.astype(np.float32) / 255.0), as_t(viewmats), as_t(K)
+
+
+def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
+    _check_params(params)
+    ingest, sfm = inputs["ingest"], inputs["sfm"]
+    device = ctx.device if ctx.device else "cpu"
+    train = np.asarray(ingest["train"][...], dtype=np.int64)
+    test = np.asarray(ingest["test"][...], dtype=np.int64)
+    if len(train) == 0:
+        raise StageError("ingest.train: expected at least one training view, got none")
+    points = np.asarray(sfm["points"][...], dtype=np.float32)
+    colors = np.asarray(sfm["colors"][...])
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) < 4:
+        raise StageError(f"sfm.points: expected at least 4 points of shape (P, 3), got {points.shape}")
+    if not np.isfinite(points).all():
+        raise StageError("sfm.points: expected finite coordinates, found NaN or inf")
+    bg_attr = ingest.attrs.get("background")
+    background = None if bg_attr is None else torch.tensor([float(c) for c in bg_attr], device=device)
+    if params.random_background and background is not None:
+        raise StageError("splat_rgb.random_background: the images are composited on a fixed background "
+                         f"{list(bg_attr)}; a random one needs images without one (ingest background null)")
+
+    images, viewmats, Ks = _views(ingest, train, device)
+    model = GaussianModel.from_points(points, colors, params.sh_degree, params.init_opacity).to(device)
+    steps = lambda it: ctx.progress(it, total=params.iterations, desc="splat_rgb", unit="it")  # noqa: E731
+    try:
+        result = fit(model, images, viewmats, Ks, _train_config(params), background=background, progress=steps)
+    except NonFiniteError as err:
+        raise StageError(f"splat_rgb: {err} (of {params.iterations}); try lower splat_rgb.lr_* values") from err
+    del images
+
+    model.active_sh_degree = params.sh_degree
+    test_images, test_viewmats, test_Ks = _views(ingest, test, device)
+    renders, test_psnr, test_ssim = evaluate(model, test_images, test_viewmats, test_Ks, background)
+
+    ctx.log(f"{model.num_gaussians} Gaussians; test PSNR {test_psnr:.2f} dB, SSIM {test_ssim:.4f}")
+    out = Outputs()
+    arrays = model.to_arrays()
+    out.add("means", arrays["means"], ("gaussian", "xyz"))
+    out.add("log_scales", arrays["log_scales"], ("gaussian", "xyz"))
+    out.add("quats", arrays["quats"], ("gaussian", "wxyz"))
+    out.add("opacity_logits", arrays["opacity_logits"], ("gaussian",))
+    out.add("sh", arrays["sh"], ("gaussian", "coeff", "rgb"))
+    out.add("loss", np.asarray(result.loss, np.float32), ("iteration",))
+    out.add("test_renders", np.round(renders.cpu().numpy() * 255.0).astype(np.uint8), ("test_view", "y", "x", "rgb"))
+    out.attrs.update(
+        test_psnr=None if len(test) == 0 else round(test_psnr, 4),
+        test_ssim=None if len(test) == 0 else round(test_ssim, 5),
+        num_gaussians=model.num_gaussians,
+        sh_degree=params.sh_degree,
+    )
+    return out

@@ -1,0 +1,65 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from gaussians.sh import C0, eval_sh, num_sh_coeffs, rgb_to_sh, sh_basis, sh_colors, sh_to_rgb
+
+
+def fibonacci_sphere(n: int) -> torch.Tensor:
+    i = torch.arange(n, dtype=torch.float64) + 0.5
+    z = 1 - 2 * i / n
+    phi = math.pi * (3 - math.sqrt(5)) * i
+    r = torch.sqrt(1 - z * z)
+    return torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], dim=-1)
+
+
+def test_degree0_colour_is_the_dc_formula():
+    dc = torch.tensor([[[0.3, -2.0, 2.0]]])  # [1, 1, 3]
+    dirs = torch.tensor([[0.2, -0.5, 0.8]])
+    got = sh_colors(0, dc, dirs, torch.zeros(3))
+    want = torch.clamp_min(C0 * dc[:, 0] + 0.5, 0.0)
+    assert torch.allclose(got, want)
+    assert got[0, 0].item() == pytest.approx(0.28209479177387814 * 0.3 + 0.5)
+    assert got[0, 1].item() == 0.0  # clamped below at 0, as the 3DGS rasteriser does
+
+
+def test_rgb_to_sh_inverts_sh_to_rgb():
+    rgb = torch.rand(10, 3)
+    assert torch.allclose(sh_to_rgb(rgb_to_sh(rgb)), rgb, atol=1e-6)
+
+
+@pytest.mark.parametrize("degree", [1, 2, 3])
+def test_basis_is_orthonormal_on_the_sphere(degree):
+    n = 40_000
+    dirs = fibonacci_sphere(n)
+    Y = sh_basis(degree, dirs)  # [n, K]
+    gram = (4 * math.pi / n) * Y.T @ Y
+    assert torch.allclose(gram, torch.eye(num_sh_coeffs(degree), dtype=torch.float64), atol=2e-3)
+
+
+def test_3dgs_sign_convention_of_band_1():
+    # 3DGS: -C1 y sh1 + C1 z sh2 - C1 x sh3
+    Y = sh_basis(1, torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]))
+    C1 = 0.4886025119029199
+    assert torch.allclose(Y[:, 1:], torch.tensor([[0, 0, -C1], [-C1, 0, 0], [0, C1, 0]]))
+
+
+def test_lower_degree_ignores_higher_bands():
+    sh = torch.randn(5, 16, 3)
+    dirs = torch.randn(5, 3)
+    sh2 = sh.clone()
+    sh2[:, 4:] = 7.0
+    assert torch.allclose(eval_sh(1, sh, dirs), eval_sh(1, sh2, dirs))
+    assert not torch.allclose(eval_sh(3, sh, dirs), eval_sh(3, sh2, dirs))
+
+
+def test_eval_sh_normalises_directions_and_checks_sizes():
+    sh = torch.randn(4, 16, 3)
+    d = torch.randn(4, 3)
+    assert torch.allclose(eval_sh(3, sh, d), eval_sh(3, sh, 5.0 * d), atol=1e-5)
+    with pytest.raises(ValueError, match="needs 16"):
+        eval_sh(3, sh[:, :9], d)
+    with pytest.raises(ValueError):
+        num_sh_coeffs(4)
