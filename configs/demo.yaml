@@ -8,3 +8,5 @@ scene:
   height: 120
   num_views: 48
   test_every: 8
+splat_rgb:
+  iterations: 1000       # ~80 s on 2 cores; raise for sharper colour (1500 -> +0.5 dB)

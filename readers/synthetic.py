@@ -251,7 +251,9 @@ def texture(p: np.ndarray, parts: list[Part], ids: np.ndarray) -> np.ndarray:
     names = list(PATTERN_SCALE)
     pattern = np.array([names.index(pt.pattern) for pt in parts])[ids]
     scale = np.array([PATTERN_SCALE[pt.pattern] for pt in parts], np.float32)[ids]
-    chroma = value_noise(p, 0.05, seeds + 7) - 0.5  # [M, 3]: colour detail, its mean luminance detail
+    # colour detail at ~15 cm (about 5 px at 3 m in the demo): rich for SIFT, yet not a sub-pixel
+    # speckle that no splatting fit at this resolution could reproduce
+    chroma = value_noise(p, 0.15, seeds + 7) - 0.5  # [M, 3]: colour detail, its mean luminance detail
     coarse = fbm(p, scale, seeds + 13, 2)  # [M, 3]
     f, c = 0.5 + chroma.mean(1) * 1.6, coarse[:, 0]
     lum = 0.65 + 0.45 * c
