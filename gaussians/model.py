@@ -11,7 +11,6 @@ import math
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 from torch import Tensor
 
 from gaussians.sh import num_sh_coeffs, rgb_to_sh, sh_colors
@@ -32,6 +31,8 @@ def knn_initial_scales(points: np.ndarray, k: int = 3, min_scale: float = 1e-7) 
     if len(pts) < 2:
         return np.full(len(pts), 0.01)
     kk = min(k, len(pts) - 1)
+    from scipy.spatial import cKDTree  # here, not at import: cached runs never need it
+
     dist, _ = cKDTree(pts).query(pts, k=kk + 1)  # the first neighbour is the point itself
     d2 = np.square(dist[:, 1:]).mean(axis=1)
     return np.sqrt(np.maximum(d2, min_scale ** 2))

@@ -12,7 +12,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-import pycolmap
 
 from pipeline.stage import StageError
 from readers.common import (Log, Progress, ReadOptions, Scene, SceneIndex, check_rigid, intrinsics, load_frames,
@@ -68,6 +67,8 @@ def index(path: str | Path, options: Any = ReadOptions(), log: Log = lambda m: N
         raise StageError(f"{images_dir}: missing; expected the folder of the images the COLMAP model names")
     sparse = model_dir(root)
     try:
+        import pycolmap  # here, not at import: cached runs never need it
+
         rec = pycolmap.Reconstruction(str(sparse))
     except Exception as e:  # pycolmap raises its own error types for a corrupt model
         raise StageError(f"{sparse}: unreadable COLMAP model ({e})") from None
