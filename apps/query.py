@@ -192,7 +192,7 @@ def register(app: typer.Typer) -> None:
                 write_pngs(folder, v, ans.relevancy[v].numpy(), ans.masks[v].numpy(), view_rgb(scene, v))
             n = int(ans.selected.sum())
             box = "none" if ans.bbox is None else " .. ".join("(" + ", ".join(f"{c:.3f}" for c in b) + ")" for b in ans.bbox)
-            typer.echo(f"{text!r}: {n} of {len(latents)} Gaussians, bounding box {box}; "
+            typer.echo(f"{text!r}: {n} of {len(latents)} Gaussians ({int(ans.cluster.sum())} in its largest cluster, bounding box {box}); "
                        f"pixels above {threshold}: " + ", ".join(f"view {v} {float(ans.masks[v].float().mean()):.1%}" for v in views))
             if ply is not None:
                 from gaussians.ply import export_ply

@@ -109,12 +109,44 @@ def select_gaussians(latents: Tensor,  # [N, k] per-Gaussian field
     return keep
 
 
-def bounding_box(means: Tensor, selected: Tensor) -> tuple[list[float], list[float]] | None:
-    """(min xyz, max xyz) of the selected centres, None when nothing is selected."""
+def largest_cluster(means: Tensor,  # [N, 3]
+                    selected: Tensor,  # [N] bool
+                    cell_fraction: float = 0.03) -> Tensor:  # [N] bool
+    """The selected Gaussians of the largest 26-connected cluster on a grid of cells sized a
+    fraction of the scene's extent: the object a query localises, without the stray Gaussians
+    elsewhere whose latent happens to match (never-seen Gaussians inside walls, floaters)."""
+    from scipy import ndimage
+
+    if not bool(selected.any()):
+        return selected.clone()
+    pts = means.detach().double().numpy()
+    lo = pts.min(0)
+    spread = np.percentile(pts, 99, axis=0) - np.percentile(pts, 1, axis=0)  # far floaters aside
+    cell = max(float(spread.max()) * cell_fraction, 1e-6)
+    sel = selected.numpy()
+    ijk = np.floor((pts[sel] - lo) / cell).astype(np.int64)
+    grid = np.zeros(tuple(ijk.max(0) + 1), bool)
+    grid[tuple(ijk.T)] = True
+    labels, count = ndimage.label(grid, structure=np.ones((3, 3, 3), bool))
+    point_label = labels[tuple(ijk.T)]
+    biggest = np.bincount(point_label, minlength=count + 1)[1:].argmax() + 1
+    out = np.zeros(len(pts), bool)
+    out[np.flatnonzero(sel)[point_label == biggest]] = True
+    return torch.from_numpy(out)
+
+
+def bounding_box(means: Tensor, selected: Tensor, trim: float = 0.02) -> tuple[list[float], list[float]] | None:
+    """(low xyz, high xyz) of the selected centres, None when nothing is selected.
+
+    The `trim` and `1 - trim` quantiles per axis rather than min/max: a few stray Gaussians far
+    from the object (floaters whose latent happens to match) would otherwise span the room.
+    """
     if not bool(selected.any()):
         return None
-    m = means[selected]
-    return m.min(0).values.tolist(), m.max(0).values.tolist()
+    m = means[selected].double()
+    q = torch.tensor([trim, 1.0 - trim], dtype=m.dtype)
+    lo, hi = torch.quantile(m, q, dim=0)
+    return lo.tolist(), hi.tolist()
 
 
 def parse_color(text: str) -> tuple[int, int, int]:
@@ -151,7 +183,8 @@ class QueryAnswer:
     relevancy: dict[int, Tensor]  # view -> [H, W] in [0, 1]
     masks: dict[int, Tensor]  # view -> [H, W] bool, relevancy > threshold
     selected: Tensor  # [N] bool, Gaussians whose own latent is relevant
-    bbox: tuple[list[float], list[float]] | None
+    bbox: tuple[list[float], list[float]] | None  # of the largest cluster of the selection
+    cluster: Tensor | None = None  # [N] bool, the largest cluster of `selected`
 
 
 def answer_query(query: Tensor,  # [k] g(text)
@@ -164,4 +197,6 @@ def answer_query(query: Tensor,  # [k] g(text)
     """Relevancy maps + masks of the given views and the 3D selection, all in the field's space."""
     rel = {v: relevancy_map(F.float(), query, negatives) for v, F in view_fields.items()}
     selected = select_gaussians(latents, query, negatives, threshold, opacities, min_opacity)
-    return QueryAnswer(rel, {v: r > threshold for v, r in rel.items()}, selected, bounding_box(means, selected))
+    cluster = largest_cluster(means, selected)
+    return QueryAnswer(rel, {v: r > threshold for v, r in rel.items()}, selected, bounding_box(means, cluster),
+                       cluster)

@@ -55,3 +55,21 @@ def test_contrast_set_keeps_the_classes_the_query_is_not():
     floor_pixel = torch.tensor([[-1.0, 0.05]])
     q = torch.tensor([0.9, 0.1])
     assert lerf_relevancy(floor_pixel, q[None], negs).item() < 0.01
+
+
+def test_largest_cluster_drops_stray_gaussians_and_bounds_the_object():
+    import torch
+
+    from semantic.query import bounding_box, largest_cluster
+
+    gen = torch.Generator().manual_seed(0)
+    room = torch.rand(2000, 3, generator=gen) * 8 - 4  # the scene spreads over 8 m
+    obj = torch.rand(300, 3, generator=gen) * 0.5 + torch.tensor([1.0, 1.0, 0.0])
+    stray = torch.tensor([[-3.5, -3.5, -3.5], [3.5, -3.0, 3.0], [-3.0, 3.2, 0.0]])
+    means = torch.cat([room, obj, stray])
+    selected = torch.zeros(len(means), dtype=torch.bool)
+    selected[2000:] = True
+    cluster = largest_cluster(means, selected)
+    assert int(cluster.sum()) == 300 and not bool(cluster[-3:].any())
+    lo, hi = bounding_box(means, cluster)
+    assert all(0.95 <= v <= 1.1 for v in lo[:2]) and all(1.4 <= v <= 1.55 for v in hi[:2])
