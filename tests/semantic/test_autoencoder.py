@@ -5,13 +5,7 @@ import torch
 from semantic.autoencoder import LatentAutoencoder, autoencoder_loss, encode_numpy, train_autoencoder
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny tensors: threads only contend on a shared CPU (25x slower with 2 here)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def toy_clusters(num_classes=4, dim=48, per_class=60, noise=0.35, seed=0):

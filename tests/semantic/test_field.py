@@ -8,13 +8,7 @@ from semantic.rendering import Camera, Geometry, render_channels
 from semantic.toy import two_class_scene
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny tensors: threads only contend on a shared CPU (25x slower with 2 here)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(autouse=True)
