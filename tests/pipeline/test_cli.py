@@ -29,6 +29,7 @@ def test_run_twice_says_cached_and_prints_closing_table(toy):
     r = runner.invoke(app, ["run", toy["cfg"]])
     assert r.exit_code == 0
     assert "all 3 stages are cached" in r.output
+    assert "outputs: " in r.output and "toy/metrics.json" in r.output
     assert [l.split()[1] for l in r.stdout.splitlines()[2:]] == ["cached"] * 3
 
 
