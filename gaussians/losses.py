@@ -1,6 +1,11 @@
 """Photometric losses of 3DGS: L1, SSIM / D-SSIM (gaussian window 11, sigma 1.5), PSNR.
 
 Images are [H, W, C] or [B, H, W, C] float tensors in 0..1, the layout `raster.render` returns.
+
+`photometric_loss`, the training loss, runs as one fused C++ op (forward and backward,
+raster/csrc/losses.cpp, torch.ops.econsg_losses, built with the rasteriser extension) on CPU float32 /
+float64 images of one view; anything else (CUDA, a batch, a target that needs a gradient, no extension)
+takes the PyTorch path below, the same maths. `ssim`, `dssim` and `l1` are always PyTorch.
 """
 
 from __future__ import annotations
@@ -73,8 +78,57 @@ def dssim(pred: Tensor, target: Tensor) -> Tensor:
     return 1.0 - ssim(pred, target)
 
 
+@functools.cache
+def _fused_ops():
+    """torch.ops.econsg_losses from the C++ extension, or None; imported on first use (it may build)."""
+    from raster import _ext
+
+    if _ext.module() is None or not hasattr(torch.ops.econsg_losses, "photometric_forward"):
+        return None
+    return torch.ops.econsg_losses
+
+
+class _FusedPhotometricLoss(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, pred, target, lambda_dssim):
+        x = pred.detach().reshape(1, *pred.shape[-3:]).contiguous()
+        y = target.detach().reshape(x.shape).contiguous()
+        loss, maps = _fused_ops().photometric_forward(x, y, lambda_dssim, True)
+        ctx.save_for_backward(x, y, maps)
+        ctx.lambda_dssim, ctx.shape = lambda_dssim, pred.shape
+        return loss
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):
+        x, y, maps = ctx.saved_tensors
+        dx = _fused_ops().photometric_backward(grad, x, y, maps, ctx.lambda_dssim)
+        return dx.reshape(ctx.shape), None, None
+
+
+def _fused_applies(pred: Tensor, target: Tensor, lambda_dssim) -> bool:
+    return (
+        isinstance(lambda_dssim, (int, float))
+        and pred.device.type == "cpu"
+        and target.device.type == "cpu"
+        and pred.dtype in (torch.float32, torch.float64)
+        and target.dtype == pred.dtype
+        and pred.shape == target.shape
+        and (pred.ndim == 3 or (pred.ndim == 4 and pred.shape[0] == 1))
+        and pred.numel() > 0
+        and not (target.requires_grad and torch.is_grad_enabled())
+        and _fused_ops() is not None
+    )
+
+
 def photometric_loss(pred: Tensor, target: Tensor, lambda_dssim: float = 0.2) -> Tensor:
-    """The 3DGS colour loss: (1 - lambda) * L1 + lambda * D-SSIM."""
+    """The 3DGS colour loss: (1 - lambda) * L1 + lambda * D-SSIM (fused C++ op where it applies)."""
+    if _fused_applies(pred, target, lambda_dssim):
+        lam = float(lambda_dssim)
+        if pred.requires_grad and torch.is_grad_enabled():
+            return _FusedPhotometricLoss.apply(pred, target, lam)
+        x = pred.reshape(1, *pred.shape[-3:])
+        return _fused_ops().photometric_forward(x, target.reshape(x.shape), lam, False)[0]
     return (1.0 - lambda_dssim) * l1(pred, target) + lambda_dssim * dssim(pred, target)
 
 

@@ -57,3 +57,116 @@ def test_ssim_is_differentiable():
     x = torch.rand(12, 12, 3, dtype=torch.float64, requires_grad=True)
     y = torch.rand(12, 12, 3, dtype=torch.float64)
     assert torch.autograd.gradcheck(lambda a: ssim(a, y), (x,))
+
+
+# --- the fused C++ photometric loss (raster/csrc/losses.cpp) against the torch path -------------
+
+def _torch_photometric(pred, target, lam):
+    return (1.0 - lam) * l1(pred, target) + lam * dssim(pred, target)
+
+
+def _fused_or_skip():
+    from gaussians import losses
+
+    if losses._fused_ops() is None:
+        pytest.skip("the C++ extension did not build")
+    return losses
+
+
+def _pair(h, w, dtype, seed, c=3):
+    g = torch.Generator().manual_seed(seed)
+    target = torch.rand(h, w, c, generator=g, dtype=torch.float64)
+    pred = (target + 0.1 * torch.randn(target.shape, generator=g, dtype=torch.float64)).clamp(0, 1)
+    return pred.to(dtype), target.to(dtype)
+
+
+# float32: the torch path itself is off the float64 value by up to ~5e-6 relative on tiny images at
+# lambda 1 (the fused op, summing in double, by ~2e-6), so the two are compared at 1e-5
+TOLERANCE = {torch.float32: 1e-5, torch.float64: 1e-12}
+
+
+@pytest.mark.usefixtures("one_thread")
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("lam", [0.0, 0.2, 1.0])
+@pytest.mark.parametrize("hw", [(7, 5), (33, 20), (120, 160), (3, 2), (1, 1)])
+def test_fused_photometric_loss_matches_torch(hw, lam, dtype):
+    losses = _fused_or_skip()
+    pred, target = _pair(*hw, dtype, seed=hw[0] * 1000 + hw[1])
+    p_fused = pred.clone().requires_grad_()
+    p_torch = pred.clone().requires_grad_()
+    got = losses.photometric_loss(p_fused, target, lam)
+    assert got.grad_fn is not None and "Fused" in type(got.grad_fn).__name__  # the C++ op ran
+    want = _torch_photometric(p_torch, target, lam)
+    assert got.dtype == dtype and got.shape == ()
+    tol = TOLERANCE[dtype]
+    assert float(got.detach()) == pytest.approx(float(want.detach()), rel=tol, abs=tol * 1e-3)
+    (g_fused,) = torch.autograd.grad(got, p_fused)
+    (g_torch,) = torch.autograd.grad(want, p_torch)
+    assert g_fused.shape == pred.shape
+    assert float((g_fused - g_torch).abs().max()) <= tol * float(g_torch.abs().max()) + 1e-30
+    # without a gradient (evaluation, no_grad) the same value
+    with torch.no_grad():
+        assert float(losses.photometric_loss(pred, target, lam)) == float(got.detach())
+
+
+@pytest.mark.usefixtures("one_thread")
+def test_fused_photometric_loss_batch_of_one_channels_and_grad_scale():
+    losses = _fused_or_skip()
+    pred, target = _pair(10, 13, torch.float64, seed=3, c=4)
+    p4 = pred[None].clone().requires_grad_()
+    got = losses.photometric_loss(p4, target[None], 0.3)
+    assert "Fused" in type(got.grad_fn).__name__
+    want = _torch_photometric(pred, target, 0.3)
+    assert float(got.detach()) == pytest.approx(float(want), rel=1e-12)
+    (2.5 * got).backward()  # the incoming gradient scales the result
+    p3 = pred.clone().requires_grad_()
+    (2.5 * _torch_photometric(p3, target, 0.3)).backward()
+    assert p4.grad.shape == (1, 10, 13, 4)
+    torch.testing.assert_close(p4.grad[0], p3.grad, rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.usefixtures("one_thread")
+def test_fused_photometric_loss_gradcheck():
+    losses = _fused_or_skip()
+    pred, target = _pair(9, 8, torch.float64, seed=7)
+    x = pred.clone().requires_grad_()
+    assert "Fused" in type(losses.photometric_loss(x, target, 0.2).grad_fn).__name__
+    assert torch.autograd.gradcheck(lambda a: losses.photometric_loss(a, target, 0.2), (x,))
+    assert torch.autograd.gradcheck(lambda a: losses.photometric_loss(a, target, 1.0), (x,))
+
+
+@pytest.mark.usefixtures("one_thread")
+def test_photometric_loss_falls_back_to_torch_without_the_op(monkeypatch):
+    from gaussians import losses
+    from raster import _ext
+
+    pred, target = _pair(12, 11, torch.float64, seed=5)
+    want = _torch_photometric(pred, target, 0.2)
+    monkeypatch.setattr(_ext, "module", lambda: None)
+    losses._fused_ops.cache_clear()
+    try:
+        assert losses._fused_ops() is None
+        x = pred.clone().requires_grad_()
+        got = losses.photometric_loss(x, target, 0.2)
+        assert "Fused" not in type(got.grad_fn).__name__
+        assert float(got.detach()) == float(want)
+        got.backward()
+        assert x.grad is not None and x.grad.shape == pred.shape
+    finally:
+        losses._fused_ops.cache_clear()
+
+
+@pytest.mark.usefixtures("one_thread")
+def test_photometric_loss_uses_torch_where_the_op_does_not_apply():
+    from gaussians import losses
+
+    pred, target = _pair(8, 9, torch.float64, seed=11)
+    # a batch of two, and a target that needs a gradient: the torch path, same value
+    batch_p, batch_t = torch.stack([pred, target]), torch.stack([target, pred])
+    assert float(losses.photometric_loss(batch_p, batch_t, 0.2)) == pytest.approx(
+        float(_torch_photometric(batch_p, batch_t, 0.2)), rel=1e-12)
+    t = target.clone().requires_grad_()
+    got = losses.photometric_loss(pred, t, 0.2)
+    assert "Fused" not in type(got.grad_fn).__name__
+    got.backward()
+    assert t.grad is not None
