@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from gaussians.sh import num_sh_coeffs, rgb_to_sh, sh_colors
+from gaussians.sh import num_sh_coeffs, rgb_to_sh, sh_colors_split
 
 PARAM_NAMES = ("means", "log_scales", "quats", "opacity_logits", "sh_dc", "sh_rest")
 
@@ -122,7 +122,7 @@ class GaussianModel(torch.nn.Module):
 
     def colors(self, campos: Tensor) -> Tensor:
         """View-dependent colour at the active SH degree, seen from camera centre `campos` [3]."""
-        return sh_colors(self.active_sh_degree, self.sh(), self.means, campos)  # [N, C]
+        return sh_colors_split(self.active_sh_degree, self.sh_dc, self.sh_rest, self.means, campos)  # [N, C]
 
     def params_dict(self) -> dict[str, torch.nn.Parameter]:
         return {name: getattr(self, name) for name in PARAM_NAMES}

@@ -70,7 +70,57 @@ def eval_sh(degree: int, sh: Tensor, dirs: Tensor) -> Tensor:
         raise ValueError(f"sh has {sh.shape[-2]} coefficients, degree {degree} needs {k}")
     dirs = torch.nn.functional.normalize(dirs, dim=-1)
     basis = sh_basis(degree, dirs)  # [N, k]
-    return torch.einsum("nk,nkc->nc", basis, sh[..., :k, :])
+    # a broadcast product and a sum: einsum would batch N tiny matrix products, several times slower
+    return (basis[..., None] * sh[..., :k, :]).sum(dim=-2)
+
+
+def eval_sh_split(degree: int, sh_dc: Tensor, sh_rest: Tensor, dirs: Tensor) -> Tensor:
+    """`eval_sh` of the coefficients held as DC [N, 1, C] and the rest [N, K-1, C], without
+    concatenating them (the model keeps the two apart: they have their own learning rates)."""
+    if degree == 0:
+        return C0 * sh_dc[:, 0, :]
+    k = num_sh_coeffs(degree)
+    if sh_rest.shape[-2] < k - 1:
+        raise ValueError(f"sh has {sh_rest.shape[-2] + 1} coefficients, degree {degree} needs {k}")
+    basis = sh_basis(degree, torch.nn.functional.normalize(dirs, dim=-1))  # [N, k]
+    return C0 * sh_dc[:, 0, :] + (basis[:, 1:, None] * sh_rest[:, : k - 1, :]).sum(dim=-2)
+
+
+class _SHColorsExt(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, degree, means, campos, sh_dc, sh_rest):
+        args = [t.detach().contiguous() for t in (means, campos, sh_dc, sh_rest)]
+        ctx.save_for_backward(*args)
+        ctx.degree = degree
+        return torch.ops.econsg_sh.forward(degree, *args)
+
+    @staticmethod
+    def backward(ctx, g_out):
+        g_means, g_dc, g_rest = torch.ops.econsg_sh.backward(ctx.degree, *ctx.saved_tensors, g_out.contiguous())
+        return None, g_means, None, g_dc, g_rest
+
+
+def _ext_available() -> bool:
+    try:
+        from raster import _ext  # noqa: PLC0415 — the extension is built and loaded on first use
+    except ImportError:
+        return False
+    return _ext.module() is not None and hasattr(torch.ops, "econsg_sh")
+
+
+def sh_colors_split(degree: int, sh_dc: Tensor, sh_rest: Tensor, means: Tensor, campos: Tensor) -> Tensor:
+    """`sh_colors` of coefficients held as DC [N, 1, C] and the rest [N, K-1, C].
+
+    On CPU tensors it runs the C++ kernel of the extension (raster/csrc/sh.cpp: same basis, exact
+    backward to the coefficients and the means), else `eval_sh_split` under autograd.
+    """
+    same = sh_dc.dtype == sh_rest.dtype == means.dtype == campos.dtype
+    if (not means.is_cuda and same and means.dtype in (torch.float32, torch.float64) and not campos.requires_grad
+            and sh_dc.shape[-1] <= 64 and _ext_available()):
+        if sh_rest.shape[-2] < num_sh_coeffs(degree) - 1:
+            raise ValueError(f"sh has {sh_rest.shape[-2] + 1} coefficients, degree {degree} needs {num_sh_coeffs(degree)}")
+        return _SHColorsExt.apply(int(degree), means, campos, sh_dc, sh_rest)
+    return torch.clamp_min(eval_sh_split(degree, sh_dc, sh_rest, means - campos) + 0.5, 0.0)
 
 
 def sh_colors(degree: int, sh: Tensor, means: Tensor, campos: Tensor) -> Tensor:

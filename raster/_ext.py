@@ -1,7 +1,10 @@
 """The C++ tile rasteriser: build-on-first-use loader and its autograd.Function.
 
 Build with `python -m raster.build` (what `make` calls); the library lands in
-build/raster_ext/<cpu tag>/ and registers torch.ops.econsg_raster.{forward,backward}.
+build/raster_ext/<cpu tag>/ and registers torch.ops.econsg_raster.{forward,backward} (the tile rasteriser) and
+torch.ops.econsg_project.{forward,backward} (the EWA projection, raster/project.py),
+torch.ops.econsg_sh.{forward,backward} (SH colours, gaussians/sh.py) and
+torch.ops.econsg_losses (the fused photometric loss, gaussians/losses.py).
 If the compiler is missing or the build fails, `rasterize_tiles` falls back to the PyTorch tile
 rasteriser after a one-line warning.
 """
@@ -22,7 +25,8 @@ from torch import Tensor
 from raster.reference import rasterize_torch_tiles
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-SOURCES = [ROOT / "raster" / "csrc" / "rasterize.cpp"]
+SOURCES = [ROOT / "raster" / "csrc" / "rasterize.cpp", ROOT / "raster" / "csrc" / "losses.cpp",
+           ROOT / "raster" / "csrc" / "project.cpp", ROOT / "raster" / "csrc" / "sh.cpp"]
 NAME = "econsg_raster_ext"
 
 

@@ -1,7 +1,10 @@
 """EWA projection of 3D Gaussians to screen space (Zwicker et al. 2001, as used by 3DGS).
 
-Plain PyTorch, so autograd carries gradients from the 2D quantities back to means, quats and
-scales; every rasteriser path (dense reference, torch tiles, C++ tiles) starts from here.
+`project_torch` is plain PyTorch, so autograd carries gradients from the 2D quantities back to
+means, quats and scales; it is the reference. `project` runs the same arithmetic per Gaussian in
+the C++ extension (raster/csrc/project.cpp, forward and exact backward) on CPU tensors when the
+extension is built and the camera needs no gradient, else `project_torch`. Every rasteriser path
+(dense reference, torch tiles, C++ tiles, gsplat aside) starts from here.
 """
 
 from __future__ import annotations
@@ -53,7 +56,7 @@ def _rotation_columns(quats: Tensor) -> list[list[Tensor]]:
     ]
 
 
-def project(
+def project_torch(
     means: Tensor,  # [N, 3] world
     quats: Tensor,  # [N, 4] wxyz
     scales: Tensor,  # [N, 3] linear
@@ -123,3 +126,64 @@ def project(
         tile_rect = torch.stack([tx0, tx1, ty0, ty1], dim=-1).to(torch.int32)
         radii = radius.to(torch.int32)
     return Projection(means2d=means2d, conics=conics, depths=z, radii=radii, tile_rect=tile_rect)
+
+
+class _ProjectExt(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, means, quats, scales, viewmat, K, width, height, near):
+        ops = torch.ops.econsg_project
+        means, quats, scales = (t.detach().contiguous() for t in (means, quats, scales))
+        viewmat, K = viewmat.detach(), K.detach()
+        means2d, conics, depths, radii, rect = ops.forward(means, quats, scales, viewmat, K, width, height, near)
+        ctx.save_for_backward(means, quats, scales, viewmat, K)
+        ctx.args = (width, height, near)
+        ctx.mark_non_differentiable(radii, rect)
+        return means2d, conics, depths, radii, rect
+
+    @staticmethod
+    def backward(ctx, g_means2d, g_conics, g_depths, _g_radii, _g_rect):
+        means, quats, scales, viewmat, K = ctx.saved_tensors
+        width, height, near = ctx.args
+        zeros = lambda g, like: torch.zeros_like(like) if g is None else g  # noqa: E731
+        n = means.shape[0]
+        g_means, g_quats, g_scales = torch.ops.econsg_project.backward(
+            means, quats, scales, viewmat, K, width, height, near,
+            zeros(g_means2d, means.new_empty(n, 2)), zeros(g_conics, means.new_empty(n, 3)),
+            zeros(g_depths, means.new_empty(n)),
+        )
+        return g_means, g_quats, g_scales, None, None, None, None, None
+
+
+def _ext_available() -> bool:
+    from raster import _ext  # noqa: PLC0415 — building/loading the extension is lazy
+
+    return _ext.module() is not None and hasattr(torch.ops, "econsg_project")
+
+
+def project(
+    means: Tensor,  # [N, 3] world
+    quats: Tensor,  # [N, 4] wxyz
+    scales: Tensor,  # [N, 3] linear
+    viewmat: Tensor,  # [4, 4] world -> camera (OpenCV)
+    K: Tensor,  # [3, 3]
+    width: int,
+    height: int,
+    near: float = 0.01,
+) -> Projection:
+    """EWA projection (see `project_torch`); the C++ path where it applies, same values and gradients.
+
+    Culled Gaussians (radii 0) get the placeholder values of `project_torch` and, on the C++
+    path, a zero gradient (the rasterisers never read them).
+    """
+    use_ext = (
+        not means.is_cuda
+        and means.dtype in (torch.float32, torch.float64)
+        and quats.dtype == means.dtype and scales.dtype == means.dtype
+        and not viewmat.requires_grad and not K.requires_grad
+        and _ext_available()
+    )
+    if not use_ext:
+        return project_torch(means, quats, scales, viewmat, K, width, height, near=near)
+    means2d, conics, depths, radii, rect = _ProjectExt.apply(means, quats, scales, viewmat, K, int(width), int(height),
+                                                             float(near))
+    return Projection(means2d=means2d, conics=conics, depths=depths, radii=radii, tile_rect=rect)

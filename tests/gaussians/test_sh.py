@@ -63,3 +63,61 @@ def test_eval_sh_normalises_directions_and_checks_sizes():
         eval_sh(3, sh[:, :9], d)
     with pytest.raises(ValueError):
         num_sh_coeffs(4)
+
+
+@pytest.mark.parametrize("degree", [0, 1, 2, 3])
+def test_split_evaluation_equals_the_concatenated_one(degree):
+    from gaussians.sh import eval_sh_split
+
+    g = torch.Generator().manual_seed(degree)
+    sh = torch.randn(7, 16, 3, generator=g, dtype=torch.float64)
+    dirs = torch.randn(7, 3, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(eval_sh_split(degree, sh[:, :1], sh[:, 1:], dirs), eval_sh(degree, sh, dirs))
+
+
+def _sh_inputs(n, channels, seed, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    means = torch.randn(n, 3, generator=g, dtype=dtype)
+    campos = torch.randn(3, generator=g, dtype=dtype)
+    dc = torch.randn(n, 1, channels, generator=g, dtype=dtype)  # large enough that some clamp at 0
+    rest = 0.5 * torch.randn(n, 15, channels, generator=g, dtype=dtype)
+    return means, campos, dc, rest
+
+
+@pytest.mark.parametrize("degree", [0, 1, 2, 3])
+@pytest.mark.parametrize("channels", [1, 3, 7])
+def test_cpp_sh_colours_match_autograd(degree, channels):
+    from gaussians import sh as sh_mod
+    from raster import _ext
+
+    if _ext.module() is None:
+        pytest.skip("the C++ extension did not build")
+    means, campos, dc, rest = _sh_inputs(50, channels, seed=degree + 10 * channels)
+    results = []
+    for use_ext in (True, False):
+        leaves = [t.clone().requires_grad_(True) for t in (means, dc, rest)]
+        if use_ext:
+            out = sh_mod.sh_colors_split(degree, leaves[1], leaves[2], leaves[0], campos)
+        else:
+            out = torch.clamp_min(sh_mod.eval_sh_split(degree, leaves[1], leaves[2], leaves[0] - campos) + 0.5, 0.0)
+        weights = torch.randn(out.shape, generator=torch.Generator().manual_seed(1), dtype=out.dtype)
+        (out * weights).sum().backward()
+        # at degree 0 autograd leaves the unused inputs without a gradient: the C++ path gives zeros
+        results.append((out.detach(), *[torch.zeros_like(t) if t.grad is None else t.grad for t in leaves]))
+    assert 0 < int((results[1][0] == 0).sum()) < results[1][0].numel()  # the clamp is exercised
+    for a, b in zip(*results):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    # the model's colours (the C++ path) equal sh_colors of the concatenated coefficients
+    torch.testing.assert_close(results[0][0], sh_colors(degree, torch.cat([dc, rest], 1), means, campos))
+
+
+def test_cpp_sh_gradcheck():
+    from gaussians.sh import sh_colors_split
+    from raster import _ext
+
+    if _ext.module() is None:
+        pytest.skip("the C++ extension did not build")
+    means, campos, dc, rest = _sh_inputs(6, 3, seed=3)
+    dc = dc.abs() + 1.0  # away from the clamp's kink
+    args = tuple(t.clone().requires_grad_(True) for t in (dc, rest, means))
+    assert torch.autograd.gradcheck(lambda a, b, c: sh_colors_split(3, a, b, c, campos), args, eps=1e-6, atol=1e-7)

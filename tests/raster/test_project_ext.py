@@ -1,0 +1,77 @@
+"""The C++ EWA projection (raster/csrc/project.cpp) against the PyTorch reference `project_torch`."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from raster import _ext
+from raster.project import project, project_torch
+from raster_scenes import camera, mixed_scene
+
+pytestmark = pytest.mark.skipif(_ext.module() is None, reason="the C++ extension did not build")
+
+
+def _grads(fn, s, W, H, seed=0):
+    leaves = [s[k].detach().clone().requires_grad_(True) for k in ("means", "quats", "scales")]
+    p = fn(*leaves, s["viewmat"], s["K"], W, H)
+    g = torch.Generator().manual_seed(seed)
+    visible = (p.radii > 0).to(p.depths.dtype)
+    w2, w3, w1 = (torch.randn(t.shape, generator=g, dtype=t.dtype) for t in (p.means2d, p.conics, p.depths))
+    # the rasterisers only read visible Gaussians, so only their outputs carry gradient
+    loss = ((p.means2d * w2).sum(1) * visible + (p.conics * w3).sum(1) * visible + p.depths * w1 * visible).sum()
+    loss.backward()
+    return p, [t.grad for t in leaves]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_values_and_gradients_match_the_torch_reference(seed):
+    W, H = 70, 45
+    s = mixed_scene(300, 3, W, H, seed=seed)  # float64, some behind the camera and off screen
+    a, ga = _grads(project, s, W, H, seed)
+    b, gb = _grads(project_torch, s, W, H, seed)
+    assert 0 < int((b.radii > 0).sum()) < 300
+    assert torch.equal(a.radii, b.radii)
+    visible = b.radii > 0
+    assert torch.equal(a.tile_rect[visible], b.tile_rect[visible])
+    for x, y in ((a.means2d, b.means2d), (a.conics, b.conics), (a.depths, b.depths)):
+        torch.testing.assert_close(x, y, rtol=1e-10, atol=1e-10)
+    for x, y in zip(ga, gb):
+        torch.testing.assert_close(x, y, rtol=1e-8, atol=1e-9)
+
+
+def test_float32_agrees_with_the_reference():
+    W, H = 64, 48
+    s = {k: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in mixed_scene(400, 3, W, H, seed=5).items()}
+    a, ga = _grads(project, s, W, H)
+    b, gb = _grads(project_torch, s, W, H)
+    assert (a.radii != b.radii).sum() <= 2  # ceil() of a float32 value at an integer may differ
+    torch.testing.assert_close(a.means2d, b.means2d, rtol=1e-4, atol=1e-3)
+    for x, y in zip(ga, gb):
+        torch.testing.assert_close(x, y, rtol=2e-3, atol=2e-3 * float(y.abs().max()))
+
+
+def test_gradcheck_float64():
+    W, H = 20, 18
+    viewmat, K = camera(W, H)
+    g = torch.Generator().manual_seed(3)
+    means = torch.stack([torch.rand(6, generator=g, dtype=torch.float64) - 0.5,
+                         torch.rand(6, generator=g, dtype=torch.float64) - 0.5,
+                         2.0 + torch.rand(6, generator=g, dtype=torch.float64)], -1).requires_grad_(True)
+    quats = torch.randn(6, 4, generator=g, dtype=torch.float64).requires_grad_(True)
+    scales = (0.05 + 0.2 * torch.rand(6, 3, generator=g, dtype=torch.float64)).requires_grad_(True)
+
+    def f(m, q, sc):
+        p = project(m, q, sc, viewmat, K, W, H)
+        return p.means2d, p.conics, p.depths
+
+    assert torch.autograd.gradcheck(f, (means, quats, scales), eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+def test_a_camera_that_needs_gradient_takes_the_torch_path():
+    W, H = 32, 24
+    s = mixed_scene(20, 3, W, H, seed=1)
+    viewmat = s["viewmat"].clone().requires_grad_(True)
+    p = project(s["means"], s["quats"], s["scales"], viewmat, s["K"], W, H)
+    p.means2d.sum().backward()
+    assert viewmat.grad is not None and torch.isfinite(viewmat.grad).all()
