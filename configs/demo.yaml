@@ -9,4 +9,6 @@ scene:
   num_views: 48
   test_every: 8
 splat_rgb:
-  iterations: 1000       # ~80 s on 2 cores; raise for sharper colour (1500 -> +0.5 dB)
+  iterations: 1500       # raise for sharper colour; every schedule scales with it
+  max_gaussians: 40000   # starts full: SfM points + pixels lifted with the exact depth (init: auto)
+  init_depth_points: 40000
