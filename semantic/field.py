@@ -4,6 +4,10 @@ L = lambda_2d * CE(cos(F, T_z) / temperature, Y) + lambda_sem * L2(F, g(F2D_crr)
 with F the rendered field, T_z = g(T), Y the CRR labels (-1 ignored) and g(F2D_crr) the encoded CRR
 feature of each pixel (pixels without one skipped). The same code fits the full-dimension
 baseline: then the vectors live in D, T_z = T and the target is F2D_crr itself.
+
+`consensus_labels` replaces each view's own Y by a multi-view consistent one: every Gaussian
+collects the CRR labels of the train pixels it is blended into (weighted by its blending weight
+there), keeps the majority, and the per-Gaussian majority is rendered back into each view.
 """
 
 from __future__ import annotations
@@ -15,7 +19,6 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 import torch
 import torch.nn.functional as F
-from scipy.spatial import cKDTree
 from torch import Tensor
 
 from semantic.autoencoder import cosine_logits, masked_cross_entropy
@@ -28,6 +31,8 @@ def nearest_point_init(means: np.ndarray,  # [N, 3] Gaussian centres
                        usable: np.ndarray | None = None,  # [P] bool: points that saw a feature
                        ) -> np.ndarray:  # [N, k]
     """Each Gaussian starts from the value of its nearest (usable) SfM point."""
+    from scipy.spatial import cKDTree
+
     pts, vals = np.asarray(points, np.float64), np.asarray(point_values, np.float32)
     if usable is not None and usable.any():
         pts, vals = pts[usable], vals[usable]
@@ -52,6 +57,38 @@ def field_loss(rendered: Tensor,  # [H, W, k] F
     else:
         l2 = flat.sum() * 0.0
     return lambda_2d * ce + lambda_sem * l2, ce, l2
+
+
+def consensus_labels(geom: Geometry, views: Sequence["TrainView"], num_classes: int,
+                     min_weight: float = 0.5) -> tuple[list[Tensor], Tensor]:
+    """Multi-view consistent labels for the train views -> (one [H, W] i64 map per view, -1 where
+    the rendered vote weighs less than `min_weight`; the per-Gaussian class [N], -1 for Gaussians
+    no labelled pixel reaches).
+
+    A Gaussian's vote for class c is sum over train pixels p labelled c of its blending weight
+    w_i(p) = alpha_i(p) T_i(p): the gradient of sum_p <F(p), onehot(Y(p))> with respect to its
+    channel values, so one forward and backward pass of the rasteriser per view computes it.
+    """
+    n = geom.means.shape[0]
+    votes = torch.zeros(n, num_classes)
+    for view in views:
+        values = torch.zeros(n, num_classes, requires_grad=True)
+        rendered = render_channels(geom, values, view.camera)
+        labels = view.labels
+        onehot = F.one_hot(labels.clamp(min=0), num_classes).to(rendered.dtype) * (labels >= 0)[..., None]
+        (rendered * onehot).sum().backward()
+        votes += values.grad
+    best = votes.argmax(dim=1)
+    best[votes.sum(dim=1) <= 0] = -1
+    onehot_g = F.one_hot(best.clamp(min=0), num_classes).float() * (best >= 0)[:, None]
+    maps = []
+    with torch.no_grad():
+        for view in views:
+            rendered = render_channels(geom, onehot_g, view.camera)
+            y = rendered.argmax(dim=-1)
+            y[rendered.sum(dim=-1) < min_weight] = -1
+            maps.append(y.long())
+    return maps, best
 
 
 @dataclass

@@ -56,3 +56,27 @@ def test_two_class_field_from_an_uninformative_start_renders_the_right_labels():
         pred = (F @ text.T).argmax(-1).numpy()
         gt = ingest.np("labels")[v]
         assert (pred[gt >= 0] == gt[gt >= 0]).mean() > 0.95
+
+
+def test_consensus_labels_outvote_one_wrong_view():
+    """Swap the two classes in one of four train views: the multi-view vote restores them there."""
+    from semantic.field import TrainView, consensus_labels
+    from semantic.rendering import Camera, Geometry
+    from semantic.toy import gaussian_classes, two_class_scene
+
+    s = two_class_scene(feature_dim=8)
+    ingest, rgb = s["ingest"], s["splat_rgb"]
+    geom = Geometry.from_raw(*(torch.as_tensor(rgb.np(n)) for n in ("means", "log_scales", "quats", "opacity_logits")))
+    train = ingest.np("train").tolist()
+    gt = {v: torch.as_tensor(ingest.np("labels")[v].astype(np.int64)) for v in train}
+    wrong = gt[train[0]].clone()
+    wrong[gt[train[0]] >= 0] = 1 - wrong[gt[train[0]] >= 0]
+    views = [TrainView(Camera.from_ingest(ingest, v), wrong if v == train[0] else gt[v], gt[v]) for v in train]
+    maps, per_gaussian = consensus_labels(geom, views, 2)
+    seen = per_gaussian >= 0
+    assert seen.float().mean() > 0.5
+    assert (per_gaussian[seen].numpy() == gaussian_classes(s)[seen.numpy()]).mean() > 0.97
+    for v, m in zip(train, maps):
+        labelled = gt[v] >= 0
+        assert (m[labelled] == gt[v][labelled]).float().mean() > 0.95  # the swapped view included
+        assert (m[~labelled] == -1).float().mean() > 0.9  # empty pixels stay unlabelled

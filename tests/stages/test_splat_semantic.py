@@ -74,3 +74,11 @@ def test_joint_refinement_outputs_geometry(scene):
     out = splat_semantic.run(splat_semantic.Params(iterations=3, refine_geometry=True, downsample=2), Inputs(scene), Context())
     assert out.arrays["means"].data.shape == (221, 3) and out.arrays["sh"].data.shape == (221, 1, 3)
     assert out.attrs["fit_width"] == 16 and out.attrs["fit_height"] == 12
+
+
+def test_consensus_labels_switch(scene):
+    on = splat_semantic.run(splat_semantic.Params(iterations=2), Inputs(scene), Context())
+    off = splat_semantic.run(splat_semantic.Params(iterations=2, consensus_labels=False), Inputs(scene), Context())
+    assert on.arrays["consensus_class"].data.shape == (221,)
+    assert 0.9 < on.attrs["consensus_agreement"] <= 1.0  # the toy's CRR labels are the truth
+    assert "consensus_class" not in off.arrays and off.attrs["consensus_agreement"] is None
