@@ -137,3 +137,45 @@ def test_renders_over_the_ingest_background(background):
     else:
         empty = gt.min(axis=-1) == 255
         assert empty.sum() > 20 and render[empty].mean() > 215
+
+
+def _with_depth(inputs: Inputs) -> Inputs:
+    """The tiny scene with a depth map: a plane at z = 2.5 in front of every camera (NaN on the
+    left half, unknown), so lifted points are exactly checkable."""
+    ing = inputs["ingest"]
+    o = Outputs()
+    for n in ing.names():
+        a = np.asarray(ing[n])
+        o.add(n, a, tuple(f"d{i}" for i in range(a.ndim)))
+    depth = np.full((5, H, W), 2.5, np.float32)
+    depth[:, :, : W // 2] = np.nan
+    o.add("depth", depth, ("view", "y", "x"))
+    o.attrs.update(ing.attrs)
+    o.attrs["has_depth"] = True
+    return Inputs({"ingest": memory_artifact("ingest", o), "sfm": inputs["sfm"]})
+
+
+def test_depth_init_lifts_valid_pixels_of_the_train_views():
+    inputs = _with_depth(tiny_inputs())
+    ing = inputs["ingest"]
+    p = dataclasses.replace(FAST, init="auto", init_depth_points=64, max_gaussians=0)
+    points, colors = splat_rgb.initial_points(p, ing, inputs["sfm"], np.array([0, 1, 3, 4]), lambda m: None)
+    assert len(points) == 40 + 64 and colors.dtype == np.uint8
+    lifted = points[40:]
+    # every lifted point lies on the z = 2.5 plane of one of the train cameras
+    z_cam = [((np.linalg.inv(c) @ np.c_[lifted, np.ones(len(lifted))].T).T[:, 2]) for c in ing.np("c2w")[[0, 1, 3, 4]]]
+    assert np.all(np.min(np.abs(np.stack(z_cam) - 2.5), axis=0) < 1e-4)
+    # capped by max_gaussians, and 'sfm' or a scene without depth keeps the SfM points alone
+    capped = dataclasses.replace(p, max_gaussians=50)
+    assert len(splat_rgb.initial_points(capped, ing, inputs["sfm"], np.array([0, 1, 3, 4]), print)[0]) == 50
+    sfm_only = dataclasses.replace(p, init="sfm")
+    assert len(splat_rgb.initial_points(sfm_only, ing, inputs["sfm"], np.array([0, 1]), print)[0]) == 40
+    plain = tiny_inputs()
+    assert len(splat_rgb.initial_points(p, plain["ingest"], plain["sfm"], np.array([0, 1]), print)[0]) == 40
+
+
+def test_depth_init_without_depth_or_a_bad_mode_is_named():
+    with pytest.raises(StageError, match="splat_rgb.init: 'depth' needs depth maps"):
+        splat_rgb.run(dataclasses.replace(FAST, init="depth"), tiny_inputs(), Context())
+    with pytest.raises(StageError, match="splat_rgb.init: expected one of"):
+        splat_rgb.run(dataclasses.replace(FAST, init="dense"), tiny_inputs(), Context())
