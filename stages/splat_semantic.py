@@ -28,9 +28,9 @@ GEOMETRY = ("means", "log_scales", "quats", "opacity_logits", "sh")
 
 @dataclass(frozen=True)
 class Params:
-    iterations: int = 2000
+    iterations: int = 1000
     """Adam steps, one random train view each (the paper gives no count; the field starts from g(M),
-    so it needs far fewer than the 30k of RGB fitting)."""
+    so it needs far fewer than the 30k of RGB fitting; on the demo 1000 and 2000 score alike)."""
     lr: float = 0.0025
     """Adam learning rate of the latents (paper)."""
     lambda_2d: float = 1.0
