@@ -1,6 +1,8 @@
-"""`econsg query CONFIG TEXT... [--view N] [--out DIR] [--ply PATH] [--threshold T]`.
+"""`econsg query CONFIG TEXT... [--interactive] [--view N] [--out DIR] [--ply PATH] [--threshold T]`.
 
-Each text is embedded once by the vocabulary's text encoder and g, then compared with the fitted
+The scene and the text encoder load once per process; with `--interactive` the command then reads
+one query per line from standard input (a terminal or a pipe) until an empty line or end of input,
+so every query after the first costs only its own work (`Querier.answer`). Each text is embedded once by the vocabulary's text encoder and g, then compared with the fitted
 field in latent space: relevancy and mask PNGs per chosen view (default: the test views; their
 rendered fields come from the `render` artifact, other views are rendered on the spot), and the
 Gaussians whose own latent is relevant (count and bounding box printed; `--ply` writes them).
@@ -8,7 +10,10 @@ Gaussians whose own latent is relevant (count and bounding box printed; `--ply` 
 
 from __future__ import annotations
 
+import os
 import re
+import statistics
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -103,10 +108,19 @@ def view_rgb(scene: LoadedScene, view: int) -> np.ndarray:  # [H, W, 3] u8, the 
 
 
 def since_start() -> float:
-    """Seconds since this process started (the figure the < 1 s target is about)."""
-    import psutil
+    """Seconds since this process started (the figure the < 1 s target is about).
 
-    return time.time() - psutil.Process().create_time()
+    On Linux from /proc (10 ms ticks); psutil's create_time adds the boot time, which /proc/stat
+    gives in whole seconds, so it can be up to a second off."""
+    try:
+        with open("/proc/self/stat") as f:
+            start_ticks = int(f.read().rsplit(")", 1)[1].split()[19])  # field 22, starttime
+        with open("/proc/uptime") as f:
+            return float(f.read().split()[0]) - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, AttributeError):
+        import psutil
+
+        return time.time() - psutil.Process().create_time()
 
 
 def slug(text: str) -> str:
@@ -132,13 +146,72 @@ def selection_arrays(scene: LoadedScene, selected: np.ndarray) -> dict:
     return {**{n: scene.arrays[n][selected] for n in GEOMETRY}, "latents": scene.latents[selected]}
 
 
+class Querier:
+    """A loaded scene made ready for queries, once: the text encoder (`scene.scorer`), the
+    rendered fields of the chosen views and the Gaussians as tensors. `answer(text, folder)` is the
+    per-query work of `econsg query` (embed, score, select, write the PNGs), one-shot or interactive."""
+
+    def __init__(self, scene: LoadedScene, views: list[int], score=None, threshold: float = 0.5,
+                 min_opacity: float = 0.1):
+        import cv2  # noqa: F401 - what `answer` uses, imported here so that a query's time is its own
+        import torch
+        from scipy import ndimage  # noqa: F401
+
+        self.scene, self.views, self.threshold, self.min_opacity = scene, list(views), threshold, min_opacity
+        self.score = score or scene.scorer()  # `scene.scorer(...)`: loads the text encoder, once for every query
+        self.fields = {v: view_field(scene, v) for v in self.views}
+        self.latents = torch.as_tensor(scene.latents)
+        self.means = torch.as_tensor(scene.arrays["means"])
+        self.opacities = torch.sigmoid(torch.as_tensor(scene.arrays["opacity_logits"]))
+
+    def answer(self, text: str, folder: Path, ply: Path | None = None) -> tuple[list[str], float]:
+        """(the lines to print, seconds taken) for one query whose PNGs go to `folder`."""
+        from semantic.query import answer_query
+
+        t0 = time.perf_counter()
+        q, negs = self.score(text)
+        ans = answer_query(q, negs, self.latents, self.means, self.opacities, self.fields, self.threshold,
+                           self.min_opacity)
+        for v in self.views:
+            write_pngs(folder, v, ans.relevancy[v].numpy(), ans.masks[v].numpy(), view_rgb(self.scene, v))
+        n = int(ans.selected.sum())
+        box = "none" if ans.bbox is None else " .. ".join("(" + ", ".join(f"{c:.3f}" for c in b) + ")" for b in ans.bbox)
+        lines = [f"{text!r}: {n} of {len(self.latents)} Gaussians ({int(ans.cluster.sum())} in its largest cluster, "
+                 f"bounding box {box}); pixels above {self.threshold}: "
+                 + ", ".join(f"view {v} {float(ans.masks[v].float().mean()):.1%}" for v in self.views)]
+        if ply is not None:
+            from gaussians.ply import export_ply
+            export_ply(selection_arrays(self.scene, ans.selected.numpy()), ply)
+            lines.append(f"wrote {ply}")
+        return lines, time.perf_counter() - t0
+
+
+def read_queries(stream, prompt: bool):
+    """Query texts from `stream`, one per line, until an empty line or the end of input; a line of
+    only blanks is reported and skipped. `prompt`: write "query> " to stderr before each line."""
+    while True:
+        if prompt:
+            typer.echo("query> ", nl=False, err=True)
+        line = stream.readline()
+        if not line or line in ("\n", "\r\n"):
+            if prompt and not line:
+                typer.echo("", err=True)  # end of input: leave the terminal on a fresh line
+            return
+        text = line.strip()
+        if not text:
+            typer.echo("skipped a blank query (an empty line ends)", err=True)
+            continue
+        yield text
+
+
 def register(app: typer.Typer) -> None:
     @app.command("query")
     def query_command(
         config: Path = typer.Argument(..., help="A scene config, e.g. configs/demo.yaml."),
-        texts: List[str] = typer.Argument(..., help="One or more free-text queries, e.g. \"a soft couch\"."),
+        texts: Optional[List[str]] = typer.Argument(None, help="One or more free-text queries, e.g. \"a soft couch\" (optional with --interactive)."),
+        interactive: bool = typer.Option(False, "--interactive", "-i", help="After the texts given (if any), read one query per line from standard input (a terminal or a pipe), loading the scene and text encoder once; an empty line or the end of input ends."),
         view: Optional[List[int]] = typer.Option(None, "--view", help="Ingest view index (repeatable; default: the test views)."),
-        out: Optional[Path] = typer.Option(None, "--out", help="PNG folder (default outputs/<scene>/queries/<text>)."),
+        out: Optional[Path] = typer.Option(None, "--out", help="PNG folder (default outputs/<scene>/queries/<text>; with several queries, one sub-folder per text)."),
         ply: Optional[Path] = typer.Option(None, "--ply", help="Write the selected Gaussians to this PLY (one query only)."),
         threshold: float = typer.Option(0.5, "--threshold", help="Relevancy above which a pixel / Gaussian matches."),
         min_opacity: float = typer.Option(0.1, "--min-opacity", help="Ignore Gaussians more transparent than this."),
@@ -147,13 +220,15 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Open-vocabulary query of a fitted scene: relevancy/mask PNGs and the matching Gaussians."""
         t_start = time.perf_counter()
-        import torch
-
         from pipeline.api import RunError
         from pipeline.graph import GraphError
         from pipeline.stage import StageError
-        from semantic.query import answer_query, check_query
+        from semantic.query import check_query
 
+        texts = list(texts or [])
+        if not texts and not interactive:
+            typer.echo("error: give one or more query TEXTs, or --interactive to read them from standard input", err=True)
+            raise typer.Exit(2)
         try:
             texts = [check_query(t) for t in texts]
         except ValueError as exc:
@@ -162,8 +237,8 @@ def register(app: typer.Typer) -> None:
         if negatives not in ("vocabulary", "canonical"):
             typer.echo(f"error: --negatives: expected 'vocabulary' or 'canonical', got {negatives!r}", err=True)
             raise typer.Exit(2)
-        if ply is not None and len(texts) != 1:
-            typer.echo("error: --ply writes one selection; give exactly one query text", err=True)
+        if ply is not None and (len(texts) != 1 or interactive):
+            typer.echo("error: --ply writes one selection; give exactly one query text (and no --interactive)", err=True)
             raise typer.Exit(2)
         try:
             scene = load_scene(config, set_ or [])
@@ -171,33 +246,38 @@ def register(app: typer.Typer) -> None:
         except (RunError, GraphError, StageError) as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(1) from None
-        t_ready = time.perf_counter()
         all_views = list(range(int(scene.ingest.attrs["num_views"])))
         views = list(view) if view else scene.ingest.np("test").tolist()
         bad = [v for v in views if v not in all_views]
         if bad:
             typer.echo(f"error: --view {bad[0]}: expected an ingest view index in 0..{len(all_views) - 1}", err=True)
             raise typer.Exit(2)
-        fields = {v: view_field(scene, v) for v in views}
-        latents = torch.as_tensor(scene.latents)
-        means = torch.as_tensor(scene.arrays["means"])
-        opac = torch.sigmoid(torch.as_tensor(scene.arrays["opacity_logits"]))
+        querier = Querier(scene, views, score, threshold, min_opacity)
+        t_ready = time.perf_counter()
+        base = out or scene.session.outputs_dir / "queries"
+        one_folder = out is not None and len(texts) == 1 and not interactive
+
+        def answer(text: str) -> float:
+            folder = base if one_folder else base / slug(text)
+            lines, seconds = querier.answer(text, folder, ply)
+            for line in lines:
+                typer.echo(line)
+            typer.echo(f"PNGs in {folder}; answered in {seconds:.3f} s (process up {since_start():.2f} s, of which "
+                       f"{t_ready - t_start:.2f} s opening the scene and loading the text encoder)")
+            return seconds
+
         for text in texts:
-            t0 = time.perf_counter()
-            q, negs = score(text)
-            ans = answer_query(q, negs, latents, means, opac, fields, threshold, min_opacity)
-            base = out or scene.session.outputs_dir / "queries"
-            folder = base if out is not None and len(texts) == 1 else base / slug(text)
-            for v in views:
-                write_pngs(folder, v, ans.relevancy[v].numpy(), ans.masks[v].numpy(), view_rgb(scene, v))
-            n = int(ans.selected.sum())
-            box = "none" if ans.bbox is None else " .. ".join("(" + ", ".join(f"{c:.3f}" for c in b) + ")" for b in ans.bbox)
-            typer.echo(f"{text!r}: {n} of {len(latents)} Gaussians ({int(ans.cluster.sum())} in its largest cluster, bounding box {box}); "
-                       f"pixels above {threshold}: " + ", ".join(f"view {v} {float(ans.masks[v].float().mean()):.1%}" for v in views))
-            if ply is not None:
-                from gaussians.ply import export_ply
-                export_ply(selection_arrays(scene, ans.selected.numpy()), ply)
-                typer.echo(f"wrote {ply}")
-            typer.echo(f"PNGs in {folder}; answered in {time.perf_counter() - t0:.3f} s "
-                       f"(process up {since_start():.2f} s, of which {t_ready - t_start:.2f} s opening the scene "
-                       f"and loading the text encoder)")
+            answer(text)
+        if not interactive:
+            return
+        typer.echo(f"ready: scene and text encoder loaded in {t_ready - t_start:.2f} s (process up {since_start():.2f} s); "
+                   "one query per line, an empty line or end of input ends", err=True)
+        seconds = []
+        try:
+            for text in read_queries(sys.stdin, prompt=sys.stdin.isatty()):
+                seconds.append(answer(text))
+        except KeyboardInterrupt:
+            typer.echo("", err=True)
+        if seconds:
+            typer.echo(f"{len(seconds)} interactive {'query' if len(seconds) == 1 else 'queries'}, median "
+                       f"{statistics.median(seconds):.3f} s each", err=True)

@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+import atexit
+import gc
 import importlib
 import os
 
 # Idle OpenMP workers of torch spin by default and starve the busy threads on a small shared
 # machine; must be set before the OpenMP runtime starts (before torch is imported).
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# At exit CPython's last garbage collection walks every object torch (and transformers) made:
+# 0.4-1 s of a command's wall time, for memory the OS takes back anyway. Freezing them first skips
+# that walk; reference-counted objects are still released and atexit / weakref finalizers still run.
+atexit.register(gc.freeze)
 import shutil
 import sys
 from pathlib import Path

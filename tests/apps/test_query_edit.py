@@ -70,7 +70,7 @@ def cli(scene, monkeypatch, tmp_path):
     query_app.register(app)
     edit_app.register(app)
     runner = CliRunner()
-    return lambda *args: runner.invoke(app, list(args)), tmp_path, artifacts, state
+    return lambda *args, input=None: runner.invoke(app, list(args), input=input), tmp_path, artifacts, state
 
 
 def test_query_selects_the_sofa_gaussians_and_writes_masks(cli):
@@ -101,8 +101,42 @@ def test_query_of_a_train_view_renders_it_and_several_texts_share_one_load(cli):
     assert lamp[gt == 1].mean() > 0.9 and lamp[gt == 0].mean() < 0.05
 
 
+def test_interactive_query_answers_piped_lines_with_one_load(cli, monkeypatch):
+    """Two queries, a blank line (skipped) between them, then an empty line that ends the session."""
+    invoke, tmp, s, _ = cli
+    loads = []
+    real_load = query_app.load_scene
+    monkeypatch.setattr(query_app, "load_scene", lambda *a, **k: loads.append(a) or real_load(*a, **k))
+    res = invoke("query", "demo.yaml", "--interactive", input="sofa\n   \nlamp\n\ncouch\n")
+    assert res.exit_code == 0, res.output
+    assert len(loads) == 1
+    assert "'sofa': " in res.output and "'lamp': " in res.output and "'couch'" not in res.output
+    assert res.output.count("answered in") == 2 and "skipped a blank query" in res.output
+    assert "2 interactive queries" in res.output
+    for text in ("sofa", "lamp"):
+        for v in s["ingest"].np("test"):
+            for kind in ("relevancy", "mask", "overlay"):
+                assert (tmp / "queries" / text / f"view{v:03d}_{kind}.png").is_file()
+    assert not (tmp / "queries" / "couch").exists()
+    import cv2
+    gt = s["ingest"].np("labels")[int(s["ingest"].np("test")[0])]
+    lamp = cv2.imread(str(tmp / "queries" / "lamp" / f"view{int(s['ingest'].np('test')[0]):03d}_mask.png"),
+                      cv2.IMREAD_GRAYSCALE) > 0
+    assert lamp[gt == 1].mean() > 0.9 and lamp[gt == 0].mean() < 0.05
+
+
+def test_interactive_query_after_command_line_texts_ends_at_end_of_input(cli):
+    invoke, tmp, *_ = cli
+    res = invoke("query", "demo.yaml", "sofa", "-i", "--out", str(tmp / "q"), input="couch")
+    assert res.exit_code == 0, res.output
+    assert res.output.count("answered in") == 2
+    assert (tmp / "q" / "sofa").is_dir() and (tmp / "q" / "couch").is_dir()
+
+
 @pytest.mark.parametrize("args, code, text", [
     (("query", "demo.yaml", "  "), 2, "empty"),
+    (("query", "demo.yaml"), 2, "--interactive"),
+    (("query", "demo.yaml", "sofa", "-i", "--ply", "x.ply"), 2, "--ply"),
     (("query", "demo.yaml", "sofa", "--view", "99"), 2, "--view 99"),
     (("edit", "demo.yaml", "--recolor", "sofa", "--color", "300,0,0"), 2, "0..255"),
     (("edit", "demo.yaml", "--recolor", "sofa", "--color", "red"), 2, "R,G,B"),

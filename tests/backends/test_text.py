@@ -16,6 +16,22 @@ def test_minilm_is_the_real_model_offline():
     np.testing.assert_allclose(enc.encode(["chair"])[0], e[0], atol=1e-5)
 
 
+def test_minilm_matches_sentence_transformers():
+    """The transformers + mean-pooling path gives sentence-transformers' embeddings of the model:
+    more than one batch, padding, a text past the 256-token limit, accents, empty-ish text."""
+    st = pytest.importorskip("sentence_transformers")
+    enc = MiniLMTextEncoder()
+    texts = ["sofa", "a soft couch", "object", "things", "stuff", "texture", "the wooden table next to the window",
+             "Ünïcödé café naïve", "x " * 400, "a", "?"] + [f"a photo of a {w} number {i}" for i, w in
+                                                       enumerate(["chair", "lamp", "bed", "door", "wall"] * 7)]
+    ref = st.SentenceTransformer(str(enc.model_dir), device="cpu", local_files_only=True).encode(
+        texts, normalize_embeddings=True, convert_to_numpy=True, show_progress_bar=False)
+    got = enc.encode(texts)
+    assert got.shape == ref.shape == (len(texts), 384) and got.dtype == np.float32
+    np.testing.assert_allclose(got, ref, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(enc.encode(["sofa"]), ref[:1], atol=1e-6, rtol=0)
+
+
 @pytest.mark.parametrize("names, match", [([], "empty vocabulary"), (["wall", " "], "class 1 has an empty name"),
                                           (["wall", "door", "Wall"], "duplicate class name")])
 def test_bad_vocabulary(names, match):
