@@ -8,7 +8,6 @@ tau1 = 0.45 and tau2 = 0.6 mean; see stages/features.py (Params.temperature) for
 from __future__ import annotations
 
 import numpy as np
-import torch
 
 
 def classify(features: np.ndarray, text: np.ndarray, temperature: float) -> tuple[np.ndarray, np.ndarray]:
@@ -16,6 +15,8 @@ def classify(features: np.ndarray, text: np.ndarray, temperature: float) -> tupl
 
     features: [..., D] (unit rows; float16 or float32); text: [K, D] unit rows.
     """
+    import torch
+
     shape = features.shape[:-1]
     f = torch.from_numpy(np.ascontiguousarray(features, dtype=np.float32).reshape(-1, features.shape[-1]))
     t = torch.from_numpy(np.ascontiguousarray(text, dtype=np.float32))

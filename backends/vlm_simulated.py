@@ -34,9 +34,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
-from scipy import ndimage
 
 
 @dataclass(frozen=True)
@@ -97,6 +95,8 @@ def _random_unit(rng: np.random.Generator, shape: tuple[int, ...], dim: int) -> 
 
 def _smooth_field(rng: np.random.Generator, fh: int, fw: int, fraction: float) -> np.ndarray:
     """A smooth [fh, fw] field in [0, 1] that is positive on about `fraction` of the cells."""
+    import cv2
+
     if fraction <= 0:
         return np.zeros((fh, fw), np.float32)
     coarse = rng.random((4, 4)).astype(np.float32)
@@ -111,6 +111,9 @@ def simulate_view(labels: np.ndarray, text: np.ndarray, view: int, cfg: Simulate
 
     labels: [H, W] int ground-truth class indices, -1 unlabelled; text: [K, D] unit text embeddings.
     """
+    import cv2
+    from scipy import ndimage
+
     K, D = text.shape
     s = int(cfg.feature_scale)
     H, W = labels.shape

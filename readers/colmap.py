@@ -10,7 +10,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from pipeline.stage import StageError
@@ -89,6 +88,8 @@ def index(path: str | Path, options: Any = ReadOptions(), log: Log = lambda m: N
 
 
 def load(idx: SceneIndex, options: Any = ReadOptions(), progress: Progress = no_progress) -> Scene:
+    import cv2
+
     def read_frame(fr: dict) -> dict:
         image, _ = read_image(fr["image"])
         if fr["dist"] is not None and np.any(fr["dist"] != 0):

@@ -11,7 +11,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
-import cv2
 import numpy as np
 
 from pipeline.stage import StageError
@@ -132,6 +131,8 @@ def opengl_to_opencv(c2w: np.ndarray) -> np.ndarray:
 
 def read_image(path: Path, white_background: bool = False) -> tuple[np.ndarray, bool]:
     """An RGB uint8 image; RGBA is composited on white or black. Returns (image, had_alpha)."""
+    import cv2
+
     if not path.is_file():
         raise StageError(f"{path}: missing; expected an image file")
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
@@ -151,6 +152,8 @@ def read_image(path: Path, white_background: bool = False) -> tuple[np.ndarray, 
 
 def read_single_channel(path: Path, what: str) -> np.ndarray:
     """A depth or label PNG as stored (uint8/uint16), first channel when it has several."""
+    import cv2
+
     if not path.is_file():
         raise StageError(f"{path}: missing; expected {what}")
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
@@ -190,6 +193,8 @@ def scale_K(K: np.ndarray, src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> 
 
 
 def resize_image(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    import cv2
+
     if img.shape[:2] == hw:
         return img
     return cv2.resize(img, (hw[1], hw[0]), interpolation=cv2.INTER_AREA)

@@ -20,7 +20,6 @@ import math
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from pipeline.stage import StageError
@@ -134,6 +133,8 @@ def _distortion(meta: dict, fr: dict, where: str) -> np.ndarray | None:
 
 
 def load(idx: SceneIndex, options: Any = ReadOptions(), progress: Progress = no_progress) -> Scene:
+    import cv2
+
     meta, json_path = idx.meta["json"], idx.meta["json_path"]
     white = bool(getattr(options, "white_background", False))
     had_alpha = []

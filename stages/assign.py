@@ -22,7 +22,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from protocols.metrics import confusion_matrix, scores_from_confusion
@@ -83,6 +82,8 @@ def miou(gt: np.ndarray, pred: np.ndarray, num_classes: int) -> float:
 
 
 def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
+    import cv2
+
     if params.fallback not in ("voted", "kept", "raw", "none"):
         raise StageError(f"assign.fallback: expected 'voted', 'kept', 'raw' or 'none', got {params.fallback!r}")
     ingest, feats = inputs["ingest"], inputs["features"]

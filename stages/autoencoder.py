@@ -19,10 +19,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from pipeline.stage import Context, Inputs, Outputs, StageError
-from semantic.autoencoder import LATENT_DIMS, LatentAutoencoder, encode_numpy, train_autoencoder
 
 VERSION = 1
 INPUTS = ("features", "fuse", "assign")
@@ -89,6 +87,10 @@ def per_view_2d_samples(inputs: Inputs, train: np.ndarray, max_samples: int, see
 
 
 def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
+    import torch
+
+    from semantic.autoencoder import LATENT_DIMS, encode_numpy, train_autoencoder
+
     if params.latent_dim not in LATENT_DIMS:
         raise StageError(f"autoencoder.latent_dim: expected one of {LATENT_DIMS}, got {params.latent_dim}")
     if params.mode not in ("3d", "2d"):

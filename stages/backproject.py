@@ -11,7 +11,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from backends.voxels import lift_pixels, pack, unpack, valid_depth, voxel_coords
 from pipeline.stage import Context, Inputs, Outputs, StageError
@@ -38,6 +37,8 @@ def feature_pixel_centres(height: int, width: int, scale: int) -> tuple[np.ndarr
 
 
 def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
+    import torch
+
     if params.voxel_size <= 0:
         raise StageError(f"backproject.voxel_size: expected > 0 metres, got {params.voxel_size}")
     ingest, depth, feats, conf = inputs["ingest"], inputs["depth"], inputs["features"], inputs["confidence"]

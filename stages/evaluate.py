@@ -17,7 +17,6 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-import cv2
 import numpy as np
 
 from pipeline.stage import Context, Inputs, Outputs, StageError
@@ -48,6 +47,8 @@ def prediction_to_gt_index(pred_names: list[str], gt_names: list[str]) -> np.nda
 
 
 def _fit(stack: np.ndarray, shape: tuple[int, int], interpolation: int) -> np.ndarray:
+    import cv2
+
     if stack.shape[:2] == shape:
         return stack
     return cv2.resize(stack, (shape[1], shape[0]), interpolation=interpolation)
@@ -55,6 +56,8 @@ def _fit(stack: np.ndarray, shape: tuple[int, int], interpolation: int) -> np.nd
 
 def confusion_on_test_views(ingest, render, pred_names: list[str], gt_names: list[str], ctx: Context):
     """Accumulate the confusion of render's labels against ingest's over the test views."""
+    import cv2
+
     test = np.asarray(ingest["test"][...], dtype=np.int64)
     if render["labels"].shape[0] != len(test):
         raise StageError(f"render.labels: {render['labels'].shape[0]} views, but ingest has {len(test)} test views")
@@ -75,6 +78,8 @@ def confusion_on_test_views(ingest, render, pred_names: list[str], gt_names: lis
 
 def psnr_on_test_views(ingest, render) -> tuple[float, np.ndarray]:
     """Mean over test views of per-view PSNR (each capped at PSNR_CAP_DB), and the per-view values."""
+    import cv2
+
     test = np.asarray(ingest["test"][...], dtype=np.int64)
     if render["rgb"].shape[0] != len(test):
         raise StageError(f"render.rgb: {render['rgb'].shape[0]} views, but ingest has {len(test)} test views")

@@ -11,7 +11,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from pipeline.stage import Context, Inputs, Outputs, StageError
 
@@ -66,6 +65,8 @@ class FeatureFusion:
 
     def __init__(self, num_points: int, table: np.ndarray,  # [rows, D] CRR features
                  num_classes: int):
+        import torch
+
         self.table = torch.from_numpy(np.asarray(table, np.float32))
         self.num_classes = max(int(num_classes), 1)
         self.sums = torch.zeros(num_points, self.table.shape[1])
@@ -76,6 +77,8 @@ class FeatureFusion:
             rows: np.ndarray,  # [n] feature row of the pixel that sees each, -1 none
             labels: np.ndarray,  # [n] CRR label of that pixel, -1 none
             ) -> None:
+        import torch
+
         P, C = len(self.counts), self.num_classes
         has = rows >= 0
         self.sums.index_add_(0, torch.from_numpy(point_ids[has]), self.table[torch.from_numpy(rows[has])])
@@ -86,6 +89,8 @@ class FeatureFusion:
 
     def result(self, normalize: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """M [P, D] f32 (0 where unseen), majority labels [P] i16 (-1 unseen), counts [P] i32."""
+        import torch
+
         M = (self.sums / torch.from_numpy(np.maximum(self.counts, 1)).float()[:, None]).numpy()
         if normalize:
             M = M / np.maximum(np.linalg.norm(M, axis=1, keepdims=True), 1e-12)

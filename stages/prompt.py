@@ -11,7 +11,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy import ndimage
 
 from backends.text import checkpoint_files
 from pipeline.stage import Context, Inputs, Outputs, StageError
@@ -50,6 +49,8 @@ def region_boxes(region_map: np.ndarray, first: int, count: int, margin: float) 
 
     region_map: [H, W] i32 region id or -1.
     """
+    from scipy import ndimage
+
     H, W = region_map.shape
     local = np.where(region_map >= 0, region_map - first + 1, 0)
     boxes = np.zeros((count, 4), np.int32)

@@ -11,12 +11,8 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from pipeline.stage import Context, Inputs, Outputs, StageError
-from semantic.query import FieldSpace
-from semantic.relevancy import argmax_labels, lerf_relevancy
-from semantic.rendering import Camera, Geometry, render_channels, render_rgb
 from semantic.text import CANONICAL_NEGATIVES
 
 VERSION = 1
@@ -39,6 +35,12 @@ def scene_arrays(splat_rgb, splat_semantic) -> dict[str, np.ndarray]:
 
 
 def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
+    import torch
+
+    from semantic.query import FieldSpace
+    from semantic.relevancy import argmax_labels, lerf_relevancy
+    from semantic.rendering import Camera, Geometry, render_channels, render_rgb
+
     ingest, rgb_art, sem, ae = (inputs[s] for s in INPUTS)
     scene = scene_arrays(rgb_art, sem)
     t = lambda n: torch.as_tensor(scene[n])  # noqa: E731

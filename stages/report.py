@@ -18,7 +18,6 @@ import io
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
-import cv2
 import numpy as np
 
 from pipeline.stage import ArtifactView, Context, Inputs, Outputs, StageError
@@ -88,6 +87,8 @@ def colourise_scalar(values: np.ndarray) -> tuple[np.ndarray, float, float]:
 
 
 def fit_width(image: np.ndarray, width: int, nearest: bool = False) -> np.ndarray:
+    import cv2
+
     h, w = image.shape[:2]
     if w <= width:
         return image
@@ -96,6 +97,8 @@ def fit_width(image: np.ndarray, width: int, nearest: bool = False) -> np.ndarra
 
 
 def resize_to(image: np.ndarray, shape: tuple[int, int], nearest: bool) -> np.ndarray:
+    import cv2
+
     if image.shape[:2] == tuple(shape):
         return image
     return cv2.resize(image, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
@@ -103,6 +106,8 @@ def resize_to(image: np.ndarray, shape: tuple[int, int], nearest: bool) -> np.nd
 
 def png_data_uri(rgb: np.ndarray) -> str:
     """An [H, W, 3] (or [H, W]) u8 image as a data: URI of a PNG."""
+    import cv2
+
     img = np.ascontiguousarray(np.asarray(rgb, dtype=np.uint8))
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)

@@ -26,7 +26,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
-import cv2
 import numpy as np
 
 from geometry.alignment import apply_similarity, fit_similarity_from_poses, transform_c2w
@@ -139,6 +138,8 @@ def _read_ingest(ingest) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
 
 
 def _write_images(ingest, train: np.ndarray, image_dir: Path, ctx: Context) -> None:
+    import cv2
+
     images = ingest["images"]
     for view in ctx.progress(train.tolist(), total=len(train), desc="sfm: write views", unit="view"):
         rgb = np.asarray(images[view])

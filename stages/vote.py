@@ -17,7 +17,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from backends.scoring import classify, unit_rows
@@ -47,6 +46,8 @@ def majority_vote(labels: np.ndarray, num_classes: int, radius: int) -> np.ndarr
 
     labels: [H, W] int, -1 = no vote. Ties go to the lower class index.
     """
+    import cv2
+
     if radius <= 0:
         return labels.astype(np.int16)
     H, W = labels.shape
@@ -63,6 +64,8 @@ def majority_vote(labels: np.ndarray, num_classes: int, radius: int) -> np.ndarr
 
 
 def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
+    import cv2
+
     if params.views not in ("train", "all"):
         raise StageError(f"vote.views: expected 'train' or 'all', got {params.views!r}")
     if params.vote_radius < 0:
