@@ -1,7 +1,8 @@
 """`make ablation SCENE=<name>`: the paper's ablations on one scene, sharing every cached stage.
 
 Rows of Table 5 (w/o CRR, w/o step a, w/o step d, full) and Table 4 (latent d = 6 / 16 / 32, no
-autoencoder), plus a LangSplat-like baseline. Each row is a set of `--set stage.param=value`
+autoencoder), a LangSplat-like baseline, and w/o CRR / full with the paper's per-view labels in the
+field's CE instead of our multi-view consensus labels (`splat_semantic.consensus_labels`). Each row is a set of `--set stage.param=value`
 overrides on the scene config, run through the runner (`pipeline.api`), so a row reruns only the
 stages its overrides change; the closing table says which ran. Rows go to `latest.<variant>`
 pointers, and the full (default) row runs last with the plain pointers, so `outputs/<scene>/`
@@ -33,6 +34,7 @@ KNOBS: dict[str, list[str] | None] = {
     "latent_dim_32": ["autoencoder.latent_dim=32"],
     "no_autoencoder": ["splat_semantic.latent_mode=full"],
     "langsplat_like": ["autoencoder.mode=2d", "autoencoder.latent_dim=3"],
+    "consensus_off": ["splat_semantic.consensus_labels=false"],  # the paper's per-view Y in the field's CE
 }
 TRAINING_STAGES = ("autoencoder", "splat_semantic")
 
@@ -52,6 +54,8 @@ ROWS: tuple[Row, ...] = (
     Row("Table 4", "d = 32", ("latent_dim_32",)),
     Row("Table 4", "no autoencoder (field at the VLM's D)", ("no_autoencoder",)),
     Row("baseline", "LangSplat-like (2D autoencoder, d = 3)", ("langsplat_like",)),
+    Row("per-view Y", "w/o CRR, per-view Y (no consensus labels)", ("crr_off", "consensus_off")),
+    Row("per-view Y", "econSG, per-view Y (no consensus labels)", ("consensus_off",)),
     Row("Tables 4, 5", "full: econSG (CRR, d = 6)", ()),  # last: the published outputs are the default's
 )
 FULL_ROW = ROWS[-1].name
@@ -162,6 +166,11 @@ def paper_checks(results: Sequence[RowResult]) -> list[str]:
     else:
         lines.append("Table 5 ordering: not checked (rows missing: "
                      + ", ".join(n for n in t5 if n not in ok) + ")")
+    pv = ["w/o CRR, per-view Y (no consensus labels)", "econSG, per-view Y (no consensus labels)"]
+    if all(n in ok for n in pv):
+        a, b = ok[pv[0]].miou, ok[pv[1]].miou
+        lines.append(f"Table 5 with the paper's per-view Y (w/o CRR < full): {'holds' if a < b else 'VIOLATED'} "
+                     f"({_pct(a)} < {_pct(b)})")
     t4 = [FULL_ROW, "d = 16", "d = 32"]
     if all(n in ok for n in t4):
         vals = [100 * ok[n].miou for n in t4]
