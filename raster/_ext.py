@@ -44,7 +44,17 @@ def _cpu_tag() -> str:
     return hashlib.sha1(f"{flags} torch {torch.__version__}".encode()).hexdigest()[:10]
 
 
-BUILD_DIR = ROOT / "build" / "raster_ext" / _cpu_tag()
+def _sources_tag() -> str:
+    """Hash of every file in raster/csrc (sources and headers): torch rebuilds when a listed
+    source changes, but not when only a header does, so a changed header gets a fresh directory."""
+    h = hashlib.sha1()
+    for path in sorted((ROOT / "raster" / "csrc").iterdir()):
+        if path.suffix in (".cpp", ".h"):
+            h.update(path.name.encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()[:8]
+
+
+BUILD_DIR = ROOT / "build" / "raster_ext" / f"{_cpu_tag()}-{_sources_tag()}"
 
 
 def build(verbose: bool = False):

@@ -16,6 +16,8 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include "threads.h"
+
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
@@ -34,14 +36,8 @@ constexpr double C2 = 0.03 * 0.03;
 // they save: a 160x120x3 image (0.4 ms fwd+bwd on one thread) runs on one.
 constexpr int64_t MIN_ELEMS_PER_THREAD = 131072;
 
-// Plain threads, not OpenMP (idle OpenMP workers spin on a shared CPU); as rasterize.cpp.
-template <typename F>
-void run_threads_(int nt, F&& worker) {
-  std::vector<std::thread> pool;
-  for (int t = 1; t < nt; ++t) pool.emplace_back(worker, t);
-  worker(0);
-  for (auto& th : pool) th.join();
-}
+// Plain threads, not OpenMP (idle OpenMP workers spin on a shared CPU): threads.h.
+using econsg::run_threads;
 
 int pick_threads(int64_t rows, int64_t elems) {
   const int64_t by_work = std::max<int64_t>(1, elems / MIN_ELEMS_PER_THREAD);
@@ -170,7 +166,7 @@ void forward_impl(const T* x, const T* y, int64_t B, int H, int W, int C, T lam,
   const int64_t rows = B * H, N = rows * n, plane = N;
   const T scale = -lam / T(double(N));  // d loss / d SSIM of one element
   const int nt = pick_threads(rows, N);
-  run_threads_(nt, [&](int t) {
+  run_threads(nt, [&](int t) {
     const int64_t r0 = rows * t / nt, r1 = rows * (t + 1) / nt;
     const int padn = n + 2 * RAD * C;
     std::vector<T> buf(size_t(5) * padn, T(0)), out(size_t(7) * n);
@@ -223,7 +219,7 @@ void backward_impl(const T* x, const T* y, const T* maps, int64_t B, int H, int 
   const int64_t rows = B * H, N = rows * n, plane = N;
   const T l1_scale = (T(1) - lam) / T(double(N));
   const int nt = pick_threads(rows, N);
-  run_threads_(nt, [&](int t) {
+  run_threads(nt, [&](int t) {
     const int64_t r0 = rows * t / nt, r1 = rows * (t + 1) / nt;
     const int padn = n + 2 * RAD * C;
     std::vector<T> buf(size_t(3) * padn, T(0)), out(size_t(3) * n);

@@ -11,9 +11,10 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include "threads.h"
+
 #include <algorithm>
 #include <cmath>
-#include <thread>
 #include <vector>
 
 namespace {
@@ -21,23 +22,7 @@ namespace {
 constexpr int TILE = 16;
 constexpr double EPS2D = 0.3;  // raster/project.py EPS2D
 
-template <typename F>
-void parallel_chunks(int64_t n, F&& body) {
-  // plain threads (see rasterize.cpp: idle OpenMP workers spin); small inputs stay on one thread
-  const int nt = n < 8192 ? 1 : std::max(1, std::min<int>(at::get_num_threads(), 8));
-  if (nt == 1) {
-    body(int64_t(0), n);
-    return;
-  }
-  std::vector<std::thread> pool;
-  const int64_t step = (n + nt - 1) / nt;
-  for (int t = 1; t < nt; ++t) {
-    const int64_t lo = std::min(n, t * step), hi = std::min(n, (t + 1) * step);
-    pool.emplace_back([&body, lo, hi] { body(lo, hi); });
-  }
-  body(int64_t(0), std::min(n, step));
-  for (auto& th : pool) th.join();
-}
+using econsg::parallel_chunks;
 
 struct Camera {
   double R[3][3], t[3], fx, fy, cx, cy, lim_x_pos, lim_x_neg, lim_y_pos, lim_y_neg, near;

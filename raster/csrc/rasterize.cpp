@@ -15,6 +15,8 @@
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 #include <torch/library.h>
+
+#include "threads.h"
 #include <atomic>
 #include <thread>
 
@@ -27,16 +29,7 @@ namespace {
 
 int num_threads_() { return std::max(1, at::get_num_threads()); }
 
-// Runs worker(thread_index) on nt threads (the caller is thread 0) and joins them. Plain threads
-// rather than OpenMP: idle OpenMP workers spin, and on a machine shared by many processes the
-// spinning starves the thread that still has work (measured 10x slower than passive waiting).
-template <typename F>
-void run_threads(int nt, F&& worker) {
-  std::vector<std::thread> pool;
-  for (int t = 1; t < nt; ++t) pool.emplace_back(worker, t);
-  worker(0);
-  for (auto& th : pool) th.join();
-}
+using econsg::run_threads;  // threads.h: plain threads, not OpenMP
 
 }  // namespace
 

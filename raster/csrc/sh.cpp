@@ -9,9 +9,10 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include "threads.h"
+
 #include <algorithm>
 #include <cmath>
-#include <thread>
 #include <vector>
 
 namespace {
@@ -23,22 +24,7 @@ constexpr double C2[5] = {1.0925484305920792, -1.0925484305920792, 0.31539156525
 constexpr double C3[7] = {-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
                           -0.4570457994644658, 1.445305721320277, -0.5900435899266435};
 
-template <typename F>
-void parallel_chunks(int64_t n, F&& body) {
-  const int nt = n < 8192 ? 1 : std::max(1, std::min<int>(at::get_num_threads(), 8));
-  if (nt == 1) {
-    body(int64_t(0), n);
-    return;
-  }
-  std::vector<std::thread> pool;
-  const int64_t step = (n + nt - 1) / nt;
-  for (int t = 1; t < nt; ++t) {
-    const int64_t lo = std::min(n, t * step), hi = std::min(n, (t + 1) * step);
-    pool.emplace_back([&body, lo, hi] { body(lo, hi); });
-  }
-  body(int64_t(0), std::min(n, step));
-  for (auto& th : pool) th.join();
-}
+using econsg::parallel_chunks;
 
 // basis Y[0..K) at the unit direction (x, y, z); with dY, also its derivatives dY[k][0..3)
 template <typename T>
