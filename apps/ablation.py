@@ -34,6 +34,9 @@ KNOBS: dict[str, list[str] | None] = {
     "latent_dim_32": ["autoencoder.latent_dim=32"],
     "no_autoencoder": ["splat_semantic.latent_mode=full"],
     "langsplat_like": ["autoencoder.mode=2d", "autoencoder.latent_dim=3"],
+    # the same baseline given about econSG's autoencoder time on the demo (2 of 40 epochs: its 2D
+    # training set has ~20x the rows of the 3D contextual space)
+    "langsplat_like_same_time": ["autoencoder.mode=2d", "autoencoder.latent_dim=3", "autoencoder.epochs=2"],
     "consensus_off": ["splat_semantic.consensus_labels=false"],  # the paper's per-view Y in the field's CE
 }
 TRAINING_STAGES = ("autoencoder", "splat_semantic")
@@ -54,6 +57,7 @@ ROWS: tuple[Row, ...] = (
     Row("Table 4", "d = 32", ("latent_dim_32",)),
     Row("Table 4", "no autoencoder (field at the VLM's D)", ("no_autoencoder",)),
     Row("baseline", "LangSplat-like (2D autoencoder, d = 3)", ("langsplat_like",)),
+    Row("baseline", "LangSplat-like, econSG's autoencoder time (2 epochs)", ("langsplat_like_same_time",)),
     Row("per-view Y", "w/o CRR, per-view Y (no consensus labels)", ("crr_off", "consensus_off")),
     Row("per-view Y", "econSG, per-view Y (no consensus labels)", ("consensus_off",)),
     Row("Tables 4, 5", "full: econSG (CRR, d = 6)", ()),  # last: the published outputs are the default's
@@ -72,6 +76,7 @@ class RowResult:
     macc: float | None = None
     latent_dim: int | None = None
     train_s: float | None = None
+    autoencoder_s: float | None = None
     query_ms: float | None = None
     render_s: float | None = None
     ran: list[str] = field(default_factory=list)
@@ -125,6 +130,7 @@ def run_row(row: Row, config: Path, knobs: Mapping[str, list[str] | None], runne
     res.latent_dim = a.get("latent_dim")
     if all(s in timings for s in TRAINING_STAGES):
         res.train_s = round(sum(float(timings[s]) for s in TRAINING_STAGES), 3)
+    res.autoencoder_s = timings.get("autoencoder")
     res.render_s = timings.get("render")
     res.query_ms = a.get("render_ms")
     return res, evaluation
@@ -171,6 +177,11 @@ def paper_checks(results: Sequence[RowResult]) -> list[str]:
         a, b = ok[pv[0]].miou, ok[pv[1]].miou
         lines.append(f"Table 5 with the paper's per-view Y (w/o CRR < full): {'holds' if a < b else 'VIOLATED'} "
                      f"({_pct(a)} < {_pct(b)})")
+    for base in ("LangSplat-like (2D autoencoder, d = 3)", "LangSplat-like, econSG's autoencoder time (2 epochs)"):
+        if base in ok and FULL_ROW in ok:
+            a, b = ok[base], ok[FULL_ROW]
+            lines.append(f"econSG at least as accurate as {base}: {'holds' if b.miou >= a.miou else 'VIOLATED'} "
+                         f"({_pct(b.miou)} vs {_pct(a.miou)}; autoencoder {_num(b.autoencoder_s)} s vs {_num(a.autoencoder_s)} s)")
     t4 = [FULL_ROW, "d = 16", "d = 32"]
     if all(n in ok for n in t4):
         vals = [100 * ok[n].miou for n in t4]
