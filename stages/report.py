@@ -222,6 +222,19 @@ def metrics_section(evaluate: ArtifactView | None) -> str:
     return table(["metric", "value"], rows) + note
 
 
+def field_targets_note(splat_semantic: ArtifactView | None) -> str:
+    """Which labels the semantic field's CE was fitted to (a departure from the paper when on)."""
+    if splat_semantic is None:
+        return ""
+    agree = splat_semantic.attrs.get("consensus_agreement")
+    if agree is None:
+        return "<p>Semantic field: CE against each train view's own CRR labels (as in the paper).</p>"
+    return ("<p>Semantic field: CE against <strong>multi-view consensus labels</strong> (the CRR labels voted "
+            f"onto the Gaussians and rendered back; {100 * float(agree):.1f}% of labelled train pixels keep "
+            "their CRR label), not each view's own CRR labels as in the paper "
+            "(<code>splat_semantic.consensus_labels</code>).</p>")
+
+
 def class_iou_section(evaluate: ArtifactView | None) -> str:
     if evaluate is None or "class_iou" not in evaluate:
         return "<p>No per-class scores (the scene has no ground-truth labels).</p>"
@@ -449,7 +462,7 @@ def build_report(inputs: Mapping[str, ArtifactView], params: Params = Params(),
                    f"{len(ingest.np('train'))} train, {len(ingest.np('test'))} test (novel) views.</p>")
     sections = [
         f"<h1>{esc(title)}</h1>", summary, simulated_notice(inputs.get("features")),
-        "<h2>Metrics</h2>", metrics_section(inputs.get("evaluate")),
+        "<h2>Metrics</h2>", metrics_section(inputs.get("evaluate")), field_targets_note(inputs.get("splat_semantic")),
         "<h2>Test views: GT | rendering | GT labels | prediction | relevancy</h2>", novel_view_section(inputs, params),
         "<h2>Per-class IoU (test views)</h2>", class_iou_section(inputs.get("evaluate")),
         "<h2>CRR on train views: raw VLM labels | CRR labels | GT</h2>", train_view_section(inputs, params),

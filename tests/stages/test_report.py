@@ -105,3 +105,19 @@ def test_report_opens_in_headless_chromium(tmp_path):
     dom = subprocess.run(flags + ["--dump-dom", path.as_uri()], capture_output=True, text=True, timeout=120).stdout
     n = len(img_srcs(page))
     assert f'data-images-ok="{n}/{n}"' in dom, re.findall(r'data-images-ok="[^"]*"', dom)
+
+
+def test_the_fields_label_targets_are_named():
+    assert report.field_targets_note(None) == ""
+    on = memory_artifact("splat_semantic", _attrs_only({"consensus_agreement": 0.952}))
+    off = memory_artifact("splat_semantic", _attrs_only({"consensus_agreement": None}))
+    assert "multi-view consensus labels" in report.field_targets_note(on) and "95.2%" in report.field_targets_note(on)
+    assert "as in the paper" in report.field_targets_note(off)
+
+
+def _attrs_only(attrs):
+    from pipeline.stage import Outputs
+
+    out = Outputs()
+    out.attrs.update(attrs)
+    return out
