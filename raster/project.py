@@ -56,16 +56,9 @@ def _rotation_columns(quats: Tensor) -> list[list[Tensor]]:
     ]
 
 
-def project_torch(
-    means: Tensor,  # [N, 3] world
-    quats: Tensor,  # [N, 4] wxyz
-    scales: Tensor,  # [N, 3] linear
-    viewmat: Tensor,  # [4, 4] world -> camera (OpenCV)
-    K: Tensor,  # [3, 3]
-    width: int,
-    height: int,
-    near: float = 0.01,
-) -> Projection:
+def project_torch(means: Tensor, quats: Tensor, scales: Tensor, viewmat: Tensor, K: Tensor, width: int, height: int,
+                  near: float = 0.01) -> Projection:
+    """The reference projection in plain PyTorch (autograd gives every gradient); arguments as `project`."""
     R = viewmat[:3, :3]
     t = viewmat[:3, 3]
     p_cam = means @ R.T + t  # [N, 3]
