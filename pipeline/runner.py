@@ -12,6 +12,7 @@ import contextlib
 import dataclasses
 import datetime as _dt
 import fcntl
+import json
 import importlib.metadata
 import os
 import subprocess
@@ -328,29 +329,49 @@ class Session:
                                  "duration_s": round(time.perf_counter() - t0, 3),
                                  "peak_rss_gb": round(rss.peak / 2 ** 30, 3)})
         self.store.set_latest(name, planned.key, variant)
-        self._publish(outputs.files)
+        self._publish(outputs.files, name, planned.key)
         seconds = time.perf_counter() - t0
         ui.log(f"[bold green]+[/] {name} ran in {seconds:.1f} s")
 
-    def _publish(self, files: dict[str, bytes]) -> None:
+    # outputs/<scene>/.published.json: which artifact (stage, key) wrote each published file, so a
+    # cached stage whose artifact is not the one that wrote the file republishes it
+    PUBLISHED_INDEX = ".published.json"
+
+    def _published_index(self) -> dict[str, str]:
+        try:
+            return json.loads((self.outputs_dir / self.PUBLISHED_INDEX).read_text())
+        except (OSError, ValueError):
+            return {}
+
+    def _publish(self, files: dict[str, bytes], stage: str = "", key: str = "") -> None:
         if not files:
             return
         self.outputs_dir.mkdir(parents=True, exist_ok=True)
+        index = self._published_index()
         for fname, data in files.items():
             target = self.outputs_dir / fname
             target.parent.mkdir(parents=True, exist_ok=True)
             tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
             tmp.write_bytes(data)
             os.replace(tmp, target)
+            index[fname] = f"{stage}/{key}"
+        tmp = self.outputs_dir / f".{self.PUBLISHED_INDEX}.{os.getpid()}.tmp"
+        tmp.write_text(json.dumps(index, indent=1, sort_keys=True))
+        os.replace(tmp, self.outputs_dir / self.PUBLISHED_INDEX)
 
     def _republish(self, name: str, key: str) -> None:
+        """Bring back the stage's published files that are missing, or were written by another
+        artifact (e.g. an ablation row's) than the cached one now `latest`."""
         attrs = self.store.read_attrs(name, key)
         names = attrs.get("published") or []
-        missing = [f for f in names if not (self.outputs_dir / f).exists()]
-        if not missing:
+        if not names:
+            return
+        index = self._published_index()
+        stale = [f for f in names if not (self.outputs_dir / f).exists() or index.get(f) != f"{name}/{key}"]
+        if not stale:
             return
         art = self.store.open(name, key)
-        self._publish({f: art.np(PUBLISHED_PREFIX + f).tobytes() for f in missing})
+        self._publish({f: art.np(PUBLISHED_PREFIX + f).tobytes() for f in stale}, name, key)
 
     def open_latest(self, stage: str) -> Any:
         """The artifact of `stage` for this config, or a clear error naming what to run."""

@@ -167,3 +167,16 @@ def test_second_run_on_same_scene_waits_or_fails_with_no_wait(toy, monkeypatch):
     finally:
         p.wait(timeout=60)
     assert p.returncode == 0, p.stderr.read()
+
+
+def test_a_cached_run_republishes_files_another_artifact_overwrote(toy):
+    Session(toy["cfg"]).run()
+    target = toy["root"] / "outputs" / "toy" / "metrics.json"
+    assert Session(toy["cfg"], ["double.factor=3"]).run().ran == ["double", "total"]
+    assert json.loads(target.read_text()) == {"total": 54.0}
+    # back to the defaults: every stage is cached, and the published file is the default's again
+    assert Session(toy["cfg"]).run().ran == []
+    assert json.loads(target.read_text()) == {"total": 36.0}
+    before = target.stat().st_mtime_ns
+    assert Session(toy["cfg"]).run().ran == []
+    assert target.stat().st_mtime_ns == before  # already the right one: not rewritten
