@@ -79,7 +79,7 @@ def run(config: Path = ConfigArg,
     if not result.ran:
         err.print(f"all {len(result.results)} stages are cached for scene {s.scene!r}; nothing to run")
     out.print(result.table(), highlight=False)
-    published = sorted(p for p in s.outputs_dir.glob("*") if p.is_file()) if s.outputs_dir.exists() else []
+    published = sorted(p for p in s.outputs_dir.glob("*") if p.is_file() and not p.name.startswith(".")) if s.outputs_dir.exists() else []
     if published:
         err.print("outputs: " + ", ".join(str(p) for p in published), highlight=False)
 
