@@ -11,13 +11,14 @@ refits colour. The test views are rendered and scored (PSNR, SSIM) but never fit
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
-from gaussians.model import GaussianModel
-from gaussians.train import NonFiniteError, TrainConfig, evaluate, fit
 from pipeline.stage import Context, Inputs, Outputs, StageError
+
+if TYPE_CHECKING:  # torch and the 3DGS code are imported where used: a cached run needs neither
+    from gaussians.train import TrainConfig
 
 VERSION = 1
 INPUTS = ("ingest", "sfm")
@@ -91,6 +92,8 @@ class Params:
 
 
 def _train_config(p: Params) -> TrainConfig:
+    from gaussians.train import TrainConfig
+
     return TrainConfig(
         iterations=p.iterations, lr_means_init=p.lr_means_init, lr_means_final=p.lr_means_final,
         lr_sh_dc=p.lr_sh_dc, lr_sh_rest=p.lr_sh_rest, lr_opacity=p.lr_opacity, lr_scales=p.lr_scales,
@@ -123,6 +126,8 @@ def _check_params(p: Params) -> None:
 
 def _views(ingest, index: np.ndarray, device: str):
     """Images [V, H, W, 3] float, viewmats [V, 4, 4], K [V, 3, 3] of the given ingest views."""
+    import torch
+
     images = np.stack([np.asarray(ingest["images"][int(i)]) for i in index]) if len(index) else None
     c2w = np.asarray(ingest["c2w"][...], dtype=np.float64)[index]
     K = np.asarray(ingest["K"][...], dtype=np.float64)[index]
@@ -187,6 +192,11 @@ def initial_points(params: Params, ingest, sfm, train: np.ndarray, log) -> tuple
 
 
 def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
+    import torch
+
+    from gaussians.model import GaussianModel
+    from gaussians.train import NonFiniteError, evaluate, fit
+
     _check_params(params)
     ingest, sfm = inputs["ingest"], inputs["sfm"]
     device = ctx.device if ctx.device else "cpu"

@@ -14,12 +14,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import psutil
-import torch
 
 from pipeline.stage import Context, Inputs, Outputs, StageError
-from semantic.field import TrainView, consensus_labels, fit_field, nearest_point_init
-from semantic.rendering import Camera, Geometry
 
 VERSION = 1
 INPUTS = ("ingest", "splat_rgb", "sfm", "autoencoder", "assign")
@@ -66,6 +62,12 @@ def estimate_step_bytes(num_gaussians: int, channels: int, pixels: int) -> int:
 
 
 def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
+    import psutil
+    import torch
+
+    from semantic.field import TrainView, consensus_labels, fit_field, nearest_point_init
+    from semantic.rendering import Camera, Geometry
+
     if params.latent_mode not in ("autoencoder", "full"):
         raise StageError(f"splat_semantic.latent_mode: expected 'autoencoder' or 'full', got {params.latent_mode!r}")
     if params.downsample < 1:

@@ -11,9 +11,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 HEAVY = ("torch", "cv2", "scipy", "open3d", "pycolmap", "matplotlib", "transformers", "sentence_transformers",
          "sklearn", "zarr")
-# These two still import torch at their top (their own owners' change: move `import torch`, the
-# gaussians / semantic.field / semantic.rendering imports and psutil into the functions using them).
-STILL_HEAVY = ("splat_rgb", "splat_semantic")
+STILL_HEAVY: tuple[str, ...] = ()  # stage modules allowed a heavy top-level import: none
 
 
 def imported_after(code: str) -> list[str]:
