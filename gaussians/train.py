@@ -57,7 +57,6 @@ class TrainConfig:
     max_screen_size: float = 0.0
     max_gaussians: int = 0
     random_background: bool = False
-    lambda_depth: float = 0.0  # weight of the depth term, used where `depths` are given to fit
     seed: int = 0
 
 
@@ -106,15 +105,13 @@ def render_view(model: GaussianModel, viewmat: Tensor, K: Tensor, width: int, he
 
 def fit(model: GaussianModel, images: Tensor, viewmats: Tensor, Ks: Tensor, cfg: TrainConfig,
         background: Tensor | None = None, render: Callable | None = None,
-        progress: Callable[[Iterable], Iterable] | None = None, depths: Tensor | None = None) -> FitResult:
+        progress: Callable[[Iterable], Iterable] | None = None) -> FitResult:
     """Optimise `model` in place on the training views.
 
     images: Tensor    # [V, H, W, 3] float 0..1
     viewmats: Tensor  # [V, 4, 4] world -> camera (OpenCV)
     Ks: Tensor        # [V, 3, 3]
     background: Tensor | None  # [3]; None = black
-    depths: Tensor | None  # [V, H, W] z-depth of the views (NaN or <= 0 unknown); with
-                           # cfg.lambda_depth > 0 the loss adds lambda_depth * mean |log z_render - log z|
     Raises NonFiniteError naming the iteration when the loss or a parameter stops being finite.
     """
     render = render or _default_render()
@@ -133,10 +130,6 @@ def fit(model: GaussianModel, images: Tensor, viewmats: Tensor, Ks: Tensor, cfg:
     stats = dc.GradStats(model.num_gaussians, device)
     fixed_bg = background if background is not None else torch.zeros(3, device=device)
     result = FitResult()
-    depth_masks = log_depths = None
-    if depths is not None and cfg.lambda_depth > 0:
-        depth_masks = torch.isfinite(depths) & (depths > 0)
-        log_depths = torch.where(depth_masks, depths, torch.ones_like(depths)).log()
     queue: list[int] = []
     steps = progress(range(cfg.iterations)) if progress is not None else range(cfg.iterations)
     set_postfix = getattr(steps, "set_postfix", None)
@@ -152,8 +145,6 @@ def fit(model: GaussianModel, images: Tensor, viewmats: Tensor, Ks: Tensor, cfg:
         bg = torch.rand(3, generator=bg_gen).to(device) if cfg.random_background else fixed_bg
         res = render_view(model, viewmats[v], Ks[v], width, height, bg, render)
         loss = photometric_loss(res.image, images[v], cfg.lambda_dssim)
-        if depth_masks is not None:
-            loss = loss + cfg.lambda_depth * depth_loss(res.depth, log_depths[v], depth_masks[v])
         if not bool(torch.isfinite(loss)):
             raise NonFiniteError(it, "loss")
         loss.backward()
@@ -178,15 +169,6 @@ def fit(model: GaussianModel, images: Tensor, viewmats: Tensor, Ks: Tensor, cfg:
         if set_postfix is not None and (it % 25 == 0 or step == cfg.iterations):
             set_postfix(loss=f"{result.loss[-1]:.4f}", gaussians=model.num_gaussians, refresh=False)
     return result
-
-
-def depth_loss(rendered: Tensor, log_target: Tensor, mask: Tensor) -> Tensor:
-    """Mean |log z_render - log z| over the pixels of known depth that the render covers: a
-    relative error, so near and far surfaces weigh alike."""
-    valid = mask & (rendered > 1e-6)
-    if not bool(valid.any()):
-        return rendered.sum() * 0.0
-    return (rendered[valid].log() - log_target[valid]).abs().mean()
 
 
 @torch.no_grad()
