@@ -54,8 +54,20 @@ def _session(config: Path, overrides: Optional[List[str]]) -> Session:
     raise AssertionError
 
 
+def _check_cache() -> None:
+    """An object-store cache must answer before anything runs: a clear error naming the URL."""
+    from .objstore import CacheError, check, is_remote
+
+    root = cache_root()
+    if is_remote(root):
+        try:
+            check(str(root))
+        except CacheError as exc:
+            fail(str(exc), 2)
+
+
 @app.command()
-def run(config: Path = ConfigArg,
+def run(configs: Optional[List[Path]] = typer.Argument(None, help="Scene config(s), e.g. configs/demo.yaml."),
         until: Optional[str] = typer.Option(None, "--until", help="Run this stage and what it needs."),
         only: Optional[str] = typer.Option(None, "--only", help="Run only this stage, from cached inputs."),
         force: Optional[List[str]] = typer.Option(None, "--force", help="Rerun this stage and its descendants."),
@@ -63,10 +75,29 @@ def run(config: Path = ConfigArg,
         no_wait: bool = typer.Option(False, "--no-wait", help="Fail instead of waiting for a run on the same scene."),
         device: str = typer.Option("auto", "--device", help="auto, cpu or cuda (not part of any key)."),
         variant: str = typer.Option("", "--variant", help="Name the pointers of this run latest.<variant> (ablations)."),
+        suite: Optional[Path] = typer.Option(None, "--suite", help="A suite file: configs x rows of --set overrides."),
+        executor: str = typer.Option("local", "--executor", help="local (in this process) or dask."),
+        scheduler: Optional[str] = typer.Option(None, "--scheduler", help="A running Dask scheduler, e.g. tcp://host:8786 (implies --executor dask)."),
+        workers: Optional[int] = typer.Option(None, "--workers", help="LocalCluster workers (default: sized to this machine)."),
+        threads_per_worker: Optional[int] = typer.Option(None, "--threads-per-worker", help="LocalCluster threads per worker."),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress display.")) -> None:
-    """Run the stale stages of a scene config, in order, and print what ran."""
+    """Run the stale stages of one or many scene configs (or a suite) and print what ran."""
     if until and only:
         fail("--until and --only exclude each other", 2)
+    configs = list(configs or [])
+    if not configs and not suite:
+        fail("give a scene config (econsg run configs/demo.yaml) or --suite FILE", 2)
+    if executor not in ("local", "dask"):
+        fail(f"--executor {executor!r}: expected local or dask", 2)
+    _check_cache()
+    if len(configs) == 1 and not suite and executor == "local" and not scheduler:
+        _run_one(configs[0], until, only, force, set_, no_wait, device, variant, quiet)
+        return
+    _run_many(configs, suite, until, only, force, set_, no_wait, device, variant, executor, scheduler,
+              workers, threads_per_worker, quiet)
+
+
+def _run_one(config, until, only, force, set_, no_wait, device, variant, quiet) -> None:
     s = _session(config, set_)
     ui = ProgressUI(console=err, enabled=not quiet)
     try:
@@ -84,9 +115,54 @@ def run(config: Path = ConfigArg,
         err.print("outputs: " + ", ".join(str(p) for p in published), highlight=False)
 
 
+def _run_many(configs, suite, until, only, force, set_, no_wait, device, variant, executor, scheduler,
+              workers, threads_per_worker, quiet) -> None:
+    from .executors import ExecutorError, make_executor
+    from .suite import SuiteError, inline_suite, jobs, load_suite
+
+    try:
+        plan = load_suite(suite) if suite else inline_suite(configs, set_ or [], until, only, variant, force or [])
+        if suite and configs:
+            plan.configs += inline_suite(configs).configs
+        if suite and (set_ or until or only or force or variant):
+            for row in plan.rows:  # command-line options apply to every row of the suite
+                row.overrides += list(set_ or [])
+                row.until, row.only = until or row.until, only or row.only
+                row.force += list(force or [])
+                row.variant = variant or row.variant
+        todo = jobs(plan, lambda c, o: Session(c, o))
+    except SuiteError as exc:
+        fail(str(exc), 2)
+    except (ConfigError, GraphError, RunError) as exc:
+        fail(str(exc), 2)
+    ui = ProgressUI(console=err, enabled=not quiet)
+    ex = make_executor(executor, scheduler, workers, threads_per_worker)
+    if hasattr(ex, "log"):
+        ex.log = ui.log
+    try:
+        result = ex.run(todo, ui, device=device, wait=not no_wait)
+    except (ExecutorError, RunError, GraphError) as exc:
+        fail(str(exc), 1)
+    except KeyboardInterrupt:
+        fail("interrupted; finished stages are cached, the interrupted ones left no artifact", 130)
+    finally:
+        if hasattr(ex, "close"):
+            ex.close()
+    if not result.ran and not result.failed:
+        err.print(f"all {len(result.rows)} stages of {len(todo)} runs are cached; nothing to run")
+    out.print(result.table(), highlight=False)
+    for r in result.rows:
+        if r.action == "failed":
+            err.print(f"[bold red]error:[/] {r.error} (scene {r.scene}" + (f", row {r.label}" if r.label else "")
+                      + f", worker {r.worker})", highlight=False)
+    if result.failed:
+        raise typer.Exit(1)
+
+
 @app.command()
 def status(config: Path = ConfigArg, set_: Optional[List[str]] = SetOpt) -> None:
     """Each stage: fresh, stale or missing, and why."""
+    _check_cache()
     s = _session(config, set_)
     rows = []
     for st in s.status():
@@ -152,6 +228,7 @@ def show(config: Path = ConfigArg, stage: str = typer.Argument(..., help="The st
          out_path: Optional[Path] = typer.Option(None, "--out", help="Where to write the PNG."),
          set_: Optional[List[str]] = SetOpt) -> None:
     """An artifact: its zarr tree, attributes and array statistics; `--png` draws an array."""
+    _check_cache()
     s = _session(config, set_)
     try:
         art = s.open_latest(stage)
@@ -164,7 +241,8 @@ def show(config: Path = ConfigArg, stage: str = typer.Argument(..., help="The st
         _show_png(s, art, array, frame, out_path)
         return
     names = [array] if array else art.names()
-    out.print(f"[bold]{stage}[/] {path}  ({dir_size(path) / 2 ** 20:.2f} MiB)", highlight=False)
+    size = s.store.size(stage, art.key) if hasattr(s.store, "size") else dir_size(path)
+    out.print(f"[bold]{stage}[/] {path}  ({size / 2 ** 20:.2f} MiB)", highlight=False)
     for name in names:
         try:
             a = art[name]
@@ -226,28 +304,47 @@ def _show_png(s: Session, art, array: str, frames: Optional[List[int]], out_path
 
 @app.command()
 def gc(dry_run: bool = typer.Option(False, "--dry-run", help="List what would go, delete nothing."),
-       scene: Optional[str] = typer.Option(None, "--scene", help="Only this scene.")) -> None:
+       scene: Optional[str] = typer.Option(None, "--scene", help="Only this scene."),
+       upload_grace: float = typer.Option(3600.0, "--upload-grace", help="s3:// only: keep uncommitted uploads younger than this many seconds (a writer may be at work).")) -> None:
     """Delete artifacts that no `latest` pointer names (and leftovers of killed runs)."""
+    from .objstore import is_remote, list_scenes, open_store
+
     root = cache_root()
-    if not root.exists():
+    remote = is_remote(root)
+    if remote:
+        _check_cache()
+    elif not root.exists():
         out.print(f"no cache at {root}")
         return
-    scenes = [scene] if scene else sorted(p.name for p in root.iterdir() if p.is_dir())
+    scenes = [scene] if scene else list_scenes(root)
     freed, count = 0, 0
+    verb = "would delete" if dry_run else "deleted"
     for sc in scenes:
-        store = Store(root, sc)
+        store = open_store(root, sc)
         if not dry_run:
             store.clean_stale_temporaries()
         named = store.pointers()
         for stage, key, path in store.artifacts():
+            if remote:  # uploads no marker names (killed or lost races), past the grace period
+                for upload, size in store.orphan_uploads(stage, key, upload_grace):
+                    freed += size
+                    count += 1
+                    out.print(f"{verb} {path}/{upload} (uncommitted upload, {size / 2 ** 20:.2f} MiB)", highlight=False)
+                    if not dry_run:
+                        store.remove_upload(stage, key, upload)
             if key in named.get(stage, set()):
                 continue
-            size = dir_size(path)
+            if remote and not store.exists(stage, key):
+                continue  # only uncommitted uploads, handled above
+            size = store.size(stage, key) if remote else dir_size(path)
             freed += size
             count += 1
-            out.print(f"{'would delete' if dry_run else 'deleted'} {path} ({size / 2 ** 20:.2f} MiB)", highlight=False)
+            out.print(f"{verb} {path} ({size / 2 ** 20:.2f} MiB)", highlight=False)
             if not dry_run:
-                shutil.rmtree(path, ignore_errors=True)
+                if remote:
+                    store.remove(stage, key)
+                else:
+                    shutil.rmtree(path, ignore_errors=True)
     out.print(f"{'would free' if dry_run else 'freed'} {freed / 2 ** 20:.2f} MiB in {count} artifacts", highlight=False)
 
 

@@ -29,6 +29,7 @@ from .graph import Graph
 from .keys import FileFingerprints, canonical_json, stage_key
 from .progress import ProgressUI, format_table
 from .stage import Context, Inputs, Outputs, StageError, key_params
+from .objstore import is_remote, local_state_dir, open_store
 from .store import Store, cache_root, outputs_root
 
 PUBLISHED_PREFIX = "published__"
@@ -141,15 +142,16 @@ class Session:
     """A config resolved against the graph: params and keys of every stage, and the store."""
 
     def __init__(self, config_path: str | Path, overrides: Iterable[str] = (), package: str | None = None,
-                 cache: Path | None = None, outputs: Path | None = None):
+                 cache: Path | str | None = None, outputs: Path | None = None):
         self.graph = Graph.load(package or os.environ.get("ECONSG_STAGES", "stages"))
         self.config: Config = load_config(config_path)
         self.overrides = list(overrides)
         self.params = resolve_params(self.graph, self.config, self.overrides)
-        self.cache = Path(cache) if cache else cache_root()
+        root = cache if cache else cache_root()
+        self.cache = root if is_remote(root) else Path(root)  # a folder or s3://bucket/prefix
         self.outputs_dir = (Path(outputs) if outputs else outputs_root()) / self.config.name
-        self.store = Store(self.cache, self.config.name)
-        self.fingerprints = FileFingerprints(self.cache / ".fingerprints.json")
+        self.store = open_store(self.cache, self.config.name)
+        self.fingerprints = FileFingerprints(local_state_dir(self.cache) / ".fingerprints.json")
         self.plan: dict[str, Planned] = {}
         for name, spec in self.graph.stages.items():
             params = self.params[name]
@@ -269,8 +271,12 @@ class Session:
                         self._republish(name, planned.key)
                         results.append(StageResult(name, "cached", time.perf_counter() - t0, planned.key))
                         continue
-                    self._run_stage(name, planned, ui, variant, device, threads,
-                                    {r.name: r.action for r in results})
+                    try:
+                        self._run_stage(name, planned, ui, variant, device, threads,
+                                        {r.name: r.action for r in results})
+                    except RunError as exc:  # the stages done so far, for a many-scene table
+                        exc.results = results + [StageResult(name, "failed", time.perf_counter() - t0, planned.key)]
+                        raise
                     results.append(StageResult(name, "ran", time.perf_counter() - t0, planned.key))
         return RunResult(self.scene, results)
 

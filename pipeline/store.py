@@ -21,8 +21,10 @@ from .stage import FRAME_DIMS, Array, ArtifactView, Outputs, Stream
 LATEST = "latest"
 
 
-def cache_root() -> Path:
-    return Path(os.environ.get("ECONSG_CACHE") or Path.cwd() / "cache")
+def cache_root() -> Path | str:
+    """The cache folder, or an object-store URL (`s3://bucket/prefix`, see pipeline/objstore.py)."""
+    root = os.environ.get("ECONSG_CACHE") or ""
+    return root.rstrip("/") if "://" in root else Path(root or Path.cwd() / "cache")
 
 
 def outputs_root() -> Path:
