@@ -368,15 +368,19 @@ class DaskExecutor:
                     offered[r] = max(offered.get(r, 0), v)
             gpu_workers = offered.get("GPU", 0) > 0
             lock_jobs = [] if self.scheduler else [j for j in jobs]
+            resources: dict[str, dict | None] = {}
+            for dkey, (job, name, deps, actions) in tasks.items():  # every check before any task starts
+                s = job.session
+                res = resources[dkey] = self._resources(s, name, device, gpu_workers)
+                for r, v in (res or {}).items():
+                    if offered.get(r, 0) < v:
+                        raise ExecutorError(f"stage {name} of scene {s.scene} needs resource {r}={v}, but no "
+                                            f"worker of {self.where()} offers it (start one with "
+                                            f"`dask worker <scheduler> --resources {r}={v}`, or run with --device cpu)")
             with _scene_locks(lock_jobs, wait, ui.log):
                 for dkey, (job, name, deps, actions) in tasks.items():  # insertion order is topological
                     s = job.session
-                    res = self._resources(s, name, device, gpu_workers)
-                    for r, v in (res or {}).items():
-                        if offered.get(r, 0) < v:
-                            raise ExecutorError(f"stage {name} of scene {s.scene} needs resource {r}={v}, but no "
-                                                f"worker of {self.where()} offers it (start one with "
-                                                f"`dask worker <scheduler> --resources {r}={v}`, or run with --device cpu)")
+                    res = resources[dkey]
                     spec = TaskSpec(_package(s.graph), _session_state(s), name, s.plan[name].key,
                                     s.graph[name].version, s.graph[name].source_hash, "-forced-" in dkey,
                                     job.variant, device, actions)
@@ -415,13 +419,13 @@ class DaskExecutor:
         outcomes: dict[str, dict] = {}
         total = len(futures)
         try:
-            for i, fut in enumerate(as_completed(list(futures.values())), 1):
+            for i, fut in enumerate(as_completed(list(futures.values()), loop=client.loop), 1):
                 job, name, _, _ = tasks[fut.key]
                 try:
                     o = fut.result()
                 except Exception as exc:  # a worker that died too often, or a task that kept raising
                     o = {"scene": job.session.scene, "stage": name, "action": "failed", "seconds": 0.0,
-                         "worker": "-", "error": _task_error(exc, name, job.session.scene)}
+                         "worker": "-", "error": _task_error(exc, name, job.session.scene), "raised": True}
                 outcomes[fut.key] = o
                 what = o["action"] + (f" in {o['seconds']:.1f} s" if o["action"] == "ran" else "")
                 ui.log(f"[{i}/{total}] {o['scene']}/{name}: {what} ({o.get('worker', '-')})")
@@ -433,6 +437,11 @@ class DaskExecutor:
                 client.unsubscribe_topic(LOG_TOPIC)
             except Exception:
                 pass
+        for dkey, (_, name, deps, _) in tasks.items():  # Dask errs the dependents of a failed task too
+            bad = next((d for d in sorted(deps) if outcomes[d]["action"] in ("failed", "skipped")), None)
+            if bad is not None and outcomes[dkey]["action"] == "failed" and outcomes[dkey].get("raised"):
+                outcomes[dkey] = {**outcomes[dkey], "action": "skipped",
+                                  "error": f"not run: its input {tasks[bad][1]} failed"}
         return outcomes
 
 

@@ -286,7 +286,7 @@ class ObjectCacheStore(Store):
             for name, spec in outputs.arrays.items():
                 self._write_array(group, name, spec, progress)
             extra = finalize() if finalize else {}
-            group.attrs.update(_jsonable({**outputs.attrs, **attrs, **extra}))
+            group.update_attributes(_jsonable({**outputs.attrs, **attrs, **extra}))  # one PUT
             marker = json.dumps({"upload": upload, "stage": stage, "key": key}).encode()
             self._commit(stage, key, marker, replace)
         except AlreadyExistsError:  # another writer of the same key committed first: reuse theirs
