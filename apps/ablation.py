@@ -251,11 +251,47 @@ def run_ablation(config: Path | str, rows: Sequence[Row] = ROWS, knobs: Mapping[
     return results
 
 
+def suite_rows(rows: Sequence[Row] = ROWS, knobs: Mapping[str, list[str] | None] = KNOBS) -> list:
+    """The configured rows as suite rows (pipeline/suite.py): overrides, `until`, pointer variant."""
+    from pipeline.suite import SuiteRow
+
+    out = []
+    for row in rows:
+        overrides = row_overrides(row, knobs)
+        if overrides is not None:
+            out.append(SuiteRow(row.name, overrides, "evaluate" if row.name != FULL_ROW else "report",
+                                None, variant_name(row)))
+    return out
+
+
+def prerun_on_executor(config: Path, rows: Sequence[Row], scheduler: str | None, progress: bool = True) -> int:
+    """Every row's stale stages as one Dask suite (a stage several rows share runs once); the
+    local pass after it then finds them cached. Returns how many stages failed."""
+    from pipeline.executors import DaskExecutor
+    from pipeline.progress import ProgressUI
+    from pipeline.runner import Session
+    from pipeline.suite import Suite, jobs
+
+    ex = DaskExecutor(scheduler=scheduler)
+    try:
+        result = ex.run(jobs(Suite(None, [config], suite_rows(rows)), lambda c, o: Session(c, o)),
+                        ProgressUI(enabled=progress))
+    finally:
+        ex.close()
+    print(result.table())
+    return len(result.failed)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m apps.ablation", description=__doc__.split("\n\n")[0])
     parser.add_argument("config", help="a scene config (configs/demo.yaml) or a scene name (demo)")
     parser.add_argument("--rows", default="", help="comma-separated substrings: run only matching rows (the full row always runs)")
     parser.add_argument("--quiet", action="store_true", help="no progress display")
+    parser.add_argument("--executor", default="local", choices=("local", "dask"),
+                        help="dask: run every row's stale stages as one suite on Dask first (shared keys once)")
+    parser.add_argument("--scheduler", default=None, help="a running Dask scheduler (implies --executor dask)")
+    parser.add_argument("--write-suite", default=None, metavar="FILE",
+                        help="write the rows as a suite file for `econsg run --suite FILE` and stop")
     args = parser.parse_args(argv)
     config = Path(args.config)
     if not config.suffix:
@@ -267,6 +303,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.rows:
         wanted = [w.strip().lower() for w in args.rows.split(",") if w.strip()]
         rows = tuple(r for r in ROWS if r.name == FULL_ROW or any(w in r.name.lower() for w in wanted))
+    if args.write_suite:
+        from pipeline.suite import dump_suite
+
+        Path(args.write_suite).write_text(dump_suite([config], suite_rows(rows)), encoding="utf-8")
+        print(f"wrote {args.write_suite}: {len(rows)} rows of {config}")
+        return 0
+    if args.executor == "dask" or args.scheduler:
+        failed = prerun_on_executor(config, rows, args.scheduler, progress=not args.quiet)
+        if failed:
+            print(f"{failed} stage(s) failed on Dask; their rows are reported by the local pass below",
+                  file=sys.stderr)
     results = run_ablation(config, rows, progress=not args.quiet)
     return 0 if any(r.name == FULL_ROW and r.status == "ok" for r in results) else 1
 

@@ -409,11 +409,12 @@ class DaskExecutor:
 
     def _gather(self, client: Any, futures: dict[str, Any], tasks: dict, ui: ProgressUI) -> dict[str, dict]:
         from distributed import as_completed
+        from rich.markup import escape
 
         def on_log(event) -> None:
             _, msg = event
             if isinstance(msg, dict):
-                ui.log(f"  [{msg.get('scene')}] {msg.get('msg')}")
+                ui.log("  " + escape(f"[{msg.get('scene')}]") + f" {msg.get('msg')}")
 
         client.subscribe_topic(LOG_TOPIC, on_log)
         outcomes: dict[str, dict] = {}

@@ -367,3 +367,26 @@ class ObjectCacheStore(Store):
 
     def clean_stale_temporaries(self) -> list:
         return []  # uploads without a marker are invisible; `gc` removes them past the grace period
+
+
+def push_artifact(local: Store, remote: ObjectCacheStore, stage: str, key: str) -> bool:
+    """Copy one artifact of a folder cache into an object-store cache, published like any write
+    (its files under a fresh upload, then the create-only marker). False if the key was there."""
+    import obstore
+
+    if remote.exists(stage, key):
+        return False
+    src = Path(local.artifact_path(stage, key))
+    upload = f"{time.strftime('%Y%m%dT%H%M%S')}-{uuid.uuid4().hex[:12]}"
+    base = _join(remote._artifact(stage, key), upload)
+    for path in sorted(src.rglob("*")):
+        if path.is_file():
+            obstore.put(remote.base, _join(base, path.relative_to(src).as_posix()), path.read_bytes())
+    from obstore.exceptions import AlreadyExistsError
+
+    try:
+        remote._commit(stage, key, json.dumps({"upload": upload, "stage": stage, "key": key}).encode(), False)
+    except AlreadyExistsError:
+        remote.remove_upload(stage, key, upload)
+        return False
+    return True
