@@ -209,10 +209,10 @@ def regenerate_report(config: Path, runner: Any, markdown: str, full: RowResult,
 
     session = runner.session(config)
     names = list(session.graph.ancestors("report"))
-    arts = Inputs({n: runner.open_latest(config, n) for n in names})
-    actions = {n: "ran" for n in full.ran} | {n: "cached" for n in full.cached}
-    page = report.build_report(arts, session.params["report"], ablation_markdown=markdown,
-                               stage_actions=actions, scene=session.scene)
+    opened = {n: runner.open_latest(config, n) for n in names}
+    arts = Inputs({n: opened[n] for n in report.INPUTS if n in opened}, reader="report",
+                  provenance={n: a.attrs for n, a in opened.items()}, declared=report.INPUTS)
+    page = report.build_report(arts, session.params["report"], ablation_markdown=markdown, scene=session.scene)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "report.html").write_text(page, encoding="utf-8")
     evaluation = arts["evaluate"]

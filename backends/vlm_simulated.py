@@ -6,6 +6,9 @@ failure modes CRR exists to repair (paper §4.2, Fig. 5 column (a)). Every corru
 (seed, view), so it differs from view to view (multi-view inconsistency) yet is reproducible.
 
 The pipeline of one view (labels [H, W] -> features [fh, fw, D], fh = ceil(H / s)):
+0. unlabelled pixels (-1, e.g. Replica's void) take the class of the nearest labelled pixel: a
+   real VLM sees whatever is there and answers with confidence like anywhere else, so the
+   ground truth's "unlabelled" mask never shows in the features (it would leak into step a).
 1. class fractions: the one-hot labels average-pooled over s x s blocks (the VLM's resolution).
 2. whole-object confusions (`confusion_prob`, `confusion_strength`, `confusion_top_k`,
    `confusion_max_area`): each connected object (a connected component of one class) is, with
@@ -19,7 +22,7 @@ The pipeline of one view (labels [H, W] -> features [fh, fw, D], fh = ceil(H / s
    (a confident "wall" hallucination), otherwise by noise (a random direction, unconfident).
 4. blurred, bleeding boundaries (`boundary_blur`): the fractions are smoothed by a Gaussian of
    `boundary_blur` feature pixels, so classes bleed into their neighbours across boundaries.
-5. embedding: features = fractions @ T; cells with no labelled pixel get a random direction.
+5. embedding: features = fractions @ T (a view with no labelled pixel at all gets random directions).
 6. reduced confidence (`lowconf_fraction`, `lowconf_strength`, `lowconf_class_weight`): on a smooth
    random field covering about `lowconf_fraction` of the image, features are mixed by up to
    `lowconf_strength` with a distractor: a random direction pulled towards the mean embedding of
@@ -106,6 +109,17 @@ def _smooth_field(rng: np.random.Generator, fh: int, fw: int, fraction: float) -
     return field
 
 
+def fill_unlabelled(labels: np.ndarray) -> np.ndarray:
+    """Every unlabelled (< 0) pixel takes the class of its nearest labelled pixel (step 0)."""
+    from scipy import ndimage
+
+    void = labels < 0
+    if not void.any() or void.all():
+        return labels
+    _, (iy, ix) = ndimage.distance_transform_edt(void, return_indices=True)
+    return labels[iy, ix]
+
+
 def simulate_view(labels: np.ndarray, text: np.ndarray, view: int, cfg: SimulatedVLM) -> np.ndarray:
     """Simulated VLM features of one view, [fh, fw, D] float32, unit rows.
 
@@ -119,6 +133,7 @@ def simulate_view(labels: np.ndarray, text: np.ndarray, view: int, cfg: Simulate
     H, W = labels.shape
     fh, fw = feature_shape(H, W, s)
     rng = np.random.default_rng([int(cfg.seed), int(view)])
+    labels = fill_unlabelled(labels)
     frac = pooled_fractions(labels, K, s)  # [fh, fw, K]
 
     # Whole-object confusions: confusable partners are the nearest classes in text space.

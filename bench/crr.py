@@ -90,9 +90,19 @@ def demo_inputs() -> dict:
     return {"ingest": ingest, "depth": memory_artifact("depth", dep)}
 
 
+def _train_miou(arts: dict, stage: str) -> float:
+    """mIoU of `stage`'s train-view labels against the ground truth, as evaluate scores them."""
+    from stages.evaluate import train_view_miou
+
+    ingest, feats = arts["ingest"], arts["features"]
+    names, gt = feats.strings("class_names"), ingest.strings("class_names")
+    scale = int(feats.attrs.get("feature_scale", 1)) if stage == "features" else 1
+    return train_view_miou(ingest, arts[stage]["labels"], names, gt, scale)
+
+
 def demo_rows() -> list[tuple[str, float, str]]:
     full, t = _demo_chain(arts=demo_inputs())
-    a = full["assign"].attrs
+    a = {"miou_2d_raw": _train_miou(full, "features"), "miou_2d_crr": _train_miou(full, "assign")}
     rows = [("crr_demo_miou_2d_raw", a["miou_2d_raw"], "mIoU"), ("crr_demo_miou_2d_crr", a["miou_2d_crr"], "mIoU"),
             ("crr_demo_features_s", t["features"], "s"),
             ("crr_demo_steps_a_to_e_s", sum(v for k, v in t.items() if k != "features"), "s")]
@@ -100,7 +110,7 @@ def demo_rows() -> list[tuple[str, float, str]]:
               "wo_step_d": {"prompt": {"enabled": False}}}
     for name, ov in table5.items():
         arts, _ = _demo_chain(ov, full)
-        rows.append((f"crr_table5_{name}_miou_2d", arts["assign"].attrs["miou_2d_crr"], "mIoU"))
+        rows.append((f"crr_table5_{name}_miou_2d", _train_miou(arts, "assign"), "mIoU"))
     rows.append(("crr_table5_full_miou_2d", a["miou_2d_crr"], "mIoU"))
     return rows
 

@@ -27,7 +27,7 @@ from .config import ConfigError, param_docs
 from .graph import Graph, GraphError
 from .progress import ProgressUI, format_table
 from .runner import RunError, Session
-from .stage import FRAME_DIMS
+from .project import ProjectError, load_project
 from .store import Store, cache_root, dir_size
 
 app = typer.Typer(
@@ -49,8 +49,10 @@ def fail(msg: str, code: int = 1) -> None:
 def _session(config: Path, overrides: Optional[List[str]]) -> Session:
     try:
         return Session(config, overrides or [])
-    except (ConfigError, GraphError, RunError) as exc:
+    except (ConfigError, GraphError, ProjectError) as exc:
         fail(str(exc), 2)
+    except RunError as exc:
+        fail(str(exc), 1)
     raise AssertionError
 
 
@@ -100,8 +102,8 @@ def status(config: Path = ConfigArg, set_: Optional[List[str]] = SetOpt) -> None
 def dag(mermaid: bool = typer.Option(False, "--mermaid", help="Print a Mermaid flowchart.")) -> None:
     """The stage graph: each stage and what it reads."""
     try:
-        g = Graph.load(os.environ.get("ECONSG_STAGES", "stages"))
-    except GraphError as exc:
+        g = Graph.load()
+    except (GraphError, ProjectError) as exc:
         fail(str(exc), 2)
     out.print(g.mermaid() if mermaid else g.text(), highlight=False, markup=False)
 
@@ -117,7 +119,7 @@ def params(config: Path = ConfigArg, stage: Optional[str] = typer.Argument(None,
             spec = s.graph[name]
         except GraphError as exc:
             fail(str(exc), 2)
-        section = "scene" if name == "ingest" else name
+        section = s.project.section(name)
         out.print(f"[bold]{section}[/]  ({spec.summary})")
         resolved = s.params[name]
         for fname, tname, default, doc in param_docs(spec.params_cls):
@@ -190,18 +192,25 @@ def _show_png(s: Session, art, array: str, frames: Optional[List[int]], out_path
     except KeyError as exc:
         fail(str(exc.args[0]), 2)
     dims = a.metadata.dimension_names or ()
+    # label maps are coloured by the nearest `class_names` list: the artifact's own, else an input's
     num_classes = None
-    if "ingest" in s.graph and s.store.exists("ingest", s.plan["ingest"].key):
-        ing = s.store.open("ingest", s.plan["ingest"].key)
-        if "class_names" in ing:
-            num_classes = len(ing.strings("class_names"))
+    todo, seen = [art], set()
+    while todo and num_classes is None:
+        cand = todo.pop(0)
+        if "class_names" in cand:
+            num_classes = len(cand.strings("class_names"))
+            break
+        for st, key in (cand.attrs.get("input_keys") or {}).items():
+            if (st, key) not in seen and s.store.exists(st, key):
+                seen.add((st, key))
+                todo.append(s.store.open(st, key))
     beside = (art.attrs.get("show_beside") or {}).get(array, [])
     companions = []
     for ref in beside:
         st, arr_name = ref.split("/", 1)
         if st in s.plan and s.store.exists(st, s.plan[st].key):
             companions.append((ref, s.store.open(st, s.plan[st].key)[arr_name]))
-    framed = dims and dims[0] in FRAME_DIMS and a.ndim >= 3 or (a.ndim == 4)
+    framed = dims and dims[0] in s.project.frame_dims and a.ndim >= 3 or (a.ndim == 4)
     if framed:
         n = a.shape[0]
         picks = frames or sorted(set(np.linspace(0, n - 1, min(n, 8)).round().astype(int).tolist()))
@@ -253,10 +262,10 @@ def gc(dry_run: bool = typer.Option(False, "--dry-run", help="List what would go
 
 def _register_commands() -> None:
     try:
-        registry = importlib.import_module(os.environ.get("ECONSG_STAGES", "stages"))
-    except ImportError:
-        return
-    for mod_name in getattr(registry, "COMMANDS", ()):
+        project = load_project()
+    except ProjectError:
+        return  # `econsg run` says why
+    for mod_name in project.commands:
         try:
             mod = importlib.import_module(mod_name)
         except ModuleNotFoundError as exc:

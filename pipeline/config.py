@@ -8,8 +8,14 @@ splat_rgb:
   iterations: 1500
 ```
 
-`--set stage.param=value` overrides a value; the value is read as YAML and type-checked against the
+`--set stage.param=value` overrides a value (`stage.block.param=value` for a building block's
+own config nested in the stage's Params); the value is read as YAML and type-checked against the
 field's annotation. Unknown sections and keys are errors that list the valid ones.
+
+Every value is checked when the config loads, before any stage runs: its type, `Literal` choices,
+finiteness (NaN and inf are refused everywhere), the range a field declares in its metadata
+(`field(default=0.45, metadata=between(0, 1))`, `metadata=positive()`, ...), then the stage
+module's `check_params(params)` for rules across fields (it raises ValueError or StageError).
 """
 
 from __future__ import annotations
@@ -24,12 +30,58 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import math
+
 import yaml
 
 from .graph import Graph
+from .stage import StageError
 
-SECTION_ALIASES = {"scene": "ingest"}
 TOP_LEVEL = ("name", "description")
+
+
+# --- declared ranges (field metadata) ---------------------------------------------------------
+
+def between(lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
+            hi_open: bool = False, key: bool = True) -> dict:
+    """Field metadata: the value must lie in [lo, hi] (open ends with lo_open / hi_open)."""
+    return {"range": (lo, hi, lo_open, hi_open), "key": key}
+
+
+def positive(key: bool = True) -> dict:
+    return between(0, None, lo_open=True, key=key)
+
+
+def non_negative(key: bool = True) -> dict:
+    return between(0, None, key=key)
+
+
+def unit(key: bool = True) -> dict:
+    """A fraction or probability: [0, 1]."""
+    return between(0, 1, key=key)
+
+
+def describe_range(rng: tuple) -> str:
+    lo, hi, lo_open, hi_open = rng
+    if lo is not None and hi is not None:
+        return f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+    if lo is not None:
+        return f"{'>' if lo_open else '>='} {lo:g}"
+    if hi is not None:
+        return f"{'<' if hi_open else '<='} {hi:g}"
+    return "any"
+
+
+def _check_range(value: Any, rng: tuple, where: str) -> None:
+    lo, hi, lo_open, hi_open = rng
+    items = value if isinstance(value, (list, tuple)) else [value]
+    for v in items:
+        if not isinstance(v, (int, float)) or isinstance(v, bool):
+            continue
+        bad = (lo is not None and (v < lo or (lo_open and v == lo))) or \
+              (hi is not None and (v > hi or (hi_open and v == hi)))
+        if bad:
+            raise ConfigError(f"{where}: {value!r} is out of range; expected {describe_range(rng)}")
 
 
 class ConfigError(Exception):
@@ -48,22 +100,29 @@ def load_config(path: str | Path) -> Config:
     path = Path(path)
     if not path.exists():
         raise ConfigError(f"config file {path} does not exist")
+    if not path.is_file():
+        raise ConfigError(f"config {path} is not a file")
     try:
         raw = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read: {getattr(exc, 'strerror', None) or exc}") from None
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: expected a mapping of sections, got {type(raw).__name__}")
     name = str(raw.pop("name", path.stem))
     description = str(raw.pop("description", ""))
     sections: dict[str, dict[str, Any]] = {}
     for section, values in raw.items():
-        stage = SECTION_ALIASES.get(section, section)
+        if not isinstance(section, str):
+            raise ConfigError(f"{path}: section name {section!r} is not a string")
         if values is None:
             values = {}
         if not isinstance(values, dict):
             raise ConfigError(f"{path}: section {section!r} must be a mapping of params")
-        sections.setdefault(stage, {}).update(values)
+        sections.setdefault(section, {}).update(values)
+    if not name or "/" in name or name.startswith("."):
+        raise ConfigError(f"{path}: name {name!r} must be a plain folder name (no '/', not starting with '.')")
     return Config(path, name, sections, description)
 
 
@@ -149,6 +208,8 @@ def coerce(value: Any, tp: Any, where: str) -> Any:
         raise ConfigError(f"{where}: expected an integer, got {value!r}")
     if tp is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
+            if not math.isfinite(float(value)):
+                raise ConfigError(f"{where}: expected a finite number, got {value!r}")
             return float(value)
         raise ConfigError(f"{where}: expected a number, got {value!r}")
     if tp is str:
@@ -157,17 +218,66 @@ def coerce(value: Any, tp: Any, where: str) -> Any:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             return str(value)
         raise ConfigError(f"{where}: expected a string, got {value!r}")
+    if dataclasses.is_dataclass(tp):
+        if isinstance(value, tp):
+            return value
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a mapping of {tp.__name__} params, got {value!r}")
+        return build_params(tp, value, where)
     if isinstance(tp, type) and isinstance(value, tp):
         return value
     raise ConfigError(f"{where}: {value!r} does not match {_type_name(tp)}")
 
 
+def build_params(cls: type, given: dict[str, Any], where: str, base: Any = None) -> Any:
+    """An instance of the Params dataclass `cls` from `given` (nested mappings for nested params),
+    over the defaults (or over `base`, an instance), every value checked."""
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = [k for k in given if k not in fields]
+    if unknown:
+        raise ConfigError(f"unknown key {where}.{unknown[0]}; valid keys of {where}: {', '.join(fields)}")
+    kwargs = {}
+    for k, v in given.items():
+        tp = hints.get(k, Any)
+        if dataclasses.is_dataclass(tp) and isinstance(v, dict):
+            current = getattr(base, k) if base is not None else _default(fields[k])
+            kwargs[k] = build_params(tp, v, f"{where}.{k}", current)
+        else:
+            kwargs[k] = coerce(v, tp, f"{where}.{k}")
+    try:
+        params = dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+    check_values(params, where)
+    return params
+
+
+def _default(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None
+
+
+def check_values(params: Any, where: str) -> None:
+    """Finiteness and declared ranges of every field (defaults included), nested params too."""
+    for f in dataclasses.fields(params):
+        value = getattr(params, f.name)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"{where}.{f.name}: expected a finite number, got {value!r}")
+        rng = f.metadata.get("range")
+        if rng is not None:
+            _check_range(value, rng, f"{where}.{f.name}")
+
+
 def parse_override(text: str) -> tuple[str, str, Any]:
+    """'stage.param=value' -> (stage section, param — dotted for nested params —, value)."""
     if "=" not in text or "." not in text.split("=", 1)[0]:
         raise ConfigError(f"--set {text!r}: expected stage.param=value (e.g. confidence.tau1=0.5)")
     lhs, rhs = text.split("=", 1)
     stage, param = lhs.strip().split(".", 1)
-    stage = SECTION_ALIASES.get(stage, stage)
     try:
         value = yaml.safe_load(rhs) if rhs.strip() else ""
     except yaml.YAMLError:
@@ -175,35 +285,45 @@ def parse_override(text: str) -> tuple[str, str, Any]:
     return stage, param.strip(), value
 
 
+def _set_nested(values: dict, dotted: str, value: Any) -> None:
+    parts = dotted.split(".")
+    for p in parts[:-1]:
+        nxt = values.get(p)
+        if not isinstance(nxt, dict):
+            nxt = {}
+            values[p] = nxt
+        values = nxt
+    values[parts[-1]] = value
+
+
 def resolve_params(graph: Graph, config: Config, overrides: list[str] | tuple[str, ...] = ()) -> dict[str, Any]:
     """A Params instance per stage of the graph, from defaults, the config and `--set` overrides."""
-    values: dict[str, dict[str, Any]] = {s: dict(v) for s, v in config.sections.items()}
+    import copy
+
+    project = graph.project
+    values: dict[str, dict[str, Any]] = {}
+    for sec, v in config.sections.items():
+        values.setdefault(project.stage_of(sec), {}).update(copy.deepcopy(v))
     for text in overrides:
         stage, param, value = parse_override(text)
-        values.setdefault(stage, {})[param] = value
+        _set_nested(values.setdefault(project.stage_of(stage), {}), param, value)
     known = set(graph.names) | set(graph.skipped)
     for stage in values:
         if stage not in known:
-            raise ConfigError(f"{config.path}: unknown section {stage!r}; valid sections: "
-                              f"{', '.join(['scene'] + [n for n in graph.names if n != 'ingest'])}")
+            raise ConfigError(f"{config.path}: unknown section {project.section(stage)!r}; valid sections: "
+                              f"{', '.join(project.section(n) for n in graph.names)}")
     resolved: dict[str, Any] = {}
     for name, spec in graph.stages.items():
-        cls = spec.params_cls
-        hints = typing.get_type_hints(cls)
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        given = values.get(name, {})
-        section = "scene" if name == "ingest" else name
-        unknown = [k for k in given if k not in fields]
-        if unknown:
-            raise ConfigError(f"{config.path}: unknown key {section}.{unknown[0]}; valid keys of "
-                              f"{section}: {', '.join(fields)}")
-        kwargs = {k: coerce(v, hints.get(k, Any), f"{section}.{k}") for k, v in given.items()}
+        section = project.section(name)
         try:
-            params = cls(**kwargs)
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"{config.path}: section {section}: {exc}") from None
+            params = build_params(spec.params_cls, values.get(name, {}), section)
+        except ConfigError as exc:
+            raise ConfigError(f"{config.path}: {exc}") from None
         check = getattr(spec.module, "check_params", None)
         if check is not None:
-            check(params)
+            try:
+                check(params)
+            except (ValueError, TypeError, StageError) as exc:
+                raise ConfigError(f"{config.path}: {exc}") from None
         resolved[name] = params
     return resolved

@@ -10,7 +10,8 @@ from pathlib import Path
 from types import ModuleType
 from typing import Callable
 
-from .keys import file_source_hash
+from .keys import Closure, CodeIndex
+from .project import Project, load_project
 
 
 class GraphError(Exception):
@@ -25,7 +26,7 @@ class StageSpec:
     inputs: tuple[str, ...]
     params_cls: type
     source_path: Path
-    source_hash: str
+    reads_ground_truth: bool = False
 
     @property
     def run(self) -> Callable:
@@ -50,18 +51,22 @@ def _load_stage(package: str, name: str) -> StageSpec:
         raise GraphError(f"{module.__file__}: Params must be a frozen dataclass")
     path = Path(module.__file__)
     return StageSpec(name, module, int(module.VERSION), tuple(module.INPUTS), module.Params,
-                     path, file_source_hash(path))
+                     path, bool(getattr(module, "READS_GROUND_TRUTH", False)))
 
 
 class Graph:
-    def __init__(self, stages: dict[str, StageSpec], skipped: dict[str, str] | None = None):
+    def __init__(self, stages: dict[str, StageSpec], skipped: dict[str, str] | None = None,
+                 project: Project | None = None):
         self.stages = stages  # in topological order
         self.skipped = skipped or {}
+        self.project = project
+        self._code: CodeIndex | None = None
 
     @classmethod
-    def load(cls, package: str = "stages") -> "Graph":
-        registry = importlib.import_module(package)
-        order = tuple(getattr(registry, "ORDER"))
+    def load(cls, package: str | Project | None = None) -> "Graph":
+        project = package if isinstance(package, Project) else load_project(package)
+        package = project.package
+        order = project.order
         stages: dict[str, StageSpec] = {}
         skipped: dict[str, str] = {}
         for name in order:
@@ -80,7 +85,23 @@ class Graph:
                 skipped[name] = f"needs {', '.join(absent)}"
                 continue
             stages[name] = spec
-        return cls(stages, skipped)
+        return cls(stages, skipped, project)
+
+    def use_code_index(self, index: CodeIndex) -> None:
+        self._code = index
+
+    def code_index(self) -> CodeIndex:
+        if self._code is None:
+            self._code = CodeIndex(self.project.root, self.project.first_party)
+        return self._code
+
+    def closure(self, name: str) -> Closure:
+        """The first-party code `name` runs (pipeline/keys.py says what that covers)."""
+        return self.code_index().closure(self[name].module.__name__)
+
+    def libraries(self, name: str) -> dict[str, str]:
+        p = self.project
+        return self.closure(name).libraries(p.numerics, p.always_libraries)
 
     def __contains__(self, name: str) -> bool:
         return name in self.stages

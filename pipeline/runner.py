@@ -26,14 +26,12 @@ import numpy as np
 
 from .config import Config, load_config, resolve_params
 from .graph import Graph
-from .keys import FileFingerprints, canonical_json, stage_key
+from .keys import KEY_SCHEME, CodeIndex, FileFingerprints, canonical_json, code_changes, stage_key
 from .progress import ProgressUI, format_table
 from .stage import Context, Inputs, Outputs, StageError, key_params
 from .store import Store, cache_root, outputs_root
 
 PUBLISHED_PREFIX = "published__"
-LIBRARIES = ("numpy", "torch", "zarr", "open3d-cpu", "pycolmap", "opencv-python-headless", "scipy",
-             "transformers", "gsplat")
 
 
 class RunError(Exception):
@@ -48,6 +46,8 @@ class Planned:
     key_params: dict
     input_keys: dict[str, str]
     files: list[str]
+    code: dict[str, str] = field(default_factory=dict)
+    libraries: dict[str, str] = field(default_factory=dict)
 
 
 @dataclass
@@ -80,16 +80,6 @@ class RunResult:
         return [r.name for r in self.results if r.action == "ran"]
 
 
-def _library_versions() -> dict[str, str]:
-    out = {}
-    for lib in LIBRARIES:
-        try:
-            out[lib] = importlib.metadata.version(lib)
-        except importlib.metadata.PackageNotFoundError:
-            pass
-    return out
-
-
 def _code_version() -> str:
     try:
         version = importlib.metadata.version("econsg")
@@ -105,6 +95,12 @@ def _code_version() -> str:
     except (OSError, subprocess.SubprocessError):
         pass
     return version
+
+
+def _code_hash(code: dict[str, str]) -> str:
+    import hashlib
+
+    return hashlib.sha256(canonical_json(code).encode()).hexdigest()
 
 
 class _PeakRSS:
@@ -137,24 +133,44 @@ def _fmt(value: Any) -> str:
     return canonical_json(value) if not isinstance(value, str) else value
 
 
+def _param_changes(old: Any, new: Any, prefix: str = "") -> list[tuple[str, Any, Any]]:
+    """(dotted name, old, new) for every leaf param that differs, nested params included."""
+    out = []
+    for k in sorted(set(old) | set(new)):
+        a, b = old.get(k, "<absent>"), new.get(k, "<absent>")
+        if isinstance(a, dict) and isinstance(b, dict):
+            out.extend(_param_changes(a, b, f"{prefix}{k}."))
+        elif canonical_json(a if not isinstance(a, tuple) else list(a)) != canonical_json(b):
+            out.append((f"{prefix}{k}", a, b))
+    return out
+
+
 class Session:
     """A config resolved against the graph: params and keys of every stage, and the store."""
 
     def __init__(self, config_path: str | Path, overrides: Iterable[str] = (), package: str | None = None,
                  cache: Path | None = None, outputs: Path | None = None):
-        self.graph = Graph.load(package or os.environ.get("ECONSG_STAGES", "stages"))
+        self.graph = Graph.load(package)
+        self.project = self.graph.project
         self.config: Config = load_config(config_path)
         self.overrides = list(overrides)
         self.params = resolve_params(self.graph, self.config, self.overrides)
         self.cache = Path(cache) if cache else cache_root()
         self.outputs_dir = (Path(outputs) if outputs else outputs_root()) / self.config.name
-        self.store = Store(self.cache, self.config.name)
+        self.store = Store(self.cache, self.config.name, self.project.frame_dims)
         self.fingerprints = FileFingerprints(self.cache / ".fingerprints.json")
+        self.graph.use_code_index(CodeIndex(self.project.root, self.project.first_party,
+                                            self.cache / ".code-index.json"))
         self.plan: dict[str, Planned] = {}
         for name, spec in self.graph.stages.items():
             params = self.params[name]
             kp = key_params(params)
             inputs = {i: self.plan[i].key for i in spec.inputs}
+            try:
+                code = self.graph.closure(name).code
+            except (OSError, SyntaxError, ValueError) as exc:
+                raise RunError(f"{name}: cannot read the code it runs: {exc}") from None
+            libraries = self.graph.libraries(name)
             files = []
             try:
                 raw = spec.raw_inputs(params)
@@ -165,9 +181,10 @@ class Session:
                     files.append(self.fingerprints.content_hash(p))
                 except OSError as exc:
                     raise RunError(f"{name}: cannot read raw input {p}: {exc.strerror or exc}") from None
-            key = stage_key(name, spec.version, spec.source_hash, kp, inputs, files)
-            self.plan[name] = Planned(name, key, params, kp, inputs, files)
+            key = stage_key(name, spec.version, code, kp, inputs, files, libraries)
+            self.plan[name] = Planned(name, key, params, kp, inputs, files, code, libraries)
         self.fingerprints.save()
+        self.graph.code_index().save()
 
     @property
     def scene(self) -> str:
@@ -191,27 +208,27 @@ class Session:
         spec = self.graph[name]
         planned = self.plan[name]
         old = self.store.read_attrs(name, old_key)
-        section = "scene" if name == "ingest" else name
+        section = self.project.section(name)
+        if old.get("key_scheme") != KEY_SCHEME:
+            return [f"key scheme {old.get('key_scheme')} -> {KEY_SCHEME} (the caching rule changed)"]
         reasons = []
         if old.get("version") != spec.version:
             reasons.append(f"VERSION {old.get('version')} -> {spec.version}")
-        if old.get("source_hash") != spec.source_hash:
-            rel = os.path.relpath(spec.source_path, Path.cwd())
-            reasons.append(f"source of {rel} changed")
+        reasons.extend(code_changes(old.get("code", {}), planned.code))
+        old_libs = old.get("key_libraries", {})
+        for lib in sorted(set(old_libs) | set(planned.libraries)):
+            if old_libs.get(lib) != planned.libraries.get(lib):
+                reasons.append(f"library {lib} {old_libs.get(lib, '<absent>')} -> {planned.libraries.get(lib, '<absent>')}")
         old_params = old.get("key_params", {})
-        for k in sorted(set(old_params) | set(planned.key_params)):
-            a, b = old_params.get(k, "<absent>"), planned.key_params.get(k, "<absent>")
-            if canonical_json(a if not isinstance(a, tuple) else list(a)) != canonical_json(b):
-                reasons.append(f"params changed: {section}.{k} {_fmt(a)} -> {_fmt(b)}")
+        for k, a, b in _param_changes(old_params, planned.key_params):
+            reasons.append(f"params changed: {section}.{k} {_fmt(a)} -> {_fmt(b)}")
         old_inputs = old.get("input_keys", {})
         for i, k in planned.input_keys.items():
             if old_inputs.get(i) != k:
                 reasons.append(f"input {i} changed")
         if old.get("files", []) != planned.files:
             reasons.append("raw input files changed")
-        if old.get("key_scheme") not in (None, 1) or not reasons:
-            reasons.append("key scheme changed")
-        return reasons
+        return reasons or ["key changed"]
 
     # running ---------------------------------------------------------------------------------
     def select(self, until: str | None = None, only: str | None = None) -> list[str]:
@@ -269,40 +286,40 @@ class Session:
                         self._republish(name, planned.key)
                         results.append(StageResult(name, "cached", time.perf_counter() - t0, planned.key))
                         continue
-                    self._run_stage(name, planned, ui, variant, device, threads,
-                                    {r.name: r.action for r in results})
+                    self._run_stage(name, planned, ui, variant, device, threads)
                     results.append(StageResult(name, "ran", time.perf_counter() - t0, planned.key))
         return RunResult(self.scene, results)
 
     def _open_inputs(self, name: str) -> Inputs:
-        artifacts = {}
+        """The declared INPUTS of `name` (fenced from ground truth unless it may read it) and the
+        provenance attributes of all its ancestors."""
+        spec = self.graph[name]
+        artifacts, provenance = {}, {}
         for a in self.graph.ancestors(name):
             key = self.plan[a].key
             if not self.store.exists(a, key):
                 raise RunError(f"{name}: its input {a} is missing for this config "
                                f"(run `econsg run {self.config.path} --until {a}` first)")
-            artifacts[a] = self.store.open(a, key)
-        return Inputs(artifacts)
+            if a in spec.inputs:
+                artifacts[a] = self.store.open(a, key)
+            provenance[a] = self.store.read_attrs(a, key)
+        return Inputs(artifacts, reader=name, provenance=provenance, ground_truth=spec.reads_ground_truth,
+                      declared=spec.inputs)
 
     def _resolve_device(self, device: str) -> str:
-        if device != "auto":
-            return device
-        try:
-            import torch
-
-            return "cuda" if torch.cuda.is_available() else "cpu"
-        except ImportError:
-            return "cpu"
+        resolve = self.project.resolve_device
+        if resolve is None:
+            return "cpu" if device == "auto" else device
+        return resolve(device)
 
     def _run_stage(self, name: str, planned: Planned, ui: ProgressUI, variant: str, device: str,
-                   threads: int | None, actions: dict[str, str]) -> None:
+                   threads: int | None) -> None:
         spec = self.graph[name]
         inputs = self._open_inputs(name)
         ui.stage = name
         ui.log(f"[bold cyan]>[/] {name} running (key {planned.key[:12]})")
         ctx = Context(device=self._resolve_device(device), threads=threads, progress_factory=ui.factory,
                       log=lambda msg: ui.log(f"  {name}: {msg}"), scene=self.scene)
-        ctx.stage_actions = dict(actions)
         started = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
         t0 = time.perf_counter()
         with _PeakRSS() as rss:
@@ -315,12 +332,12 @@ class Session:
             for fname, data in outputs.files.items():
                 outputs.add(PUBLISHED_PREFIX + fname, np.frombuffer(data, dtype=np.uint8), ("byte",))
             attrs = {
-                "stage": name, "key": planned.key, "key_scheme": 1, "version": spec.version,
+                "stage": name, "key": planned.key, "key_scheme": KEY_SCHEME, "version": spec.version,
                 "params": dataclasses.asdict(planned.params), "key_params": planned.key_params,
                 "input_keys": planned.input_keys, "files": planned.files,
-                "source_hash": spec.source_hash, "code_version": _code_version(),
-                "libraries": _library_versions(), "device": ctx.device, "started": started,
-                "published": sorted(outputs.files),
+                "code": planned.code, "source_hash": _code_hash(planned.code), "code_version": _code_version(),
+                "key_libraries": planned.libraries, "libraries": planned.libraries,
+                "device": ctx.device, "started": started, "published": sorted(outputs.files),
             }
             # the stage's own figures first, provenance on top so a stage cannot overwrite it
             self.store.write(name, planned.key, outputs, attrs={**attrs, "duration_s": 0.0,

@@ -16,7 +16,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from .stage import FRAME_DIMS, Array, ArtifactView, Outputs, Stream
+from .stage import GROUND_TRUTH_ATTR, Array, ArtifactView, Outputs, Stream
 
 LATEST = "latest"
 
@@ -54,10 +54,11 @@ def _pid_alive(pid: int) -> bool:
 
 
 class Store:
-    def __init__(self, root: Path, scene: str):
+    def __init__(self, root: Path, scene: str, frame_dims: tuple[str, ...] = ()):
         self.root = Path(root)
         self.scene = scene
         self.scene_dir = self.root / scene
+        self.frame_dims = tuple(frame_dims)  # leading dims stored one frame per chunk
 
     # paths -----------------------------------------------------------------------------------
     def stage_dir(self, stage: str) -> Path:
@@ -139,7 +140,8 @@ class Store:
             for name, spec in outputs.arrays.items():
                 self._write_array(group, name, spec, progress)
             extra = finalize() if finalize else {}
-            group.attrs.update(_jsonable({**outputs.attrs, **attrs, **extra}))
+            group.attrs.update(_jsonable({**outputs.attrs, **attrs, **extra,
+                                          GROUND_TRUTH_ATTR: outputs.ground_truth_names()}))
             if final.exists():
                 if replace:
                     trash = final.parent / f".tmp-old-{key}-{os.getpid()}.zarr"
@@ -155,11 +157,10 @@ class Store:
             raise
         return final
 
-    @staticmethod
-    def _chunks(shape: tuple[int, ...], dims: tuple[str, ...], chunks: tuple[int, ...] | None):
+    def _chunks(self, shape: tuple[int, ...], dims: tuple[str, ...], chunks: tuple[int, ...] | None):
         if chunks:
             return chunks
-        if shape and dims and dims[0] in FRAME_DIMS and len(shape) > 1:
+        if shape and dims and dims[0] in self.frame_dims and len(shape) > 1:
             return (1,) + tuple(max(1, s) for s in shape[1:])
         return "auto"
 

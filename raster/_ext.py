@@ -25,8 +25,12 @@ from torch import Tensor
 from raster.reference import rasterize_torch_tiles
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-SOURCES = [ROOT / "raster" / "csrc" / "rasterize.cpp", ROOT / "raster" / "csrc" / "losses.cpp",
-           ROOT / "raster" / "csrc" / "project.cpp", ROOT / "raster" / "csrc" / "sh.cpp"]
+# Literals, read by the cache keys without importing this module (pipeline/keys.py): every stage
+# whose code reaches this module has these sources and flags in its key.
+NATIVE_SOURCES = ("csrc/rasterize.cpp", "csrc/losses.cpp", "csrc/project.cpp", "csrc/sh.cpp", "csrc/threads.h")
+NATIVE_FLAGS = ("-O3", "-march=native", "-pthread")
+NATIVE_LDFLAGS = ("-pthread",)
+SOURCES = [ROOT / "raster" / s for s in NATIVE_SOURCES if s.endswith(".cpp")]
 NAME = "econsg_raster_ext"
 
 
@@ -69,8 +73,8 @@ def build(verbose: bool = False):
         name=NAME,
         sources=[str(s) for s in SOURCES],
         build_directory=str(BUILD_DIR),
-        extra_cflags=["-O3", "-march=native", "-pthread"],
-        extra_ldflags=["-pthread"],
+        extra_cflags=list(NATIVE_FLAGS),
+        extra_ldflags=list(NATIVE_LDFLAGS),
         is_python_module=False,
         verbose=verbose,
     )

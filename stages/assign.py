@@ -24,10 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocols.metrics import confusion_matrix, scores_from_confusion
 from pipeline.stage import Context, Inputs, Outputs, StageError
 
-VERSION = 1
+VERSION = 2
 INPUTS = ("ingest", "features", "vote", "prompt")
 
 
@@ -73,12 +72,6 @@ def _reach_kernel(band: float) -> np.ndarray | None:
     r = int(np.ceil(band))
     yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
     return ((yy * yy + xx * xx) <= band * band).astype(np.uint8)
-
-
-def miou(gt: np.ndarray, pred: np.ndarray, num_classes: int) -> float:
-    """mIoU over the classes present in gt (protocols.metrics), unlabelled gt ignored."""
-    conf, unpredicted = confusion_matrix(gt, pred, num_classes)
-    return scores_from_confusion(conf, unpredicted).miou
 
 
 def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
@@ -155,10 +148,5 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
                      num_masks_used=num_masks_used, fallback=params.fallback,
                      # `econsg show CONFIG assign labels --png`: raw VLM labels and GT beside Y
                      show_beside={"labels": ["features/labels", "ingest/labels"]})
-    if ingest.attrs.get("has_labels", False) and train:
-        gt = ingest["labels"]
-        gt_train = np.stack([np.asarray(gt[v]) for v in train])
-        raw_train = np.stack([upsample_labels(np.asarray(raw[v]), scale, H, W) for v in train])
-        out.attrs["miou_2d_raw"] = miou(gt_train, raw_train, num_classes)
-        out.attrs["miou_2d_crr"] = miou(gt_train, Y[train], num_classes)
+    # how good Y is against the ground truth is evaluate's question (miou_2d_raw / miou_2d_crr)
     return out

@@ -23,7 +23,7 @@ import numpy as np
 from pipeline.stage import Context, Inputs, Outputs, StageError
 
 VERSION = 1
-INPUTS = ("features", "fuse", "assign")
+INPUTS = ("ingest", "features", "fuse", "assign")
 
 
 @dataclass(frozen=True)
@@ -95,14 +95,14 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
         raise StageError(f"autoencoder.latent_dim: expected one of {LATENT_DIMS}, got {params.latent_dim}")
     if params.mode not in ("3d", "2d"):
         raise StageError(f"autoencoder.mode: expected '3d' or '2d', got {params.mode!r}")
-    features, fuse, assign = (inputs[s] for s in INPUTS)
+    ingest, features, fuse, assign = (inputs[s] for s in INPUTS)
     T = np.asarray(features["text_embeddings"][...], np.float32)
     M = np.asarray(fuse["features"][...], np.float32)
     observed = np.asarray(fuse["observed"][...], bool)
     if M.shape[1] != T.shape[1]:
         raise StageError(f"fuse.features: feature dim {M.shape[1]} differs from features.text_embeddings {T.shape[1]}")
     table = np.asarray(assign["features"][...])
-    train = np.asarray(inputs["ingest"]["train"][...], np.int64) if "ingest" in inputs else np.arange(assign["labels"].shape[0])
+    train = np.asarray(ingest["train"][...], np.int64)
     if params.mode == "3d":
         if not observed.any():
             raise StageError("fuse.observed: no SfM point saw a CRR feature; nothing to train the autoencoder on")

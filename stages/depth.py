@@ -24,7 +24,7 @@ import numpy as np
 from pipeline.stage import Context, Inputs, Outputs, StageError
 
 VERSION = 1
-INPUTS = ("ingest", "splat_rgb")
+INPUTS = ("ingest", "sfm", "splat_rgb")
 
 SOURCES = ("auto", "dataset", "render", "patchmatch")
 
@@ -232,8 +232,6 @@ def _patchmatch_depth(params: Params, inputs: Inputs, ingest, ctx: Context, tmp:
     import cv2
     import pycolmap
 
-    if "sfm" not in inputs:
-        raise StageError("depth.source: 'patchmatch' needs the sfm artifact (points and tracks) among the inputs")
     train = np.asarray(ingest.np("train"), dtype=np.int64)
     height, width = ingest["images"].shape[1:3]
     dense = patchmatch_workspace(ingest, inputs["sfm"], train, tmp)

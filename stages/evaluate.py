@@ -2,9 +2,11 @@
 
 On the test views: the global confusion matrix of the rendered labels against the ground truth
 over the classes present in the ground truth, unlabelled pixels ignored (`protocols.metrics`),
-giving per-class IoU / accuracy, `miou`, `macc`; `psnr` of the rendered colour. From upstream
-attributes: `miou_2d_raw` / `miou_2d_crr` (train views, `assign`), `num_gaussians`, `latent_dim`,
-and `timings_s`, the recorded duration of every upstream stage. Published as `metrics.json` with
+giving per-class IoU / accuracy, `miou`, `macc`; `psnr` of the rendered colour. On the train
+views: `miou_2d_raw` (the VLM's labels, `features`) and `miou_2d_crr` (CRR's, `assign`) against
+the ground truth, the vocabulary matched to the ground truth's classes by name. From upstream
+attributes: `num_gaussians`, `latent_dim`, and `timings_s`, the recorded duration of every
+upstream stage (their provenance). This stage reads ground truth: it is its job. Published as `metrics.json` with
 exactly DESIGN.md's keys (ratios in [0, 1]) plus `class_iou` {class name: IoU} for the classes
 present. A metric that needs what the scene lacks (labels) is left out, never zero, and the
 `metrics_absent` attribute says why.
@@ -22,8 +24,9 @@ import numpy as np
 from pipeline.stage import Context, Inputs, Outputs, StageError
 from protocols.metrics import confusion_matrix, psnr, scores_from_confusion
 
-VERSION = 1
+VERSION = 2
 INPUTS = ("ingest", "features", "assign", "splat_rgb", "splat_semantic", "render")
+READS_GROUND_TRUTH = True
 PSNR_CAP_DB = 100.0
 METRIC_KEYS = ("miou", "macc", "psnr", "miou_2d_raw", "miou_2d_crr", "timings_s", "num_gaussians", "latent_dim")
 
@@ -76,6 +79,36 @@ def confusion_on_test_views(ingest, render, pred_names: list[str], gt_names: lis
     return conf, missed
 
 
+def _upsample(labels: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Nearest upsampling of a feature-resolution label map (cell (v // s, u // s)) to `shape`."""
+    if labels.shape == shape:
+        return labels
+    rows = np.minimum(np.arange(shape[0]) * labels.shape[0] // shape[0], labels.shape[0] - 1)
+    cols = np.minimum(np.arange(shape[1]) * labels.shape[1] // shape[1], labels.shape[1] - 1)
+    return labels[np.ix_(rows, cols)]
+
+
+def train_view_miou(ingest, labels, pred_names: list[str], gt_names: list[str], scale: int = 1) -> float | None:
+    """mIoU of a stack of train-view label maps (vocabulary indices, at image or feature
+    resolution) against the ground truth, classes matched by name; None without labelled pixels."""
+    train = np.asarray(ingest["train"][...], dtype=np.int64)
+    lookup = prediction_to_gt_index(pred_names, gt_names)
+    C = len(gt_names)
+    conf = np.zeros((C, C), dtype=np.int64)
+    missed = np.zeros(C, dtype=np.int64)
+    for v in train:
+        gt = np.asarray(ingest["labels"][int(v)], dtype=np.int64)
+        pred = _upsample(np.asarray(labels[int(v)], dtype=np.int64), gt.shape)
+        valid = (pred >= 0) & (pred < len(lookup))
+        pred_gt = np.where(valid, lookup[np.clip(pred, 0, len(lookup) - 1)], -1)
+        c, m = confusion_matrix(gt, pred_gt, C)
+        conf += c
+        missed += m
+    if conf.sum() + missed.sum() == 0:
+        return None
+    return float(scores_from_confusion(conf, missed).miou)
+
+
 def psnr_on_test_views(ingest, render) -> tuple[float, np.ndarray]:
     """Mean over test views of per-view PSNR (each capped at PSNR_CAP_DB), and the per-view values."""
     import cv2
@@ -96,8 +129,8 @@ def psnr_on_test_views(ingest, render) -> tuple[float, np.ndarray]:
 def timings(inputs: Inputs) -> dict[str, float]:
     """The recorded duration (seconds) of every upstream stage, ancestors included."""
     out = {}
-    for name in inputs:
-        d = inputs[name].attrs.get("duration_s")
+    for name, attrs in inputs.provenance().items():
+        d = attrs.get("duration_s")
         if d is not None:
             out[name] = round(float(d), 3)
     return out
@@ -145,11 +178,14 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     else:
         absent["psnr"] = "splat_rgb recorded no test_psnr"
 
-    for k in ("miou_2d_raw", "miou_2d_crr"):
-        if assign.attrs.get(k) is not None:
-            metrics[k] = float(assign.attrs[k])
+    has_train_labels = bool(ingest.attrs.get("has_labels", False)) and len(ingest.np("train")) > 0
+    for k, labels, scale in (("miou_2d_raw", features["labels"], int(features.attrs.get("feature_scale", 1))),
+                             ("miou_2d_crr", assign["labels"], 1)):
+        value = train_view_miou(ingest, labels, pred_names, gt_names, scale) if has_train_labels else None
+        if value is not None:
+            metrics[k] = value
         else:
-            absent[k] = "assign recorded none (no ground-truth labels on the train views)"
+            absent[k] = "no ground-truth labels on the train views"
 
     if "latents" in splat_sem:
         metrics["num_gaussians"] = int(splat_sem["latents"].shape[0])

@@ -23,6 +23,8 @@ from pipeline.stage import Context, Inputs, Outputs, StageError
 
 VERSION = 1
 INPUTS = ("ingest",)
+# the `simulated` backend builds its features from the ground-truth labels (and only it reads them)
+READS_GROUND_TRUTH = True
 
 
 @dataclass(frozen=True)
@@ -53,6 +55,9 @@ class Params:
     """Precomputed backend: folder of per-view .npy/.npz files (sorted = ingest order); files enter the key."""
     text_embeddings: str = field(default="", metadata={"key": False})
     """Precomputed backend: [K, D] .npy of the vocabulary's embeddings; default features_dir/text_embeddings.npy."""
+    precomputed_source: str = ""
+    """Precomputed backend: what made the feature files (e.g. 'OpenSeg ViT-L/14'), as the report
+    states it; empty = the report says the config does not tell."""
     seed: int = 0
     """Seed of the simulated corruptions (each view draws from (seed, view))."""
     boundary_blur: float = 1.5
@@ -218,4 +223,6 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
                      feature_scale=scale, temperature=float(params.temperature),
                      text_encoder=encoder.name if params.backend != "precomputed" else "precomputed",
                      num_classes=len(names))
+    if params.backend == "precomputed":
+        out.attrs["precomputed_source"] = params.precomputed_source
     return out

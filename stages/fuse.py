@@ -15,7 +15,7 @@ import numpy as np
 from pipeline.stage import Context, Inputs, Outputs, StageError
 
 VERSION = 1
-INPUTS = ("ingest", "sfm", "depth", "assign")
+INPUTS = ("ingest", "sfm", "depth", "features", "assign")
 
 
 @dataclass(frozen=True)
@@ -100,7 +100,7 @@ class FeatureFusion:
 
 
 def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
-    ingest, sfm, depth, assign = (inputs[s] for s in INPUTS)
+    ingest, sfm, depth, features, assign = (inputs[s] for s in INPUTS)
     points = np.asarray(sfm["points"][...], np.float64)
     if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
         raise StageError(f"sfm.points: expected a non-empty (point, 3) array, got {points.shape}")
@@ -110,10 +110,7 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     if len(track_ptr) != len(points) + 1:
         raise StageError(f"sfm.track_ptr: expected {len(points) + 1} entries (points + 1), got {len(track_ptr)}")
     table = np.asarray(assign["features"][...])
-    if "features" in inputs and "text_embeddings" in inputs["features"]:
-        num_classes = int(inputs["features"]["text_embeddings"].shape[0])
-    else:
-        num_classes = len(ingest.strings("class_names"))
+    num_classes = int(features["text_embeddings"].shape[0])
     W, H = int(ingest.attrs["width"]), int(ingest.attrs["height"])
     track_point = np.repeat(np.arange(len(points)), np.diff(track_ptr))
     track_pix = _pixel(track_xy)

@@ -117,7 +117,7 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     depth = scene.depth if scene.depth is not None else np.full((n, h, w), np.nan, np.float32)
     labels = scene.labels if scene.labels is not None else np.full((n, h, w), -1, np.int16)
     out.add("depth", depth.astype(np.float32), ("view", "y", "x"))
-    out.add("labels", labels.astype(np.int16), ("view", "y", "x"))
+    out.add("labels", labels.astype(np.int16), ("view", "y", "x"), ground_truth=True)
     out.add("class_names", np.array(scene.class_names, dtype=str), ("class",))
     out.add("train", train, ("train_view",))
     out.add("test", test, ("test_view",))

@@ -16,7 +16,7 @@ from pipeline.stage import Context, Inputs, Outputs, StageError
 from semantic.text import CANONICAL_NEGATIVES
 
 VERSION = 1
-INPUTS = ("ingest", "splat_rgb", "splat_semantic", "autoencoder")
+INPUTS = ("ingest", "features", "splat_rgb", "splat_semantic", "autoencoder")
 
 
 @dataclass(frozen=True)
@@ -41,19 +41,16 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     from semantic.relevancy import argmax_labels, lerf_relevancy
     from semantic.rendering import Camera, Geometry, render_channels, render_rgb
 
-    ingest, rgb_art, sem, ae = (inputs[s] for s in INPUTS)
+    ingest, features, rgb_art, sem, ae = (inputs[s] for s in INPUTS)
     scene = scene_arrays(rgb_art, sem)
     t = lambda n: torch.as_tensor(scene[n])  # noqa: E731
     geom = Geometry.from_raw(t("means"), t("log_scales"), t("quats"), t("opacity_logits"))
     latents = torch.as_tensor(np.asarray(sem["latents"][...], np.float32))
     if latents.shape[0] != geom.means.shape[0]:
         raise StageError(f"splat_semantic.latents: {latents.shape[0]} rows but the scene has {geom.means.shape[0]} Gaussians")
-    space = FieldSpace.from_artifacts(sem, ae, inputs["features"] if "features" in inputs else None,
-                                     params.text_encoder)
+    space = FieldSpace.from_artifacts(sem, ae, features, params.text_encoder)
     if space.encoder is None:
-        if "features" not in inputs:
-            raise StageError("render: a full-dimension field needs the features artifact (text embeddings T)")
-        text = torch.as_tensor(np.asarray(inputs["features"]["text_embeddings"][...], np.float32))
+        text = torch.as_tensor(np.asarray(features["text_embeddings"][...], np.float32))
     else:
         text = torch.as_tensor(np.asarray(ae["text_latents"][...], np.float32))
     negatives = space.negatives(params.canonical_negatives)

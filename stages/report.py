@@ -22,8 +22,9 @@ import numpy as np
 
 from pipeline.stage import ArtifactView, Context, Inputs, Outputs, StageError
 
-VERSION = 1
-INPUTS = ("ingest", "features", "assign", "splat_rgb", "splat_semantic", "render", "evaluate")
+VERSION = 2
+INPUTS = ("ingest", "features", "assign", "splat_rgb", "autoencoder", "splat_semantic", "render", "evaluate")
+READS_GROUND_TRUTH = True  # the GT label panels beside the predictions
 
 FURNITURE = ("chair", "sofa", "couch", "table", "bed", "desk", "cabinet", "shelf", "bookshelf",
              "stool", "bench", "nightstand", "dresser", "tv-stand", "counter", "lamp")
@@ -196,8 +197,14 @@ def simulated_notice(features: ArtifactView | None) -> str:
             "numbers below measure is how well the method (CRR, the 3D latent space, the semantic "
             "Gaussians) repairs those corruptions and carries labels to unseen views — <em>not</em> how "
             "well OpenSeg, LSeg or CLIP would segment these images.</div>")
-    return (f'<div class="notice">2D features from the <code>{esc(backend)}</code> backend '
-            "(a real model; not simulated).</div>")
+    if backend == "precomputed":
+        source = str(features.attrs.get("precomputed_source") or "")
+        said = (f"made by <strong>{esc(source)}</strong>, as the config states (<code>features.precomputed_source</code>)"
+                if source else "made by a model the config does not name (set <code>features.precomputed_source</code>); "
+                               "this page cannot tell whether they came from a real VLM or were simulated elsewhere")
+        return f'<div class="notice">2D features read from precomputed files, {said}.</div>'
+    return (f'<div class="notice">2D features from the <code>{esc(backend)}</code> backend: a model '
+            "ran on these images (not simulated).</div>")
 
 
 def metrics_section(evaluate: ArtifactView | None) -> str:
@@ -395,25 +402,23 @@ def curves_section(inputs: Mapping[str, ArtifactView]) -> str:
     return img_tag(uri, "training curves")
 
 
-def timings_section(inputs: Mapping[str, ArtifactView], stage_actions: Mapping[str, str] | None) -> str:
-    try:
-        from stages import ORDER
-    except ImportError:
-        ORDER = ()
-    names = sorted(inputs, key=lambda n: (ORDER.index(n) if n in ORDER else len(ORDER), n))
+def timings_section(inputs: Mapping[str, ArtifactView]) -> str:
+    """Recorded duration and peak memory of every upstream artifact (their provenance, in graph
+    order), not of this run: the page is keyed by its inputs, and a cached stage costs nothing."""
+    if hasattr(inputs, "provenance"):
+        provenance = inputs.provenance()
+    else:
+        provenance = {n: a.attrs for n, a in inputs.items()}
     rows, total = [], 0.0
-    for name in names:
-        a = inputs[name].attrs
+    for name, a in provenance.items():
         d = a.get("duration_s")
         total += float(d or 0.0)
-        action = (stage_actions or {}).get(name) or ("cached" if a.get("cached") is True else
-                                                     "ran" if a.get("cached") is False else "—")
-        rows.append([name, "—" if d is None else f"{float(d):.2f}", action,
+        rows.append([name, "—" if d is None else f"{float(d):.2f}",
                      "—" if a.get("peak_rss_gb") is None else f"{float(a['peak_rss_gb']):.2f}"])
-    rows.append(["total", f"{total:.2f}", "", ""])
-    return (table(["stage", "seconds (when it ran)", "this run", "peak memory GB"], rows)
+    rows.append(["total", f"{total:.2f}", ""])
+    return (table(["stage", "seconds (when its artifact was made)", "peak memory GB"], rows)
             + "<p>Seconds are the recorded duration of the run that produced each artifact; a cached stage "
-              "cost nothing this time.</p>")
+              "cost nothing on a later run.</p>")
 
 
 CSS = """
@@ -444,12 +449,10 @@ window.addEventListener('load', function () {
 
 
 def build_report(inputs: Mapping[str, ArtifactView], params: Params = Params(),
-                 ablation_markdown: str | None = None, stage_actions: Mapping[str, str] | None = None,
-                 scene: str = "") -> str:
+                 ablation_markdown: str | None = None, scene: str = "") -> str:
     """The whole report page as HTML text, from the artifacts (any subset of INPUTS).
 
     ablation_markdown: the ablation table (markdown) to include, when the ablation driver has one.
-    stage_actions: stage name -> "cached" or "ran" for the run that produced the page.
     """
     ingest = inputs.get("ingest")
     scene = scene or (ingest.attrs.get("scene", "") if ingest is not None else "")
@@ -467,7 +470,7 @@ def build_report(inputs: Mapping[str, ArtifactView], params: Params = Params(),
         "<h2>Per-class IoU (test views)</h2>", class_iou_section(inputs.get("evaluate")),
         "<h2>CRR on train views: raw VLM labels | CRR labels | GT</h2>", train_view_section(inputs, params),
         '<h2>Training curves</h2><div class="curves">', curves_section(inputs), "</div>",
-        "<h2>Stage timings</h2>", timings_section(inputs, stage_actions),
+        "<h2>Stage timings</h2>", timings_section(inputs),
     ]
     if ablation_markdown:
         sections += ["<h2>Ablation</h2>", markdown_table_to_html(ablation_markdown)]
@@ -480,7 +483,6 @@ def build_report(inputs: Mapping[str, ArtifactView], params: Params = Params(),
 def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     if params.max_test_views < 1 or params.train_views_shown < 0 or params.panel_width < 16:
         raise StageError("report: expected max_test_views >= 1, train_views_shown >= 0, panel_width >= 16")
-    actions = getattr(ctx, "stage_actions", None)
     out = Outputs()
-    out.files["report.html"] = build_report(inputs, params, stage_actions=actions, scene=ctx.scene).encode("utf-8")
+    out.files["report.html"] = build_report(inputs, params, scene=ctx.scene).encode("utf-8")
     return out

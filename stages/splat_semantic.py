@@ -18,7 +18,7 @@ import numpy as np
 from pipeline.stage import Context, Inputs, Outputs, StageError
 
 VERSION = 1
-INPUTS = ("ingest", "splat_rgb", "sfm", "autoencoder", "assign")
+INPUTS = ("ingest", "splat_rgb", "sfm", "features", "fuse", "autoencoder", "assign")
 GEOMETRY = ("means", "log_scales", "quats", "opacity_logits", "sh")
 
 
@@ -72,20 +72,18 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
         raise StageError(f"splat_semantic.latent_mode: expected 'autoencoder' or 'full', got {params.latent_mode!r}")
     if params.downsample < 1:
         raise StageError(f"splat_semantic.downsample: expected >= 1, got {params.downsample}")
-    ingest, rgb, sfm, ae, assign = (inputs[s] for s in INPUTS)
+    ingest, rgb, sfm, features, fuse, ae, assign = (inputs[s] for s in INPUTS)
     raw = {n: torch.as_tensor(np.asarray(rgb[n][...], np.float32)) for n in GEOMETRY}
     N = raw["means"].shape[0]
     points = np.asarray(sfm["points"][...], np.float64)
-    usable = np.asarray(inputs["fuse"]["observed"][...], bool) if "fuse" in inputs else None
+    usable = np.asarray(fuse["observed"][...], bool)
     if params.latent_mode == "autoencoder":
         point_values = np.asarray(ae["point_latents"][...], np.float32)
         text = torch.as_tensor(np.asarray(ae["text_latents"][...], np.float32))
         table = torch.as_tensor(np.asarray(ae["feature_latents"][...], np.float32))
     else:
-        if "fuse" not in inputs or "features" not in inputs:
-            raise StageError("splat_semantic.latent_mode: 'full' needs the fuse and features artifacts upstream")
-        point_values = np.asarray(inputs["fuse"]["features"][...], np.float32)
-        text = torch.as_tensor(np.asarray(inputs["features"]["text_embeddings"][...], np.float32))
+        point_values = np.asarray(fuse["features"][...], np.float32)
+        text = torch.as_tensor(np.asarray(features["text_embeddings"][...], np.float32))
         table = torch.as_tensor(np.asarray(assign["features"][...], np.float32))
     if len(point_values) != len(points):
         raise StageError(f"autoencoder.point_latents: {len(point_values)} rows but sfm has {len(points)} points")

@@ -83,7 +83,7 @@ def test_rows_table_checks_and_files(tmp_path):
     data = json.loads((tmp_path / "ablation.json").read_text())
     assert [r["name"] for r in data["rows"]] == [r.name for r in ablation.ROWS]
     page = (tmp_path / "report.html").read_text()
-    assert "<h2>Ablation</h2>" in page and "w. CRR (w/o step d)" in page and "<td>cached</td>" in page
+    assert "<h2>Ablation</h2>" in page and "w. CRR (w/o step d)" in page
     assert json.loads((tmp_path / "metrics.json").read_text())["miou"] == pytest.approx(0.89, abs=0.01)
     assert md in logs[-2]
 

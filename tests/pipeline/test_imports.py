@@ -22,9 +22,9 @@ def imported_after(code: str) -> list[str]:
 
 
 def test_cli_and_stage_modules_import_no_heavy_library():
-    import stages
+    import econsg
 
-    names = [n for n in stages.ORDER if n not in STILL_HEAVY]
+    names = [n for n in econsg.ORDER if n not in STILL_HEAVY]
     mods = imported_after("import pipeline.cli, importlib\n" + "\n".join(f"importlib.import_module('stages.{n}')" for n in names))
     assert not set(mods) & set(HEAVY), sorted(set(mods) & set(HEAVY))
 

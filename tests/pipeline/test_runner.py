@@ -76,7 +76,7 @@ def test_comment_edit_keeps_fresh_code_edit_makes_stale(toy):
     states = {st.name: st for st in Session(toy["cfg"]).status()}
     assert states["ingest"].state == "fresh"
     assert states["double"].state == "stale"
-    assert any(r.startswith("source of ") and r.endswith("double.py changed") for r in states["double"].reasons)
+    assert any(r.endswith("/double.py changed") for r in states["double"].reasons), states["double"].reasons
     assert states["total"].state == "stale"
 
 

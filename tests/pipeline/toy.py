@@ -10,6 +10,8 @@ _counter = itertools.count()
 INIT = '''
 ORDER = ("ingest", "double", "total", "later")
 COMMANDS = ()
+SECTION_ALIASES = {"scene": "ingest"}
+FRAME_DIMS = ("view",)
 '''
 
 SOURCE = '''

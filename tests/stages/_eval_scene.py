@@ -32,6 +32,20 @@ def predicted_labels() -> np.ndarray:
     return pred
 
 
+def raw_labels() -> np.ndarray:
+    """The VLM's labels at feature stride 2: the ground truth, with feature rows 4-5 called floor."""
+    feat = gt_labels()[:, ::2, ::2].copy()
+    feat[:, 4:6, :] = 1
+    return feat
+
+
+def crr_labels() -> np.ndarray:
+    """CRR's labels: the ground truth with the chair's left 2 columns called wall."""
+    y = gt_labels().copy()
+    y[:, 8:20, 10:12] = 0
+    return y
+
+
 def _artifact(stage: str, arrays: dict, attrs: dict, duration: float):
     out = Outputs()
     for name, (data, dims) in arrays.items():
@@ -57,8 +71,7 @@ def upstream(has_labels: bool = True, simulated: bool = True) -> dict:
     for t, p in enumerate(predicted_labels()):
         for c in range(3):
             relevancy[t, c] = (p == c) * 0.8 + 0.1
-    feat_labels = gt_labels()[:, ::2, ::2].copy()
-    feat_labels[:, 4:6, :] = 1  # raw VLM confusion on the train views
+    feat_labels = raw_labels()
     arts = {
         "ingest": _artifact("ingest", {
             "images": (imgs, ("view", "y", "x", "rgb")),
@@ -74,8 +87,7 @@ def upstream(has_labels: bool = True, simulated: bool = True) -> dict:
             "text_embeddings": (np.eye(3, 8, dtype=np.float32), ("class", "feat")),
         }, {"backend": "simulated" if simulated else "clip", "simulated": simulated, "feature_dim": 8,
             "feature_scale": 2}, 1.25),
-        "assign": _artifact("assign", {"labels": (labels, ("view", "y", "x"))},
-                            {"miou_2d_raw": 0.61, "miou_2d_crr": 0.83} if has_labels else {}, 2.0),
+        "assign": _artifact("assign", {"labels": (crr_labels(), ("view", "y", "x"))}, {}, 2.0),
         "splat_rgb": _artifact("splat_rgb", {
             "means": (rng.normal(size=(50, 3)).astype(np.float32), ("gaussian", "xyz")),
             "loss": (np.linspace(1.0, 0.1, 40).astype(np.float32), ("iteration",)),
@@ -97,4 +109,5 @@ def upstream(has_labels: bool = True, simulated: bool = True) -> dict:
 
 
 def inputs(**kw) -> Inputs:
-    return Inputs(upstream(**kw))
+    arts = upstream(**kw)
+    return Inputs(arts, provenance={n: a.attrs for n, a in arts.items()})

@@ -5,9 +5,21 @@ import pytest
 
 from pipeline.stage import Context, Inputs, Outputs, StageError, memory_artifact
 from stages import assign
+from protocols.metrics import confusion_matrix, scores_from_confusion
 from tests.stages._crr_scene import features_artifact, onehot_text
 
 H, W = 24, 32
+
+
+def _miou(gt: np.ndarray, pred: np.ndarray, num_classes: int) -> float:
+    """What evaluate scores (vocabulary = the ground truth's classes here): assign itself never
+    sees the ground truth."""
+    return scores_from_confusion(*confusion_matrix(gt, pred, num_classes)).miou
+
+
+def _raw_up(arts, view: int = 0) -> np.ndarray:
+    raw = arts["features"].np("labels")[view]
+    return assign.upsample_labels(raw, int(arts["features"].attrs.get("feature_scale", 1)), H, W)
 
 
 def _ingest(gt: np.ndarray):
@@ -65,10 +77,11 @@ def test_masks_take_label_and_feature_of_the_best_confident_region():
     # IoU 0), the wall's mask takes the spilled column, the rest falls back to the voted label.
     assert (Y[:, 16] == 0).all() and (Y[:, 17:] == 1).all() and (idx[:, 17:] == 1).all()
     assert out.attrs["num_kept_regions"] == 2 and out.attrs["num_masks_used"] == 2
-    assert out.attrs["miou_2d_raw"] == pytest.approx((0 + 0.5) / 3)  # door IoU = 384/768, others 0
+    assert "miou_2d_raw" not in out.attrs and "miou_2d_crr" not in out.attrs  # evaluate's job
+    assert _miou(gt[0], _raw_up(arts), 3) == pytest.approx((0 + 0.5) / 3)  # door IoU = 384/768, others 0
     np.testing.assert_array_equal(out.arrays["features"].data, np.eye(3, 8, dtype=np.float16) * 0.5)
     inter = ((Y == gt[0]) & (gt[0] >= 0))
-    assert out.attrs["miou_2d_crr"] > 0.9 and inter.mean() > 0.9
+    assert _miou(gt[0], Y, 3) > 0.9 and inter.mean() > 0.9
 
 
 def test_fallback_kept_gives_raw_labels_outside_confident_regions():
@@ -100,7 +113,7 @@ def test_without_crr_raw_labels_and_features_pass_through():
     assert (Y == 1).all()
     table, idx = out.arrays["features"].data, out.arrays["feature_index"].data[0]
     assert table.shape == (48, 8) and idx[5, 13] == (5 // 4) * 8 + 13 // 4
-    assert out.attrs["miou_2d_crr"] == out.attrs["miou_2d_raw"]
+    np.testing.assert_array_equal(Y, _raw_up(arts))
 
 
 def test_bad_fallback_is_an_error():
@@ -121,7 +134,10 @@ def test_the_crr_chain_repairs_simulated_features():
     for mod, kw in steps:
         name = mod.__name__.split(".")[-1]
         arts[name] = memory_artifact(name, mod.run(dataclasses.replace(mod.Params(), **kw), Inputs(arts), Context()))
-    a = arts["assign"].attrs
-    voted = assign.miou(ingest.np("labels"), arts["vote"].np("voted_labels"), 3)
+    gt = ingest.np("labels")
+    scale = int(arts["features"].attrs["feature_scale"])
+    raw = np.stack([assign.upsample_labels(r, scale, *gt.shape[1:]) for r in arts["features"].np("labels")])
+    a = {"miou_2d_raw": _miou(gt, raw, 3), "miou_2d_crr": _miou(gt, arts["assign"].np("labels"), 3)}
+    voted = _miou(gt, arts["vote"].np("voted_labels"), 3)
     # Raw ~0.77; voting in 3D fixes most confusions (~0.86); the prompted masks fix the boundaries (~0.97).
     assert a["miou_2d_raw"] + 0.05 < voted < a["miou_2d_crr"] - 0.05 and a["miou_2d_crr"] > 0.9

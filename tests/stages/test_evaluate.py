@@ -38,12 +38,60 @@ def test_metrics_json_has_exactly_the_design_keys_and_exact_values():
     assert metrics["macc"] == pytest.approx(accs.mean())
     assert metrics["class_iou"] == pytest.approx(dict(zip(scene.CLASSES, ious)))
     assert 60.0 < metrics["psnr"] < 70.0  # (~28 dB + 100 dB cap) / 2; exact in test_psnr_per_view
-    assert metrics["miou_2d_raw"] == 0.61 and metrics["miou_2d_crr"] == 0.83
+    raw_up = np.repeat(np.repeat(scene.raw_labels(), 2, axis=1), 2, axis=2)
+    assert metrics["miou_2d_raw"] == pytest.approx(_train_miou(raw_up))
+    assert metrics["miou_2d_crr"] == pytest.approx(_train_miou(scene.crr_labels()))
+    assert 0.3 < metrics["miou_2d_raw"] < metrics["miou_2d_crr"] < 1.0
     assert metrics["num_gaussians"] == 50 and metrics["latent_dim"] == 6
     assert metrics["timings_s"] == {"ingest": 0.5, "features": 1.25, "assign": 2.0, "splat_rgb": 10.0,
                                     "splat_semantic": 4.0, "autoencoder": 3.0, "render": 0.75}
     for k in ("miou", "macc", "miou_2d_raw", "miou_2d_crr"):
         assert 0.0 <= metrics[k] <= 1.0
+
+
+def _train_miou(pred: np.ndarray) -> float:
+    gt = scene.gt_labels()[scene.TRAIN]
+    pred = pred[scene.TRAIN]
+    ious = []
+    for c in range(3):
+        g, p = (gt == c), (pred == c) & (gt >= 0)
+        ious.append((g & p).sum() / (g | p).sum())
+    return float(np.mean(ious))
+
+
+def test_train_view_miou_matches_vocabulary_to_ground_truth_by_name():
+    """A vocabulary in another order (with a class the scene lacks) scores the same labels the same."""
+    from pipeline.stage import Inputs, Outputs, memory_artifact
+
+    arts = scene.upstream()
+    base = json.loads(evaluate.run(evaluate.Params(), scene.inputs(), Context()).files["metrics.json"])
+    order = ["sofa", "chair", "wall", "floor"]  # vocabulary index -> name
+    to_vocab = np.array([order.index(n) for n in scene.CLASSES])
+    for stage in ("features", "assign"):
+        old = arts[stage]
+        out = Outputs()
+        for name in old.names():
+            data = old.np(name)
+            if name == "labels":
+                data = np.where(data >= 0, to_vocab[np.maximum(data, 0)], -1).astype(np.int16)
+            elif name == "class_names":
+                data = np.asarray(order, dtype=object)
+            elif name == "text_embeddings":
+                data = np.eye(4, 8, dtype=np.float32)
+            out.add(name, data, old[name].dims if hasattr(old[name], "dims") else ("i",) * data.ndim)
+        out.attrs.update({k: v for k, v in old.attrs.items() if k not in ("stage", "key")})
+        arts[stage] = memory_artifact(stage, out)
+    # render's labels stay in the ground truth's order: re-map them too
+    old = arts["render"]
+    out = Outputs()
+    out.add("labels", to_vocab[np.maximum(old.np("labels"), 0)].astype(np.int16), ("test_view", "y", "x"))
+    out.add("rgb", old.np("rgb"), ("test_view", "y", "x", "rgb"))
+    out.add("relevancy", old.np("relevancy"), ("test_view", "class", "y", "x"))
+    out.attrs.update(render_ms=3.5, duration_s=0.75)
+    arts["render"] = memory_artifact("render", out)
+    got = json.loads(evaluate.run(evaluate.Params(), Inputs(arts), Context()).files["metrics.json"])
+    for k in ("miou", "miou_2d_raw", "miou_2d_crr"):
+        assert got[k] == pytest.approx(base[k]), k
 
 
 def test_psnr_per_view():

@@ -24,8 +24,7 @@ def img_srcs(page: str) -> list[str]:
 
 
 def test_page_is_self_contained_and_has_every_section():
-    page = report.build_report(full_inputs(), ablation_markdown=ABLATION_MD, scene="demo",
-                               stage_actions={"ingest": "cached", "render": "ran"})
+    page = report.build_report(full_inputs(), ablation_markdown=ABLATION_MD, scene="demo")
     srcs = img_srcs(page)
     # 2 test views x 5 panels + 1 train view x 3 panels (train_views_shown=2 of 2) x 2 + 1 curves figure
     assert len(srcs) == 2 * 5 + 2 * 3 + 1
@@ -34,13 +33,13 @@ def test_page_is_self_contained_and_has_every_section():
     for text in ("SIMULATED", "GT image", "rendering", "GT labels", "predicted labels", "relevancy “chair”",
                  "raw VLM labels", "CRR labels", "Per-class IoU", "Stage timings", "Ablation", "w/o CRR"):
         assert text in page, text
-    assert "<td>cached</td>" in page and "<td>ran</td>" in page
+    assert "seconds (when its artifact was made)" in page and "<th>this run</th>" not in page
     assert "89.0 %" in page  # the fake scene's mIoU (see test_evaluate)
 
 
 def test_real_features_are_not_called_simulated_and_unlabelled_scene_still_renders():
     page = report.build_report(full_inputs(has_labels=False, simulated=False))
-    assert "SIMULATED" not in page and "a real model; not simulated" in page
+    assert "SIMULATED" not in page and "a model ran on these images" in page
     assert "<figcaption>GT labels</figcaption>" not in page
     assert len(img_srcs(page)) == 2 * 4 + 2 * 2 + 1
     assert "no ground-truth labels" in page
