@@ -61,6 +61,11 @@ def unit(key: bool = True) -> dict:
     return between(0, 1, key=key)
 
 
+def one_of(*choices: Any, key: bool = True) -> dict:
+    """Field metadata: the value must be one of `choices` (for a str field that is not a Literal)."""
+    return {"choices": tuple(choices), "key": key}
+
+
 def describe_range(rng: tuple) -> str:
     lo, hi, lo_open, hi_open = rng
     if lo is not None and hi is not None:
@@ -229,7 +234,7 @@ def coerce(value: Any, tp: Any, where: str) -> Any:
     raise ConfigError(f"{where}: {value!r} does not match {_type_name(tp)}")
 
 
-def build_params(cls: type, given: dict[str, Any], where: str, base: Any = None) -> Any:
+def build_params(cls: type, given: dict[str, Any], where: str, base: Any = None, module: Any = None) -> Any:
     """An instance of the Params dataclass `cls` from `given` (nested mappings for nested params),
     over the defaults (or over `base`, an instance), every value checked."""
     hints = typing.get_type_hints(cls)
@@ -249,7 +254,7 @@ def build_params(cls: type, given: dict[str, Any], where: str, base: Any = None)
         params = dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{where}: {exc}") from None
-    check_values(params, where)
+    check_values(params, where, module)
     return params
 
 
@@ -261,15 +266,35 @@ def _default(f: dataclasses.Field) -> Any:
     return None
 
 
-def check_values(params: Any, where: str) -> None:
-    """Finiteness and declared ranges of every field (defaults included), nested params too."""
+def declared_rules(cls: type, module: Any = None) -> dict[str, dict]:
+    """{field: {"range": ..., "choices": ...}} from the fields' metadata, the class's `RANGES`
+    attribute and (for a stage's Params) its module's `RANGES` mapping."""
+    rules: dict[str, dict] = {}
+    for source in (getattr(module, "RANGES", None), cls.__dict__.get("RANGES")):
+        for name, meta in (source or {}).items():
+            rules.setdefault(name, {}).update(meta)
+    for f in dataclasses.fields(cls):
+        for k in ("range", "choices"):
+            if k in f.metadata:
+                rules.setdefault(f.name, {})[k] = f.metadata[k]
+    unknown = set(rules) - {f.name for f in dataclasses.fields(cls)}
+    if unknown:
+        raise ConfigError(f"{cls.__module__}.{cls.__name__}: RANGES names unknown fields {sorted(unknown)}")
+    return rules
+
+
+def check_values(params: Any, where: str, module: Any = None) -> None:
+    """Finiteness, declared ranges and choices of every field (defaults included)."""
+    rules = declared_rules(type(params), module)
     for f in dataclasses.fields(params):
         value = getattr(params, f.name)
         if isinstance(value, float) and not math.isfinite(value):
             raise ConfigError(f"{where}.{f.name}: expected a finite number, got {value!r}")
-        rng = f.metadata.get("range")
-        if rng is not None:
-            _check_range(value, rng, f"{where}.{f.name}")
+        rule = rules.get(f.name, {})
+        if "range" in rule:
+            _check_range(value, rule["range"], f"{where}.{f.name}")
+        if "choices" in rule and value not in rule["choices"]:
+            raise ConfigError(f"{where}.{f.name}: {value!r} is not one of {', '.join(map(repr, rule['choices']))}")
 
 
 def parse_override(text: str) -> tuple[str, str, Any]:
@@ -316,7 +341,7 @@ def resolve_params(graph: Graph, config: Config, overrides: list[str] | tuple[st
     for name, spec in graph.stages.items():
         section = project.section(name)
         try:
-            params = build_params(spec.params_cls, values.get(name, {}), section)
+            params = build_params(spec.params_cls, values.get(name, {}), section, module=spec.module)
         except ConfigError as exc:
             raise ConfigError(f"{config.path}: {exc}") from None
         check = getattr(spec.module, "check_params", None)

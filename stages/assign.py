@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.stage import Context, Inputs, Outputs, StageError
+from pipeline.config import non_negative, unit, one_of
 
 VERSION = 2
 INPUTS = ("ingest", "features", "vote", "prompt")
@@ -150,3 +151,10 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
                      show_beside={"labels": ["features/labels", "ingest/labels"]})
     # how good Y is against the ground truth is evaluate's question (miou_2d_raw / miou_2d_crr)
     return out
+
+
+# Checked when the config loads (pipeline/config.py), before any stage runs.
+RANGES = {
+    "tau2": unit(), "min_iou": unit(), "fallback": one_of("voted", "kept", "raw", "none"),
+    "boundary_band": non_negative(),
+}

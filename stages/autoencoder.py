@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.stage import Context, Inputs, Outputs, StageError
+from pipeline.config import between, positive, one_of
 
 VERSION = 1
 INPUTS = ("ingest", "features", "fuse", "assign")
@@ -138,3 +139,11 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
                      train_latent_accuracy=acc_latent, train_decoded_accuracy=acc_decoded,
                      train_reconstruction_cos=recon_cos)
     return out
+
+
+# Checked when the config loads (pipeline/config.py), before any stage runs.
+RANGES = {
+    "latent_dim": one_of(3, 6, 16, 32),  # semantic/autoencoder.py LATENT_DIMS (tested equal)
+    "mode": one_of("3d", "2d"), "epochs": between(1),
+    "batch_size": between(1), "lr": positive(), "temperature": positive(), "max_samples": between(1),
+}

@@ -14,6 +14,7 @@ import numpy as np
 
 from backends.voxels import lift_pixels, pack, unpack, valid_depth, voxel_coords
 from pipeline.stage import Context, Inputs, Outputs, StageError
+from pipeline.config import positive
 
 VERSION = 1
 INPUTS = ("ingest", "depth", "features", "confidence")
@@ -89,3 +90,7 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     out.attrs.update(voxel_size=float(params.voxel_size), origin=[0.0, 0.0, 0.0], num_voxels=M,
                      num_points=int(all_keys.size), train_views=int(len(train)))
     return out
+
+
+# Checked when the config loads (pipeline/config.py), before any stage runs.
+RANGES = {"voxel_size": positive()}

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.stage import Context, Inputs, Outputs, StageError
+from pipeline.config import unit
 
 VERSION = 1
 INPUTS = ("features",)
@@ -39,3 +40,7 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     out.attrs.update(tau1=float(params.tau1), enabled=bool(params.enabled),
                      fraction_confident=float(confident.mean()) if confident.size else 0.0)
     return out
+
+
+# Checked when the config loads (pipeline/config.py), before any stage runs.
+RANGES = {"tau1": unit()}

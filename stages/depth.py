@@ -22,6 +22,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 
 from pipeline.stage import Context, Inputs, Outputs, StageError
+from pipeline.config import between, non_negative, one_of
 
 VERSION = 1
 INPUTS = ("ingest", "sfm", "splat_rgb")
@@ -287,3 +288,11 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     out.stream("depth", (num_views, height, width), np.float32, ("view", "y", "x"), frames.depth_frames())
     out.stream("valid", (num_views, height, width), np.bool_, ("view", "y", "x"), frames.valid_frames())
     return out
+
+
+# Checked when the config loads (pipeline/config.py), before any stage runs.
+RANGES = {
+    "source": one_of(*SOURCES), "min_alpha": between(0, 1, hi_open=True),
+    "near": non_negative(), "patchmatch_window_radius": between(1), "patchmatch_num_iterations": between(1),
+    "patchmatch_min_num_consistent": non_negative(),
+}

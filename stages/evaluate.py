@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.stage import Context, Inputs, Outputs, StageError
+from pipeline.config import one_of
 from protocols.metrics import confusion_matrix, psnr, scores_from_confusion
 
 VERSION = 2
@@ -204,3 +205,7 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     payload = {k: metrics[k] for k in (*METRIC_KEYS, "class_iou") if k in metrics}
     out.files["metrics.json"] = (json.dumps(payload, indent=2, sort_keys=True) + "\n").encode()
     return out
+
+
+# Checked when the config loads (pipeline/config.py), before any stage runs.
+RANGES = {"psnr_source": one_of("render", "splat_rgb")}

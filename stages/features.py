@@ -20,6 +20,7 @@ from backends.scoring import classify
 from backends.text import check_vocabulary, checkpoint_files, make_text_encoder, prompts_for
 from backends.vlm_simulated import SimulatedVLM, feature_shape, simulate_view
 from pipeline.stage import Context, Inputs, Outputs, StageError
+from pipeline.config import between, positive, non_negative, unit, one_of
 
 VERSION = 1
 INPUTS = ("ingest",)
@@ -226,3 +227,15 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     if params.backend == "precomputed":
         out.attrs["precomputed_source"] = params.precomputed_source
     return out
+
+
+# Checked when the config loads (pipeline/config.py), before any stage runs.
+RANGES = {
+    "backend": one_of("simulated", "clip", "precomputed"), "text_encoder": one_of("auto", "minilm", "clip"),
+    "feature_scale": between(1, 64), "temperature": positive(), "clip_short_side": between(16),
+    "boundary_blur": non_negative(), "confusion_prob": unit(), "confusion_strength": unit(),
+    "confusion_top_k": between(1), "confusion_max_area": unit(), "min_object_px": non_negative(),
+    "missed_per_view": non_negative(), "missed_size": unit(), "missed_background_prob": unit(),
+    "lowconf_fraction": unit(), "lowconf_strength": unit(), "lowconf_class_weight": unit(),
+    "noise_std": non_negative(),
+}

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.stage import Context, Inputs, Outputs, StageError
+from pipeline.config import positive
 
 VERSION = 1
 INPUTS = ("ingest", "sfm", "depth", "features", "assign")
@@ -141,3 +142,7 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     out.attrs.update(num_observed=int(observed.sum()), num_points=int(len(points)),
                      mean_observations=float(counts[observed].mean()) if observed.any() else 0.0)
     return out
+
+
+# Checked when the config loads (pipeline/config.py), before any stage runs.
+RANGES = {"depth_tolerance": positive()}

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.stage import Context, Inputs, Outputs, StageError
+from pipeline.config import between, non_negative, one_of
 from readers import FILE_READERS, FORMATS, Scene
 from readers.common import check_class_names, scaled_size, select_frames
 from readers.synthetic import RoomOptions, generate
@@ -129,3 +130,12 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
         "background": scene.background,
     })
     return out
+
+
+# Checked when the config loads (pipeline/config.py), before any stage runs.
+RANGES = {
+    "format": one_of(*FORMATS),
+    "downscale": between(1), "test_every": non_negative(), "max_views": non_negative(),
+    "frame_stride": between(1), "width": between(8, 8192), "height": between(8, 8192),
+    "num_views": between(2, 100_000), "fov_deg": between(1, 179), "supersample": between(1, 8),
+}

@@ -14,6 +14,7 @@ import numpy as np
 
 from backends.text import checkpoint_files
 from pipeline.stage import Context, Inputs, Outputs, StageError
+from pipeline.config import between, one_of
 
 VERSION = 1
 INPUTS = ("ingest", "vote")
@@ -112,3 +113,10 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     out.attrs.update(backend=params.backend if params.enabled else "none", enabled=bool(params.enabled),
                      margin=float(params.margin), num_masks=R)
     return out
+
+
+# Checked when the config loads (pipeline/config.py), before any stage runs.
+RANGES = {
+    "backend": one_of("grabcut", "sam"), "margin": between(0, 1), "iterations": between(1),
+    "max_box_fraction": between(0, 1, lo_open=True),
+}

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.stage import Context, Inputs, Outputs, StageError
+from pipeline.config import one_of
 from semantic.text import CANONICAL_NEGATIVES
 
 VERSION = 1
@@ -84,3 +85,7 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     out.attrs.update(render_ms=float(np.mean(times)) if times else 0.0, latent_dim=int(k),
                      num_test_views=len(test), canonical_negatives=list(params.canonical_negatives))
     return out
+
+
+# Checked when the config loads (pipeline/config.py), before any stage runs.
+RANGES = {"text_encoder": one_of("auto", "minilm", "clip")}

@@ -21,6 +21,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from pipeline.stage import ArtifactView, Context, Inputs, Outputs, StageError
+from pipeline.config import between, non_negative
 
 VERSION = 2
 INPUTS = ("ingest", "features", "assign", "splat_rgb", "autoencoder", "splat_semantic", "render", "evaluate")
@@ -486,3 +487,7 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     out = Outputs()
     out.files["report.html"] = build_report(inputs, params, scene=ctx.scene).encode("utf-8")
     return out
+
+
+# Checked when the config loads (pipeline/config.py), before any stage runs.
+RANGES = {"max_test_views": between(1), "train_views_shown": non_negative(), "panel_width": between(16)}

@@ -31,6 +31,7 @@ import numpy as np
 from geometry.alignment import apply_similarity, fit_similarity_from_poses, transform_c2w
 from geometry.cameras import COLMAP_PIXEL_OFFSET, c2w_from_colmap, colmap_from_c2w, colmap_pinhole_params
 from pipeline.stage import Context, Inputs, Outputs, StageError
+from pipeline.config import between, positive, non_negative, unit, one_of
 
 VERSION = 1
 INPUTS = ("ingest",)
@@ -105,7 +106,7 @@ def _view_of(name: str) -> int:
     return int(Path(name).stem)
 
 
-def _check_params(params: Params) -> None:
+def check_params(params: Params) -> None:
     if params.matcher not in MATCHERS:
         raise StageError(f"sfm.matcher: expected one of {MATCHERS}, got {params.matcher!r}")
     if params.min_track_length < 2:
@@ -310,7 +311,7 @@ def _collect_points(reconstruction, params: Params) -> dict[str, np.ndarray]:
 def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     import pycolmap
 
-    _check_params(params)
+    check_params(params)
     ingest = inputs["ingest"]
     train, K, c2w, has_poses = _read_ingest(ingest)
     known = params.use_known_poses and has_poses
@@ -389,3 +390,14 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
         observations_per_view=observations.tolist(),
     )
     return out
+
+
+# Checked when the config loads (pipeline/config.py), before any stage runs.
+RANGES = {
+    "matcher": one_of(*MATCHERS), "exhaustive_max_views": between(2),
+    "sequential_overlap": between(1), "max_image_size": between(16), "max_num_features": between(16),
+    "peak_threshold": positive(), "max_ratio": between(0, 1, lo_open=True), "min_num_inliers": between(1),
+    "mapper_min_pose_inliers": between(1), "min_track_length": between(2),
+    "max_reprojection_error": positive(), "min_triangulation_angle": non_negative(),
+    "min_view_points": non_negative(), "min_registered_fraction": unit(), "min_points": non_negative(),
+}

@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from pipeline.stage import Context, Inputs, Outputs, StageError
+from pipeline.config import between, positive, non_negative, unit, one_of
 
 if TYPE_CHECKING:  # torch and the 3DGS code are imported where used: a cached run needs neither
     from gaussians.train import TrainConfig
@@ -109,7 +110,7 @@ def _train_config(p: Params) -> TrainConfig:
 INITS = ("auto", "sfm", "depth")
 
 
-def _check_params(p: Params) -> None:
+def check_params(p: Params) -> None:
     if p.init not in INITS:
         raise StageError(f"splat_rgb.init: expected one of {', '.join(INITS)}, got {p.init!r}")
     if p.init_depth_points < 0:
@@ -197,7 +198,7 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     from gaussians.model import GaussianModel
     from gaussians.train import NonFiniteError, evaluate, fit
 
-    _check_params(params)
+    check_params(params)
     ingest, sfm = inputs["ingest"], inputs["sfm"]
     device = ctx.device if ctx.device else "cpu"
     train = np.asarray(ingest["train"][...], dtype=np.int64)
@@ -241,3 +242,16 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
         sh_degree=params.sh_degree,
     )
     return out
+
+
+# Checked when the config loads (pipeline/config.py), before any stage runs.
+RANGES = {
+    "iterations": between(1), "sh_degree": between(0, 3), "sh_increase_frac": unit(),
+    "lr_means_init": non_negative(), "lr_means_final": non_negative(), "lr_sh_dc": non_negative(),
+    "lr_sh_rest": non_negative(), "lr_opacity": non_negative(), "lr_scales": non_negative(),
+    "lr_quats": non_negative(), "lambda_dssim": unit(), "init_opacity": between(0, 1, lo_open=True, hi_open=True),
+    "init": one_of(*INITS), "init_depth_points": non_negative(), "densify_from_frac": unit(),
+    "densify_until_frac": unit(), "densify_interval_frac": unit(), "densify_min_interval": between(1),
+    "opacity_reset_frac": unit(), "densify_grad_threshold": non_negative(), "percent_dense": positive(),
+    "min_opacity": unit(), "max_world_size": positive(), "max_gaussians": non_negative(),
+}

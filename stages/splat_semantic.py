@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.stage import Context, Inputs, Outputs, StageError
+from pipeline.config import between, positive, non_negative, one_of
 
 VERSION = 1
 INPUTS = ("ingest", "splat_rgb", "sfm", "features", "fuse", "autoencoder", "assign")
@@ -142,3 +143,11 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
                      consensus_agreement=float(np.mean(agree)) if agree else None,
                      fit_width=W, fit_height=H)
     return out
+
+
+# Checked when the config loads (pipeline/config.py), before any stage runs.
+RANGES = {
+    "iterations": between(1), "lr": positive(), "lambda_2d": non_negative(), "lambda_sem": non_negative(),
+    "temperature": positive(), "latent_mode": one_of("autoencoder", "full"), "downsample": between(1),
+    "max_memory_gb": positive(),
+}

@@ -23,6 +23,7 @@ from backends.scoring import classify, unit_rows
 from backends.voxels import lookup, pack, valid_depth, voxel_coords
 from geometry.cameras import backproject as backproject_depth
 from pipeline.stage import Context, Inputs, Outputs, StageError
+from pipeline.config import non_negative, unit, one_of
 
 VERSION = 1
 INPUTS = ("ingest", "depth", "features", "backproject")
@@ -141,3 +142,10 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     out.attrs.update(num_regions=len(reg_view), views=params.views,
                      fraction_voted=float((voted[views] >= 0).mean()) if len(views) else 0.0)
     return out
+
+
+# Checked when the config loads (pipeline/config.py), before any stage runs.
+RANGES = {
+    "vote_radius": non_negative(), "min_region_fraction": unit(), "views": one_of("train", "all"),
+    "region_confidence": one_of("voxels", "feature"),
+}

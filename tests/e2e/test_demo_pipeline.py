@@ -69,3 +69,76 @@ def test_a_threshold_change_reruns_only_crr_onwards(tiny):
     reasons = {st.name: st.reasons for st in s.status()}
     assert reasons["confidence"] == ["params changed: confidence.tau1 0.45 -> 0.5"] or \
         reasons["confidence"] == ["never run"]
+
+
+def _copy_scene(src_root, dst_root, scene="tiny"):
+    import shutil
+
+    shutil.copytree(src_root / scene, dst_root / scene, ignore=shutil.ignore_patterns(".lock", ".tmp-*"))
+
+
+def _scramble_ground_truth(cache_root, cfg):
+    """Rewrite ingest's artifact in `cache_root`, under its own key, with the labels permuted and
+    shifted: what every stage but features (whose artifact was made from the true labels) now sees."""
+    import numpy as np
+
+    from pipeline.stage import Outputs
+
+    s = Session(cfg, cache=cache_root)
+    key = s.plan["ingest"].key
+    art = s.store.open("ingest", key)
+    out = Outputs()
+    for name in art.names():
+        a = art[name]
+        data = np.asarray(a[...])
+        if name == "labels":
+            rng = np.random.default_rng(7)
+            perm = rng.permutation(int(data.max()) + 1)
+            data = np.where(data >= 0, perm[np.maximum(data, 0)], -1)
+            data = np.roll(data, 5, axis=2).astype(np.int16)
+        out.add(name, data, tuple(a.metadata.dimension_names), ground_truth=name in art.ground_truth)
+    s.store.write("ingest", key, out, attrs=dict(art.attrs), replace=True)
+
+
+def test_no_stage_but_features_evaluate_and_report_sees_ground_truth(tiny, tmp_path):
+    """Scramble the labels every stage but `features` sees: each artifact from confidence to render
+    is bit-identical, while evaluate's scores (which read the labels) change."""
+    import numpy as np
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)  # bit-identical reruns on one thread (the kernels' own partition)
+    try:
+        plain, scrambled = tmp_path / "plain", tmp_path / "scrambled"
+        for root in (plain, scrambled):
+            _copy_scene(tiny["root"] / "cache", root)
+        _scramble_ground_truth(scrambled, tiny["cfg"])
+        for root in (plain, scrambled):
+            res = Session(tiny["cfg"], cache=root, outputs=root / "out").run(force=["confidence"])
+            assert "confidence" in res.ran and "render" in res.ran
+    finally:
+        torch.set_num_threads(n)
+    a, b = Session(tiny["cfg"], cache=plain), Session(tiny["cfg"], cache=scrambled)
+    for stage in ("confidence", "backproject", "vote", "prompt", "assign", "fuse", "autoencoder",
+                  "splat_semantic", "render"):
+        x, y = a.open_latest(stage), b.open_latest(stage)
+        assert x.names() == y.names(), stage
+        for name in x.names():
+            u, v = np.asarray(x[name][...]), np.asarray(y[name][...])
+            assert u.dtype == v.dtype and u.shape == v.shape and u.tobytes() == v.tobytes(), f"{stage}/{name}"
+    ev_a, ev_b = a.open_latest("evaluate").attrs, b.open_latest("evaluate").attrs
+    assert ev_a["miou"] != ev_b["miou"]  # the scrambled labels did reach the stages that may read them
+
+
+def test_a_stage_reading_ground_truth_it_did_not_declare_fails_naming_it(tiny):
+    from pipeline.stage import InputError
+
+    s = Session(tiny["cfg"])
+    inputs = s._open_inputs("assign")
+    with pytest.raises(InputError, match="assign read the ground-truth array ingest/labels"):
+        inputs["ingest"]["labels"]
+    assert "labels" not in inputs["ingest"] and "images" in inputs["ingest"]
+    with pytest.raises(InputError, match="stage assign read stage 'splat_rgb', which is not in its INPUTS"):
+        inputs["splat_rgb"]
+    ev = s._open_inputs("evaluate")
+    assert ev["ingest"]["labels"].shape[0] > 0
