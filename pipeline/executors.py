@@ -123,8 +123,8 @@ class LocalExecutor:
 # ---- the Dask executor -----------------------------------------------------------------------
 
 def _package(graph: Graph) -> str:
-    spec = next(iter(graph.stages.values()))
-    return spec.module.__name__.rsplit(".", 1)[0]
+    """The registry module's name: what `Graph.load` takes on a worker."""
+    return graph.project.registry.__name__
 
 
 @dataclass
@@ -136,7 +136,7 @@ class TaskSpec:
     stage: str
     key: str
     version: int
-    source_hash: str
+    code: Any            # the code hash the client keyed the stage with (Planned.code)
     forced: bool
     variant: str
     device: str
@@ -144,7 +144,7 @@ class TaskSpec:
 
 
 def _session_state(s: Session) -> dict:
-    return {k: v for k, v in vars(s).items() if k not in ("graph", "fingerprints")}
+    return {k: v for k, v in vars(s).items() if k not in ("graph", "project", "fingerprints")}
 
 
 _GRAPHS: dict[str, Graph] = {}
@@ -159,6 +159,7 @@ def _worker_session(spec: TaskSpec) -> Session:
     s = Session.__new__(Session)
     s.__dict__.update(spec.state)
     s.graph = graph
+    s.project = graph.project
     s.fingerprints = None
     s._publish = lambda *a, **k: None  # the client publishes outputs/<scene>/ from the artifact
     return s
@@ -232,7 +233,7 @@ def run_stage_task(spec: TaskSpec, *deps: dict) -> dict:
     except Exception as exc:  # GraphError: the worker's stage package lacks the stage
         return {**base, "action": "failed", "seconds": 0.0, "actions": actions,
                 "error": f"stage {spec.stage} failed: worker {base['worker']}: {exc}"}
-    if (local.version, local.source_hash) != (spec.version, spec.source_hash):
+    if local.version != spec.version or s.graph.closure(spec.stage).code != spec.code:
         return {**base, "action": "failed", "seconds": 0.0, "actions": actions,
                 "error": f"stage {spec.stage} failed: worker {base['worker']} has other code for it "
                          f"({local.source_path}); install the client's version on every worker"}
@@ -241,7 +242,7 @@ def run_stage_task(spec: TaskSpec, *deps: dict) -> dict:
         return {**base, "action": "cached", "seconds": time.perf_counter() - t0, "actions": actions}
     ui = _WorkerUI(scene)
     try:
-        s._run_stage(spec.stage, s.plan[spec.stage], ui, spec.variant, spec.device, None, actions)
+        s._run_stage(spec.stage, s.plan[spec.stage], ui, spec.variant, spec.device, None)
     except RunError as exc:
         return {**base, "action": "failed", "seconds": time.perf_counter() - t0, "actions": actions,
                 "error": str(exc)}
@@ -382,7 +383,7 @@ class DaskExecutor:
                     s = job.session
                     res = resources[dkey]
                     spec = TaskSpec(_package(s.graph), _session_state(s), name, s.plan[name].key,
-                                    s.graph[name].version, s.graph[name].source_hash, "-forced-" in dkey,
+                                    s.graph[name].version, s.plan[name].code, "-forced-" in dkey,
                                     job.variant, device, actions)
                     futures[dkey] = client.submit(run_stage_task, spec, *[futures[d] for d in sorted(deps)],
                                                   key=dkey, retries=self.retries, resources=res, pure=False)

@@ -133,8 +133,10 @@ def local_state_dir(root: Any) -> Path:
     return Path(tempfile.gettempdir()) / "econsg-s3" / digest
 
 
-def open_store(root: Any, scene: str) -> Store:
-    return ObjectCacheStore(root, scene) if is_remote(root) else Store(Path(root), scene)
+def open_store(root: Any, scene: str, frame_dims: tuple[str, ...] = ()) -> Store:
+    if is_remote(root):
+        return ObjectCacheStore(root, scene, frame_dims)
+    return Store(Path(root), scene, frame_dims)
 
 
 def list_scenes(root: Any) -> list[str]:
@@ -151,8 +153,9 @@ def list_scenes(root: Any) -> list[str]:
 class ObjectCacheStore(Store):
     """`Store` on `s3://bucket/prefix`: same methods, publish by create-only marker."""
 
-    def __init__(self, url: str, scene: str):
+    def __init__(self, url: str, scene: str, frame_dims: tuple[str, ...] = ()):
         self.url = url.rstrip("/")
+        self.frame_dims = tuple(frame_dims)
         self.bucket, self.prefix = parse_url(self.url)
         self.scene = scene
         self.root = self.url
@@ -163,10 +166,10 @@ class ObjectCacheStore(Store):
         self._commits: dict[tuple[str, str], str] = {}
 
     def __getstate__(self) -> dict:
-        return {"url": self.url, "scene": self.scene}
+        return {"url": self.url, "scene": self.scene, "frame_dims": self.frame_dims}
 
     def __setstate__(self, state: dict) -> None:
-        self.__init__(state["url"], state["scene"])
+        self.__init__(state["url"], state["scene"], state["frame_dims"])
 
     @property
     def base(self):
@@ -286,7 +289,7 @@ class ObjectCacheStore(Store):
             for name, spec in outputs.arrays.items():
                 self._write_array(group, name, spec, progress)
             extra = finalize() if finalize else {}
-            group.update_attributes(_jsonable({**outputs.attrs, **attrs, **extra}))  # one PUT
+            group.update_attributes(self._root_attrs(outputs, attrs, extra))  # one PUT
             marker = json.dumps({"upload": upload, "stage": stage, "key": key}).encode()
             self._commit(stage, key, marker, replace)
         except AlreadyExistsError:  # another writer of the same key committed first: reuse theirs

@@ -13,9 +13,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.stage import Context, Inputs, Outputs, StageError
+from pipeline.config import positive
 
 VERSION = 1
-INPUTS = ("ingest", "sfm", "depth", "assign")
+INPUTS = ("ingest", "sfm", "depth", "features", "assign")
 
 
 @dataclass(frozen=True)
@@ -100,7 +101,7 @@ class FeatureFusion:
 
 
 def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
-    ingest, sfm, depth, assign = (inputs[s] for s in INPUTS)
+    ingest, sfm, depth, features, assign = (inputs[s] for s in INPUTS)
     points = np.asarray(sfm["points"][...], np.float64)
     if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
         raise StageError(f"sfm.points: expected a non-empty (point, 3) array, got {points.shape}")
@@ -110,10 +111,7 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     if len(track_ptr) != len(points) + 1:
         raise StageError(f"sfm.track_ptr: expected {len(points) + 1} entries (points + 1), got {len(track_ptr)}")
     table = np.asarray(assign["features"][...])
-    if "features" in inputs and "text_embeddings" in inputs["features"]:
-        num_classes = int(inputs["features"]["text_embeddings"].shape[0])
-    else:
-        num_classes = len(ingest.strings("class_names"))
+    num_classes = int(features["text_embeddings"].shape[0])
     W, H = int(ingest.attrs["width"]), int(ingest.attrs["height"])
     track_point = np.repeat(np.arange(len(points)), np.diff(track_ptr))
     track_pix = _pixel(track_xy)
@@ -144,3 +142,7 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     out.attrs.update(num_observed=int(observed.sum()), num_points=int(len(points)),
                      mean_observations=float(counts[observed].mean()) if observed.any() else 0.0)
     return out
+
+
+# Checked when the config loads (pipeline/config.py), before any stage runs.
+RANGES = {"depth_tolerance": positive()}

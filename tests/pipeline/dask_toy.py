@@ -18,6 +18,8 @@ _counter = itertools.count()
 INIT = '''
 ORDER = ("ingest", "left", "right", "join")
 COMMANDS = ()
+SECTION_ALIASES = {"scene": "ingest"}
+FRAME_DIMS = ("view",)
 '''
 
 COMMON = '''

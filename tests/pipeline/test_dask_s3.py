@@ -112,13 +112,15 @@ def test_two_scenes_on_dask_into_s3_equal_a_local_run_and_rerun_is_a_no_op(env, 
     monkeypatch.setenv("DTOY_COUNT_DIR", str(env["counts"]))
     ex = DaskExecutor(scheduler=cluster.scheduler_address)
     try:
-        one = ex.run([Job(Session(env["cfgs"][0]))], quiet())
+        wide = env["tmp"] / "wide.yaml"  # branches long enough to see them overlap on a busy machine
+        wide.write_text("name: wide\nleft:\n  sleep_s: 1.5\nright:\n  sleep_s: 1.5\n")
+        one = ex.run([Job(Session(wide))], quiet())
         assert [r.action for r in one.rows] == ["ran"] * 4, one.table()
         # the independent branches of the scene ran at the same time, on the two workers
         left, right = computations(env["counts"], "left"), computations(env["counts"], "right")
         assert left[0]["start"] < right[0]["end"] and right[0]["start"] < left[0]["end"]
         both = ex.run([Job(Session(c)) for c in env["cfgs"]], quiet())
-        assert [r.action for r in both.rows] == ["cached"] * 4 + ["ran"] * 4, both.table()
+        assert [r.action for r in both.rows] == ["ran"] * 8, both.table()
         assert {r.worker for r in both.rows if r.action == "ran"} <= {w for w in cluster.scheduler_info["workers"]}
         # same keys, same arrays, read back from the bucket
         for c, ls in zip(env["cfgs"], local):
@@ -136,7 +138,7 @@ def test_two_scenes_on_dask_into_s3_equal_a_local_run_and_rerun_is_a_no_op(env, 
         n_before = len(computations(env["counts"]))
         again = ex.run([Job(Session(c)) for c in env["cfgs"]], quiet())
         assert [r.action for r in again.rows] == ["cached"] * 8
-        assert len(computations(env["counts"])) == n_before == 8
+        assert len(computations(env["counts"])) == n_before == 12
     finally:
         ex.close()
     # credentials appear in no artifact attribute
