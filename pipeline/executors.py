@@ -310,6 +310,11 @@ class DaskExecutor:
         return self._client
 
     def close(self) -> None:
+        if self._cluster is not None and self._client is not None:
+            try:  # workers first, so none of them heartbeats to a closed scheduler
+                self._client.retire_workers(close_workers=True)
+            except Exception:
+                pass
         if self._own_client and self._client is not None:
             self._client.close()
             self._client = None
