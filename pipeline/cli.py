@@ -26,7 +26,8 @@ from rich.console import Console
 from .config import ConfigError, param_docs
 from .graph import Graph, GraphError
 from .progress import ProgressUI, format_table
-from .runner import RunError, Session
+from .integrity import check as check_artifact, summary
+from .runner import RunError, Session, scene_lock
 from .stage import FRAME_DIMS
 from .store import Store, cache_root, dir_size
 
@@ -46,11 +47,21 @@ def fail(msg: str, code: int = 1) -> None:
     raise typer.Exit(code)
 
 
+def _os_error(exc: OSError) -> str:
+    """One line for a file-system failure: the path and what the OS said."""
+    where = exc.filename or "a file"
+    what = exc.strerror or str(exc)
+    hint = {28: " (the disk is full)", 30: " (read-only file system)", 13: " (no permission to write there)"}
+    return f"{where}: {what}{hint.get(exc.errno or 0, '')}"
+
+
 def _session(config: Path, overrides: Optional[List[str]]) -> Session:
     try:
         return Session(config, overrides or [])
     except (ConfigError, GraphError, RunError) as exc:
         fail(str(exc), 2)
+    except OSError as exc:
+        fail(_os_error(exc), 1)
     raise AssertionError
 
 
@@ -74,6 +85,8 @@ def run(config: Path = ConfigArg,
                        ui=ui, device=device)
     except (RunError, GraphError) as exc:
         fail(str(exc), 1)
+    except OSError as exc:
+        fail(_os_error(exc), 1)
     except KeyboardInterrupt:
         fail("interrupted; finished stages are cached, the interrupted one left no artifact", 130)
     if not result.ran:
@@ -91,9 +104,53 @@ def status(config: Path = ConfigArg, set_: Optional[List[str]] = SetOpt) -> None
     rows = []
     for st in s.status():
         rows.append([st.name, st.state, st.key[:12], "; ".join(st.reasons)])
-    out.print(format_table(rows, ["stage", "state", "key", "why"]), highlight=False)
+    out.print(format_table(rows, ["stage", "state", "key", "why"]), highlight=False, markup=False)
     for name, why in s.graph.skipped.items():
         out.print(f"{name}: not in the graph ({why})", highlight=False)
+
+
+@app.command()
+def verify(config: Optional[Path] = typer.Argument(None, help="A scene config; without one, every artifact in the cache."),
+           stage: Optional[str] = typer.Argument(None, help="Only this stage's artifact."),
+           report_only: bool = typer.Option(False, "--report-only", help="Leave damaged artifacts in place."),
+           set_: Optional[List[str]] = SetOpt) -> None:
+    """Check every checksum of the artifacts (of a config, or the whole cache); exit 1 on damage.
+
+    A damaged artifact is moved aside (`.damaged-<key>-<time>.zarr`), so the next run recomputes it."""
+    if config is None:
+        root = cache_root()
+        if root.exists() and not root.is_dir():
+            fail(f"cache folder {root} is a file, not a folder (set ECONSG_CACHE to a folder)", 2)
+        if stage:
+            fail("verify: a STAGE needs a CONFIG before it", 2)
+        stores = [Store(root, sc.name) for sc in sorted(p for p in root.iterdir() if p.is_dir())] if root.exists() else []
+        found = [(store, st, key, check_artifact(path, deep=True)) for store in stores
+                 for st, key, path in store.artifacts()]
+    else:
+        s = _session(config, set_)
+        try:
+            found = [(s.store, name, key, damages) for name, key, damages in s.verify(stage)]
+        except GraphError as exc:
+            fail(str(exc), 2)
+    damaged = 0
+    for store, name, key, damages in found:
+        label = f"{store.scene}/{name}"
+        if not damages:
+            out.print(f"ok       {label} {key[:12]}", highlight=False, markup=False)
+            continue
+        damaged += 1
+        line = f"damaged  {label} {key[:12]}: {summary(damages, limit=10)}"
+        if not report_only:
+            try:
+                with scene_lock(store, True, lambda msg: err.print(msg, highlight=False)):
+                    moved = store.move_aside(name, key)
+                line += f"; moved aside to {moved.name}, the next run recomputes it"
+            except OSError as exc:
+                line += f"; could not move it aside ({_os_error(exc)})"
+        out.print(line, highlight=False, markup=False)
+    out.print(f"{len(found)} artifacts checked, {damaged} damaged", highlight=False)
+    if damaged:
+        raise typer.Exit(1)
 
 
 @app.command()
@@ -226,28 +283,40 @@ def _show_png(s: Session, art, array: str, frames: Optional[List[int]], out_path
 
 @app.command()
 def gc(dry_run: bool = typer.Option(False, "--dry-run", help="List what would go, delete nothing."),
-       scene: Optional[str] = typer.Option(None, "--scene", help="Only this scene.")) -> None:
-    """Delete artifacts that no `latest` pointer names (and leftovers of killed runs)."""
+       scene: Optional[str] = typer.Option(None, "--scene", help="Only this scene."),
+       no_wait: bool = typer.Option(False, "--no-wait", help="Fail instead of waiting for a run on the same scene.")) -> None:
+    """Delete artifacts that no `latest` pointer names, damaged copies moved aside, and leftovers
+    of killed runs; holds each scene's lock, so a run in progress keeps its inputs."""
     root = cache_root()
+    if root.exists() and not root.is_dir():
+        fail(f"cache folder {root} is a file, not a folder (set ECONSG_CACHE to a folder)", 2)
     if not root.exists():
         out.print(f"no cache at {root}")
         return
     scenes = [scene] if scene else sorted(p.name for p in root.iterdir() if p.is_dir())
+    if scene and not (root / scene).is_dir():
+        fail(f"--scene {scene}: no such scene in {root}", 2)
     freed, count = 0, 0
-    for sc in scenes:
-        store = Store(root, sc)
-        if not dry_run:
-            store.clean_stale_temporaries()
-        named = store.pointers()
-        for stage, key, path in store.artifacts():
-            if key in named.get(stage, set()):
-                continue
-            size = dir_size(path)
-            freed += size
-            count += 1
-            out.print(f"{'would delete' if dry_run else 'deleted'} {path} ({size / 2 ** 20:.2f} MiB)", highlight=False)
-            if not dry_run:
-                shutil.rmtree(path, ignore_errors=True)
+    try:
+        for sc in scenes:
+            store = Store(root, sc)
+            with scene_lock(store, not no_wait, lambda msg: err.print(msg, highlight=False)):
+                if not dry_run:
+                    store.clean_stale_temporaries()
+                named = store.pointers()
+                doomed = [path for stage, key, path in store.artifacts() if key not in named.get(stage, set())]
+                doomed += sorted(store.scene_dir.glob("*/.damaged-*.zarr"))
+                for path in doomed:
+                    size = dir_size(path)
+                    freed += size
+                    count += 1
+                    out.print(f"{'would delete' if dry_run else 'deleted'} {path} ({size / 2 ** 20:.2f} MiB)", highlight=False)
+                    if not dry_run:
+                        shutil.rmtree(path, ignore_errors=True)
+    except RunError as exc:
+        fail(str(exc), 1)
+    except OSError as exc:
+        fail(_os_error(exc), 1)
     out.print(f"{'would free' if dry_run else 'freed'} {freed / 2 ** 20:.2f} MiB in {count} artifacts", highlight=False)
 
 

@@ -4,6 +4,11 @@ A stage runs when no artifact exists under its key (or `--force` names it or an 
 Its inputs are opened read-only at their current keys; what it returns is written atomically with
 provenance; its published files go to `outputs/<scene>/`. A lock per scene serialises runs on
 the same scene; different scenes run in parallel.
+
+No stage reads a damaged artifact: before an artifact is used (cached, or as an input) its
+checksum manifest gets the cheap check (`pipeline.integrity`); a damaged one is moved aside
+(`.damaged-<key>-<time>.zarr`, kept) and recomputed. A stage that fails while reading its inputs
+gets them checked in depth; a damaged one is healed the same way and the stage runs once more.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ import numpy as np
 from .config import Config, load_config, resolve_params
 from .graph import Graph
 from .keys import FileFingerprints, canonical_json, stage_key
+from .integrity import Damage, summary
 from .progress import ProgressUI, format_table
 from .stage import Context, Inputs, Outputs, StageError, key_params
 from .store import Store, cache_root, outputs_root
@@ -53,7 +59,7 @@ class Planned:
 @dataclass
 class StageStatus:
     name: str
-    state: str  # fresh | stale | missing
+    state: str  # fresh | stale | missing | damaged
     key: str
     reasons: list[str] = field(default_factory=list)
 
@@ -148,6 +154,11 @@ class Session:
         self.params = resolve_params(self.graph, self.config, self.overrides)
         self.cache = Path(cache) if cache else cache_root()
         self.outputs_dir = (Path(outputs) if outputs else outputs_root()) / self.config.name
+        _check_folder(self.cache, "cache", "ECONSG_CACHE")
+        _check_folder(self.outputs_dir.parent, "outputs", "ECONSG_OUTPUTS")
+        self._intact: set[tuple[str, str]] = set()  # artifacts that passed the cheap check
+        self._damaged: set[tuple[str, str]] = set()  # artifacts this session moved aside
+        self._active: dict[str, Any] = {}  # the arguments of the run in progress
         self.store = Store(self.cache, self.config.name)
         self.fingerprints = FileFingerprints(self.cache / ".fingerprints.json")
         self.plan: dict[str, Planned] = {}
@@ -167,7 +178,10 @@ class Session:
                     raise RunError(f"{name}: cannot read raw input {p}: {exc.strerror or exc}") from None
             key = stage_key(name, spec.version, spec.source_hash, kp, inputs, files)
             self.plan[name] = Planned(name, key, params, kp, inputs, files)
-        self.fingerprints.save()
+        try:
+            self.fingerprints.save()
+        except OSError:
+            pass  # a read-only cache still answers status; the memo only saves re-hashing
 
     @property
     def scene(self) -> str:
@@ -177,15 +191,62 @@ class Session:
     def status(self) -> list[StageStatus]:
         out: list[StageStatus] = []
         for name, planned in self.plan.items():
-            if self.store.exists(name, planned.key):
-                out.append(StageStatus(name, "fresh", planned.key))
+            if self.store.present(name, planned.key):
+                damages = self.store.check(name, planned.key)
+                if damages:
+                    out.append(StageStatus(name, "damaged", planned.key, [f"damaged: {summary(damages)}"]))
+                else:
+                    out.append(StageStatus(name, "fresh", planned.key))
                 continue
             latest = self.store.latest(name)
             if latest is None or not self.store.exists(name, latest):
                 out.append(StageStatus(name, "missing", planned.key, ["never run"]))
                 continue
-            out.append(StageStatus(name, "stale", planned.key, self._reasons(name, latest)))
+            try:
+                reasons = self._reasons(name, latest)
+            except (OSError, ValueError, AttributeError):
+                reasons = [f"the previous artifact {latest[:12]} is unreadable"]
+            out.append(StageStatus(name, "stale", planned.key, reasons))
         return out
+
+    # integrity -------------------------------------------------------------------------------
+    def _usable(self, name: str, key: str, log) -> bool:
+        """The artifact is there and passes the cheap check; a damaged one is moved aside."""
+        if (name, key) in self._intact:
+            return True
+        if not self.store.present(name, key):
+            return False
+        damages = self.store.check(name, key)
+        if damages:
+            self._set_aside(name, key, damages, log)
+            return False
+        self._intact.add((name, key))
+        return True
+
+    def _was_damaged(self, name: str, key: str) -> bool:
+        return (name, key) in self._damaged
+
+    def _set_aside(self, name: str, key: str, damages: list[Damage], log) -> None:
+        self._intact.discard((name, key))
+        self._damaged.add((name, key))
+        moved = self.store.move_aside(name, key)
+        log(f"[bold yellow]![/] {name}: artifact {key[:12]} is damaged ({summary(damages)}); "
+            f"moved aside to {moved.name}, recomputing")
+
+    def _heal_inputs(self, name: str, exc: BaseException, stages: Iterable[str], log) -> bool:
+        """After `name` failed with `exc`: check the artifacts it read in depth; move the damaged
+        ones aside. True when one was (the caller recomputes and retries)."""
+        healed = False
+        for a in stages:
+            key = self.plan[a].key
+            if not self.store.present(a, key):
+                continue
+            damages = self.store.check(a, key, deep=True)
+            if damages:
+                log(f"[bold yellow]![/] {name}: reading {a} failed ({type(exc).__name__}: {exc})")
+                self._set_aside(a, key, damages, log)
+                healed = True
+        return healed
 
     def _reasons(self, name: str, old_key: str) -> list[str]:
         spec = self.graph[name]
@@ -222,31 +283,8 @@ class Session:
             return self.graph.ancestors(until) + [until]
         return self.graph.names
 
-    @contextlib.contextmanager
     def lock(self, wait: bool, log) -> Any:
-        self.store.scene_dir.mkdir(parents=True, exist_ok=True)
-        path = self.store.scene_dir / ".lock"
-        with open(path, "a+") as fh:
-            try:
-                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                fh.seek(0)
-                holder = fh.read().strip() or "another process"
-                if not wait:
-                    raise RunError(f"scene {self.scene!r} is being run by {holder} (lock {path}); "
-                                   "try again later or drop --no-wait to wait") from None
-                log(f"waiting for {holder} to finish running scene {self.scene!r} (lock {path}) ...")
-                fcntl.flock(fh, fcntl.LOCK_EX)
-            fh.seek(0)
-            fh.truncate()
-            fh.write(f"pid {os.getpid()}\n")
-            fh.flush()
-            try:
-                yield
-            finally:
-                fh.seek(0)
-                fh.truncate()
-                fcntl.flock(fh, fcntl.LOCK_UN)
+        return scene_lock(self.store, wait, log)
 
     def run(self, until: str | None = None, only: str | None = None, force: Iterable[str] = (),
             variant: str = "", wait: bool = True, ui: ProgressUI | None = None,
@@ -264,25 +302,53 @@ class Session:
                 for name in selected:
                     planned = self.plan[name]
                     t0 = time.perf_counter()
-                    if self.store.exists(name, planned.key) and name not in forced:
-                        self.store.set_latest(name, planned.key, variant)
-                        self._republish(name, planned.key)
-                        results.append(StageResult(name, "cached", time.perf_counter() - t0, planned.key))
-                        continue
+                    if name not in forced and self._usable(name, planned.key, ui.log):
+                        if self._cached(name, planned.key, variant, ui.log):
+                            results.append(StageResult(name, "cached", time.perf_counter() - t0, planned.key))
+                            continue
+                    self._active = dict(ui=ui, variant=variant, device=device, threads=threads,
+                                        actions={r.name: r.action for r in results})
                     self._run_stage(name, planned, ui, variant, device, threads,
                                     {r.name: r.action for r in results})
                     results.append(StageResult(name, "ran", time.perf_counter() - t0, planned.key))
         return RunResult(self.scene, results)
 
+    def _cached(self, name: str, key: str, variant: str, log) -> bool:
+        """Point `latest` at a cached artifact and bring back its files; False when reading it
+        failed on damage (moved aside, to be recomputed)."""
+        self.store.set_latest(name, key, variant)
+        try:
+            self._republish(name, key)
+        except Exception as exc:  # noqa: BLE001 - a read that fails on damage heals; others raise
+            if not self._heal_inputs(name, exc, [name], log):
+                raise
+            return False
+        return True
+
     def _open_inputs(self, name: str) -> Inputs:
         artifacts = {}
+        log = self._active.get("ui", ProgressUI(enabled=False)).log
         for a in self.graph.ancestors(name):
             key = self.plan[a].key
-            if not self.store.exists(a, key):
-                raise RunError(f"{name}: its input {a} is missing for this config "
-                               f"(run `econsg run {self.config.path} --until {a}` first)")
-            artifacts[a] = self.store.open(a, key)
+            if not self._usable(a, key, log):
+                if not self._active or not self._was_damaged(a, key):
+                    raise RunError(f"{name}: its input {a} is missing for this config "
+                                   f"(run `econsg run {self.config.path} --until {a}` first)")
+                self._recompute(a)
+            try:
+                artifacts[a] = self.store.open(a, key)
+            except Exception as exc:  # noqa: BLE001 - metadata that parses but zarr refuses
+                self._set_aside(a, key, [Damage("<artifact>", f"does not open: {type(exc).__name__}: {exc}")], log)
+                self._recompute(a)
+                artifacts[a] = self.store.open(a, key)
         return Inputs(artifacts)
+
+    def _recompute(self, name: str) -> None:
+        """Run an input stage again (its artifact was damaged or is missing) within this run."""
+        if not self._active:
+            raise RunError(f"{name}: artifact missing for this config (run `econsg run {self.config.path}`)")
+        a = self._active
+        self._run_stage(name, self.plan[name], a["ui"], a["variant"], a["device"], a["threads"], a["actions"])
 
     def _resolve_device(self, device: str) -> str:
         if device != "auto":
@@ -295,7 +361,18 @@ class Session:
             return "cpu"
 
     def _run_stage(self, name: str, planned: Planned, ui: ProgressUI, variant: str, device: str,
-                   threads: int | None, actions: dict[str, str]) -> None:
+                   threads: int | None, actions: dict[str, str], retry: bool = True) -> None:
+        try:
+            self._run_stage_once(name, planned, ui, variant, device, threads, actions)
+        except (StageError, RunError):
+            raise
+        except Exception as exc:  # noqa: BLE001 - a failed read of a damaged input heals; others raise
+            if not (retry and self._heal_inputs(name, exc, self.graph.ancestors(name), ui.log)):
+                raise
+            self._run_stage(name, planned, ui, variant, device, threads, actions, retry=False)
+
+    def _run_stage_once(self, name: str, planned: Planned, ui: ProgressUI, variant: str, device: str,
+                        threads: int | None, actions: dict[str, str]) -> None:
         spec = self.graph[name]
         inputs = self._open_inputs(name)
         ui.stage = name
@@ -328,6 +405,7 @@ class Session:
                              progress=ui.factory, replace=True, finalize=lambda: {
                                  "duration_s": round(time.perf_counter() - t0, 3),
                                  "peak_rss_gb": round(rss.peak / 2 ** 30, 3)})
+        self._intact.add((name, planned.key))
         self.store.set_latest(name, planned.key, variant)
         self._publish(outputs.files, name, planned.key)
         seconds = time.perf_counter() - t0
@@ -377,7 +455,63 @@ class Session:
         """The artifact of `stage` for this config, or a clear error naming what to run."""
         self.graph[stage]
         key = self.plan[stage].key
-        if not self.store.exists(stage, key):
+        if not self.store.present(stage, key):
             raise RunError(f"stage {stage} has not been run for {self.config.path} with these params "
                            f"(run `econsg run {self.config.path} --until {stage}`)")
-        return self.store.open(stage, key)
+        damages = self.store.check(stage, key)
+        if damages:
+            raise RunError(f"stage {stage}: its artifact {key[:12]} is damaged ({summary(damages)}); "
+                           f"`econsg run {self.config.path}` moves it aside and recomputes it")
+        try:
+            return self.store.open(stage, key)
+        except Exception as exc:  # noqa: BLE001 - metadata zarr refuses
+            raise RunError(f"stage {stage}: its artifact {key[:12]} does not open ({type(exc).__name__}: "
+                           f"{exc}); `econsg verify {self.config.path} {stage}` checks it") from None
+
+    def verify(self, stage: str | None = None) -> list[tuple[str, str, list[Damage]]]:
+        """Deep check of this config's artifacts (or one stage's): (stage, key, damages) each;
+        stages not run yet are left out."""
+        names = [self.graph[stage].name] if stage else self.graph.names
+        out = []
+        for name in names:
+            key = self.plan[name].key
+            if self.store.present(name, key):
+                out.append((name, key, self.store.check(name, key, deep=True)))
+        return out
+
+
+@contextlib.contextmanager
+def scene_lock(store: Store, wait: bool, log) -> Any:
+    """Hold the scene's lock (`cache/<scene>/.lock`): runs and `gc` of one scene never overlap."""
+    store.scene_dir.mkdir(parents=True, exist_ok=True)
+    path = store.scene_dir / ".lock"
+    with open(path, "a+") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.seek(0)
+            holder = fh.read().strip() or "another process"
+            if not wait:
+                raise RunError(f"scene {store.scene!r} is being run by {holder} (lock {path}); "
+                               "try again later or drop --no-wait to wait") from None
+            log(f"waiting for {holder} to finish running scene {store.scene!r} (lock {path}) ...")
+            fcntl.flock(fh, fcntl.LOCK_EX)
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"pid {os.getpid()}\n")
+        fh.flush()
+        try:
+            yield
+        finally:
+            fh.seek(0)
+            fh.truncate()
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _check_folder(path: Path, what: str, env: str) -> None:
+    """The cache / outputs root must be a folder (or not exist yet): a one-line error otherwise."""
+    for p in [path, *path.parents]:
+        if p.exists():
+            if not p.is_dir():
+                raise RunError(f"{what} folder {path}: {p} is a file, not a folder (set {env} to a folder)")
+            return

@@ -3,19 +3,24 @@
 An artifact is written into a temporary sibling (`.tmp-<key>-<pid>.zarr`) and renamed into place
 only once every array and attribute is written, so a run killed at any moment leaves no artifact
 under its final name; leftovers of dead writers are removed by the next run. Pointers are
-replaced atomically (write + os.replace).
+replaced atomically (write + os.replace). The last thing written before the rename is the
+checksum manifest (`pipeline.integrity`); chunks are zstd frames with their content checksum on,
+so a flipped byte also fails to decompress when read.
 """
 
 from __future__ import annotations
 
+import datetime as _dt
 import json
 import os
 import shutil
+import warnings
 from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
 
+from . import integrity
 from .stage import FRAME_DIMS, Array, ArtifactView, Outputs, Stream
 
 LATEST = "latest"
@@ -69,6 +74,26 @@ class Store:
     def exists(self, stage: str, key: str) -> bool:
         return (self.artifact_path(stage, key) / "zarr.json").exists()
 
+    def present(self, stage: str, key: str) -> bool:
+        """Something is under the artifact's final name (intact or not)."""
+        return self.artifact_path(stage, key).is_dir()
+
+    def check(self, stage: str, key: str, deep: bool = False) -> list[integrity.Damage]:
+        """The damages of an artifact: cheap (sizes, metadata) or `deep` (every checksum)."""
+        return integrity.check(self.artifact_path(stage, key), deep=deep, first_only=False)
+
+    def move_aside(self, stage: str, key: str) -> Path:
+        """Move a damaged artifact out of the cache's way (kept for inspection, never read)."""
+        path = self.artifact_path(stage, key)
+        stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%S")
+        target = path.parent / f".damaged-{key}-{stamp}.zarr"
+        n = 1
+        while target.exists():
+            n += 1
+            target = path.parent / f".damaged-{key}-{stamp}-{n}.zarr"
+        os.rename(path, target)
+        return target
+
     # pointers --------------------------------------------------------------------------------
     def latest(self, stage: str, variant: str = "") -> str | None:
         p = self.stage_dir(stage) / (LATEST + (f".{variant}" if variant else ""))
@@ -110,7 +135,9 @@ class Store:
         if not (path / "zarr.json").exists():
             raise FileNotFoundError(f"no artifact {stage}/{key} under {self.stage_dir(stage)}")
         group = zarr.open_group(str(path), mode="r")
-        arrays = {name: group[name] for name in group.array_keys()}
+        with warnings.catch_warnings():  # the checksum manifest is an object zarr does not know
+            warnings.filterwarnings("ignore", message=f"Object at {integrity.MANIFEST}")
+            arrays = {name: group[name] for name in group.array_keys()}
         return ArtifactView(stage, key, arrays, dict(group.attrs))
 
     def read_attrs(self, stage: str, key: str) -> dict:
@@ -140,6 +167,7 @@ class Store:
                 self._write_array(group, name, spec, progress)
             extra = finalize() if finalize else {}
             group.attrs.update(_jsonable({**outputs.attrs, **attrs, **extra}))
+            integrity.write_manifest(tmp)
             if final.exists():
                 if replace:
                     trash = final.parent / f".tmp-old-{key}-{os.getpid()}.zarr"
@@ -164,10 +192,13 @@ class Store:
         return "auto"
 
     def _write_array(self, group, name: str, spec: Array | Stream, progress) -> None:
+        from zarr.codecs import ZstdCodec
+
+        zstd = ZstdCodec(level=0, checksum=True)  # the default codec, with the frame checksum on
         if isinstance(spec, Stream):
             arr = group.create_array(name, shape=spec.shape, dtype=spec.dtype,
                                      chunks=self._chunks(spec.shape, spec.dims, None),
-                                     dimension_names=spec.dims, fill_value=0)
+                                     dimension_names=spec.dims, fill_value=0, compressors=zstd)
             frames: Any = spec.frames
             if progress is not None:
                 frames = progress(frames, total=spec.shape[0], desc=f"writing {name}")
@@ -185,13 +216,15 @@ class Store:
             return
         data = spec.data
         if data.dtype.kind in "UOT":
-            arr = group.create_array(name, shape=data.shape, dtype=str, dimension_names=spec.dims)
+            arr = group.create_array(name, shape=data.shape, dtype=str, dimension_names=spec.dims,
+                                     compressors=zstd)
             if data.size:
                 arr[...] = np.asarray(data, dtype=str)
             return
         arr = group.create_array(name, shape=data.shape, dtype=data.dtype,
                                  chunks=self._chunks(data.shape, spec.dims, spec.chunks),
-                                 dimension_names=spec.dims, fill_value=0 if data.dtype != bool else False)
+                                 dimension_names=spec.dims, fill_value=0 if data.dtype != bool else False,
+                                 compressors=zstd)
         if data.size:
             arr[...] = data
 
