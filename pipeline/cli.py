@@ -27,7 +27,7 @@ from .config import ConfigError, param_docs
 from .graph import Graph, GraphError
 from .progress import ProgressUI, format_table
 from .integrity import check as check_artifact, summary
-from .runner import RunError, Session, scene_lock
+from .runner import DataError, RunError, Session, check_folder, scene_lock
 from .stage import FRAME_DIMS
 from .store import Store, cache_root, dir_size
 
@@ -55,13 +55,24 @@ def _os_error(exc: OSError) -> str:
     return f"{where}: {what}{hint.get(exc.errno or 0, '')}"
 
 
+def _cache_folder(root: Path) -> None:
+    try:
+        check_folder(root, "cache", "ECONSG_CACHE")
+    except DataError as exc:
+        fail(str(exc), 1)
+
+
 def _session(config: Path, overrides: Optional[List[str]]) -> Session:
     try:
         return Session(config, overrides or [])
+    except DataError as exc:
+        fail(str(exc), 1)
     except (ConfigError, GraphError, RunError) as exc:
         fail(str(exc), 2)
     except OSError as exc:
         fail(_os_error(exc), 1)
+    except UnicodeDecodeError as exc:
+        fail(f"{config}: not UTF-8 text (byte {exc.start}); expected a YAML scene config", 2)
     raise AssertionError
 
 
@@ -79,6 +90,12 @@ def run(config: Path = ConfigArg,
     if until and only:
         fail("--until and --only exclude each other", 2)
     s = _session(config, set_)
+    for opt, name in [("--until", until), ("--only", only)] + [("--force", f) for f in force or []]:
+        if name is not None:
+            try:
+                s.graph[name]
+            except GraphError as exc:
+                fail(f"{opt} {name}: {exc}", 2)
     ui = ProgressUI(console=err, enabled=not quiet)
     try:
         result = s.run(until=until, only=only, force=force or [], variant=variant, wait=not no_wait,
@@ -119,8 +136,7 @@ def verify(config: Optional[Path] = typer.Argument(None, help="A scene config; w
     A damaged artifact is moved aside (`.damaged-<key>-<time>.zarr`), so the next run recomputes it."""
     if config is None:
         root = cache_root()
-        if root.exists() and not root.is_dir():
-            fail(f"cache folder {root} is a file, not a folder (set ECONSG_CACHE to a folder)", 2)
+        _cache_folder(root)
         if stage:
             fail("verify: a STAGE needs a CONFIG before it", 2)
         stores = [Store(root, sc.name) for sc in sorted(p for p in root.iterdir() if p.is_dir())] if root.exists() else []
@@ -212,7 +228,9 @@ def show(config: Path = ConfigArg, stage: str = typer.Argument(..., help="The st
     s = _session(config, set_)
     try:
         art = s.open_latest(stage)
-    except (RunError, GraphError) as exc:
+    except GraphError as exc:
+        fail(str(exc), 2)
+    except RunError as exc:
         fail(str(exc), 1)
     path = s.store.artifact_path(stage, art.key)
     if png:
@@ -288,8 +306,7 @@ def gc(dry_run: bool = typer.Option(False, "--dry-run", help="List what would go
     """Delete artifacts that no `latest` pointer names, damaged copies moved aside, and leftovers
     of killed runs; holds each scene's lock, so a run in progress keeps its inputs."""
     root = cache_root()
-    if root.exists() and not root.is_dir():
-        fail(f"cache folder {root} is a file, not a folder (set ECONSG_CACHE to a folder)", 2)
+    _cache_folder(root)
     if not root.exists():
         out.print(f"no cache at {root}")
         return

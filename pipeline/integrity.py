@@ -35,6 +35,7 @@ class ArtifactFiles(Protocol):
 
     def sizes(self) -> dict[str, int]: ...
     def size(self, key: str) -> int | None: ...
+    def sizes_of(self, keys: Iterable[str]) -> dict[str, int | None]: ...
     def read(self, key: str) -> bytes | None: ...
     def write(self, key: str, data: bytes) -> None: ...
 
@@ -47,27 +48,38 @@ class LocalFiles:
 
     def sizes(self) -> dict[str, int]:
         out: dict[str, int] = {}
-        base = str(self.root)
-        for dirpath, _, files in os.walk(base):
-            rel = os.path.relpath(dirpath, base)
-            for f in files:
-                key = f if rel == "." else f"{rel.replace(os.sep, '/')}/{f}"
-                try:
-                    out[key] = os.stat(os.path.join(dirpath, f)).st_size
-                except OSError:
-                    pass
+
+        def walk(folder: str, prefix: str) -> None:
+            with os.scandir(folder) as entries:
+                for e in entries:
+                    if e.is_dir(follow_symlinks=False):
+                        walk(e.path, prefix + e.name + "/")
+                    else:
+                        try:
+                            out[prefix + e.name] = e.stat().st_size
+                        except OSError:
+                            pass
+
+        try:
+            walk(str(self.root), "")
+        except OSError:
+            pass
         return out
 
     def size(self, key: str) -> int | None:
         try:
-            return os.stat(self.root / key).st_size
-        except OSError:
+            return os.stat(f"{self.root}/{key}").st_size
+        except (OSError, ValueError):
             return None
+
+    def sizes_of(self, keys: Iterable[str]) -> dict[str, int | None]:
+        return {k: self.size(k) for k in keys}  # one stat each beats walking the chunk folders
 
     def read(self, key: str) -> bytes | None:
         try:
-            return (self.root / key).read_bytes()
-        except OSError:
+            with open(f"{self.root}/{key}", "rb") as fh:
+                return fh.read()
+        except (OSError, ValueError):
             return None
 
     def write(self, key: str, data: bytes) -> None:
@@ -106,6 +118,10 @@ class StoreFiles:
             return sync(self.store.getsize(self._key(key)))
         except (FileNotFoundError, KeyError):
             return None
+
+    def sizes_of(self, keys: Iterable[str]) -> dict[str, int | None]:
+        have = self.sizes()  # one listing beats a request per object
+        return {k: have.get(k) for k in keys}
 
     def read(self, key: str) -> bytes | None:
         from zarr.core.buffer import default_buffer_prototype
@@ -204,9 +220,9 @@ def check(target: Any, deep: bool = False, first_only: bool = False) -> list[Dam
     entries = manifest["files"]
     if METADATA not in entries:
         return [Damage("<root>", f"{MANIFEST} lists no root zarr.json")]
-    present = files.sizes() if len(entries) > 64 else None  # one listing beats many stats
+    present = files.sizes_of(entries)
     for key, (size, crc) in entries.items():
-        have = present.get(key) if present is not None else files.size(key)
+        have = present[key]
         array, part = describe(key)
         if have is None:
             damages.append(Damage(array, f"{part} missing"))

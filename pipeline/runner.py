@@ -31,7 +31,7 @@ import numpy as np
 
 from .config import Config, load_config, resolve_params
 from .graph import Graph
-from .keys import FileFingerprints, canonical_json, stage_key
+from .keys import CanonicalError, FileFingerprints, canonical_json, stage_key
 from .integrity import Damage, summary
 from .progress import ProgressUI, format_table
 from .stage import Context, Inputs, Outputs, StageError, key_params
@@ -44,6 +44,11 @@ LIBRARIES = ("numpy", "torch", "zarr", "open3d-cpu", "pycolmap", "opencv-python-
 
 class RunError(Exception):
     """A run that cannot go on; the message says which stage and why."""
+
+
+class DataError(RunError):
+    """Found while setting up: a problem of the data or the file system (exit 1), not of the
+    command line or config (exit 2)."""
 
 
 @dataclass
@@ -154,8 +159,8 @@ class Session:
         self.params = resolve_params(self.graph, self.config, self.overrides)
         self.cache = Path(cache) if cache else cache_root()
         self.outputs_dir = (Path(outputs) if outputs else outputs_root()) / self.config.name
-        _check_folder(self.cache, "cache", "ECONSG_CACHE")
-        _check_folder(self.outputs_dir.parent, "outputs", "ECONSG_OUTPUTS")
+        check_folder(self.cache, "cache", "ECONSG_CACHE")
+        check_folder(self.outputs_dir.parent, "outputs", "ECONSG_OUTPUTS")
         self._intact: set[tuple[str, str]] = set()  # artifacts that passed the cheap check
         self._damaged: set[tuple[str, str]] = set()  # artifacts this session moved aside
         self._active: dict[str, Any] = {}  # the arguments of the run in progress
@@ -170,13 +175,17 @@ class Session:
             try:
                 raw = spec.raw_inputs(params)
             except StageError as exc:
-                raise RunError(str(exc)) from None
+                raise DataError(str(exc)) from None
             for p in raw:
                 try:
                     files.append(self.fingerprints.content_hash(p))
                 except OSError as exc:
-                    raise RunError(f"{name}: cannot read raw input {p}: {exc.strerror or exc}") from None
-            key = stage_key(name, spec.version, spec.source_hash, kp, inputs, files)
+                    raise DataError(f"{name}: cannot read raw input {p}: {exc.strerror or exc}") from None
+            try:
+                key = stage_key(name, spec.version, spec.source_hash, kp, inputs, files)
+            except CanonicalError as exc:  # NaN / inf in a param: no key can name it
+                section = "scene" if name == "ingest" else name
+                raise RunError(f"{config_path}: {section}: {str(exc).replace('value.params.', '')}") from None
             self.plan[name] = Planned(name, key, params, kp, inputs, files)
         try:
             self.fingerprints.save()
@@ -508,10 +517,10 @@ def scene_lock(store: Store, wait: bool, log) -> Any:
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
-def _check_folder(path: Path, what: str, env: str) -> None:
+def check_folder(path: Path, what: str, env: str) -> None:
     """The cache / outputs root must be a folder (or not exist yet): a one-line error otherwise."""
     for p in [path, *path.parents]:
         if p.exists():
             if not p.is_dir():
-                raise RunError(f"{what} folder {path}: {p} is a file, not a folder (set {env} to a folder)")
+                raise DataError(f"{what} folder {path}: {p} is a file, not a folder (set {env} to a folder)")
             return

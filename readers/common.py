@@ -7,6 +7,7 @@ the images: `index(path, options, log)` lists the selected frames and every file
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
@@ -81,6 +82,71 @@ def require_file(path: Path, what: str) -> Path:
     if not path.is_file():
         raise StageError(f"{path}: missing; expected {what}")
     return path
+
+
+def read_text(path: Path, what: str) -> str:
+    """A text file's content, or a StageError naming it (missing, unreadable, not UTF-8)."""
+    require_file(path, what)
+    try:
+        return path.read_bytes().decode("utf-8")
+    except OSError as e:
+        raise StageError(f"{path}: unreadable ({e.strerror or e}); expected {what}") from None
+    except UnicodeDecodeError as e:
+        raise StageError(f"{path}: not UTF-8 text (byte {e.start}); expected {what}") from None
+
+
+def read_json(path: Path, what: str) -> Any:
+    """A JSON document; NaN and Infinity literals are refused (they are not JSON)."""
+    text = read_text(path, what)
+
+    def refuse(name: str) -> Any:
+        raise ValueError(f"{name} is not a JSON number")
+
+    try:
+        return json.loads(text, parse_constant=refuse)
+    except ValueError as e:
+        raise StageError(f"{path}: not valid JSON ({e}); expected {what}") from None
+    except RecursionError:
+        raise StageError(f"{path}: JSON nested too deeply; expected {what}") from None
+
+
+def number(value: Any, where: str, positive: bool = False, integer: bool = False) -> float | int:
+    """A finite number from a parsed file (not a bool, not a string); `positive` means > 0."""
+    kind = "a positive integer" if integer and positive else "an integer" if integer else \
+        "a positive number" if positive else "a finite number"
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+    if ok and integer and not float(value).is_integer():
+        ok = False
+    if ok and not np.isfinite(float(value)):
+        ok = False
+    if ok and positive and not float(value) > 0:
+        ok = False
+    if not ok:
+        raise StageError(f"{where}: expected {kind}, got {value!r}")
+    return int(value) if integer else float(value)
+
+
+def matrix(value: Any, shape: tuple[int, ...], where: str) -> np.ndarray:
+    """A nested list of numbers as a float64 array of `shape` (finiteness is checked by the caller)."""
+    try:
+        if isinstance(value, (str, bytes, dict)) or value is None:
+            raise TypeError
+        m = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        raise StageError(f"{where}: expected a {'x'.join(map(str, shape))} matrix of numbers, got {str(value)[:60]!r}") from None
+    if m.shape != shape:
+        raise StageError(f"{where}: expected a {'x'.join(map(str, shape))} matrix, got shape {m.shape}")
+    return m
+
+
+def check_intrinsics(K: np.ndarray, where: str) -> np.ndarray:
+    """A pinhole K: finite, positive focal lengths."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        raise StageError(f"{where}: intrinsics have non-finite entries ({K.tolist()}); expected finite fx, fy, cx, cy")
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise StageError(f"{where}: focal lengths fx {K[0, 0]:g}, fy {K[1, 1]:g}; expected both positive")
+    return K
 
 
 def select_frames(n: int, options: ReadOptions) -> list[int]:
@@ -227,7 +293,9 @@ def load_frames(index: SceneIndex, options: ReadOptions, progress: Progress,
     size), check sizes agree, downscale, and stack."""
     frames = []
     for fr in progress(index.frames, total=len(index.frames), desc=desc, unit="frame"):
-        frames.append(read_frame(fr))
+        frame = read_frame(fr)
+        check_intrinsics(frame["K"], str(fr.get("where") or fr.get("image") or frame["name"]))
+        frames.append(frame)
     if not frames:
         raise StageError(f"{index.root}: no frames selected; expected at least one")
     names = [str(fr.get("image", f["name"])) for fr, f in zip(index.frames, frames)]  # errors name the file

@@ -10,7 +10,6 @@
 
 from __future__ import annotations
 
-import json
 import re
 from pathlib import Path
 from typing import Any
@@ -19,8 +18,8 @@ import numpy as np
 
 from pipeline.stage import StageError
 from readers.common import (Log, Progress, ReadOptions, Scene, SceneIndex, check_class_names, check_counts,
-                            check_rigid, intrinsics, load_frames, no_progress, read_image, read_single_channel,
-                            require_dir, require_file, select_frames)
+                            check_rigid, intrinsics, load_frames, no_progress, number, read_image, read_json,
+                            read_single_channel, read_text, require_dir, select_frames)
 
 
 def _numbered(folder: Path, pattern: str) -> list[Path]:
@@ -42,7 +41,7 @@ def _find_up(root: Path, name: str) -> Path | None:
 def read_poses(path: Path) -> list[np.ndarray]:
     """traj.txt: one camera-to-world 4x4 per non-empty line, row-major."""
     poses = []
-    for lineno, line in enumerate(require_file(path, "camera-to-world poses, 16 numbers a line").read_text().splitlines(), 1):
+    for lineno, line in enumerate(read_text(path, "camera-to-world poses, 16 numbers a line").splitlines(), 1):
         if not line.strip():
             continue
         try:
@@ -56,25 +55,44 @@ def read_poses(path: Path) -> list[np.ndarray]:
 
 
 def read_camera(path: Path) -> dict[str, float]:
-    try:
-        cam = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise StageError(f"{path}: not valid JSON ({e})") from None
-    cam = cam.get("camera", cam)
+    """cam_params.json: fx, fy (positive), cx, cy (finite), optional w, h (positive integers) and
+    depth `scale` (positive units per metre)."""
+    cam = read_json(path, "the camera intrinsics {\"camera\": {w, h, fx, fy, cx, cy, scale}}")
+    if isinstance(cam, dict) and "camera" in cam:
+        cam = cam["camera"]
+        where = f"{path}: camera"
+    else:
+        where = f"{path}:"
+    if not isinstance(cam, dict):
+        raise StageError(f"{where} expected an object of w, h, fx, fy, cx, cy and scale, got {type(cam).__name__}")
     missing = [k for k in ("fx", "fy", "cx", "cy") if k not in cam]
     if missing:
         raise StageError(f"{path}: missing camera keys {missing}; expected w, h, fx, fy, cx, cy and depth scale")
-    return {k: float(v) for k, v in cam.items() if isinstance(v, (int, float))}
+    out = {k: number(cam[k], f"{where}.{k}".replace(":.", ": "), positive=k in ("fx", "fy")) for k in ("fx", "fy", "cx", "cy")}
+    for k in ("w", "h"):
+        if k in cam:
+            out[k] = number(cam[k], f"{where}.{k}".replace(":.", ": "), positive=True, integer=True)
+    if "scale" in cam:
+        out["scale"] = number(cam["scale"], f"{where}.scale (depth units per metre)".replace(":.", ": "), positive=True)
+    return out
 
 
 def replica_classes(path: Path) -> tuple[list[str], dict[int, int]]:
     """Class names (Replica's hyphens made spaces, so a text encoder reads words) and the map from
     Replica class id to index in that list."""
-    try:
-        info = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise StageError(f"{path}: not valid JSON ({e})") from None
-    classes = sorted(info.get("classes", []), key=lambda c: int(c["id"]))
+    info = read_json(path, "Replica's class list {\"classes\": [{\"id\": N, \"name\": ...}]}")
+    classes = info.get("classes", []) if isinstance(info, dict) else None
+    if not isinstance(classes, list):
+        raise StageError(f"{path}: expected an object with a 'classes' list of {{id, name}}")
+    ids = set()
+    for n, c in enumerate(classes):
+        if not isinstance(c, dict) or "id" not in c or not isinstance(c.get("name"), str):
+            raise StageError(f"{path}: classes[{n}]: expected {{\"id\": integer, \"name\": string}}, got {c!r}")
+        cid = number(c["id"], f"{path}: classes[{n}].id", integer=True)
+        if cid in ids:
+            raise StageError(f"{path}: classes[{n}].id: {cid} appears twice; expected unique class ids")
+        ids.add(cid)
+    classes = sorted(classes, key=lambda c: int(c["id"]))
     names = check_class_names([str(c["name"]).replace("-", " ") for c in classes], f"{path}: classes")
     return names, {int(c["id"]): i for i, c in enumerate(classes)}
 

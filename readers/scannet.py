@@ -23,8 +23,9 @@ from typing import Any
 import numpy as np
 
 from pipeline.stage import StageError
-from readers.common import (Log, Progress, ReadOptions, Scene, SceneIndex, check_counts, check_rigid, load_frames,
-                            no_progress, read_image, read_single_channel, require_dir, require_file, select_frames)
+from readers.common import (Log, Progress, ReadOptions, Scene, SceneIndex, check_counts, check_intrinsics, check_rigid,
+                            load_frames, no_progress, read_image, read_single_channel, read_text, require_dir,
+                            require_file, select_frames)
 
 SCANNET20_NYU40 = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 14, 16, 24, 28, 33, 34, 36, 39)
 """NYU40 ids of the 20 ScanNet benchmark classes (those OpenScene evaluates)."""
@@ -41,11 +42,12 @@ def _numbered(folder: Path, suffix: str) -> dict[int, Path]:
 
 
 def read_matrix(path: Path, what: str) -> np.ndarray:
-    require_file(path, what)
+    text = read_text(path, what)
     try:
-        m = np.loadtxt(path, dtype=np.float64)
+        rows = [[float(v) for v in line.split()] for line in text.splitlines() if line.strip()]
+        m = np.array(rows, dtype=np.float64)
     except ValueError:
-        raise StageError(f"{path}: expected {what}, found non-numeric text") from None
+        raise StageError(f"{path}: expected {what}, found non-numeric text or rows of unequal length") from None
     if m.shape != (4, 4):
         raise StageError(f"{path}: expected {what} as a 4x4 matrix, got shape {m.shape}")
     return m
@@ -67,16 +69,16 @@ def label_lut(tsv: Path, label_set: str) -> tuple[list[str], np.ndarray]:
         raise StageError(f"scene.label_set: {label_set!r} unknown; expected one of {', '.join(LABEL_SETS)}")
     nyu_names: dict[int, str] = {}
     raw_to_nyu: dict[int, int] = {}
-    with tsv.open(newline="") as fh:
-        reader = csv.DictReader(fh, delimiter="\t")
-        for row in reader:
-            try:
-                raw, nyu = int(row["id"]), int(row["nyu40id"])
-            except (KeyError, ValueError):
-                raise StageError(f"{tsv}: expected integer columns 'id' and 'nyu40id'") from None
-            raw_to_nyu[raw] = nyu
-            if nyu > 0:
-                nyu_names.setdefault(nyu, row.get("nyu40class", f"class {nyu}"))
+    text = read_text(tsv, "the ScanNet label map (tab-separated, columns id and nyu40id)")
+    reader = csv.DictReader(text.splitlines(), delimiter="\t")
+    for lineno, row in enumerate(reader, 2):
+        try:
+            raw, nyu = int(row["id"]), int(row["nyu40id"])
+        except (KeyError, ValueError, TypeError):
+            raise StageError(f"{tsv}:{lineno}: expected integer columns 'id' and 'nyu40id'") from None
+        raw_to_nyu[raw] = nyu
+        if nyu > 0:
+            nyu_names.setdefault(nyu, str(row.get("nyu40class") or f"class {nyu}"))
     ids = list(range(1, 41)) if label_set == "nyu40" else list(SCANNET20_NYU40)
     names = [nyu_names.get(i, f"class {i}") for i in ids]
     nyu_to_index = {nyu: k for k, nyu in enumerate(ids)}
@@ -106,7 +108,7 @@ def index(path: str | Path, options: Any = ReadOptions(), log: Log = lambda m: N
             odd = sorted(set(group) ^ set(colors))[0]
             raise StageError(f"{root / name}: frame numbers differ from color/ (first: {odd}); expected one file per colour frame")
     K_path = root / "intrinsic" / "intrinsic_color.txt"
-    K = read_matrix(K_path, "the colour intrinsics")[:3, :3]
+    K = check_intrinsics(read_matrix(K_path, "the colour intrinsics")[:3, :3], str(K_path))
     frames = []
     for n in sorted(colors):
         m = read_matrix(poses[n], "a camera-to-world pose")

@@ -420,6 +420,10 @@ def generate(options: RoomOptions, progress: Callable[..., Iterable] = no_progre
         raise StageError(f"scene.num_views: expected at least 1 view, got {options.num_views}")
     if not 10.0 <= options.fov_deg <= 150.0:
         raise StageError(f"scene.fov_deg: expected a horizontal field of view in [10, 150] degrees, got {options.fov_deg}")
+    if options.seed < 0:
+        raise StageError(f"scene.seed: expected a non-negative integer, got {options.seed}")
+    if not 1 <= options.supersample <= 8:
+        raise StageError(f"scene.supersample: expected 1..8 sub-samples per pixel side, got {options.supersample}")
     views = list(range(options.num_views)) if views is None else [int(v) for v in views]
     parts = build_room(options.seed, options.ceiling)
     scene = _scene(parts)

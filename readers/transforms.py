@@ -15,7 +15,6 @@ lack the `.png` suffix; it is tried when the bare name does not exist.
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Any
@@ -24,8 +23,8 @@ import numpy as np
 
 from pipeline.stage import StageError
 from readers.common import (Log, Progress, ReadOptions, Scene, SceneIndex, check_class_names, check_rigid,
-                            intrinsics, load_frames, no_progress, opengl_to_opencv, read_image,
-                            read_single_channel, require_file, select_frames)
+                            intrinsics, load_frames, matrix, no_progress, number, opengl_to_opencv, read_image,
+                            read_json, read_single_channel, require_file, select_frames)
 
 DEFAULT_NAMES = ("transforms.json", "transforms_train.json")
 """Looked for, in this order, when scene.path is a folder and scene.transforms_file is empty."""
@@ -59,28 +58,33 @@ def _resolve(base: Path, rel: str) -> Path | None:
 
 def index(path: str | Path, options: Any = ReadOptions(), log: Log = lambda m: None) -> SceneIndex:
     json_path = transforms_path(path, getattr(options, "transforms_file", ""))
-    try:
-        meta = json.loads(json_path.read_text())
-    except json.JSONDecodeError as e:
-        raise StageError(f"{json_path}: not valid JSON ({e})") from None
+    meta = read_json(json_path, "a nerfstudio / Blender transforms file")
+    if not isinstance(meta, dict):
+        raise StageError(f"{json_path}: expected a JSON object with a 'frames' list, got {type(meta).__name__}")
     if not isinstance(meta.get("frames"), list) or not meta["frames"]:
         raise StageError(f"{json_path}: expected a non-empty 'frames' list")
     base = json_path.parent
     frames = []
     for n, fr in enumerate(meta["frames"]):
         where = f"{json_path}: frames[{n}]"
+        if not isinstance(fr, dict):
+            raise StageError(f"{where}: expected an object with 'file_path' and 'transform_matrix', got {type(fr).__name__}")
         if "file_path" not in fr or "transform_matrix" not in fr:
             raise StageError(f"{where}: expected keys 'file_path' and 'transform_matrix'")
-        image = _resolve(base, str(fr["file_path"]))
+        for key in ("file_path", "depth_file_path", "semantic_file_path"):
+            if key in fr and (not isinstance(fr[key], str) or not fr[key] or "\0" in fr[key]):
+                raise StageError(f"{where}.{key}: expected a relative file path (a string), got {fr[key]!r}")
+        image = _resolve(base, fr["file_path"])
         if image is None:
             log(f"warning: {where}: image {base / fr['file_path']} missing, frame skipped")
             continue
-        c2w_gl = check_rigid(np.asarray(fr["transform_matrix"], dtype=np.float64), f"{where}.transform_matrix")
+        c2w_gl = check_rigid(matrix(fr["transform_matrix"], (4, 4), f"{where}.transform_matrix"),
+                             f"{where}.transform_matrix")
         entry = {"name": str(fr["file_path"]), "image": image, "c2w": opengl_to_opencv(c2w_gl), "meta": fr,
                  "where": where}
         for key in ("depth_file_path", "semantic_file_path"):
             if key in fr:
-                p = _resolve(base, str(fr[key]))
+                p = _resolve(base, fr[key])
                 if p is None:
                     raise StageError(f"{where}.{key}: file {base / fr[key]} missing")
                 entry[key] = p
@@ -97,7 +101,16 @@ def index(path: str | Path, options: Any = ReadOptions(), log: Log = lambda m: N
         names = meta.get("semantic_classes")
         if not isinstance(names, list):
             raise StageError(f"{json_path}: semantic_file_path given but no 'semantic_classes' list")
+        bad = next((i for i, c in enumerate(names) if not isinstance(c, str)), None)
+        if bad is not None:
+            raise StageError(f"{json_path}: semantic_classes[{bad}]: expected a class name (a string), got {names[bad]!r}")
         check_class_names(names, f"{json_path}: semantic_classes")
+        ignore = meta.get("semantic_ignore_index")
+        if ignore is not None:
+            number(ignore, f"{json_path}: semantic_ignore_index", integer=True)
+    for key in ("depth_scale", "depth_unit_scale_factor"):
+        if key in meta and "depth_file_path" in frames[0]:
+            number(meta[key], f"{json_path}: {key} (metres per depth unit)", positive=True)
     keep = select_frames(len(frames), options)
     frames = [frames[i] for i in keep]
     files = [json_path] + [f[k] for f in frames for k in ("image", "depth_file_path", "semantic_file_path") if k in f]
@@ -107,28 +120,38 @@ def index(path: str | Path, options: Any = ReadOptions(), log: Log = lambda m: N
 def _K(meta: dict, fr: dict, hw: tuple[int, int], where: str) -> np.ndarray:
     """Intrinsics in our pixel-centre convention; per-frame keys override the top level."""
     get = lambda k: fr.get(k, meta.get(k))  # noqa: E731
+    field = lambda k: f"{where}.{k}" if k in fr else f"{where} (top-level {k})"  # noqa: E731
     h, w = hw
-    if get("w") is not None and get("h") is not None and (int(get("h")), int(get("w"))) != (h, w):
-        raise StageError(f"{where}: image is {w}x{h}, expected {int(get('w'))}x{int(get('h'))} as 'w'/'h' say")
+    size = {k: number(get(k), field(k), positive=True, integer=True) for k in ("w", "h") if get(k) is not None}
+    if len(size) == 2 and (size["h"], size["w"]) != (h, w):
+        raise StageError(f"{where}: image is {w}x{h}, expected {size['w']}x{size['h']} as 'w'/'h' say")
     if get("fl_x") is not None:
-        fx = float(get("fl_x"))
-        fy = float(get("fl_y") if get("fl_y") is not None else fx)
-        cx = float(get("cx")) - 0.5 if get("cx") is not None else (w - 1) / 2
-        cy = float(get("cy")) - 0.5 if get("cy") is not None else (h - 1) / 2
+        fx = number(get("fl_x"), field("fl_x"), positive=True)
+        fy = number(get("fl_y"), field("fl_y"), positive=True) if get("fl_y") is not None else fx
+        cx = number(get("cx"), field("cx")) - 0.5 if get("cx") is not None else (w - 1) / 2
+        cy = number(get("cy"), field("cy")) - 0.5 if get("cy") is not None else (h - 1) / 2
         return intrinsics(fx, fy, cx, cy)
     if get("camera_angle_x") is not None:
-        fx = 0.5 * w / math.tan(0.5 * float(get("camera_angle_x")))
-        fy = 0.5 * h / math.tan(0.5 * float(get("camera_angle_y"))) if get("camera_angle_y") is not None else fx
+        def angle(k: str) -> float:
+            a = number(get(k), field(k), positive=True)
+            if not a < math.pi:
+                raise StageError(f"{field(k)}: field of view {a} radians; expected one in (0, pi)")
+            return a
+
+        fx = 0.5 * w / math.tan(0.5 * angle("camera_angle_x"))
+        fy = 0.5 * h / math.tan(0.5 * angle("camera_angle_y")) if get("camera_angle_y") is not None else fx
         return intrinsics(fx, fy, (w - 1) / 2, (h - 1) / 2)
     raise StageError(f"{where}: no intrinsics; expected 'fl_x' (with fl_y, cx, cy) or 'camera_angle_x'")
 
 
 def _distortion(meta: dict, fr: dict, where: str) -> np.ndarray | None:
     """OpenCV coefficients (k1, k2, p1, p2, k3) of a nerfstudio OPENCV camera, None when zero."""
-    model = str(fr.get("camera_model", meta.get("camera_model", "OPENCV")))
+    model = fr.get("camera_model", meta.get("camera_model", "OPENCV"))
     if model not in ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE"):
         raise StageError(f"{where}: camera_model {model} not supported; expected OPENCV or PINHOLE")
-    coeffs = np.array([float(fr.get(k, meta.get(k, 0.0)) or 0.0) for k in ("k1", "k2", "p1", "p2", "k3")])
+    value = lambda k: fr.get(k, meta.get(k))  # noqa: E731
+    coeffs = np.array([0.0 if value(k) is None else number(value(k), f"{where}.{k}")
+                       for k in ("k1", "k2", "p1", "p2", "k3")])
     return coeffs if np.any(coeffs != 0) else None
 
 
@@ -140,14 +163,14 @@ def load(idx: SceneIndex, options: Any = ReadOptions(), progress: Progress = no_
     had_alpha = []
     depth_scale = None
     if "depth_file_path" in idx.frames[0]:
-        depth_scale = float(meta.get("depth_scale", meta.get("depth_unit_scale_factor", 1e-3)))
-        if depth_scale <= 0:
-            raise StageError(f"{json_path}: depth_scale {depth_scale}; expected positive metres per unit")
+        depth_scale = number(meta.get("depth_scale", meta.get("depth_unit_scale_factor", 1e-3)),
+                             f"{json_path}: depth_scale (metres per depth unit)", positive=True)
     names: list[str] = []
     lut = None
     if "semantic_file_path" in idx.frames[0]:
         classes = [str(c) for c in meta["semantic_classes"]]
         ignore = meta.get("semantic_ignore_index")
+        ignore = None if ignore is None else int(ignore)
         # drop the ignore entry from the names and renumber the classes after it
         names = [c for i, c in enumerate(classes) if i != ignore]
         check_class_names(names, f"{json_path}: semantic_classes (without the ignore index)")
