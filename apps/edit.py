@@ -13,7 +13,8 @@ from typing import List, Optional
 import numpy as np
 import typer
 
-from apps.query import GEOMETRY, load_scene, slug
+from apps.naming import output_folder
+from apps.query import GEOMETRY, load_scene
 
 
 def render_scene_rgb(arrays: dict, ingest, views: list[int], background=None) -> dict[int, np.ndarray]:
@@ -41,7 +42,7 @@ def register(app: typer.Typer) -> None:
         recolor: Optional[str] = typer.Option(None, "--recolor", help="Recolour what this text describes."),
         color: Optional[str] = typer.Option(None, "--color", help="R,G,B in 0..255 for --recolor, e.g. 255,0,0."),
         view: Optional[List[int]] = typer.Option(None, "--view", help="Views to re-render (repeatable; default: test views)."),
-        out: Optional[Path] = typer.Option(None, "--out", help="Folder for edited.ply and PNGs (default outputs/<scene>/edits/<op>_<text>)."),
+        out: Optional[Path] = typer.Option(None, "--out", help="Folder for edited.ply and PNGs (default outputs/<scene>/edits/<op>_<slug>-<hash of text and options>)."),
         threshold: float = typer.Option(0.5, "--threshold", help="Relevancy above which a Gaussian is selected."),
         min_opacity: float = typer.Option(0.1, "--min-opacity", help="Ignore Gaussians more transparent than this."),
         negatives: str = typer.Option("vocabulary", "--negatives", help="'vocabulary' or 'canonical' (as for query)."),
@@ -90,7 +91,9 @@ def register(app: typer.Typer) -> None:
         arrays = {**scene.arrays, "latents": scene.latents}
         edited = remove_gaussians(arrays, selected) if remove is not None else recolor_gaussians(arrays, selected, rgb)
         op = "remove" if remove is not None else "recolor"
-        folder = out or scene.session.outputs_dir / "edits" / f"{op}_{slug(text)}"
+        folder = out or output_folder(scene.session.outputs_dir / "edits", text, {
+            "op": op, "color": rgb, "views": views, "threshold": threshold, "min_opacity": min_opacity,
+            "negatives": negatives, "set": sorted(set_ or [])}, prefix=f"{op}_")
         folder.mkdir(parents=True, exist_ok=True)
         ply = export_ply(edited, folder / "edited.ply")
         renders = render_scene_rgb(edited, scene.ingest, views, scene.ingest.attrs.get("background"))

@@ -37,14 +37,24 @@ def export(config: Path, out: Optional[Path] = None, overrides: List[str] | None
         semantic = s.open_latest("splat_semantic")
     except (RunError, KeyError):  # not run yet, or not in the graph: export colour only
         semantic = None
-    return export_ply(gather_arrays(rgb, semantic), out or s.outputs_dir / "scene.ply")
+    return export_ply(gather_arrays(rgb, semantic), out or default_path(s.outputs_dir, overrides or []))
+
+
+def default_path(outputs_dir: Path, overrides: List[str]) -> Path:
+    """outputs/<scene>/scene.ply for the config as written; an export with `--set` overrides (another
+    scene) goes to its own folder, outputs/<scene>/exports/scene-<hash of the overrides>/."""
+    if not overrides:
+        return outputs_dir / "scene.ply"
+    from apps.naming import output_folder
+
+    return output_folder(outputs_dir / "exports", "scene", {"set": sorted(overrides)}) / "scene.ply"
 
 
 def register(app: typer.Typer) -> None:
     @app.command("export")
     def export_command(
         config: Path = typer.Argument(..., help="A scene config, e.g. configs/demo.yaml."),
-        out: Optional[Path] = typer.Option(None, "--out", help="PLY path (default outputs/<scene>/scene.ply)."),
+        out: Optional[Path] = typer.Option(None, "--out", help="PLY path (default outputs/<scene>/scene.ply; with --set, outputs/<scene>/exports/scene-<hash>/scene.ply)."),
         set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a param: stage.param=value."),
     ) -> None:
         """Write the fitted Gaussians (with semantic latents when present) as a 3DGS PLY."""

@@ -11,7 +11,6 @@ Gaussians whose own latent is relevant (count and bounding box printed; `--ply` 
 from __future__ import annotations
 
 import os
-import re
 import statistics
 import sys
 import time
@@ -21,6 +20,8 @@ from typing import Any, List, Optional
 
 import numpy as np
 import typer
+
+from apps.naming import output_folder, slug  # noqa: F401 - slug: what edit imports from here
 
 GEOMETRY = ("means", "log_scales", "quats", "opacity_logits", "sh")
 
@@ -123,10 +124,6 @@ def since_start() -> float:
         return time.time() - psutil.Process().create_time()
 
 
-def slug(text: str) -> str:
-    return re.sub(r"[^a-z0-9]+", "_", text.lower()).strip("_")[:60] or "query"
-
-
 def write_pngs(out_dir: Path, view: int, relevancy: np.ndarray, mask: np.ndarray, rgb: np.ndarray) -> list[Path]:
     """relevancy (turbo colour map), mask (white = selected) and the mask over the picture."""
     import cv2
@@ -211,7 +208,7 @@ def register(app: typer.Typer) -> None:
         texts: Optional[List[str]] = typer.Argument(None, help="One or more free-text queries, e.g. \"a soft couch\" (optional with --interactive)."),
         interactive: bool = typer.Option(False, "--interactive", "-i", help="After the texts given (if any), read one query per line from standard input (a terminal or a pipe), loading the scene and text encoder once; an empty line or the end of input ends."),
         view: Optional[List[int]] = typer.Option(None, "--view", help="Ingest view index (repeatable; default: the test views)."),
-        out: Optional[Path] = typer.Option(None, "--out", help="PNG folder (default outputs/<scene>/queries/<text>; with several queries, one sub-folder per text)."),
+        out: Optional[Path] = typer.Option(None, "--out", help="PNG folder (default outputs/<scene>/queries/<slug>-<hash of text and options>; with several queries, one such sub-folder per text)."),
         ply: Optional[Path] = typer.Option(None, "--ply", help="Write the selected Gaussians to this PLY (one query only)."),
         threshold: float = typer.Option(0.5, "--threshold", help="Relevancy above which a pixel / Gaussian matches."),
         min_opacity: float = typer.Option(0.1, "--min-opacity", help="Ignore Gaussians more transparent than this."),
@@ -258,7 +255,9 @@ def register(app: typer.Typer) -> None:
         one_folder = out is not None and len(texts) == 1 and not interactive
 
         def answer(text: str) -> float:
-            folder = base if one_folder else base / slug(text)
+            options = {"views": views, "threshold": threshold, "min_opacity": min_opacity,
+                       "negatives": negatives, "set": sorted(set_ or [])}
+            folder = base if one_folder else output_folder(base, text, options)
             lines, seconds = querier.answer(text, folder, ply)
             for line in lines:
                 typer.echo(line)

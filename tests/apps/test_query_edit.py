@@ -47,6 +47,13 @@ def scene():
     return s, table
 
 
+def qdir(base, text):
+    """The one output folder of a query text (its slug, then a hash of text and options)."""
+    found = list(base.glob(f"{text}-*"))
+    assert len(found) == 1, found
+    return found[0]
+
+
 class FakeSession:
     def __init__(self, artifacts, outputs_dir, missing=()):
         self.artifacts, self.outputs_dir, self.missing = artifacts, outputs_dir, set(missing)
@@ -85,10 +92,10 @@ def test_query_selects_the_sofa_gaussians_and_writes_masks(cli):
     assert f"{len(sel)} of 221 Gaussians" in res.output
     import cv2
     for v in s["ingest"].np("test"):
-        mask = cv2.imread(str(tmp / "queries" / "couch" / f"view{v:03d}_mask.png"), cv2.IMREAD_GRAYSCALE) > 0
+        mask = cv2.imread(str(qdir(tmp / "queries", "couch") / f"view{v:03d}_mask.png"), cv2.IMREAD_GRAYSCALE) > 0
         gt = s["ingest"].np("labels")[v]
         assert mask[gt == 0].mean() > 0.9 and mask[gt == 1].mean() < 0.05
-        assert (tmp / "queries" / "couch" / f"view{v:03d}_relevancy.png").is_file()
+        assert (qdir(tmp / "queries", "couch") / f"view{v:03d}_relevancy.png").is_file()
 
 
 def test_query_of_a_train_view_renders_it_and_several_texts_share_one_load(cli):
@@ -97,7 +104,7 @@ def test_query_of_a_train_view_renders_it_and_several_texts_share_one_load(cli):
     assert res.exit_code == 0, res.output
     import cv2
     gt = s["ingest"].np("labels")[0]
-    lamp = cv2.imread(str(tmp / "queries" / "lamp" / "view000_mask.png"), cv2.IMREAD_GRAYSCALE) > 0
+    lamp = cv2.imread(str(qdir(tmp / "queries", "lamp") / "view000_mask.png"), cv2.IMREAD_GRAYSCALE) > 0
     assert lamp[gt == 1].mean() > 0.9 and lamp[gt == 0].mean() < 0.05
 
 
@@ -116,11 +123,11 @@ def test_interactive_query_answers_piped_lines_with_one_load(cli, monkeypatch):
     for text in ("sofa", "lamp"):
         for v in s["ingest"].np("test"):
             for kind in ("relevancy", "mask", "overlay"):
-                assert (tmp / "queries" / text / f"view{v:03d}_{kind}.png").is_file()
-    assert not (tmp / "queries" / "couch").exists()
+                assert (qdir(tmp / "queries", text) / f"view{v:03d}_{kind}.png").is_file()
+    assert not list((tmp / "queries").glob("couch*"))
     import cv2
     gt = s["ingest"].np("labels")[int(s["ingest"].np("test")[0])]
-    lamp = cv2.imread(str(tmp / "queries" / "lamp" / f"view{int(s['ingest'].np('test')[0]):03d}_mask.png"),
+    lamp = cv2.imread(str(qdir(tmp / "queries", "lamp") / f"view{int(s['ingest'].np('test')[0]):03d}_mask.png"),
                       cv2.IMREAD_GRAYSCALE) > 0
     assert lamp[gt == 1].mean() > 0.9 and lamp[gt == 0].mean() < 0.05
 
@@ -130,7 +137,7 @@ def test_interactive_query_after_command_line_texts_ends_at_end_of_input(cli):
     res = invoke("query", "demo.yaml", "sofa", "-i", "--out", str(tmp / "q"), input="couch")
     assert res.exit_code == 0, res.output
     assert res.output.count("answered in") == 2
-    assert (tmp / "q" / "sofa").is_dir() and (tmp / "q" / "couch").is_dir()
+    assert qdir(tmp / "q", "sofa").is_dir() and qdir(tmp / "q", "couch").is_dir()
 
 
 @pytest.mark.parametrize("args, code, text", [
@@ -188,3 +195,52 @@ def test_edit_recolors_the_sofa(cli):
     assert sofa[:, 1].mean() > 180 and sofa[:, 0].mean() < 60
     lamp = img[(inner == 1)]
     assert lamp[:, 2].mean() > 150  # lamp still blue
+
+
+def test_texts_with_one_slug_and_options_get_their_own_folders(cli):
+    """'Sofa!' and 'sofa?' slugify alike, and a query at another threshold is another query: none
+    overwrites another's PNGs; the same query again reuses its folder."""
+    import json
+
+    invoke, tmp, s, _ = cli
+    calls = [("sofa", "--threshold", "0.5"), ("sofa", "--threshold", "0.9"), ("sofa", "--threshold", "0.5")]
+    folders = []
+    for args in calls:
+        res = invoke("query", "demo.yaml", *args, "--view", "0")
+        assert res.exit_code == 0, res.output
+        folders.append(res.output.split("PNGs in ")[1].split(";")[0])
+    assert folders[0] == folders[2] and folders[0] != folders[1]
+    assert all(f.split("/")[-1].startswith("sofa-") for f in folders)
+    for f, threshold in zip(folders[:2], (0.5, 0.9)):
+        req = json.loads((tmp / "queries" / f.split("/")[-1] / "request.json").read_text())
+        assert req["text"] == "sofa" and req["options"]["threshold"] == threshold
+    m_lo = (tmp / "queries" / folders[0].split("/")[-1] / "view000_mask.png").read_bytes()
+    m_hi = (tmp / "queries" / folders[1].split("/")[-1] / "view000_mask.png").read_bytes()
+    assert m_lo != m_hi  # each kept its own result
+
+
+def test_output_folder_separates_texts_of_one_slug(tmp_path):
+    from apps.naming import output_folder, slug
+
+    assert slug("Sofa!") == slug("sofa?") == "sofa"
+    a = output_folder(tmp_path, "Sofa!", {"threshold": 0.5})
+    b = output_folder(tmp_path, "sofa?", {"threshold": 0.5})
+    c = output_folder(tmp_path, "Sofa!", {"threshold": 0.6})
+    assert len({a, b, c}) == 3 and all(p.name.startswith("sofa-") for p in (a, b, c))
+    assert output_folder(tmp_path, "Sofa!", {"threshold": 0.5}) == a
+    # a folder another request holds (a short-hash collision, forged here) is never reused
+    (a / "request.json").write_text('{"text": "someone else", "options": {}}')
+    d = output_folder(tmp_path, "Sofa!", {"threshold": 0.5})
+    assert d != a and d.name == "sofa-" + __import__("apps.naming").naming.request_hash("Sofa!", {"threshold": 0.5})
+
+
+def test_edits_of_one_slug_get_their_own_folders(cli):
+    invoke, tmp, s, _ = cli
+    outs = []
+    for args in (("--recolor", "sofa", "--color", "0,255,0"), ("--recolor", "sofa", "--color", "255,0,0"),
+                 ("--remove", "sofa")):
+        res = invoke("edit", "demo.yaml", *args, "--view", "0")
+        assert res.exit_code == 0, res.output
+        outs.append(res.output.rsplit(" in ", 1)[1].strip())
+    assert len(set(outs)) == 3
+    assert sorted(p.name.split("-")[0] for p in (tmp / "edits").iterdir()) == ["recolor_sofa", "recolor_sofa", "remove_sofa"]
