@@ -49,6 +49,10 @@ class ProgressUI:
         if self.enabled:
             self.console.print(msg, highlight=False)
 
+    def warn(self, msg: str) -> None:
+        """A line shown even with --quiet (damage found, an artifact recomputed)."""
+        self.console.print(msg, highlight=False)
+
     def factory(self, iterable: Iterable, total: int | None = None, desc: str = "", unit: str = "it") -> Iterator:
         label = f"{self.stage}: {desc}" if desc else self.stage
         if self.live:

@@ -311,8 +311,8 @@ class Session:
                 for name in selected:
                     planned = self.plan[name]
                     t0 = time.perf_counter()
-                    if name not in forced and self._usable(name, planned.key, ui.log):
-                        if self._cached(name, planned.key, variant, ui.log):
+                    if name not in forced and self._usable(name, planned.key, ui.warn):
+                        if self._cached(name, planned.key, variant, ui.warn):
                             results.append(StageResult(name, "cached", time.perf_counter() - t0, planned.key))
                             continue
                     self._active = dict(ui=ui, variant=variant, device=device, threads=threads,
@@ -336,7 +336,7 @@ class Session:
 
     def _open_inputs(self, name: str) -> Inputs:
         artifacts = {}
-        log = self._active.get("ui", ProgressUI(enabled=False)).log
+        log = self._active.get("ui", ProgressUI(enabled=False)).warn
         for a in self.graph.ancestors(name):
             key = self.plan[a].key
             if not self._usable(a, key, log):
@@ -376,7 +376,7 @@ class Session:
         except (StageError, RunError):
             raise
         except Exception as exc:  # noqa: BLE001 - a failed read of a damaged input heals; others raise
-            if not (retry and self._heal_inputs(name, exc, self.graph.ancestors(name), ui.log)):
+            if not (retry and self._heal_inputs(name, exc, self.graph.ancestors(name), ui.warn)):
                 raise
             self._run_stage(name, planned, ui, variant, device, threads, actions, retry=False)
 

@@ -69,3 +69,50 @@ def test_a_threshold_change_reruns_only_crr_onwards(tiny):
     reasons = {st.name: st.reasons for st in s.status()}
     assert reasons["confidence"] == ["params changed: confidence.tau1 0.45 -> 0.5"] or \
         reasons["confidence"] == ["never run"]
+
+
+def test_damage_to_every_stage_is_seen_and_the_next_run_heals_it(tiny):
+    """Every stage's real artifact damaged (a deleted or truncated chunk, corrupt array or root
+    metadata, in turn): status names each; the expensive ones are put back from a copy, and one
+    run recomputes exactly the damaged cheap ones, after which everything verifies."""
+    import shutil
+
+    from pipeline import integrity
+
+    s = Session(tiny["cfg"])
+    backup = tiny["root"] / "backup"
+    kinds = ["delete", "truncate", "array metadata", "root metadata"]
+    damaged_arrays = {}
+    for i, name in enumerate(s.graph.names):
+        art = s.store.artifact_path(name, s.plan[name].key)
+        shutil.copytree(art, backup / name)
+        files = integrity.read_manifest(integrity.LocalFiles(art))[0]["files"]
+        chunk = sorted(k for k in files if "/c/" in k)[0]
+        array = chunk.split("/c/")[0]
+        kind = kinds[i % len(kinds)]
+        if kind == "delete":
+            (art / chunk).unlink()
+        elif kind == "truncate":
+            (art / chunk).write_bytes((art / chunk).read_bytes()[:-1])
+        elif kind == "array metadata":
+            (art / array / "zarr.json").write_text("{")
+        else:
+            (art / "zarr.json").write_bytes(b"\0" * (art / "zarr.json").stat().st_size)
+            array = "<root>"
+        damaged_arrays[name] = array
+    states = {st.name: st for st in Session(tiny["cfg"]).status()}
+    for name, array in damaged_arrays.items():
+        assert states[name].state == "damaged" and f"damaged: {array} (" in states[name].reasons[0], states[name]
+    cheap = ["depth", "confidence", "backproject", "vote", "assign", "fuse", "render", "evaluate", "report"]
+    for name in s.graph.names:
+        if name not in cheap:
+            art = s.store.artifact_path(name, s.plan[name].key)
+            shutil.rmtree(art)
+            shutil.copytree(backup / name, art)
+    healed = Session(tiny["cfg"]).run()
+    assert healed.ran == cheap
+    s = Session(tiny["cfg"])
+    assert {st.state for st in s.status()} == {"fresh"}
+    assert all(not damages for _, _, damages in s.verify())
+    for name in cheap:
+        assert len(list(s.store.stage_dir(name).glob(".damaged-*.zarr"))) == 1
