@@ -99,13 +99,14 @@ def status(config: Path = ConfigArg, set_: Optional[List[str]] = SetOpt) -> None
 
 
 @app.command()
-def dag(mermaid: bool = typer.Option(False, "--mermaid", help="Print a Mermaid flowchart.")) -> None:
-    """The stage graph: each stage and what it reads."""
+def dag(mermaid: bool = typer.Option(False, "--mermaid", help="Print a Mermaid flowchart."),
+        markdown: bool = typer.Option(False, "--markdown", help="Print a Markdown table (the README's).")) -> None:
+    """The stage graph the runner follows: each stage, every stage it reads, and which read ground truth."""
     try:
         g = Graph.load()
     except (GraphError, ProjectError) as exc:
         fail(str(exc), 2)
-    out.print(g.mermaid() if mermaid else g.text(), highlight=False, markup=False)
+    out.print(g.mermaid() if mermaid else g.markdown() if markdown else g.text(), highlight=False, markup=False)
 
 
 @app.command()

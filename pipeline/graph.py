@@ -143,16 +143,26 @@ class Graph:
         width = max(len(n) for n in self.stages) if self.stages else 0
         for n, spec in self.stages.items():
             src = ", ".join(spec.inputs) if spec.inputs else "-"
-            lines.append(f"{n:<{width}}  <- {src:<40} {spec.summary}")
+            gt = "  [reads ground truth]" if spec.reads_ground_truth else ""
+            lines.append(f"{n:<{width}}  <- {src}{gt}\n{'':<{width}}     {spec.summary}")
         for n, why in self.skipped.items():
             lines.append(f"{n:<{width}}  (not in the graph: {why})")
         return "\n".join(lines)
 
     def mermaid(self) -> str:
+        """Every edge the runner follows; stages that may read ground truth drawn as hexagons."""
         lines = ["graph LR"]
         for n, spec in self.stages.items():
-            if not spec.inputs:
-                lines.append(f"  {n}")
+            lines.append(f"  {n}{{{{{n}}}}}" if spec.reads_ground_truth else f"  {n}")
             for i in spec.inputs:
                 lines.append(f"  {i} --> {n}")
         return "\n".join(lines)
+
+    def markdown(self) -> str:
+        """The graph as a Markdown table (what the README holds between its `dag` markers)."""
+        rows = ["| stage | reads (INPUTS: every edge) | ground truth | what it is |", "|---|---|---|---|"]
+        for n, spec in self.stages.items():
+            reads = ", ".join(f"`{i}`" for i in spec.inputs) or "—"
+            rows.append(f"| `{n}` | {reads} | {'reads' if spec.reads_ground_truth else '—'} | "
+                        f"{spec.summary.replace('|', '/')} |")
+        return "\n".join(rows)

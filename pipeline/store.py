@@ -188,7 +188,8 @@ class Store:
         if data.dtype.kind in "UOT":
             arr = group.create_array(name, shape=data.shape, dtype=str, dimension_names=spec.dims)
             if data.size:
-                arr[...] = np.asarray(data, dtype=str)
+                # numpy's variable-width StringDType (what zarr reads back) has no fixed-width cast
+                arr[...] = np.asarray(data.astype(object) if data.dtype.kind == "T" else data, dtype=str)
             return
         arr = group.create_array(name, shape=data.shape, dtype=data.dtype,
                                  chunks=self._chunks(data.shape, spec.dims, spec.chunks),

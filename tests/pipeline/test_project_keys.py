@@ -99,3 +99,11 @@ def test_the_rasteriser_sources_reach_every_stage_that_rasterises():
     users = {n for n in g.names if "raster/csrc/rasterize.cpp" in g.closure(n).code}
     assert {"splat_rgb", "depth", "splat_semantic", "render"} <= users
     assert not users & {"ingest", "sfm", "features", "confidence"}
+
+
+def test_readme_graph_is_the_graph_that_runs():
+    from pipeline.graph import Graph
+
+    text = (ROOT / "README.md").read_text()
+    block = text.split("<!-- dag:begin -->", 1)[1].split("<!-- dag:end -->", 1)[0].strip()
+    assert block == Graph.load("econsg").markdown(), "README's graph is stale: paste `econsg dag --markdown`"
