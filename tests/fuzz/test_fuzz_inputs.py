@@ -398,12 +398,7 @@ def write_files(root: Path, files: dict) -> None:
 @pytest.fixture
 def env(tmp_path, monkeypatch):
     """The real ingest stage alone (its readers, its checks), so each case runs in milliseconds."""
-    pkg = tmp_path / "pkgs" / "fuzzstages"
-    pkg.mkdir(parents=True)
-    (pkg / "__init__.py").write_text('ORDER = ("ingest",)\nCOMMANDS = ()\n')
-    (pkg / "ingest.py").write_text('"""The real ingest stage."""\nfrom stages.ingest import INPUTS, VERSION, Params, raw_inputs, run  # noqa: F401\n')
-    monkeypatch.syspath_prepend(str(tmp_path / "pkgs"))
-    monkeypatch.setenv("ECONSG_STAGES", "fuzzstages")
+    monkeypatch.setenv("ECONSG_STAGES", "tests.fuzz.fuzz_registry")
     monkeypatch.setenv("ECONSG_CACHE", str(tmp_path / "cache"))
     monkeypatch.setenv("ECONSG_OUTPUTS", str(tmp_path / "outputs"))
     return tmp_path
