@@ -12,7 +12,7 @@ from typing import Any, List, Optional
 
 import typer
 
-GEOMETRY = ("means", "log_scales", "quats", "opacity_logits", "sh")
+from gaussians.params import STORED as GEOMETRY
 
 
 def gather_arrays(splat_rgb: Any, splat_semantic: Any | None) -> dict:

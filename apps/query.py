@@ -22,7 +22,7 @@ from typing import Any, List, Optional
 import numpy as np
 import typer
 
-GEOMETRY = ("means", "log_scales", "quats", "opacity_logits", "sh")
+from gaussians.params import STORED as GEOMETRY
 
 
 @dataclass

@@ -15,7 +15,9 @@ from torch import Tensor
 
 from gaussians.sh import num_sh_coeffs, rgb_to_sh, sh_colors_split
 
-PARAM_NAMES = ("means", "log_scales", "quats", "opacity_logits", "sh_dc", "sh_rest")
+from gaussians.params import GEOMETRY, TRAINED
+
+PARAM_NAMES = TRAINED
 
 
 def knn_initial_scales(points: np.ndarray, k: int = 3, min_scale: float = 1e-7) -> np.ndarray:
@@ -98,7 +100,7 @@ class GaussianModel(torch.nn.Module):
         sh = torch.as_tensor(np.asarray(arrays["sh"]), dtype=torch.float32)  # [N, K, C]
         degree = int(round(math.sqrt(sh.shape[1]))) - 1
         t = {k: torch.as_tensor(np.asarray(arrays[k]), dtype=torch.float32)
-             for k in ("means", "log_scales", "quats", "opacity_logits")}
+             for k in GEOMETRY}
         return cls(t["means"], t["log_scales"], t["quats"], t["opacity_logits"], sh[:, :1], sh[:, 1:],
                    degree, degree if active_sh_degree is None else active_sh_degree)
 

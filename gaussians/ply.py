@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from plyfile import PlyData, PlyElement
 
-REQUIRED = ("means", "log_scales", "quats", "opacity_logits", "sh")
+from gaussians.params import STORED as REQUIRED
 
 
 def _check(arrays: dict) -> int:

@@ -5,27 +5,41 @@ from __future__ import annotations
 import numpy as np
 
 
-def palette(n: int) -> np.ndarray:
-    """A fixed, well-separated colour per label index (golden-angle hues); -1 maps to black."""
+# tab20's colours, reordered so neighbouring class indices contrast; beyond 20, golden-ratio hues
+BASE_PALETTE = (
+    (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
+    (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207), (174, 199, 232), (255, 187, 120),
+    (152, 223, 138), (255, 152, 150), (197, 176, 213), (196, 156, 148), (247, 182, 210), (199, 199, 199),
+    (219, 219, 141), (158, 218, 229),
+)
+UNLABELLED_RGB = (0, 0, 0)
+
+
+def class_colour(index: int) -> tuple[int, int, int]:
+    """The fixed colour of label `index` (RGB 0..255); black for unlabelled (< 0). The one palette
+    of `show --png`, the report, the viewer and the query / edit pictures."""
     import colorsys
 
-    cols = []
-    for i in range(max(n, 1)):
-        h = (i * 0.618033988749895) % 1.0
-        s = 0.65 + 0.35 * ((i // 7) % 2)
-        v = 0.95 - 0.25 * ((i // 3) % 2)
-        cols.append([int(255 * c) for c in colorsys.hsv_to_rgb(h, s, v)])
-    return np.asarray(cols, dtype=np.uint8)
+    if index < 0:
+        return UNLABELLED_RGB
+    if index < len(BASE_PALETTE):
+        return BASE_PALETTE[index]
+    h = (index * 0.618033988749895) % 1.0
+    r, g, b = colorsys.hsv_to_rgb(h, 0.65, 0.9)
+    return int(r * 255), int(g * 255), int(b * 255)
+
+
+def palette(num_classes: int) -> np.ndarray:
+    """[C + 1, 3] u8: row c is class c, the last row unlabelled (so index -1 picks it)."""
+    return np.array([class_colour(c) for c in range(num_classes)] + [UNLABELLED_RGB], dtype=np.uint8)
 
 
 def labels_to_rgb(labels: np.ndarray, num_classes: int | None = None) -> np.ndarray:
-    labels = np.asarray(labels).astype(np.int64)
-    n = int(num_classes if num_classes is not None else max(int(labels.max(initial=0)) + 1, 1))
-    pal = palette(n)
-    out = np.zeros(labels.shape + (3,), np.uint8)
-    ok = (labels >= 0) & (labels < n)
-    out[ok] = pal[labels[ok]]
-    return out
+    """[H, W] label indices (-1 or out of range = unlabelled, black) -> [H, W, 3] u8."""
+    lab = np.asarray(labels).astype(np.int64)
+    n = int(num_classes if num_classes is not None else max(int(lab.max(initial=0)) + 1, 1))
+    lab = np.where((lab >= 0) & (lab < n), lab, -1)
+    return palette(n)[lab]
 
 
 def scalar_to_rgb(x: np.ndarray) -> np.ndarray:
@@ -106,7 +120,24 @@ def grid(tiles: list[list[np.ndarray]], pad: int = 2) -> np.ndarray:
     return np.concatenate(parts[:-1], axis=0)
 
 
-def save_png(img: np.ndarray, path) -> None:
+def png_bytes(img: np.ndarray) -> bytes:
+    """An [H, W, 3] RGB (or [H, W] grey) u8 image as PNG bytes (Pillow, a declared dependency):
+    the one PNG writer, so no caller flips channels by hand."""
+    import io
+
     from PIL import Image
 
-    Image.fromarray(np.ascontiguousarray(img)).save(str(path))
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(np.asarray(img, dtype=np.uint8))).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def save_png(img: np.ndarray, path) -> None:
+    """Write an RGB u8 image as a PNG file, atomically (a temporary sibling renamed into place)."""
+    import os
+    from pathlib import Path
+
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_bytes(png_bytes(img))
+    os.replace(tmp, path)

@@ -139,7 +139,9 @@ def _render_depth(params: Params, inputs: Inputs, ingest, ctx: Context) -> Calla
     if "splat_rgb" not in inputs:
         raise StageError("depth.source: 'render' needs the splat_rgb artifact among the inputs")
     splat = inputs["splat_rgb"]
-    for name in ("means", "log_scales", "quats", "opacity_logits"):
+    from gaussians.params import GEOMETRY
+
+    for name in GEOMETRY:
         if name not in splat:
             raise StageError(f"splat_rgb.{name}: missing array; depth 'render' needs means, log_scales, quats, opacity_logits")
     device = torch.device(ctx.device if ctx.device.startswith("cuda") and torch.cuda.is_available() else "cpu")

@@ -32,7 +32,9 @@ class Params:
 def scene_arrays(splat_rgb, splat_semantic) -> dict[str, np.ndarray]:
     """Geometry + SH of the fitted scene: `splat_semantic`'s when it refined them, else `splat_rgb`'s."""
     src = splat_semantic if "means" in splat_semantic else splat_rgb
-    return {n: np.asarray(src[n][...], np.float32) for n in ("means", "log_scales", "quats", "opacity_logits", "sh")}
+    from gaussians.params import STORED
+
+    return {n: np.asarray(src[n][...], np.float32) for n in STORED}
 
 
 def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:

@@ -12,7 +12,6 @@ ablation driver can regenerate the page with its table without rerunning the sta
 from __future__ import annotations
 
 import base64
-import colorsys
 import html
 import io
 from dataclasses import dataclass
@@ -21,6 +20,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from pipeline.stage import ArtifactView, Context, Inputs, Outputs, StageError
+from pipeline.visual import class_colour, labels_to_rgb, png_bytes
 from pipeline.config import between, non_negative
 
 VERSION = 2
@@ -29,14 +29,6 @@ READS_GROUND_TRUTH = True  # the GT label panels beside the predictions
 
 FURNITURE = ("chair", "sofa", "couch", "table", "bed", "desk", "cabinet", "shelf", "bookshelf",
              "stool", "bench", "nightstand", "dresser", "tv-stand", "counter", "lamp")
-# tab20's colours, reordered so neighbouring class indices contrast; beyond 20, golden-ratio hues
-_BASE_PALETTE = (
-    (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
-    (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207), (174, 199, 232), (255, 187, 120),
-    (152, 223, 138), (255, 152, 150), (197, 176, 213), (196, 156, 148), (247, 182, 210), (199, 199, 199),
-    (219, 219, 141), (158, 218, 229),
-)
-UNLABELLED_RGB = (0, 0, 0)
 
 
 @dataclass(frozen=True)
@@ -54,27 +46,9 @@ class Params:
 
 # -- colours and images ---------------------------------------------------------------------------
 
-def class_colour(index: int) -> tuple[int, int, int]:
-    """The fixed colour of class `index` (RGB 0..255); black for unlabelled (< 0)."""
-    if index < 0:
-        return UNLABELLED_RGB
-    if index < len(_BASE_PALETTE):
-        return _BASE_PALETTE[index]
-    h = (index * 0.618033988749895) % 1.0
-    r, g, b = colorsys.hsv_to_rgb(h, 0.65, 0.9)
-    return int(r * 255), int(g * 255), int(b * 255)
-
-
-def palette(num_classes: int) -> np.ndarray:
-    """[C + 1, 3] u8: row c is class c, the last row unlabelled (so index -1 picks it)."""
-    return np.array([class_colour(c) for c in range(num_classes)] + [UNLABELLED_RGB], dtype=np.uint8)
-
-
 def colourise_labels(labels: np.ndarray, num_classes: int) -> np.ndarray:
-    """[H, W] class indices (-1 or out of range = unlabelled) -> [H, W, 3] u8."""
-    lab = np.asarray(labels, dtype=np.int64)
-    lab = np.where((lab >= 0) & (lab < num_classes), lab, -1)
-    return palette(num_classes)[lab]
+    """[H, W] class indices (-1 or out of range = unlabelled) -> [H, W, 3] u8 (pipeline.visual's palette)."""
+    return labels_to_rgb(labels, num_classes)
 
 
 def colourise_scalar(values: np.ndarray) -> tuple[np.ndarray, float, float]:
@@ -108,15 +82,7 @@ def resize_to(image: np.ndarray, shape: tuple[int, int], nearest: bool) -> np.nd
 
 def png_data_uri(rgb: np.ndarray) -> str:
     """An [H, W, 3] (or [H, W]) u8 image as a data: URI of a PNG."""
-    import cv2
-
-    img = np.ascontiguousarray(np.asarray(rgb, dtype=np.uint8))
-    if img.ndim == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-    ok, buf = cv2.imencode(".png", img)
-    if not ok:
-        raise StageError("report: PNG encoding failed")
-    return "data:image/png;base64," + base64.b64encode(buf.tobytes()).decode("ascii")
+    return "data:image/png;base64," + base64.b64encode(png_bytes(rgb)).decode("ascii")
 
 
 def figure_data_uri(fig) -> str:

@@ -20,7 +20,7 @@ from pipeline.config import between, positive, non_negative, one_of
 
 VERSION = 1
 INPUTS = ("ingest", "splat_rgb", "sfm", "features", "fuse", "autoencoder", "assign")
-GEOMETRY = ("means", "log_scales", "quats", "opacity_logits", "sh")
+from gaussians.params import STORED as GEOMETRY
 
 
 @dataclass(frozen=True)

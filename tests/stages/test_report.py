@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from pipeline.stage import Context, Inputs, memory_artifact
+from pipeline import visual
 from stages import evaluate, report
 from tests.stages import _eval_scene as scene
 
@@ -53,8 +54,8 @@ def test_stage_publishes_report_html():
 
 
 def test_fixed_palette_and_png_round_trip():
-    assert report.class_colour(0) == (31, 119, 180) and report.class_colour(-1) == (0, 0, 0)
-    assert len({report.class_colour(i) for i in range(60)}) == 60
+    assert visual.class_colour(0) == (31, 119, 180) and visual.class_colour(-1) == (0, 0, 0)
+    assert len({visual.class_colour(i) for i in range(60)}) == 60
     labels = np.array([[0, 1], [2, -1]])
     rgb = report.colourise_labels(labels, 3)
     uri = report.png_data_uri(rgb)
