@@ -42,10 +42,9 @@ def lookup(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
 
 def lift_pixels(u: np.ndarray, v: np.ndarray, depth: np.ndarray, K: np.ndarray, c2w: np.ndarray) -> np.ndarray:
     """World points of pixels (u, v) at z-depth `depth`, all [P]; K [3, 3], c2w [4, 4] -> [P, 3]."""
-    y = (v - K[1, 2]) / K[1, 1]
-    x = (u - K[0, 2] - K[0, 1] * y) / K[0, 0]
-    p_c = np.stack([x * depth, y * depth, depth], axis=-1)
-    return p_c @ np.asarray(c2w)[:3, :3].T + np.asarray(c2w)[:3, 3]
+    from geometry.cameras import lift
+
+    return lift(u, v, depth, np.asarray(K), np.asarray(c2w))
 
 
 def valid_depth(depth: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:

@@ -90,6 +90,17 @@ def pixel_grid(height: int, width: int, like: Any = None) -> Any:
     return uv if like is None else _like(uv, like)
 
 
+def lift(u: Any, v: Any, depth: Any, K: Any, c2w: Any) -> Any:
+    """World points of pixels (u = column, v = row) at z-depth `depth` (any matching shapes,
+    numpy or torch; K [3, 3] with skew, c2w [4, 4]) -> [..., 3]. The one pixel-lifting function."""
+    K = _like(K, depth)
+    c2w = _like(c2w, depth)
+    y = (v - K[1, 2]) / K[1, 1]
+    x = (u - K[0, 2] - K[0, 1] * y) / K[0, 0]
+    p_c = _stack([x * depth, y * depth, depth], -1)
+    return p_c @ c2w[:3, :3].T + c2w[:3, 3]
+
+
 def backproject(depth: Any, K: Any, c2w: Any) -> Any:
     """World points seen by each pixel of a z-depth map.
 
@@ -98,45 +109,62 @@ def backproject(depth: Any, K: Any, c2w: Any) -> Any:
     """
     H, W = depth.shape[-2:]
     uv = pixel_grid(H, W, like=depth)
-    K = _like(K, depth)
-    c2w = _like(c2w, depth)
-    y = (uv[..., 1] - K[1, 2]) / K[1, 1]
-    x = (uv[..., 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
-    p_c = _stack([x * depth, y * depth, depth], -1)
-    return p_c @ c2w[:3, :3].T + c2w[:3, 3]
+    return lift(uv[..., 0], uv[..., 1], depth, K, c2w)
+
+
+def pixel_of(uv: np.ndarray) -> np.ndarray:
+    """Image coordinates -> integer pixel (pixel centres at integers, as OpenCV)."""
+    return np.floor(np.asarray(uv) + 0.5).astype(np.int64)
+
+
+def observed(points_w: np.ndarray, K: np.ndarray, c2w: np.ndarray, depth_map: np.ndarray,
+             valid: np.ndarray | None = None, rel_tol: float = 0.05,
+             two_sided: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The one occlusion test: which points a view observes, and at which pixel.
+
+    A point is observed when it is in front of the camera, projects inside the image, its pixel
+    has a known depth d (finite, > 0, and `valid` there), and its z agrees with d: |z - d| <=
+    rel_tol * d (`two_sided`, a point on the surface), or z <= d (1 + rel_tol) (one-sided: in
+    front of the surface counts too). Returns (point ids [n], flat pixel ids v * W + u [n]).
+    """
+    H, W = depth_map.shape[-2:]
+    points_w = np.asarray(points_w, np.float64)
+    w2c = np.linalg.inv(np.asarray(c2w, np.float64))
+    cam = points_w @ w2c[:3, :3].T + w2c[:3, 3]
+    z = cam[:, 2]
+    front = z > 1e-6
+    uv = np.full((len(points_w), 2), -1.0)
+    uv[front] = (cam[front, :2] / z[front, None]) @ np.asarray(K)[:2, :2].T + np.asarray(K)[:2, 2]
+    px = pixel_of(uv)
+    inb = front & (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H)
+    ids = np.nonzero(inb)[0]
+    u, v = px[ids, 0], px[ids, 1]
+    d = np.asarray(depth_map)[v, u]
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(d) & (d > 0)
+        if valid is not None:
+            ok &= np.asarray(valid, bool)[v, u]
+        ok &= (np.abs(z[ids] - d) <= rel_tol * np.abs(d)) if two_sided else (z[ids] <= d * (1.0 + rel_tol))
+    return ids[ok], (v * W + u)[ok]
 
 
 def visible(points_w: Any, K: Any, c2w: Any, depth_map: Any, rel_tol: float = 0.05) -> Any:
-    """Which points a camera sees: in front of it, inside the image, and not occluded.
+    """Which points a camera sees: in front of it, inside the image, and not occluded (bool [P]).
 
-    points_w: [P, 3]; K: [3, 3]; c2w: [4, 4]; depth_map: [H, W] z-depth of the view (NaN unknown).
-    A point is occluded when its z exceeds the depth at its nearest pixel by more than
-    `rel_tol * depth`; a point in front of the surface counts as visible. A pixel with unknown
-    depth cannot vouch for a point, so the point is not visible there. Returns bool [P].
+    `observed` with the one-sided rule: a point occluded when its z exceeds the depth at its pixel
+    by more than `rel_tol * depth`; a point in front of the surface counts as visible; a pixel with
+    unknown depth cannot vouch for a point. numpy or torch in, the same kind out.
     """
-    H, W = depth_map.shape[-2:]
-    uv, z = project(points_w, K, c2w)
-    if _is_torch(uv):
+    torch_in = _is_torch(points_w)
+    arr = lambda x: x.detach().cpu().numpy() if _is_torch(x) else np.asarray(x)  # noqa: E731
+    ids, _ = observed(arr(points_w), arr(K), arr(c2w), arr(depth_map), None, rel_tol, two_sided=False)
+    mask = np.zeros(len(arr(points_w)), bool)
+    mask[ids] = True
+    if torch_in:
         import torch
 
-        uv = uv.detach()
-        z = z.detach()
-        col = torch.round(uv[..., 0])
-        row = torch.round(uv[..., 1])
-        inside = (z > 0) & (col >= 0) & (col <= W - 1) & (row >= 0) & (row <= H - 1)
-        col_i = col.clamp(0, W - 1).long()
-        row_i = row.clamp(0, H - 1).long()
-        d = torch.as_tensor(depth_map, device=uv.device)[row_i, col_i].to(z.dtype)
-        return inside & torch.isfinite(d) & (d > 0) & (z <= d * (1.0 + rel_tol))
-    depth_map = np.asarray(depth_map)
-    col = np.round(uv[..., 0])
-    row = np.round(uv[..., 1])
-    inside = (z > 0) & (col >= 0) & (col <= W - 1) & (row >= 0) & (row <= H - 1)
-    col_i = np.clip(col, 0, W - 1).astype(np.int64)
-    row_i = np.clip(row, 0, H - 1).astype(np.int64)
-    d = depth_map[row_i, col_i]
-    with np.errstate(invalid="ignore"):
-        return inside & np.isfinite(d) & (d > 0) & (z <= d * (1.0 + rel_tol))
+        return torch.as_tensor(mask, device=points_w.device)
+    return mask
 
 
 def camera_centers(c2w: Any) -> Any:

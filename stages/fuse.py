@@ -33,8 +33,9 @@ class Params:
 
 
 def _pixel(xy: np.ndarray) -> np.ndarray:
-    """Image coordinates -> integer pixel (centres at integers, OpenCV)."""
-    return np.floor(xy + 0.5).astype(np.int64)
+    from geometry.cameras import pixel_of
+
+    return pixel_of(xy)
 
 
 def view_observations(points: np.ndarray,  # [P, 3] world
@@ -44,21 +45,10 @@ def view_observations(points: np.ndarray,  # [P, 3] world
                       valid: np.ndarray,  # [H, W] bool
                       tolerance: float,
                       ) -> tuple[np.ndarray, np.ndarray]:  # point ids [n], flat pixel ids [n]
-    """Points of one view that project in bounds and are not occluded (per its depth map)."""
-    H, W = depth.shape
-    w2c = np.linalg.inv(c2w)
-    cam = points @ w2c[:3, :3].T + w2c[:3, 3]
-    z = cam[:, 2]
-    front = z > 1e-6
-    uv = np.full((len(points), 2), -1.0)
-    uv[front] = (cam[front, :2] / z[front, None]) @ K[:2, :2].T + K[:2, 2]
-    px = _pixel(uv)
-    inb = front & (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H)
-    ids = np.nonzero(inb)[0]
-    u, v = px[ids, 0], px[ids, 1]
-    d = depth[v, u]
-    ok = valid[v, u] & np.isfinite(d) & (np.abs(z[ids] - d) <= tolerance * np.abs(d))
-    return ids[ok], (v * W + u)[ok]
+    """Points of one view that project in bounds and lie on its depth surface (geometry.observed)."""
+    from geometry.cameras import observed
+
+    return observed(points, K, c2w, depth, valid, tolerance, two_sided=True)
 
 
 class FeatureFusion:

@@ -143,6 +143,8 @@ def _views(ingest, index: np.ndarray, device: str):
 def depth_points(ingest, train: np.ndarray, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """`count` random pixels with valid depth, spread evenly over the training views, lifted to
     world points -> (points [P, 3] float32, colours [P, 3] u8)."""
+    from geometry.cameras import lift
+
     rng = np.random.default_rng(seed)
     c2w_all = np.asarray(ingest["c2w"][...], dtype=np.float64)
     K_all = np.asarray(ingest["K"][...], dtype=np.float64)
@@ -156,11 +158,7 @@ def depth_points(ingest, train: np.ndarray, count: int, seed: int) -> tuple[np.n
         pick = rng.choice(len(ys), size=min(n, len(ys)), replace=False)
         ys, xs = ys[pick], xs[pick]
         z = depth[ys, xs]
-        K, c2w = K_all[v], c2w_all[v]
-        y = (ys - K[1, 2]) / K[1, 1]
-        x = (xs - K[0, 2] - K[0, 1] * y) / K[0, 0]
-        p_cam = np.stack([x * z, y * z, z], axis=-1)
-        points.append(p_cam @ c2w[:3, :3].T + c2w[:3, 3])
+        points.append(lift(xs.astype(np.float64), ys.astype(np.float64), z, K_all[v], c2w_all[v]))
         colors.append(np.asarray(ingest["images"][v])[ys, xs])
     if not points:
         return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
