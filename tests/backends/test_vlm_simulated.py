@@ -72,3 +72,17 @@ def test_seeded_corruptions_lower_accuracy_and_confidence():
     clean_pred, clean_conf = classify(simulate_view(lab, text, 0, CLEAN), text, 0.1)
     assert np.mean(accs) < 0.9 and np.mean(confs) < (clean_conf > 0.45).mean() - 0.05
     np.testing.assert_allclose(np.linalg.norm(a, axis=-1), 1.0, atol=1e-5)
+
+
+def test_unlabelled_pixels_look_like_their_surroundings_not_like_a_void_marker():
+    """The ground truth's unlabelled mask must not show in the features (it would leak into step a):
+    a void band reads as the class around it, exactly as confidently."""
+    lab = _labels()
+    void = lab.copy()
+    void[:, 12:20] = -1  # inside class 0's area, columns 12..19 -> feature columns 3, 4
+    text = _text()
+    f_full, f_void = simulate_view(lab, text, 0, CLEAN), simulate_view(void, text, 0, CLEAN)
+    pred, conf = classify(f_void, text, 0.1)
+    ref_pred, ref_conf = classify(f_full, text, 0.1)
+    np.testing.assert_array_equal(pred[:, 3:5], ref_pred[:, 3:5])
+    np.testing.assert_allclose(conf[:, 3:5], ref_conf[:, 3:5], atol=1e-5)
