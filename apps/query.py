@@ -22,8 +22,7 @@ import numpy as np
 import typer
 
 from apps.naming import output_folder, slug  # noqa: F401 - slug: what edit imports from here
-
-GEOMETRY = ("means", "log_scales", "quats", "opacity_logits", "sh")
+from gaussians.params import STORED as GEOMETRY
 
 
 @dataclass
