@@ -202,6 +202,8 @@ class _WorkerUI:
     def log(self, msg: str) -> None:
         _emit(self.scene, self.stage, msg)
 
+    warn = log
+
     def factory(self, iterable, total=None, desc: str = "", unit: str = "it"):
         start, count = time.perf_counter(), 0
         marks = {max(1, round(total * q)) for q in (0.25, 0.5, 0.75)} if total else set()
@@ -237,10 +239,11 @@ def run_stage_task(spec: TaskSpec, *deps: dict) -> dict:
         return {**base, "action": "failed", "seconds": 0.0, "actions": actions,
                 "error": f"stage {spec.stage} failed: worker {base['worker']} has other code for it "
                          f"({local.source_path}); install the client's version on every worker"}
-    if not spec.forced and s.store.exists(spec.stage, spec.key):  # done by another run meanwhile
+    ui = _WorkerUI(scene)
+    if not spec.forced and _usable(s, spec.stage, spec.key, ui.warn):  # done by another run meanwhile
         actions[spec.stage] = "cached"
         return {**base, "action": "cached", "seconds": time.perf_counter() - t0, "actions": actions}
-    ui = _WorkerUI(scene)
+    s._active = dict(ui=ui, variant=spec.variant, device=spec.device, threads=None)
     try:
         s._run_stage(spec.stage, s.plan[spec.stage], ui, spec.variant, spec.device, None)
     except RunError as exc:
@@ -351,7 +354,7 @@ class DaskExecutor:
             entries: list[tuple[str, str | None]] = []
             for name in selected:
                 p = s.plan[name]
-                if name not in forced and s.store.exists(name, p.key):
+                if name not in forced and _usable(s, name, p.key, ui.warn):
                     actions[name] = "cached"
                     entries.append((name, None))
                     continue
@@ -406,8 +409,7 @@ class DaskExecutor:
                               p.key, job.label, o.get("error", ""))
                 if row.action in ("cached", "ran"):
                     t0 = time.perf_counter()
-                    s.store.set_latest(name, p.key, job.variant)
-                    s._republish(name, p.key)
+                    _settle(s, name, p.key, job.variant, ui.warn)
                     if dkey is None:
                         row.seconds = time.perf_counter() - t0
                 result.rows.append(row)
@@ -450,6 +452,22 @@ class DaskExecutor:
                 outcomes[dkey] = {**outcomes[dkey], "action": "skipped",
                                   "error": f"not run: its input {tasks[bad][1]} failed"}
         return outcomes
+
+
+def _usable(s: Session, name: str, key: str, log) -> bool:
+    """The artifact is there and passes the store's cheap integrity check (damaged: set aside)."""
+    usable = getattr(s, "_usable", None)
+    return usable(name, key, log) if usable else s.store.exists(name, key)
+
+
+def _settle(s: Session, name: str, key: str, variant: str, log) -> None:
+    """Pointer and published files of a finished stage, on the client."""
+    cached = getattr(s, "_cached", None)
+    if cached is not None:
+        cached(name, key, variant, log)
+        return
+    s.store.set_latest(name, key, variant)
+    s._republish(name, key)
 
 
 def _accepts_n_workers(client: Any) -> bool:

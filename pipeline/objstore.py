@@ -150,6 +150,14 @@ def list_scenes(root: Any) -> list[str]:
     return sorted(p.rstrip("/").rsplit("/", 1)[-1] for p in listing["common_prefixes"])
 
 
+class _Aside(str):
+    """Where a damaged artifact was set aside; `.name` as for a Path."""
+
+    @property
+    def name(self) -> str:
+        return self.rsplit("/", 1)[-1]
+
+
 class ObjectCacheStore(Store):
     """`Store` on `s3://bucket/prefix`: same methods, publish by create-only marker."""
 
@@ -214,6 +222,33 @@ class ObjectCacheStore(Store):
     def exists(self, stage: str, key: str) -> bool:
         return self._upload_of(stage, key) is not None
 
+    def present(self, stage: str, key: str) -> bool:
+        """Committed (intact or not): an uncommitted upload is not there at all."""
+        return self.exists(stage, key)
+
+    def check(self, stage: str, key: str, deep: bool = False) -> list:
+        """The damages of the committed upload (pipeline/integrity.py over the zarr store)."""
+        from . import integrity
+
+        upload = self._upload_of(stage, key)
+        if upload is None:
+            return [integrity.Damage("<artifact>", "not committed")]
+        return integrity.check(self._zarr(stage, key, upload, read_only=True), deep=deep, first_only=False)
+
+    def move_aside(self, stage: str, key: str) -> "_Aside":
+        """Set a damaged artifact aside: its marker is kept as `damaged-<time>.json` and removed,
+        so the upload is no longer read (gc deletes it past the grace period)."""
+        import obstore
+
+        upload = self._upload_of(stage, key)
+        stamp = time.strftime("%Y%m%dT%H%M%S")
+        name = f"damaged-{stamp}-{uuid.uuid4().hex[:6]}.json"
+        base = self._artifact(stage, key)
+        obstore.put(self.base, _join(base, name), json.dumps({"upload": upload}).encode())
+        obstore.delete(self.base, _join(base, COMMIT))
+        self._commits.pop((stage, key), None)
+        return _Aside(f"{self.artifact_path(stage, key)}/{upload}")
+
     # pointers --------------------------------------------------------------------------------
     def _pointer(self, stage: str, variant: str) -> str:
         return _join(self._stage(stage), LATEST + (f".{variant}" if variant else ""))
@@ -257,13 +292,19 @@ class ObjectCacheStore(Store):
 
     # reading ---------------------------------------------------------------------------------
     def open(self, stage: str, key: str) -> ArtifactView:
+        import warnings
+
         import zarr
+
+        from . import integrity
 
         upload = self._upload_of(stage, key)
         if upload is None:
             raise FileNotFoundError(f"no artifact {stage}/{key} under {self.stage_dir(stage)}")
         group = zarr.open_group(self._zarr(stage, key, upload, read_only=True), mode="r")
-        arrays = {name: group[name] for name in group.array_keys()}
+        with warnings.catch_warnings():  # the checksum manifest is an object zarr does not know
+            warnings.filterwarnings("ignore", message=f"Object at {integrity.MANIFEST}")
+            arrays = {name: group[name] for name in group.array_keys()}
         return ArtifactView(stage, key, arrays, dict(group.attrs))
 
     def read_attrs(self, stage: str, key: str) -> dict:
@@ -283,13 +324,17 @@ class ObjectCacheStore(Store):
         import zarr
         from obstore.exceptions import AlreadyExistsError
 
+        from . import integrity
+
         upload = f"{time.strftime('%Y%m%dT%H%M%S')}-{uuid.uuid4().hex[:12]}"
         try:
-            group = zarr.open_group(self._zarr(stage, key, upload, read_only=False), mode="w")
+            zstore = self._zarr(stage, key, upload, read_only=False)
+            group = zarr.open_group(zstore, mode="w")
             for name, spec in outputs.arrays.items():
                 self._write_array(group, name, spec, progress)
             extra = finalize() if finalize else {}
             group.update_attributes(self._root_attrs(outputs, attrs, extra))  # one PUT
+            integrity.write_manifest(zstore)  # the checksums, last before the marker
             marker = json.dumps({"upload": upload, "stage": stage, "key": key}).encode()
             self._commit(stage, key, marker, replace)
         except AlreadyExistsError:  # another writer of the same key committed first: reuse theirs
@@ -335,9 +380,10 @@ class ObjectCacheStore(Store):
         base = self._artifact(stage, key) + "/"
         for batch in obstore.list(self.base, base):
             for o in batch:
-                upload = o["path"][len(base):].split("/", 1)[0]  # paths are relative to the prefix
-                if upload == COMMIT:
-                    continue
+                rest = o["path"][len(base):]  # paths are relative to the prefix
+                if "/" not in rest:
+                    continue  # commit.json, damaged-*.json: markers, not uploads
+                upload = rest.split("/", 1)[0]
                 size, newest = out.get(upload, (0, 0.0))
                 out[upload] = (size + int(o["size"]), max(newest, o["last_modified"].timestamp()))
         return out
