@@ -82,6 +82,11 @@ class Params:
     """Stop with an error when fewer points than this survive the filters."""
     seed: int = 0
     """Random seed of COLMAP's RANSAC and mapper, for repeatable runs."""
+    deterministic: bool = True
+    """Bit-identical points run to run: SIFT extraction and triangulation / mapping (bundle
+    adjustment) on one thread. Threaded extraction stores the views in the order its threads
+    finish, so image ids, and with them the points, vary (demo: 2411 to 2414 points); matching
+    stays threaded (each pair is independent). Off: every step on `threads` threads."""
 
 
 @contextlib.contextmanager
@@ -317,6 +322,7 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     device = pycolmap.Device.auto if (ctx.device.startswith("cuda") and pycolmap.has_cuda) else pycolmap.Device.cpu
     num_threads = int(ctx.threads) if ctx.threads else -1
     pycolmap.set_random_seed(params.seed)
+    ordered_threads = 1 if params.deterministic else num_threads
 
     steps = ["write views", "extract SIFT", "match", "triangulate" if known else "map"]
     with tempfile.TemporaryDirectory(prefix="econsg-sfm-") as tmp, _quiet_colmap():
@@ -328,18 +334,20 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
             if step == "write views":
                 _write_images(ingest, train, image_dir, ctx)
             elif step == "extract SIFT":
-                _extract(params, db_path, image_dir, train, K, device, num_threads)
+                _extract(params, db_path, image_dir, train, K, device, ordered_threads)
             elif step == "match":
                 matcher = _match(params, db_path, len(train), device, num_threads)
                 ctx.log(f"sfm: {matcher} matching of {len(train)} views")
             elif known:
-                reconstruction = _triangulate_known(params, db_path, image_dir, work, c2w, num_threads)
+                reconstruction = _triangulate_known(params, db_path, image_dir, work, c2w, ordered_threads)
             else:
-                reconstruction = _map_incremental(params, db_path, image_dir, work, num_threads, train)
+                reconstruction = _map_incremental(params, db_path, image_dir, work, ordered_threads, train)
         track = _collect_points(reconstruction, params)
         mapped_c2w = {} if known else _registered_c2w(reconstruction)
 
-    attrs: dict = {"poses": "known" if known else "mapped", "matcher": matcher, "frame": "ingest"}
+    attrs: dict = {"poses": "known" if known else "mapped", "matcher": matcher, "frame": "ingest",
+                   # GPU SIFT and matching are not bit-reproducible
+                   "reproducible": bool(params.deterministic and device == pycolmap.Device.cpu)}
     if not known:
         if has_poses and len(mapped_c2w) >= 2:
             views = sorted(mapped_c2w)

@@ -239,5 +239,7 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
         test_ssim=None if len(test) == 0 else round(test_ssim, 5),
         num_gaussians=model.num_gaussians,
         sh_degree=params.sh_degree,
+        # the CPU rasteriser sums gradients in a fixed order; gsplat's CUDA backward uses float atomics
+        reproducible=not str(device).startswith("cuda"),
     )
     return out

@@ -142,5 +142,7 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
                      iterations=params.iterations, num_gaussians=int(N), refined_geometry=params.refine_geometry,
                      estimated_step_memory_gb=float(need_gb), rss_growth_mb=float(max(rss1 - rss0, 0) / 2**20),
                      consensus_agreement=float(np.mean(agree)) if agree else None,
-                     fit_width=W, fit_height=H)
+                     fit_width=W, fit_height=H,
+                     # fitted on the CPU, whose rasteriser sums gradients in a fixed order
+                     reproducible=True)
     return out

@@ -18,10 +18,13 @@
 
 #include "threads.h"
 #include <atomic>
+#include <memory>
 #include <thread>
 
 #include <algorithm>
+#include <chrono>
 #include <cmath>
+#include <cstring>
 #include <type_traits>
 #include <vector>
 
@@ -30,6 +33,10 @@ namespace {
 int num_threads_() { return std::max(1, at::get_num_threads()); }
 
 using econsg::run_threads;  // threads.h: plain threads, not OpenMP
+
+// Work counters for the roofline benchmark (bench/roofline.py): tile rows (16 lanes each) that
+// forward and backward evaluate, and the calls. Each thread counts locally and adds once a call.
+std::atomic<int64_t> g_rows_fwd{0}, g_rows_bwd{0}, g_calls_fwd{0}, g_calls_bwd{0};
 
 }  // namespace
 
@@ -166,6 +173,7 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* fea
   for (int i = 0; i < TILE; ++i) iota[i] = T(i);
   std::atomic<int> next_tile{0};
   run_threads(num_threads_(), [&](int) {
+    int64_t rows_done = 0;
     std::vector<V> acc(size_t(TILE) * D);
     V trans[TILE];
     I last[TILE], done[TILE];
@@ -194,6 +202,7 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* fea
         const T* f = feat + int64_t(g) * D;
         const V dx = mx - px;
         const V qx = ca * dx * dx;
+        rows_done += ry1 - ry0 + 1;
         for (int r = ry0; r <= ry1; ++r) {
           const T dy = my - T(y0 + r);
           const V power = T(-0.5) * (qx + cc * dy * dy) - cb * dx * dy;
@@ -225,9 +234,15 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* fea
           n_contrib[q] = int32_t(last[r][i]);
         }
     }
+    g_rows_fwd += rows_done;
   });
+  g_calls_fwd += 1;
 }
 
+// The backward writes each (tile, list entry)'s gradient to its own slot and then sums every
+// Gaussian's slots in tile order: the result is the same bit for bit whatever the thread count and
+// whichever thread took which tile (per-thread accumulators summed afterwards are not: the tiles a
+// thread takes vary from run to run, and float addition is not associative).
 template <typename T>
 void backward_impl(const T* means2d, const T* conics, const T* opac, const T* feat, int D, int64_t N,
                    const int64_t* offsets, const int32_t* ids, const int32_t* boxes, const T* t_final,
@@ -236,15 +251,16 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
   typedef typename Lanes<T>::V V;
   typedef typename Lanes<T>::I I;
   const int n_tiles = n_tx * n_ty;
-  const int S = 6 + D;  // per-Gaussian gradient slots: mx, my, a, b, c, o, features
+  const int S = 6 + D;  // per-entry gradient slots: mx, my, a, b, c, o, features
   const int nt = num_threads_();
-  std::vector<T> grads(size_t(nt) * N * S, T(0));
+  const int64_t n_entries = offsets[n_tiles];
+  std::unique_ptr<T[]> slots(new T[size_t(std::max<int64_t>(n_entries, 1)) * S]);  // every slot is written
   const T alpha_min = T(1.0 / 255.0);
   V iota;
   for (int i = 0; i < TILE; ++i) iota[i] = T(i);
   std::atomic<int> next_tile{0};
-  run_threads(nt, [&](int thread) {
-    T* mine = grads.data() + size_t(thread) * N * S;
+  run_threads(nt, [&](int) {
+    int64_t rows_done = 0;
     std::vector<V> behind(size_t(TILE) * D), gout(size_t(TILE) * D), gf(D);
     V trans[TILE], gt_tfin[TILE];  // gt_tfin = dL/dT_final * T_final
     I last[TILE];
@@ -271,12 +287,19 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
           for (int d = 0; d < D; ++d) gout[size_t(d) * TILE + r][i] = g_out[q * D + d];
         }
       const V px = iota + T(x0);
-      const int64_t beg = offsets[tile];
+      const int64_t beg = offsets[tile], end = offsets[tile + 1];
+      // entries behind every pixel's last contributor get no gradient
+      std::fill(slots.get() + (beg + max_last) * S, slots.get() + end * S, T(0));
       for (int64_t k = beg + max_last - 1; k >= beg; --k) {
+        T* s = slots.get() + k * S;
         const int32_t g = ids[k];
         const int32_t* b = boxes + 4 * g;
-        if (b[1] < x0 || b[0] > x1) continue;
+        if (b[1] < x0 || b[0] > x1) {
+          std::fill(s, s + S, T(0));
+          continue;
+        }
         const int ry0 = std::max(y0, b[2]) - y0, ry1 = std::min(y1, b[3]) - y0;
+        rows_done += std::max(0, ry1 - ry0 + 1);
         const typename Lanes<T>::L pos = typename Lanes<T>::L(k - beg);
         const T mx = means2d[2 * g], my = means2d[2 * g + 1];
         const T ca = conics[3 * g], cb = conics[3 * g + 1], cc = conics[3 * g + 2];
@@ -322,30 +345,47 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
           gb -= g_power * dx * dy;
           gc -= T(0.5) * g_power * dy * dy;
         }
-        if (!touched) continue;
-        T* s = mine + int64_t(g) * S;
-        s[0] += sum_lanes<T, V, I>(gmx);
-        s[1] += sum_lanes<T, V, I>(gmy);
-        s[2] += sum_lanes<T, V, I>(ga);
-        s[3] += sum_lanes<T, V, I>(gb);
-        s[4] += sum_lanes<T, V, I>(gc);
-        s[5] += sum_lanes<T, V, I>(go);
-        for (int d = 0; d < D; ++d) s[6 + d] += sum_lanes<T, V, I>(gf[d]);
+        if (!touched) {
+          std::fill(s, s + S, T(0));
+          continue;
+        }
+        s[0] = sum_lanes<T, V, I>(gmx);
+        s[1] = sum_lanes<T, V, I>(gmy);
+        s[2] = sum_lanes<T, V, I>(ga);
+        s[3] = sum_lanes<T, V, I>(gb);
+        s[4] = sum_lanes<T, V, I>(gc);
+        s[5] = sum_lanes<T, V, I>(go);
+        for (int d = 0; d < D; ++d) s[6 + d] = sum_lanes<T, V, I>(gf[d]);
       }
     }
+    g_rows_bwd += rows_done;
   });
-  run_threads(nt, [&](int thread) {
-    for (int64_t g = thread; g < N; g += nt) {
-      for (int j = 0; j < S; ++j) {
-        T v = 0;
-        for (int t = 0; t < nt; ++t) v += grads[(size_t(t) * N + g) * S + j];
-        if (j < 2) g_means2d[2 * g + j] = v;
-        else if (j < 5) g_conics[3 * g + j - 2] = v;
-        else if (j == 5) g_opac[g] = v;
-        else g_feat[g * D + j - 6] = v;
+  // Each Gaussian's entries in tile order (tiles are numbered row-major; a Gaussian appears once
+  // per tile), then a fixed-order sum per Gaussian.
+  std::vector<int64_t> g_off(size_t(N) + 1, 0);
+  for (int64_t k = 0; k < n_entries; ++k) g_off[size_t(ids[k]) + 1]++;
+  for (int64_t g = 0; g < N; ++g) g_off[g + 1] += g_off[g];
+  std::vector<int64_t> g_entries(size_t(std::max<int64_t>(n_entries, 1)));
+  {
+    std::vector<int64_t> fill(g_off.begin(), g_off.end() - 1);
+    for (int64_t k = 0; k < n_entries; ++k) g_entries[fill[ids[k]]++] = k;
+  }
+  econsg::parallel_chunks(N, [&](int64_t lo, int64_t hi) {
+    std::vector<T> v(S);
+    for (int64_t g = lo; g < hi; ++g) {
+      std::fill(v.begin(), v.end(), T(0));
+      for (int64_t e = g_off[g]; e < g_off[g + 1]; ++e) {
+        const T* s = slots.get() + g_entries[e] * S;
+        for (int j = 0; j < S; ++j) v[j] += s[j];
       }
+      g_means2d[2 * g] = v[0];
+      g_means2d[2 * g + 1] = v[1];
+      for (int j = 0; j < 3; ++j) g_conics[3 * g + j] = v[2 + j];
+      g_opac[g] = v[5];
+      for (int d = 0; d < D; ++d) g_feat[g * D + d] = v[6 + d];
     }
-  });
+  }, 4096);
+  g_calls_bwd += 1;
 }
 
 void check_cpu(const at::Tensor& t, const char* name) {
@@ -407,7 +447,77 @@ std::vector<at::Tensor> backward(at::Tensor means2d, at::Tensor conics, at::Tens
   return {g_means2d, g_conics, g_opac, g_feat};
 }
 
+// [rows evaluated by forward, by backward, forward calls, backward calls] since the last call
+// (each row is 16 pixel lanes against one Gaussian); resets the counters.
+at::Tensor stats() {
+  auto out = at::empty({4}, at::kLong);
+  auto* p = out.data_ptr<int64_t>();
+  p[0] = g_rows_fwd.exchange(0);
+  p[1] = g_rows_bwd.exchange(0);
+  p[2] = g_calls_fwd.exchange(0);
+  p[3] = g_calls_bwd.exchange(0);
+  return out;
+}
+
+// Peak probe: `iters` rounds of 8 independent FMA chains on the same 16-float vectors the
+// rasteriser uses, on `threads` threads -> GFLOP/s (an FMA counts 2 flops).
+double fma_probe(int64_t iters, int64_t threads) {
+  typedef Lanes<float>::V V;
+  const int nt = int(std::max<int64_t>(1, threads));
+  std::vector<float> sink(nt);
+  const auto t0 = std::chrono::steady_clock::now();
+  run_threads(nt, [&](int t) {
+    V a0 = V{} + 1.0f, a1 = a0 + 0.1f, a2 = a0 + 0.2f, a3 = a0 + 0.3f, a4 = a0 + 0.4f, a5 = a0 + 0.5f,
+      a6 = a0 + 0.6f, a7 = a0 + 0.7f, a8 = a0 + 0.8f, a9 = a0 + 0.9f;
+    const V m = V{} + 0.999999f, c = V{} + 1e-7f;
+    for (int64_t i = 0; i < iters; ++i) {
+      a0 = a0 * m + c; a1 = a1 * m + c; a2 = a2 * m + c; a3 = a3 * m + c; a4 = a4 * m + c;
+      a5 = a5 * m + c; a6 = a6 * m + c; a7 = a7 * m + c; a8 = a8 * m + c; a9 = a9 * m + c;
+    }
+    const V s = a0 + a1 + a2 + a3 + a4 + a5 + a6 + a7 + a8 + a9;
+    sink[t] = s[0] + s[15];
+  });
+  const double sec = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  volatile float keep = sink[0];
+  (void)keep;
+  return double(nt) * double(iters) * 10.0 * 16.0 * 2.0 / sec / 1e9;
+}
+
+// Bandwidth probe: sum a float buffer of `n` elements `reps` times on `threads` threads (each its
+// own contiguous part) -> GB/s read.
+double read_probe(int64_t n, int64_t reps, int64_t threads) {
+  const int nt = int(std::max<int64_t>(1, threads));
+  std::unique_ptr<float[]> buf(new float[size_t(n)]);
+  run_threads(nt, [&](int t) {  // first touch by the thread that reads it
+    const int64_t lo = n * t / nt, hi = n * (t + 1) / nt;
+    for (int64_t i = lo; i < hi; ++i) buf[i] = float(i & 7);
+  });
+  std::vector<double> sink(nt);
+  const auto t0 = std::chrono::steady_clock::now();
+  run_threads(nt, [&](int t) {
+    typedef Lanes<float>::V V;
+    const int64_t lo = (n * t / nt) & ~int64_t(15), hi = (n * (t + 1) / nt) & ~int64_t(15);
+    V acc0{}, acc1{};
+    for (int64_t r = 0; r < reps; ++r)
+      for (int64_t i = lo; i + 32 <= hi; i += 32) {
+        V x, y;
+        std::memcpy(&x, buf.get() + i, sizeof(V));
+        std::memcpy(&y, buf.get() + i + 16, sizeof(V));
+        acc0 += x;
+        acc1 += y;
+      }
+    sink[t] = double((acc0 + acc1)[0]);
+  });
+  const double sec = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  volatile double keep = sink[0];
+  (void)keep;
+  return double(n) * 4.0 * double(reps) / sec / 1e9;
+}
+
 TORCH_LIBRARY(econsg_raster, m) {
   m.def("forward", &forward);
   m.def("backward", &backward);
+  m.def("stats", &stats);
+  m.def("fma_probe", &fma_probe);
+  m.def("read_probe", &read_probe);
 }

@@ -1,0 +1,93 @@
+"""Bit-for-bit reproducibility (issue 15): the whole graph run twice, into two empty caches, with
+the same config, seed, thread count and library versions, gives the same bytes in every array of
+every stage's artifact. Small sizes so the two runs take well under a minute and a half."""
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+from pipeline.runner import Session
+from pipeline.store import Store
+
+SMALL = """
+name: twice
+scene: {format: synthetic, width: 128, height: 96, num_views: 20, test_every: 5}
+splat_rgb: {iterations: 60, max_gaussians: 6000, init_depth_points: 5000}
+splat_semantic: {iterations: 40}
+autoencoder: {epochs: 5}
+"""
+
+
+def _run(root, cfg, name):
+    session = Session(cfg, cache=root / f"cache-{name}", outputs=root / f"outputs-{name}")
+    result = session.run()
+    return session, result
+
+
+@pytest.fixture(scope="module")
+def two_runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("twice")
+    cfg = root / "twice.yaml"
+    cfg.write_text(SMALL)
+    a, ra = _run(root, cfg, "a")
+    b, rb = _run(root, cfg, "b")
+    return a, b, ra
+
+
+def _without_timings(name: str, a: np.ndarray) -> np.ndarray:
+    """The two published files that embed wall-clock measurements, minus those: metrics.json's
+    `timings_s` (each stage's duration), report.html's stage-timings table and its render-time row.
+    Everything else in them is compared byte for byte."""
+    if name == "published__metrics.json":
+        metrics = json.loads(bytes(a))
+        metrics.pop("timings_s")
+        return np.frombuffer(json.dumps(metrics, sort_keys=True).encode(), np.uint8)
+    if name == "published__report.html":
+        html = bytes(a).decode()
+        start = html.index("<h2>Stage timings</h2>")
+        end = min(i for i in (html.find("<h2>", start + 1), html.find('<p id="image-check"', start), len(html)) if i >= 0)
+        html = re.sub(r"<tr><td>render time per test view</td><td>[^<]*</td></tr>", "", html[:start] + html[end:])
+        return np.frombuffer(html.encode(), np.uint8)
+    return a
+
+
+def _bits(a: np.ndarray) -> bytes:
+    if a.dtype.hasobject:  # string arrays
+        return repr(a.tolist()).encode()
+    return np.ascontiguousarray(a).view(np.uint8).tobytes()
+
+
+def test_every_stage_ran_in_both_caches(two_runs):
+    a, b, ra = two_runs
+    assert ra.ran == a.graph.names
+    assert [s for s, _, _ in Store(a.cache, "twice").artifacts()] == [s for s, _, _ in Store(b.cache, "twice").artifacts()]
+
+
+def test_every_array_of_every_stage_is_bit_identical(two_runs):
+    a, b, _ = two_runs
+    sa, sb = Store(a.cache, "twice"), Store(b.cache, "twice")
+    compared, differ = 0, []
+    for name in a.graph.names:
+        key = a.plan[name].key
+        assert key == b.plan[name].key
+        va, vb = sa.open(name, key), sb.open(name, key)
+        assert sorted(va.names()) == sorted(vb.names()), name
+        for arr in va.names():
+            x, y = (_without_timings(arr, np.asarray(v[arr][...])) for v in (va, vb))
+            compared += 1
+            if x.dtype != y.dtype or x.shape != y.shape or _bits(x) != _bits(y):
+                same_shape = x.shape == y.shape and not x.dtype.hasobject
+                detail = f"max |diff| {np.abs(x.astype(np.float64) - y.astype(np.float64)).max()}" \
+                    if same_shape and x.size else f"{x.dtype}{x.shape} vs {y.dtype}{y.shape}"
+                differ.append(f"{name}.{arr}: {detail}")
+    assert not differ, "arrays that differ between the two runs: " + "; ".join(differ)
+    assert compared > 40
+
+
+def test_cpu_artifacts_say_they_are_reproducible(two_runs):
+    a, _, _ = two_runs
+    store = Store(a.cache, "twice")
+    for name in ("sfm", "splat_rgb", "splat_semantic"):
+        assert store.read_attrs(name, a.plan[name].key).get("reproducible") is True, name
