@@ -68,11 +68,13 @@ class FitResult:
 
 def make_optimizer(model: GaussianModel, cfg: TrainConfig, extent: float,
                    extra: dict[str, float] | None = None) -> torch.optim.Adam:
-    """Adam with one named group per per-Gaussian tensor (densify edits them by name)."""
+    """Adam with one named group per per-Gaussian tensor (densify edits them by name). torch's
+    fused Adam: one C++ pass over every tensor (4-5x faster than the per-op path on the CPU for
+    20k Gaussians: bench/profile.py's optimizer row), same update rule."""
     lrs = {"means": cfg.lr_means_init * extent, "log_scales": cfg.lr_scales, "quats": cfg.lr_quats,
            "opacity_logits": cfg.lr_opacity, "sh_dc": cfg.lr_sh_dc, "sh_rest": cfg.lr_sh_rest, **(extra or {})}
     groups = [{"params": [getattr(model, name)], "lr": lr, "name": name} for name, lr in lrs.items()]
-    return torch.optim.Adam(groups, lr=0.0, eps=1e-15)
+    return torch.optim.Adam(groups, lr=0.0, eps=1e-15, fused=True)
 
 
 def position_lr(it: int, cfg: TrainConfig, extent: float) -> float:
@@ -158,9 +160,10 @@ def fit(model: GaussianModel, images: Tensor, viewmats: Tensor, Ks: Tensor, cfg:
         if bad is not None:
             raise NonFiniteError(it, f"parameter {bad!r}")
         if schedule.densify_now(it):
-            dc.densify_and_prune(model, optimizer, stats, cfg.densify_grad_threshold, extent, cfg.percent_dense,
-                                 cfg.min_opacity, schedule.prune_large_now(it), cfg.max_world_size,
-                                 cfg.max_screen_size, cfg.max_gaussians, split_gen)
+            with torch.profiler.record_function("densify"):  # a named region for bench/profile.py
+                dc.densify_and_prune(model, optimizer, stats, cfg.densify_grad_threshold, extent, cfg.percent_dense,
+                                     cfg.min_opacity, schedule.prune_large_now(it), cfg.max_world_size,
+                                     cfg.max_screen_size, cfg.max_gaussians, split_gen)
             stats = dc.GradStats(model.num_gaussians, device)
         if schedule.reset_now(it):
             dc.reset_opacity(model, optimizer)

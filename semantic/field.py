@@ -131,7 +131,7 @@ def fit_field(geometry_raw: dict[str, Tensor],  # means, log_scales, quats, opac
         for n, r in geo_lr.items():
             raw[n].requires_grad_(True)
             groups.append({"params": [raw[n]], "lr": r})
-    opt = torch.optim.Adam(groups)
+    opt = torch.optim.Adam(groups, fused=True)  # one C++ pass (gaussians/train.py make_optimizer)
     frozen = None if refine_geometry else Geometry.from_raw(raw["means"], raw["log_scales"], raw["quats"], raw["opacity_logits"])
     k = values.shape[1]
     losses, ces, sems, times = [], [], [], []
@@ -148,7 +148,8 @@ def fit_field(geometry_raw: dict[str, Tensor],  # means, log_scales, quats, opac
             rendered = render_channels(geom, values, view.camera)
         fi = view.feature_index
         target = target_table[fi.clamp(min=0)]
-        loss, ce, l2 = field_loss(rendered, view.labels, target, fi >= 0, text, temperature, lambda_2d, lambda_sem)
+        with torch.profiler.record_function("field_loss"):  # a named region for bench/profile.py
+            loss, ce, l2 = field_loss(rendered, view.labels, target, fi >= 0, text, temperature, lambda_2d, lambda_sem)
         if refine_geometry and view.image is not None:
             loss = loss + (rgb - view.image).abs().mean()
         opt.zero_grad(set_to_none=True)

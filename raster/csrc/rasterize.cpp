@@ -23,6 +23,7 @@
 
 #include <algorithm>
 #include <chrono>
+#include <ctime>
 #include <cmath>
 #include <cstring>
 #include <type_traits>
@@ -459,14 +460,23 @@ at::Tensor stats() {
   return out;
 }
 
-// Peak probe: `iters` rounds of 8 independent FMA chains on the same 16-float vectors the
-// rasteriser uses, on `threads` threads -> GFLOP/s (an FMA counts 2 flops).
+// CPU seconds the calling thread has run: the probes divide work by it, so a machine shared with
+// other processes (threads waiting for a core) does not lower the measured per-core rate.
+double thread_cpu_seconds() {
+  timespec ts;
+  clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts);
+  return double(ts.tv_sec) + 1e-9 * double(ts.tv_nsec);
+}
+
+// Peak probe: `iters` rounds of 10 independent FMA chains on the same 16-float vectors the
+// rasteriser uses, on `threads` threads -> GFLOP per CPU second, i.e. per core (an FMA counts 2).
 double fma_probe(int64_t iters, int64_t threads) {
   typedef Lanes<float>::V V;
   const int nt = int(std::max<int64_t>(1, threads));
   std::vector<float> sink(nt);
-  const auto t0 = std::chrono::steady_clock::now();
+  std::vector<double> cpu(nt);
   run_threads(nt, [&](int t) {
+    const double c0 = thread_cpu_seconds();
     V a0 = V{} + 1.0f, a1 = a0 + 0.1f, a2 = a0 + 0.2f, a3 = a0 + 0.3f, a4 = a0 + 0.4f, a5 = a0 + 0.5f,
       a6 = a0 + 0.6f, a7 = a0 + 0.7f, a8 = a0 + 0.8f, a9 = a0 + 0.9f;
     const V m = V{} + 0.999999f, c = V{} + 1e-7f;
@@ -476,15 +486,17 @@ double fma_probe(int64_t iters, int64_t threads) {
     }
     const V s = a0 + a1 + a2 + a3 + a4 + a5 + a6 + a7 + a8 + a9;
     sink[t] = s[0] + s[15];
+    cpu[t] = thread_cpu_seconds() - c0;
   });
-  const double sec = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  double sec = 0;
+  for (double c : cpu) sec += c;
   volatile float keep = sink[0];
   (void)keep;
   return double(nt) * double(iters) * 10.0 * 16.0 * 2.0 / sec / 1e9;
 }
 
 // Bandwidth probe: sum a float buffer of `n` elements `reps` times on `threads` threads (each its
-// own contiguous part) -> GB/s read.
+// own contiguous part) -> GB/s read, wall clock (memory bandwidth is shared, not per core).
 double read_probe(int64_t n, int64_t reps, int64_t threads) {
   const int nt = int(std::max<int64_t>(1, threads));
   std::unique_ptr<float[]> buf(new float[size_t(n)]);
