@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from semantic.autoencoder import cosine_logits, masked_cross_entropy
-from semantic.rendering import Camera, Geometry, render_channels, view_colors
+from semantic.rendering import Camera, FrozenRenderer, Geometry, render_channels, view_colors
 
 
 def nearest_point_init(means: np.ndarray,  # [N, 3] Gaussian centres
@@ -133,6 +133,11 @@ def fit_field(geometry_raw: dict[str, Tensor],  # means, log_scales, quats, opac
             groups.append({"params": [raw[n]], "lr": r})
     opt = torch.optim.Adam(groups, fused=True)  # one C++ pass (gaussians/train.py make_optimizer)
     frozen = None if refine_geometry else Geometry.from_raw(raw["means"], raw["log_scales"], raw["quats"], raw["opacity_logits"])
+    # fixed geometry: each view's projection and binning order once, not every step
+    frozen_render = FrozenRenderer(frozen) if frozen is not None else None
+    targets: dict[int, Tensor] = {}  # each view's g(F2D_crr) image, gathered on first use
+    pixels = sum(int(v.feature_index.numel()) for v in views)
+    cache_targets = 4 * pixels * int(target_table.shape[1]) <= 512 * 2**20  # not the full-D baseline
     k = values.shape[1]
     losses, ces, sems, times = [], [], [], []
     for _ in progress(range(iterations)):
@@ -145,9 +150,13 @@ def fit_field(geometry_raw: dict[str, Tensor],  # means, log_scales, quats, opac
             out = render_channels(geom, colors, view.camera, bg)
             rgb, rendered = out[..., :3], out[..., 3:]
         else:
-            rendered = render_channels(geom, values, view.camera)
+            rendered = frozen_render(values, view.camera)
         fi = view.feature_index
-        target = target_table[fi.clamp(min=0)]
+        target = targets.get(id(view))
+        if target is None:
+            target = target_table[fi.clamp(min=0)]
+            if cache_targets:
+                targets[id(view)] = target
         with torch.profiler.record_function("field_loss"):  # a named region for bench/profile.py
             loss, ce, l2 = field_loss(rendered, view.labels, target, fi >= 0, text, temperature, lambda_2d, lambda_sem)
         if refine_geometry and view.image is not None:

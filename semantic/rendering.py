@@ -89,3 +89,43 @@ def render_rgb(geom: Geometry, sh: Tensor,  # [N, coeff, 3]
                cam: Camera, background: Tensor | None = None) -> Tensor:  # [H, W, 3] in [0, 1]
     bg = torch.zeros(3) if background is None else background
     return render_channels(geom, view_colors(sh, geom.means, cam.center), cam, bg).clamp(0, 1)
+
+
+class FrozenRenderer:
+    """`render_channels` for fixed geometry and background zero, many times over the same cameras:
+    each camera's projection, depth order and visibility are computed once and kept, and only the
+    channels are rasterised (no depth channel), through the C++ rasteriser. Same pixels and same
+    channel gradients as `render_channels` (the rasteriser treats every channel independently).
+    Falls back to `render_channels` where that C++ path is not what `render_channels` would use
+    (another RENDER_BACKEND, CUDA tensors, no extension)."""
+
+    def __init__(self, geom: Geometry):
+        self.geom = geom
+        self._cache: dict[int, tuple] = {}
+
+    def _direct(self) -> bool:
+        if RENDER_BACKEND not in ("auto", "cpu") or self.geom.means.is_cuda:
+            return False
+        from raster import _ext
+
+        return _ext.module() is not None
+
+    def __call__(self, colors: Tensor, cam: Camera) -> Tensor:  # colors [N, C] -> [H, W, C]
+        if not self._direct():
+            return render_channels(self.geom, colors, cam)
+        from raster import _ext
+        from raster.project import project
+
+        hit = self._cache.get(id(cam))
+        if hit is None or hit[0] is not cam:
+            g = self.geom
+            with torch.no_grad():
+                proj = project(g.means, g.quats, g.scales, cam.viewmat, cam.K, cam.width, cam.height)
+                visible = torch.nonzero(proj.radii > 0).squeeze(1)
+                order = visible[torch.argsort(proj.depths[visible], stable=True)].contiguous()
+                hit = (cam, proj.means2d.float().contiguous(), proj.conics.float().contiguous(),
+                       g.opacities.detach().float().contiguous(), proj.tile_rect.to(torch.int32).contiguous(), order)
+            self._cache[id(cam)] = hit
+        _, means2d, conics, opac, rect, order = hit
+        out, _ = _ext._RasterizeTiles.apply(means2d, conics, opac, colors.float(), rect, order, cam.width, cam.height)
+        return out
