@@ -40,7 +40,7 @@ CATEGORIES = ("projection", "sh colour", "sort", "raster fwd", "raster bwd", "lo
               "densification", "other torch", "python")
 
 
-def _scene():
+def _scene(device: str = "cpu"):
     from bench.raster import make_scene
     from gaussians.model import GaussianModel
     from gaussians.sh import num_sh_coeffs, rgb_to_sh
@@ -55,7 +55,7 @@ def _scene():
         vm = torch.eye(4)
         vm[0, 3], vm[1, 3] = 0.05 * math.cos(i), 0.05 * math.sin(i)
         views.append(vm)
-    return model, sc["K"], torch.stack(views)
+    return model.to(device), sc["K"].to(device), torch.stack(views).to(device)
 
 
 def _category(name: str) -> str | None:
@@ -105,20 +105,27 @@ def _categorise(prof, wall_ms: float, steps: int) -> dict[str, float]:
     return out
 
 
-def profile_rgb() -> tuple[dict[str, float], float]:
+def profile_rgb(device: str = "cpu") -> tuple[dict[str, float], float]:
     from torch.profiler import ProfilerActivity, profile
 
     from gaussians.train import TrainConfig, fit
     from raster import render
 
-    model, K, viewmats = _scene()
+    model, K, viewmats = _scene(device)
     with torch.no_grad():
         images = torch.stack([render(model.means, model.unit_quats(), model.scales(), model.opacities(),
-                                     model.colors(torch.zeros(3)) * 0.9 + 0.05, vm, K, W, H).image for vm in viewmats])
+                                     model.colors(torch.zeros(3, device=device)) * 0.9 + 0.05, vm, K, W, H).image
+                              for vm in viewmats])
     cfg = TrainConfig(iterations=SCHEDULE, densify_min_interval=10, max_gaussians=N + 2000,
                       opacity_reset_frac=0.0)
     Ks = K[None].repeat(len(viewmats), 1, 1)
     fit(model, images, viewmats, Ks, cfg, progress=lambda r: iter(range(300, 305)))  # warm-up
+    if device != "cpu":  # CUDA (gsplat): the step time only; the categories are the CPU kernels'
+        torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        fit(model, images, viewmats, Ks, cfg, progress=lambda r: iter(RGB_WINDOW))
+        torch.cuda.synchronize()
+        return {}, 1000 * (time.perf_counter() - t0) / len(RGB_WINDOW)
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         t0 = time.perf_counter()
         fit(model, images, viewmats, Ks, cfg, progress=lambda r: iter(RGB_WINDOW))
@@ -158,7 +165,17 @@ def measure() -> list[tuple[str, float, str]]:
     raster = rgb["raster fwd"] + rgb["raster bwd"]
     rows += [("splat_rgb_overhead_ratio", rgb_ms / raster if raster else float("nan"), "x"),
              ("splat_semantic_step_ratio", sem_ms / rgb_ms, "x")]
-    return rows
+    return rows + measure_cuda()
+
+
+def measure_cuda() -> list[tuple[str, float, str]]:
+    """The RGB step on CUDA (gsplat), when a device and gsplat are present (else no rows)."""
+    from raster.render import _gsplat_available
+
+    if not torch.cuda.is_available() or not _gsplat_available():
+        return []
+    _, ms = profile_rgb("cuda")
+    return [("splat_rgb_step_ms_cuda", ms, "ms")]
 
 
 def table(rows: list[tuple[str, float, str]]) -> str:

@@ -55,6 +55,8 @@ def time_fwd_bwd(scene: dict, reps: int = 7, backend: str = "cpu") -> float:
         res = render(**leaves, backend=backend)
         loss = res.image.abs().mean() + res.depth.mean() + res.alpha.mean()
         loss.backward()
+        if leaves["means"].is_cuda:
+            torch.cuda.synchronize()
         elapsed = 1000 * (time.perf_counter() - start)
         if i > 0:  # the first call builds/loads the extension and warms caches
             times.append(elapsed)
@@ -88,7 +90,17 @@ def measure() -> list[tuple[str, float, str]]:
             rows.append((f"raster_fwd_bwd_ms_{n // 1000}k_{w}x{h}", ms, "ms"))
     finally:
         torch.set_num_threads(old_threads)
-    return rows
+    return rows + measure_cuda()
+
+
+def measure_cuda() -> list[tuple[str, float, str]]:
+    """The headline row on CUDA through gsplat, when a device and gsplat are present (else none)."""
+    from raster.render import _gsplat_available
+
+    if not torch.cuda.is_available() or not _gsplat_available():
+        return []
+    scene = {k: (v.cuda() if torch.is_tensor(v) else v) for k, v in make_scene(20000, 160, 120).items()}
+    return [("raster_fwd_bwd_ms_cuda", time_fwd_bwd(scene, reps=15, backend="gsplat"), "ms")]
 
 
 if __name__ == "__main__":

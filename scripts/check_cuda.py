@@ -55,6 +55,12 @@ def main() -> int:
         a, b = cpu_grads[k], gpu_grads[k]
         rel = float((a - b).abs().max() / a.abs().max().clamp(min=1e-30))
         print(f"grad {k:9s} max |diff| / max |cpu| = {rel:.3e}")
+    # the CUDA rows of `make bench` (bench/raster.py, bench/profile.py)
+    from bench import profile as bench_profile
+    from bench import raster as bench_raster
+
+    for name, value, unit in bench_raster.measure_cuda() + bench_profile.measure_cuda():
+        print(f"bench {name:28s} {value:10.3f} {unit}")
     return 0
 
 

@@ -1,0 +1,48 @@
+"""The C++ backward sums each Gaussian's per-tile gradients in a fixed order: the same bits
+whatever the thread count and however the threads share the tiles (issue 15). Also the work
+counters and peak probes the roofline benchmark reads (bench/roofline.py)."""
+
+import pytest
+import torch
+
+from raster import _ext, render
+from raster_scenes import PARAMS, mixed_scene, with_grad
+
+pytestmark = pytest.mark.skipif(_ext.module() is None, reason="C++ rasteriser extension unavailable")
+
+
+def _grads(scene, threads):
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        leaves = with_grad(scene)
+        res = render(**leaves, backend="cpu")
+        (res.image.square().sum() + res.depth.sum() + res.alpha.sum()).backward()
+        return [leaves[k].grad.clone() for k in PARAMS]
+    finally:
+        torch.set_num_threads(old)
+
+
+def test_backward_is_bit_identical_across_runs_and_thread_counts():
+    scene = {k: (v.float() if torch.is_tensor(v) else v) for k, v in mixed_scene(3000, 5, 96, 80, seed=4).items()}
+    ref = _grads(scene, 1)
+    for threads in (1, 2, 3, 4, 2):
+        for a, b in zip(ref, _grads(scene, threads)):
+            assert torch.equal(a, b)
+
+
+def test_work_counters_count_rows_and_calls_then_reset():
+    ext = _ext.module()
+    scene = {k: (v.float() if torch.is_tensor(v) else v) for k, v in mixed_scene(500, 3, 64, 48, seed=1).items()}
+    ext.stats()
+    _grads(scene, 1)
+    rows_f, rows_b, calls_f, calls_b = ext.stats().tolist()
+    assert calls_f == 1 and calls_b == 1
+    assert rows_f > 0 and rows_b > 0
+    assert ext.stats().tolist() == [0, 0, 0, 0]
+
+
+def test_peak_probes_measure_positive_rates():
+    ext = _ext.module()
+    assert ext.fma_probe(200_000, 1) > 0.1  # GFLOP per CPU second
+    assert ext.read_probe(1 << 20, 2, 1) > 0.01  # GB/s
