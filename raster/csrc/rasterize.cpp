@@ -26,6 +26,9 @@
 #include <ctime>
 #include <cmath>
 #include <cstring>
+#if defined(__AVX2__) || defined(__AVX512F__)
+#include <immintrin.h>
+#endif
 #include <type_traits>
 #include <vector>
 
@@ -89,6 +92,24 @@ inline Lanes<double>::V exp_nonpos(Lanes<double>::V x) {
   for (int i = 0; i < TILE; ++i) x[i] = std::exp(x[i]);
   return x;
 }
+
+// float lanes: one mask test (AVX-512) or two (AVX2) instead of the shuffle tree below, which
+// the forward pays twice per tile row (measured: bench/roofline.py, raster_fwd_gflops_per_core)
+#if defined(__AVX512F__)
+inline bool any_lane(Lanes<float>::I m) {
+  __m512i v;
+  std::memcpy(&v, &m, sizeof(v));
+  return _mm512_test_epi32_mask(v, v) != 0;
+}
+#elif defined(__AVX2__)
+inline bool any_lane(Lanes<float>::I m) {
+  __m256i lo, hi;
+  std::memcpy(&lo, &m, sizeof(lo));
+  std::memcpy(&hi, reinterpret_cast<const char*>(&m) + sizeof(lo), sizeof(hi));
+  const __m256i v = _mm256_or_si256(lo, hi);
+  return !_mm256_testz_si256(v, v);
+}
+#endif
 
 template <typename I>
 inline bool any_lane(I m) {
