@@ -76,9 +76,11 @@ class GradStats:
         g = means2d_grad.detach().clone()
         g[:, 0] *= width * 0.5
         g[:, 1] *= height * 0.5
-        self.grad_accum[visible] += g[visible].norm(dim=-1)
-        self.count[visible] += 1
-        self.max_radii[visible] = torch.maximum(self.max_radii[visible], radii[visible].float())
+        # masked arithmetic rather than boolean indexing (five gathers and scatters a step); adding
+        # 0 leaves the invisible entries' bits unchanged, so the result is the same
+        self.grad_accum += torch.where(visible, g.norm(dim=-1), 0.0)
+        self.count += visible.to(self.count.dtype)
+        self.max_radii = torch.where(visible, torch.maximum(self.max_radii, radii.float()), self.max_radii)
 
     def mean_grad(self) -> Tensor:
         return self.grad_accum / self.count.clamp_min(1)  # [N]

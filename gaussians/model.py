@@ -147,7 +147,9 @@ class GaussianModel(torch.nn.Module):
         non-finite): every training step calls this, and per-element checks cost 5 ms a step."""
         params = self.params_dict()
         with torch.no_grad():
-            sums = torch.stack([p.detach().sum(dtype=torch.float64) for p in params.values()])
+            # float32 sums (4x cheaper than float64 here): an overflow to inf only sends the check
+            # to the exact per-element test below
+            sums = torch.stack([p.detach().sum() for p in params.values()])
         if bool(torch.isfinite(sums).all()):
             return None
         for name, p in params.items():
