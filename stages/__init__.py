@@ -24,4 +24,4 @@ ORDER = (
 )
 
 # Commands beyond the pipeline's own, each a module with `register(app)`.
-COMMANDS = ("apps.export", "apps.query", "apps.edit", "apps.ablation")
+COMMANDS = ("apps.export", "apps.query", "apps.edit", "apps.ablation", "apps.view")

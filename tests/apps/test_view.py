@@ -1,0 +1,214 @@
+"""`econsg view` on the toy two-class scene: a real viser server on a free port and a real
+websocket client speaking viser's wire protocol (what the browser sends and receives), which types
+a query into the panel's text box and reads back the splat colours the server sent it."""
+
+import socket
+import threading
+import time
+
+import msgspec
+import numpy as np
+import pytest
+import torch
+import typer
+import zstandard
+from typer.testing import CliRunner
+
+import pipeline.api
+import semantic.query as query
+import semantic.rendering as rendering
+from apps import query as query_app
+from apps import view as view_app
+from tests.apps.test_query_edit import FakeSession, scene  # noqa: F401 - `scene` is the module fixture
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def decode_window(raw: bytes) -> list[dict]:
+    """The messages of one server -> client window (viser's documented layout: sizes, zstd msgpack,
+    then 8-byte aligned binary buffers that placeholders {"__binary_index", "dtype"} point to)."""
+    n_inner, n_comp = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
+    inner = msgspec.msgpack.decode(zstandard.ZstdDecompressor().decompress(raw[16:16 + n_comp], max_output_size=n_inner))
+    buffers, off = [], 16 + n_comp
+    for length in inner["binaryBufferLengths"]:
+        off += (8 - off % 8) % 8
+        buffers.append(raw[off:off + length])
+        off += length
+
+    def fill(v):
+        if isinstance(v, dict) and "__binary_index" in v:
+            return np.frombuffer(buffers[v["__binary_index"]], np.dtype(v["dtype"]))
+        if isinstance(v, dict):
+            return {k: fill(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [fill(x) for x in v]
+        return v
+    return [fill(m) for m in inner["messages"]]
+
+
+class Client:
+    """A viser client over a websocket: every message received is kept, in order."""
+
+    def __init__(self, port: int):
+        import viser
+        from websockets.sync.client import connect
+
+        self.ws = connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None)
+        self.messages: list[dict] = []
+        self.error: Exception | None = None
+        self.lock = threading.Lock()
+        threading.Thread(target=self._receive, daemon=True).start()
+        # the browser reports its camera first; viser counts a client as connected from then on
+        self.ws.send(msgspec.msgpack.encode({
+            "type": "ViewerCameraMessage", "wxyz": [1.0, 0.0, 0.0, 0.0], "position": [0.0, 0.0, -3.0], "fov": 1.0,
+            "near": 0.01, "far": 100.0, "image_height": 480, "image_width": 640, "look_at": [0.0, 0.0, 0.0],
+            "up_direction": [0.0, 0.0, 1.0]}))
+
+    def _receive(self):
+        try:
+            for raw in self.ws:
+                with self.lock:
+                    self.messages.extend(decode_window(raw))
+        except Exception as exc:  # the connection closed, or a window did not decode
+            self.error = exc
+
+    def send_gui(self, uuid: str, value) -> int:
+        with self.lock:
+            start = len(self.messages)
+        self.ws.send(msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": uuid, "updates": {"value": value}}))
+        return start
+
+    def wait_for(self, pred, start: int = 0, timeout: float = 20.0):
+        deadline = time.time() + timeout
+        while time.time() < deadline:
+            with self.lock:
+                hits = [m for m in self.messages[start:] if pred(m)]
+            if hits:
+                return hits[-1]
+            time.sleep(0.05)
+        with self.lock:
+            seen = [(m.get("type"), m.get("name"), list((m.get("updates") or m.get("props") or {}).keys()) if isinstance(m.get("updates") or m.get("props"), dict) else None) for m in self.messages[start:]]
+        raise AssertionError(f"the server sent no such message; after {start}: {seen[:40]}; {self.error!r}")
+
+    def settled(self, pred, start: int, quiet: float = 0.6, timeout: float = 20.0):
+        """The last message matching `pred` after `start`, once none has come for `quiet` s."""
+        self.wait_for(pred, start, timeout)
+        while True:
+            with self.lock:
+                count = len(self.messages)
+            time.sleep(quiet)
+            with self.lock:
+                if len(self.messages) == count:
+                    return [m for m in self.messages[start:] if pred(m)][-1]
+
+    def close(self):
+        self.ws.close()
+
+
+def splat_buffer(message) -> np.ndarray:  # -> [N, 8] u32
+    props = message.get("updates") or message.get("props")
+    return np.asarray(props["buffer"]).view(np.uint32).reshape(-1, 8)
+
+
+def is_splats(m) -> bool:
+    props = m.get("updates") or m.get("props") or {}
+    return m.get("name") == "/scene" and isinstance(props, dict) and "buffer" in props
+
+
+@pytest.fixture
+def viewer(scene, monkeypatch, tmp_path):  # noqa: F811
+    artifacts, table = scene
+    monkeypatch.setattr(rendering, "RENDER_BACKEND", "reference")
+    monkeypatch.setattr(query, "encode_texts", lambda texts, name="minilm", checkpoint="": np.stack([table[t] for t in texts]))
+    monkeypatch.setattr(pipeline.api, "session", lambda config, overrides=(): FakeSession(artifacts, tmp_path))
+    v = view_app.Viewer("demo.yaml", [], "127.0.0.1", free_port())
+    assert v.ready.wait(60) and v.load_error is None, v.load_error
+    yield v, artifacts, tmp_path
+    v.stop()
+
+
+def test_a_typed_query_recolours_the_splats_the_client_receives_as_econsg_query_selects(viewer):
+    v, s, tmp = viewer
+    client = Client(v.server.get_port())
+    try:
+        first = client.wait_for(is_splats)  # the splats arrive on connecting
+        n = len(s["splat_semantic"].np("latents"))
+        assert splat_buffer(first).shape == (n, 8)
+        start = client.send_gui(v.query_box._impl.uuid, "couch")
+        sent = splat_buffer(client.settled(is_splats, start))
+        assert v.state.query == "couch"
+        rgb = np.ascontiguousarray(sent[:, 7]).view(np.uint8).reshape(n, 4)[:, :3]
+        from semantic.colours import relevancy_rgb
+        assert np.array_equal(rgb, relevancy_rgb(v.state.relevancy))
+        # the mask view: what the client draws is the selection, and it is `econsg query`'s
+        start = client.send_gui(v.mode._impl.uuid, "mask")
+        masked = splat_buffer(client.settled(is_splats, start))
+        shown = np.ascontiguousarray(masked[:, 7]).view(np.uint8).reshape(n, 4)[:, 3] > 0
+
+        app = typer.Typer()
+        app.callback()(lambda: None)
+        query_app.register(app)
+        res = CliRunner().invoke(app, ["query", "demo.yaml", "couch", "--ply", str(tmp / "q.ply")])
+        assert res.exit_code == 0, res.output
+        from gaussians.ply import read_ply
+        selected_means = read_ply(tmp / "q.ply")["means"]
+        means = s["splat_semantic"].np("means") if "means" in s["splat_semantic"] else s["splat_rgb"].np("means")
+        assert shown.sum() == len(selected_means) > 0
+        assert np.allclose(np.sort(means[shown], 0), np.sort(selected_means, 0))
+        assert (means[shown][:, 0] <= 0).mean() > 0.95  # the sofa is the x <= 0 half
+        assert f"{int(shown.sum())} of {n} Gaussians" in v.summary.content
+        assert v.state.last_query_ms < 1000
+    finally:
+        client.close()
+
+
+def test_labels_view_export_and_edits_use_the_shared_code(viewer):
+    v, s, tmp = viewer
+    from semantic.colours import palette
+    v.set_mode("labels")
+    rgb, _ = v.colours()
+    assert np.array_equal(rgb, palette(len(v.vocabulary))[v.state.labels])
+    v.run_query("lamp")
+    n_lamp = int(v.state.selected.sum())
+    path = v.export_selection(tmp / "lamp.ply")
+    from gaussians.ply import read_ply
+    assert len(read_ply(path)["means"]) == n_lamp > 0
+    n = len(v.state.latents)
+    v.edit_selection("remove")
+    assert len(v.state.latents) == len(v.state.arrays["means"]) == n - n_lamp
+    v.run_query("lamp")
+    assert int(v.state.selected.sum()) < 0.1 * n_lamp  # the lamp is gone
+    v.run_query("sofa")
+    v.colour_picker.value = (0, 255, 0)
+    v.edit_selection("recolor")
+    from apps.view import dc_rgb
+    sofa = dc_rgb(v.state.arrays["sh"])[(v.state.arrays["means"][:, 0] <= 0)]
+    assert (sofa[:, 1] > 200).mean() > 0.9
+
+
+def test_the_pane_renders_the_current_camera_with_our_rasteriser(viewer):
+    v, s, _ = viewer
+    view = int(s["ingest"].np("test")[0])
+    c2w = np.asarray(s["ingest"].np("c2w")[view], np.float64)
+    K = s["ingest"].np("K")[view]
+    H, W = int(s["ingest"].attrs["height"]), int(s["ingest"].attrs["width"])
+    img = v.render_pane(c2w, 2 * np.arctan(H / (2 * K[1, 1])), W / H, "labels")
+    assert img.shape == (view_app.PANE_HEIGHT, round(view_app.PANE_HEIGHT * W / H), 3)
+    assert len(np.unique(img.reshape(-1, 3), axis=0)) >= 2  # both classes in view
+
+
+def test_missing_stage_is_a_clear_error(scene, monkeypatch, tmp_path):  # noqa: F811
+    artifacts, _ = scene
+    monkeypatch.setattr(pipeline.api, "session",
+                        lambda config, overrides=(): FakeSession(artifacts, tmp_path, ("splat_semantic",)))
+    app = typer.Typer()
+    app.callback()(lambda: None)
+    view_app.register(app)
+    res = CliRunner().invoke(app, ["view", "demo.yaml", "--port", str(free_port())])
+    assert res.exit_code == 1 and "--until splat_semantic" in res.output and "Traceback" not in res.output
