@@ -159,6 +159,7 @@ class Querier:
 
         self.scene, self.views, self.threshold, self.min_opacity = scene, list(views), threshold, min_opacity
         self.score = score or scene.scorer()  # `scene.scorer(...)`: loads the text encoder, once for every query
+        self.session = scene.session
         self.fields = {v: view_field(scene, v) for v in self.views}
         self.latents = torch.as_tensor(scene.latents)
         self.means = torch.as_tensor(scene.arrays["means"])
@@ -174,14 +175,94 @@ class Querier:
                            self.min_opacity)
         for v in self.views:
             write_pngs(folder, v, ans.relevancy[v].numpy(), ans.masks[v].numpy(), view_rgb(self.scene, v))
-        n = int(ans.selected.sum())
-        box = "none" if ans.bbox is None else " .. ".join("(" + ", ".join(f"{c:.3f}" for c in b) + ")" for b in ans.bbox)
-        lines = [f"{text!r}: {n} of {len(self.latents)} Gaussians ({int(ans.cluster.sum())} in its largest cluster, "
-                 f"bounding box {box}); pixels above {self.threshold}: "
-                 + ", ".join(f"view {v} {float(ans.masks[v].float().mean()):.1%}" for v in self.views)]
+        lines = answer_lines(text, ans.selected.numpy(), ans.cluster.numpy(), ans.bbox,
+                             {v: float(ans.masks[v].float().mean()) for v in self.views}, self.threshold)
         if ply is not None:
             from gaussians.ply import export_ply
             export_ply(selection_arrays(self.scene, ans.selected.numpy()), ply)
+            lines.append(f"wrote {ply}")
+        return lines, time.perf_counter() - t0
+
+
+def answer_lines(text: str, selected: np.ndarray, cluster: np.ndarray, bbox, covered: dict[int, float],
+                 threshold: float) -> list[str]:
+    box = "none" if bbox is None else " .. ".join("(" + ", ".join(f"{c:.3f}" for c in b) + ")" for b in bbox)
+    return [f"{text!r}: {int(selected.sum())} of {len(selected)} Gaussians ({int(cluster.sum())} in its largest "
+            f"cluster, bounding box {box}); pixels above {threshold}: "
+            + ", ".join(f"view {v} {c:.1%}" for v, c in covered.items())]
+
+
+class LightQuerier:
+    """`Querier` without torch or transformers, for a one-shot query of the test views of a scene
+    whose `render` artifact holds the rendered fields and the canonical negatives' latents and whose
+    vocabulary was embedded by MiniLM: the text goes through the numpy MiniLM
+    (`backends.minilm_numpy`), every other step through `semantic.light`. `open` returns None when
+    the scene does not qualify, and the caller takes the torch path."""
+
+    def __init__(self, session, ingest, render, features, autoencoder, latents, arrays, views, negatives,
+                 threshold, min_opacity):
+        self.session, self.ingest, self.render, self.views = session, ingest, render, list(views)
+        self.threshold, self.min_opacity, self.negatives = threshold, min_opacity, negatives
+        self.autoencoder, self.latents, self.arrays = autoencoder, latents, arrays
+        self.template = str(features.params.get("prompt_template", "{}") or "{}")
+        self.vocabulary_text = np.asarray(features["text_embeddings"][...], np.float32)
+        self.vocabulary_field = np.asarray(autoencoder["text_latents"][...], np.float32)
+        self.canonical = np.asarray(render["canonical_latents"][...], np.float32)
+        self.opacities = 1.0 / (1.0 + np.exp(-arrays["opacity_logits"].astype(np.float64)))
+        test = ingest.np("test").tolist()
+        self.fields = {v: np.asarray(render["latent_maps"][test.index(v)], np.float32) for v in self.views}
+        self.rgb = {v: np.asarray(render["rgb"][test.index(v)]) for v in self.views}
+
+    @classmethod
+    def open(cls, config: Path, overrides: list[str], views: list[int] | None, negatives: str, threshold: float,
+             min_opacity: float) -> "LightQuerier | None":
+        from pipeline.api import session
+        from semantic.text import CANONICAL_NEGATIVES
+        from stages.render import scene_arrays
+
+        s = session(config, overrides)
+        features, sem = s.open_latest("features"), s.open_latest("splat_semantic")
+        if str(features.attrs.get("text_encoder", "")) != "minilm" or sem.attrs.get("latent_mode", "autoencoder") == "full":
+            return None
+        if s.params.get("render") is not None and getattr(s.params["render"], "text_encoder", "auto") not in ("auto", "minilm"):
+            return None
+        try:
+            render = s.open_latest("render")
+        except Exception:  # not rendered (or stale): the torch path renders what it needs
+            return None
+        if "canonical_latents" not in render or list(render.attrs.get("canonical_negatives", [])) != list(CANONICAL_NEGATIVES):
+            return None
+        ingest = s.open_latest("ingest")
+        test = ingest.np("test").tolist()
+        views = list(views) if views else test
+        if any(v not in test for v in views):
+            return None
+        arrays = scene_arrays(s.open_latest("splat_rgb"), sem)
+        return cls(s, ingest, render, features, s.open_latest("autoencoder"), np.asarray(sem["latents"][...], np.float32),
+                   arrays, views, negatives, threshold, min_opacity)
+
+    def answer(self, text: str, folder: Path, ply: Path | None = None) -> tuple[list[str], float]:
+        from backends.minilm_numpy import load_numpy_minilm
+        from semantic import light
+
+        t0 = time.perf_counter()
+        q_text = load_numpy_minilm().encode([self.template.replace("{}", text)])
+        q = light.encode_g(self.autoencoder, q_text)[0]
+        negs = self.canonical if self.negatives == "canonical" else \
+            light.contrast_set(q_text[0], self.vocabulary_text, self.vocabulary_field, self.canonical)
+        selected = light.select_gaussians(self.latents, q, negs, self.threshold, self.opacities, self.min_opacity)
+        cluster = light.largest_cluster(self.arrays["means"], selected)
+        covered = {}
+        for v in self.views:
+            rel = light.lerf_relevancy(self.fields[v], q[None], negs)[0]
+            mask = rel > self.threshold
+            covered[v] = float(mask.mean())
+            write_pngs(folder, v, rel, mask, self.rgb[v])
+        lines = answer_lines(text, selected, cluster, light.bounding_box(self.arrays["means"], cluster), covered,
+                             self.threshold)
+        if ply is not None:
+            from gaussians.ply import export_ply
+            export_ply({**{n: self.arrays[n][selected] for n in GEOMETRY}, "latents": self.latents[selected]}, ply)
             lines.append(f"wrote {ply}")
         return lines, time.perf_counter() - t0
 
@@ -223,7 +304,7 @@ def register(app: typer.Typer) -> None:
         from pipeline.api import RunError
         from pipeline.graph import GraphError
         from pipeline.stage import StageError
-        from semantic.query import check_query
+        from semantic.light import check_query
 
         texts = list(texts or [])
         if not texts and not interactive:
@@ -241,20 +322,24 @@ def register(app: typer.Typer) -> None:
             typer.echo("error: --ply writes one selection; give exactly one query text (and no --interactive)", err=True)
             raise typer.Exit(2)
         try:
-            scene = load_scene(config, set_ or [])
-            score = scene.scorer(negatives)  # loads the text encoder, once for every query
+            # one-shot queries of the test views skip torch; several, interactive or other views load it
+            querier = LightQuerier.open(config, set_ or [], view, negatives, threshold, min_opacity) \
+                if len(texts) == 1 and not interactive and os.environ.get("ECONSG_QUERY_TORCH") != "1" else None
+            if querier is None:
+                scene = load_scene(config, set_ or [])
+                score = scene.scorer(negatives)  # loads the text encoder, once for every query
+                all_views = list(range(int(scene.ingest.attrs["num_views"])))
+                views = list(view) if view else scene.ingest.np("test").tolist()
+                bad = [v for v in views if v not in all_views]
+                if bad:
+                    typer.echo(f"error: --view {bad[0]}: expected an ingest view index in 0..{len(all_views) - 1}", err=True)
+                    raise typer.Exit(2)
+                querier = Querier(scene, views, score, threshold, min_opacity)
         except (RunError, GraphError, StageError) as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(1) from None
-        all_views = list(range(int(scene.ingest.attrs["num_views"])))
-        views = list(view) if view else scene.ingest.np("test").tolist()
-        bad = [v for v in views if v not in all_views]
-        if bad:
-            typer.echo(f"error: --view {bad[0]}: expected an ingest view index in 0..{len(all_views) - 1}", err=True)
-            raise typer.Exit(2)
-        querier = Querier(scene, views, score, threshold, min_opacity)
         t_ready = time.perf_counter()
-        base = out or scene.session.outputs_dir / "queries"
+        base = out or querier.session.outputs_dir / "queries"
         one_folder = out is not None and len(texts) == 1 and not interactive
 
         def answer(text: str) -> float:

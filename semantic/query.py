@@ -14,6 +14,7 @@ from torch import Tensor
 from gaussians.sh import rgb_to_sh
 from pipeline.stage import ArtifactView, StageError
 from semantic.autoencoder import LatentAutoencoder
+from semantic.light import check_query  # noqa: F401 - one check for every query command
 from semantic.relevancy import lerf_relevancy
 from semantic.text import CANONICAL_NEGATIVES, encode_texts
 
@@ -80,13 +81,6 @@ def contrast_set(query_text: np.ndarray,  # [D] the query in the text space of T
     return torch.cat([canonical, vocabulary_field[others]], 0)
 
 
-def check_query(text: str) -> str:
-    text = (text or "").strip()
-    if not text:
-        raise ValueError("query: the text is empty; give a phrase such as \"a soft couch\"")
-    return text
-
-
 def relevancy_map(field_map: Tensor,  # [H, W, k] rendered field
                   query: Tensor,  # [k]
                   negatives: Tensor,  # [K, k]
@@ -112,41 +106,17 @@ def select_gaussians(latents: Tensor,  # [N, k] per-Gaussian field
 def largest_cluster(means: Tensor,  # [N, 3]
                     selected: Tensor,  # [N] bool
                     cell_fraction: float = 0.03) -> Tensor:  # [N] bool
-    """The selected Gaussians of the largest 26-connected cluster on a grid of cells sized a
-    fraction of the scene's extent: the object a query localises, without the stray Gaussians
-    elsewhere whose latent happens to match (never-seen Gaussians inside walls, floaters)."""
-    from scipy import ndimage
+    """`semantic.light.largest_cluster` (one implementation, numpy) for tensors."""
+    from semantic import light
 
-    if not bool(selected.any()):
-        return selected.clone()
-    pts = means.detach().double().numpy()
-    lo = pts.min(0)
-    spread = np.percentile(pts, 99, axis=0) - np.percentile(pts, 1, axis=0)  # far floaters aside
-    cell = max(float(spread.max()) * cell_fraction, 1e-6)
-    sel = selected.numpy()
-    ijk = np.floor((pts[sel] - lo) / cell).astype(np.int64)
-    grid = np.zeros(tuple(ijk.max(0) + 1), bool)
-    grid[tuple(ijk.T)] = True
-    labels, count = ndimage.label(grid, structure=np.ones((3, 3, 3), bool))
-    point_label = labels[tuple(ijk.T)]
-    biggest = np.bincount(point_label, minlength=count + 1)[1:].argmax() + 1
-    out = np.zeros(len(pts), bool)
-    out[np.flatnonzero(sel)[point_label == biggest]] = True
-    return torch.from_numpy(out)
+    return torch.from_numpy(light.largest_cluster(means.detach().numpy(), selected.numpy(), cell_fraction))
 
 
 def bounding_box(means: Tensor, selected: Tensor, trim: float = 0.02) -> tuple[list[float], list[float]] | None:
-    """(low xyz, high xyz) of the selected centres, None when nothing is selected.
+    """`semantic.light.bounding_box` for tensors: trimmed quantiles of the selected centres."""
+    from semantic import light
 
-    The `trim` and `1 - trim` quantiles per axis rather than min/max: a few stray Gaussians far
-    from the object (floaters whose latent happens to match) would otherwise span the room.
-    """
-    if not bool(selected.any()):
-        return None
-    m = means[selected].double()
-    q = torch.tensor([trim, 1.0 - trim], dtype=m.dtype)
-    lo, hi = torch.quantile(m, q, dim=0)
-    return lo.tolist(), hi.tolist()
+    return light.bounding_box(means.detach().double().numpy(), selected.numpy(), trim)
 
 
 def parse_color(text: str) -> tuple[int, int, int]:

@@ -6,7 +6,12 @@ giving per-class IoU / accuracy, `miou`, `macc`; `psnr` of the rendered colour. 
 attributes: `miou_2d_raw` / `miou_2d_crr` (train views, `assign`), `num_gaussians`, `latent_dim`,
 and `timings_s`, the recorded duration of every upstream stage. Published as `metrics.json` with
 exactly DESIGN.md's keys (ratios in [0, 1]) plus `class_iou` {class name: IoU} for the classes
-present. A metric that needs what the scene lacks (labels) is left out, never zero, and the
+present. Query quality, from render's relevancy maps of every vocabulary class (`relevancy_scores`):
+`loc_acc`, LERF's localisation accuracy (a query is a hit when the peak of its mean-filtered
+relevancy map falls inside the queried object; here the ground-truth mask stands in for LERF's
+boxes), over every (test view, class present in it); `relevancy_miou`, the mean over the classes
+present of the IoU of relevancy > `relevancy_threshold` with the object, accumulated over the test
+views; per class in `class_loc_acc` / `class_relevancy_iou`. A metric that needs what the scene lacks (labels) is left out, never zero, and the
 `metrics_absent` attribute says why.
 """
 
@@ -25,7 +30,7 @@ from protocols.metrics import confusion_matrix, psnr, scores_from_confusion
 VERSION = 1
 INPUTS = ("ingest", "features", "assign", "splat_rgb", "splat_semantic", "render")
 PSNR_CAP_DB = 100.0
-METRIC_KEYS = ("miou", "macc", "psnr", "miou_2d_raw", "miou_2d_crr", "timings_s", "num_gaussians", "latent_dim")
+METRIC_KEYS = ("miou", "macc", "loc_acc", "relevancy_miou", "psnr", "miou_2d_raw", "miou_2d_crr", "timings_s", "num_gaussians", "latent_dim")
 
 
 @dataclass(frozen=True)
@@ -33,6 +38,11 @@ class Params:
     psnr_source: str = "render"
     """"render": PSNR of render's colour against the ingest images of the test views;
     "splat_rgb": the test_psnr that splat_rgb recorded."""
+    relevancy_threshold: float = 0.5
+    """Relevancy above which a pixel belongs to the query's mask (relevancy_miou); the threshold
+    `econsg query` and `econsg view` select with. Chosen on the validation scene (configs/val.yaml)."""
+    loc_filter_px: int = 30
+    """Side of the mean filter applied to a relevancy map before its peak is located (LERF: 30x30)."""
 
 
 def _name_key(name: str) -> str:
@@ -93,6 +103,44 @@ def psnr_on_test_views(ingest, render) -> tuple[float, np.ndarray]:
     return float(np.mean(values)), values
 
 
+def relevancy_scores(ingest, render, pred_names: list[str], gt_names: list[str], threshold: float,
+                     filter_px: int) -> dict[str, Any]:
+    """loc_acc and relevancy_miou (see the module docstring) with their per-class values, over the
+    vocabulary classes that are ground-truth classes present in the test views."""
+    import cv2
+
+    test = np.asarray(ingest["test"][...], dtype=np.int64)
+    rel_all = render["relevancy"]
+    if rel_all.shape[0] != len(test) or rel_all.shape[1] != len(pred_names):
+        raise StageError(f"render.relevancy: shape {tuple(rel_all.shape)}, expected ({len(test)} test views, "
+                         f"{len(pred_names)} classes, H, W)")
+    lookup = prediction_to_gt_index(pred_names, gt_names)
+    hits, tries = np.zeros(len(pred_names), np.int64), np.zeros(len(pred_names), np.int64)
+    inter, union = np.zeros(len(pred_names), np.int64), np.zeros(len(pred_names), np.int64)
+    for t, view in enumerate(test):
+        rel = np.asarray(rel_all[t], np.float32)  # [C, H, W]
+        gt = _fit(np.asarray(ingest["labels"][int(view)], dtype=np.int16), rel.shape[1:], cv2.INTER_NEAREST)
+        labelled = gt >= 0
+        for c, g in enumerate(lookup):
+            if g < 0:
+                continue
+            obj = gt == g
+            above = (rel[c] > threshold) & labelled
+            if obj.any():
+                smooth = cv2.blur(rel[c], (filter_px, filter_px), borderType=cv2.BORDER_REPLICATE) if filter_px > 1 else rel[c]
+                tries[c] += 1
+                hits[c] += bool(obj.flat[int(np.argmax(smooth))])
+            inter[c] += int((above & obj).sum())
+            union[c] += int((above | obj).sum())
+    present = tries > 0
+    if not present.any():
+        return {}
+    iou = inter / np.maximum(union, 1)
+    return {"loc_acc": float(hits.sum() / tries.sum()), "relevancy_miou": float(iou[present].mean()),
+            "class_loc_acc": {pred_names[c]: float(hits[c] / tries[c]) for c in np.flatnonzero(present)},
+            "class_relevancy_iou": {pred_names[c]: float(iou[c]) for c in np.flatnonzero(present)}}
+
+
 def timings(inputs: Inputs) -> dict[str, float]:
     """The recorded duration (seconds) of every upstream stage, ancestors included."""
     out = {}
@@ -133,8 +181,20 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
         out.add("class_names", np.asarray(gt_names, dtype=object), ("class",))
         out.attrs["class_acc"] = {gt_names[c]: float(scores.class_acc[c]) for c in np.flatnonzero(scores.present)}
         out.attrs["pixel_acc"] = scores.pixel_acc
+        if params.loc_filter_px < 1:
+            raise StageError(f"evaluate.loc_filter_px: expected a positive side in pixels, got {params.loc_filter_px}")
+        if "relevancy" in render:
+            rs = relevancy_scores(ingest, render, pred_names, gt_names, params.relevancy_threshold, params.loc_filter_px)
+            if rs:
+                metrics["loc_acc"], metrics["relevancy_miou"] = rs["loc_acc"], rs["relevancy_miou"]
+                out.attrs["class_loc_acc"], out.attrs["class_relevancy_iou"] = rs["class_loc_acc"], rs["class_relevancy_iou"]
+                metrics["class_relevancy_iou"] = rs["class_relevancy_iou"]
+            else:
+                absent["loc_acc"] = absent["relevancy_miou"] = "no vocabulary class is a ground-truth class of the test views"
+        else:
+            absent["loc_acc"] = absent["relevancy_miou"] = "render holds no relevancy maps"
     else:
-        for k in ("miou", "macc", "class_iou"):
+        for k in ("miou", "macc", "class_iou", "loc_acc", "relevancy_miou"):
             absent[k] = "ingest has no ground-truth labels on the test views"
 
     if params.psnr_source == "render":
@@ -162,9 +222,9 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     for k, v in metrics.items():
         if isinstance(v, float) and not math.isfinite(v):
             raise StageError(f"evaluate: metric {k} is {v}; expected a finite number")
-    out.attrs.update({k: v for k, v in metrics.items() if k != "class_iou"})
+    out.attrs.update({k: v for k, v in metrics.items() if k not in ("class_iou", "class_relevancy_iou")})
     out.attrs["metrics_absent"] = absent
     out.attrs["render_ms"] = render.attrs.get("render_ms")
-    payload = {k: metrics[k] for k in (*METRIC_KEYS, "class_iou") if k in metrics}
+    payload = {k: metrics[k] for k in (*METRIC_KEYS, "class_iou", "class_relevancy_iou") if k in metrics}
     out.files["metrics.json"] = (json.dumps(payload, indent=2, sort_keys=True) + "\n").encode()
     return out

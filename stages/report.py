@@ -21,20 +21,13 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from pipeline.stage import ArtifactView, Context, Inputs, Outputs, StageError
+from semantic.colours import UNLABELLED_RGB, class_colour, palette, relevancy_legend, relevancy_rgb  # noqa: F401
 
 VERSION = 1
 INPUTS = ("ingest", "features", "assign", "splat_rgb", "splat_semantic", "render", "evaluate")
 
 FURNITURE = ("chair", "sofa", "couch", "table", "bed", "desk", "cabinet", "shelf", "bookshelf",
              "stool", "bench", "nightstand", "dresser", "tv-stand", "counter", "lamp")
-# tab20's colours, reordered so neighbouring class indices contrast; beyond 20, golden-ratio hues
-_BASE_PALETTE = (
-    (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
-    (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207), (174, 199, 232), (255, 187, 120),
-    (152, 223, 138), (255, 152, 150), (197, 176, 213), (196, 156, 148), (247, 182, 210), (199, 199, 199),
-    (219, 219, 141), (158, 218, 229),
-)
-UNLABELLED_RGB = (0, 0, 0)
 
 
 @dataclass(frozen=True)
@@ -52,38 +45,11 @@ class Params:
 
 # -- colours and images ---------------------------------------------------------------------------
 
-def class_colour(index: int) -> tuple[int, int, int]:
-    """The fixed colour of class `index` (RGB 0..255); black for unlabelled (< 0)."""
-    if index < 0:
-        return UNLABELLED_RGB
-    if index < len(_BASE_PALETTE):
-        return _BASE_PALETTE[index]
-    h = (index * 0.618033988749895) % 1.0
-    r, g, b = colorsys.hsv_to_rgb(h, 0.65, 0.9)
-    return int(r * 255), int(g * 255), int(b * 255)
-
-
-def palette(num_classes: int) -> np.ndarray:
-    """[C + 1, 3] u8: row c is class c, the last row unlabelled (so index -1 picks it)."""
-    return np.array([class_colour(c) for c in range(num_classes)] + [UNLABELLED_RGB], dtype=np.uint8)
-
-
 def colourise_labels(labels: np.ndarray, num_classes: int) -> np.ndarray:
     """[H, W] class indices (-1 or out of range = unlabelled) -> [H, W, 3] u8."""
     lab = np.asarray(labels, dtype=np.int64)
     lab = np.where((lab >= 0) & (lab < num_classes), lab, -1)
     return palette(num_classes)[lab]
-
-
-def colourise_scalar(values: np.ndarray) -> tuple[np.ndarray, float, float]:
-    """[H, W] float -> turbo-coloured [H, W, 3] u8, min-max scaled; returns (image, min, max)."""
-    from matplotlib import colormaps
-
-    v = np.nan_to_num(np.asarray(values, dtype=np.float64))
-    lo, hi = float(v.min()), float(v.max())
-    scaled = (v - lo) / (hi - lo) if hi > lo else np.zeros_like(v)
-    rgb = colormaps["turbo"](scaled)[..., :3]
-    return (rgb * 255).round().astype(np.uint8), lo, hi
 
 
 def fit_width(image: np.ndarray, width: int, nearest: bool = False) -> np.ndarray:
@@ -327,15 +293,50 @@ def novel_view_section(inputs: Mapping[str, ArtifactView], params: Params) -> st
             panels.append(img_tag(png_data_uri(fit_width(pred_img, pw, True)), f"predicted labels, view {view}",
                                   "predicted labels"))
         if "relevancy" in render:
-            rel_img, lo, hi = colourise_scalar(np.asarray(render["relevancy"][t, query], dtype=np.float32))
-            rel_img = resize_to(rel_img, shape, nearest=False)
+            rel = np.asarray(render["relevancy"][t, query], dtype=np.float32)
+            rel_img = resize_to(relevancy_rgb(rel), shape, nearest=False)
             panels.append(img_tag(png_data_uri(fit_width(rel_img, pw)), f"relevancy of {vocab[query]}, view {view}",
-                                  f"relevancy “{vocab[query]}” ({lo:.2f}–{hi:.2f})"))
+                                  f"relevancy “{vocab[query]}” (max {float(rel.max()):.2f})"))
         strips.append(f'<div class="strip"><h3>test view {view}</h3><div class="panels">{"".join(panels)}</div></div>')
     names = list(gt_names) + [f"{n} (not in GT)" for n in vocab]
-    head = (f"<p>Relevancy query: <strong>{esc(vocab[query])}</strong> (LERF relevancy against the canonical "
-            "negatives, turbo colour map, min–max scaled per view).</p>")
+    negatives = ("LERF's canonical phrases and the vocabulary's other classes"
+                 if render.attrs.get("relevancy_negatives", "canonical") == "vocabulary" else "LERF's canonical phrases")
+    threshold = float((inputs["evaluate"].params.get("relevancy_threshold", 0.5) if "evaluate" in inputs else 0.5))
+    head = (f"<p>Relevancy query: <strong>{esc(vocab[query])}</strong> (LERF relevancy against {negatives}; "
+            f"one fixed turbo scale from 0 to 1 in every view, as in <code>econsg view</code>; the white tick "
+            f"is the selection threshold {threshold:g}):</p>"
+            + img_tag(png_data_uri(relevancy_legend(threshold, 320, 24)), "relevancy colour scale", "0 → 1"))
     return head + legend(names, sorted(present)) + "".join(strips)
+
+
+def scene_3d_section(inputs: Mapping[str, ArtifactView]) -> str:
+    """The fitted Gaussians in 3D, coloured by the class of their own latent (render's
+    `gaussian_labels`), in the same colours as the label panels; opens offline (gaussians/webview.py)."""
+    from gaussians.webview import scene_html, scene_payload
+    from stages.render import scene_arrays
+
+    ingest, render, rgb, sem = (inputs.get(n) for n in ("ingest", "render", "splat_rgb", "splat_semantic"))
+    if ingest is None or render is None or rgb is None or sem is None or "gaussian_labels" not in render:
+        return "<p>No 3D view: the scene's Gaussians or their labels are missing (run render).</p>"
+    gt_names = ingest.strings("class_names")
+    features = inputs.get("features")
+    vocab = features.strings("class_names") if features is not None and "class_names" in features else gt_names
+    a = scene_arrays(rgb, sem)
+    opacity = 1.0 / (1.0 + np.exp(-a["opacity_logits"].astype(np.float64)))
+    keep = opacity > 0.1  # near-transparent Gaussians draw nothing
+    radii = np.exp(a["log_scales"].astype(np.float64).max(1))  # 1 sigma: discs overlap less than splats blend
+    lookup = vocabulary_colours(gt_names, vocab)
+    colours = palette(len(gt_names) + len(vocab))[lookup]
+    c2w = np.asarray(ingest["c2w"][...], np.float64)
+    K = np.asarray(ingest["K"][0], np.float64)
+    W, H = int(ingest.attrs["width"]), int(ingest.attrs["height"])
+    test = set(int(v) for v in ingest.np("test"))
+    order = sorted(range(len(c2w)), key=lambda v: (v not in test, v))  # test views first
+    names = [f"{'test' if v in test else 'train'} view {v}" for v in order]
+    payload = scene_payload(a["means"][keep], radii[keep], render.np("gaussian_labels")[keep], vocab, colours,
+                            c2w[order], 2.0 * float(np.arctan(H / (2.0 * K[1, 1]))), W / H, names)
+    return (f"<p>{payload['n']} of {len(keep)} Gaussians (opacity above 0.1), each coloured by the class of its own "
+            "latent in latent space; no server needed.</p>" + scene_html(payload))
 
 
 def train_view_section(inputs: Mapping[str, ArtifactView], params: Params) -> str:
@@ -427,7 +428,8 @@ figure{margin:0} figure img{display:block;width:210px;image-rendering:pixelated;
 figcaption{font-size:12px;color:#555;max-width:210px} .strip h3{font-size:14px;margin:14px 0 4px}
 .legend{display:flex;flex-wrap:wrap;gap:10px;margin:8px 0;font-size:13px}
 .swatch{display:inline-block;width:12px;height:12px;margin-right:4px;border:1px solid #888;vertical-align:middle}
-.curves img{width:auto;max-width:100%} #image-check{font-size:12px;color:#777}
+.curves img{width:auto;max-width:100%} .scene3d .controls{font-size:13px;margin:4px 0}
+.scene3d .info{color:#666} .legend3d{font-size:13px;margin:4px 0} #image-check{font-size:12px;color:#777}
 """
 
 # Marks, once the page has loaded, how many images decoded: for a person (the footer) and for
@@ -464,6 +466,7 @@ def build_report(inputs: Mapping[str, ArtifactView], params: Params = Params(),
         f"<h1>{esc(title)}</h1>", summary, simulated_notice(inputs.get("features")),
         "<h2>Metrics</h2>", metrics_section(inputs.get("evaluate")), field_targets_note(inputs.get("splat_semantic")),
         "<h2>Test views: GT | rendering | GT labels | prediction | relevancy</h2>", novel_view_section(inputs, params),
+        "<h2>The scene in 3D, coloured by labels</h2>", scene_3d_section(inputs),
         "<h2>Per-class IoU (test views)</h2>", class_iou_section(inputs.get("evaluate")),
         "<h2>CRR on train views: raw VLM labels | CRR labels | GT</h2>", train_view_section(inputs, params),
         '<h2>Training curves</h2><div class="curves">', curves_section(inputs), "</div>",

@@ -41,6 +41,17 @@ def _artifact(stage: str, arrays: dict, attrs: dict, duration: float):
     return memory_artifact(stage, out)
 
 
+def _look_from(angle: float) -> np.ndarray:  # OpenCV camera-to-world 5 units out, looking at the origin, z up
+    eye = np.array([5 * np.cos(angle), 5 * np.sin(angle), 0.5])
+    fwd = -eye / np.linalg.norm(eye)
+    right = np.cross(fwd, [0, 0, 1.0])
+    right /= np.linalg.norm(right)
+    c2w = np.eye(4)
+    c2w[:3, :3] = np.stack([right, np.cross(fwd, right), fwd], 1)
+    c2w[:3, 3] = eye
+    return c2w
+
+
 def images() -> np.ndarray:
     rng = np.random.default_rng(0)
     return rng.integers(0, 256, size=(4, H, W, 3), dtype=np.uint8)
@@ -66,6 +77,8 @@ def upstream(has_labels: bool = True, simulated: bool = True) -> dict:
             "class_names": (np.asarray(CLASSES, dtype=object), ("class",)),
             "train": (np.asarray(TRAIN, np.int64), ("train_view",)),
             "test": (np.asarray(TEST, np.int64), ("test_view",)),
+            "c2w": (np.stack([_look_from(a) for a in np.linspace(0, 2 * np.pi, 4, endpoint=False)]), ("view", "r", "c")),
+            "K": (np.tile(np.array([[30.0, 0, W / 2], [0, 30.0, H / 2], [0, 0, 1]]), (4, 1, 1)), ("view", "r", "c")),
         }, {"format": "synthetic", "has_labels": has_labels, "has_depth": True, "width": W, "height": H,
             "num_views": 4, "background": None}, 0.5),
         "features": _artifact("features", {
@@ -78,6 +91,10 @@ def upstream(has_labels: bool = True, simulated: bool = True) -> dict:
                             {"miou_2d_raw": 0.61, "miou_2d_crr": 0.83} if has_labels else {}, 2.0),
         "splat_rgb": _artifact("splat_rgb", {
             "means": (rng.normal(size=(50, 3)).astype(np.float32), ("gaussian", "xyz")),
+            "log_scales": (np.full((50, 3), -2.0, np.float32), ("gaussian", "xyz")),
+            "quats": (np.tile(np.float32([1, 0, 0, 0]), (50, 1)), ("gaussian", "wxyz")),
+            "opacity_logits": (np.full(50, 2.0, np.float32), ("gaussian",)),
+            "sh": (rng.normal(size=(50, 1, 3)).astype(np.float32), ("gaussian", "coeff", "rgb")),
             "loss": (np.linspace(1.0, 0.1, 40).astype(np.float32), ("iteration",)),
         }, {"test_psnr": 27.5, "test_ssim": 0.9, "num_gaussians": 50, "sh_degree": 0}, 10.0),
         "splat_semantic": _artifact("splat_semantic", {
@@ -91,6 +108,7 @@ def upstream(has_labels: bool = True, simulated: bool = True) -> dict:
             "labels": (predicted_labels(), ("test_view", "y", "x")),
             "rgb": (rendered, ("test_view", "y", "x", "rgb")),
             "relevancy": (relevancy, ("test_view", "class", "y", "x")),
+            "gaussian_labels": (np.arange(50, dtype=np.int16) % 3, ("gaussian",)),
         }, {"render_ms": 3.5}, 0.75),
     }
     return arts

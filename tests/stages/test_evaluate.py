@@ -30,7 +30,8 @@ def test_metrics_json_has_exactly_the_design_keys_and_exact_values():
     out = run()
     metrics = json.loads(out.files["metrics.json"])
     assert set(metrics) == {"miou", "macc", "psnr", "miou_2d_raw", "miou_2d_crr", "timings_s",
-                            "num_gaussians", "latent_dim", "class_iou"}
+                            "num_gaussians", "latent_dim", "class_iou", "loc_acc", "relevancy_miou",
+                            "class_relevancy_iou"}
     ious, accs = expected_scores()
     # chair: 240 GT px, 40 lost to wall, 20 floor px gained -> 200 / 260
     assert ious[2] == pytest.approx(200 / 260)
@@ -101,3 +102,17 @@ def test_mismatched_view_count_is_an_error():
     arts["render"] = ArtifactView("render", "m", arrays, r.attrs)
     with pytest.raises(StageError, match="render.labels"):
         evaluate.run(evaluate.Params(), Inputs(arts), Context())
+
+
+def test_relevancy_metrics_localise_and_threshold_against_the_ground_truth():
+    """The fake relevancy is 0.9 where a class is predicted, else 0.1: above 0.5 it is the predicted
+    mask, so its IoU is the label IoU; unfiltered, each map peaks at its first predicted pixel in
+    raster order, which for "floor" is in the unlabelled band (predicted floor there): a miss."""
+    from stages import evaluate as ev
+
+    metrics = json.loads(run(ev.Params(loc_filter_px=1)).files["metrics.json"])
+    ious, _ = expected_scores()
+    assert metrics["relevancy_miou"] == pytest.approx(ious.mean())
+    assert metrics["class_relevancy_iou"] == pytest.approx(dict(zip(scene.CLASSES, ious)))
+    assert metrics["loc_acc"] == pytest.approx(4 / 6)
+    assert json.loads(run(ev.Params(relevancy_threshold=0.95)).files["metrics.json"])["relevancy_miou"] == 0.0

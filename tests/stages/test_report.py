@@ -28,7 +28,8 @@ def test_page_is_self_contained_and_has_every_section():
                                stage_actions={"ingest": "cached", "render": "ran"})
     srcs = img_srcs(page)
     # 2 test views x 5 panels + 1 train view x 3 panels (train_views_shown=2 of 2) x 2 + 1 curves figure
-    assert len(srcs) == 2 * 5 + 2 * 3 + 1
+    # + the relevancy colour scale
+    assert len(srcs) == 2 * 5 + 2 * 3 + 1 + 1
     assert all(s.startswith("data:image/png;base64,") for s in srcs)
     assert not re.search(r'(src|href)="(https?:|file:|//)', page) and "<link" not in page
     for text in ("SIMULATED", "GT image", "rendering", "GT labels", "predicted labels", "relevancy “chair”",
@@ -42,7 +43,7 @@ def test_real_features_are_not_called_simulated_and_unlabelled_scene_still_rende
     page = report.build_report(full_inputs(has_labels=False, simulated=False))
     assert "SIMULATED" not in page and "a real model; not simulated" in page
     assert "<figcaption>GT labels</figcaption>" not in page
-    assert len(img_srcs(page)) == 2 * 4 + 2 * 2 + 1
+    assert len(img_srcs(page)) == 2 * 4 + 2 * 2 + 1 + 1
     assert "no ground-truth labels" in page
 
 
@@ -50,7 +51,7 @@ def test_stage_publishes_report_html():
     out = report.run(report.Params(max_test_views=1, train_views_shown=1), full_inputs(), Context(scene="demo"))
     page = out.files["report.html"].decode()
     assert page.startswith("<!DOCTYPE html>") and "econsg report — demo" in page
-    assert len(img_srcs(page)) == 5 + 3 + 1
+    assert len(img_srcs(page)) == 5 + 3 + 1 + 1
 
 
 def test_fixed_palette_and_png_round_trip():
@@ -121,3 +122,22 @@ def _attrs_only(attrs):
     out = Outputs()
     out.attrs.update(attrs)
     return out
+
+
+@pytest.mark.skipif(_chromium() is None, reason="no chromium binary on PATH (apt-get install -y chromium)")
+def test_the_3d_view_draws_offline_in_headless_chromium_without_console_errors(tmp_path):
+    page = report.build_report(full_inputs(), scene="demo")
+    assert "The scene in 3D" in page and 'data-status="loading"' in page
+    path = tmp_path / "report.html"
+    path.write_text(page, encoding="utf-8")
+    flags = [_chromium(), "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+             "--disable-quic", "--no-first-run", "--disable-component-update", "--disable-sync",
+             "--enable-logging=stderr", "--v=0", f"--user-data-dir={tmp_path / 'profile'}"]
+    res = subprocess.run(flags + ["--virtual-time-budget=3000", "--dump-dom", path.as_uri()],
+                         capture_output=True, text=True, timeout=120)
+    status = re.findall(r'class="scene3d" data-status="([^"]*)"', res.stdout)
+    assert status and status[0].startswith("drawn "), (status, res.stderr[-2000:])
+    drawn, total = (int(x) for x in re.findall(r"drawn (\d+) of (\d+)", status[0])[0])
+    assert total == 50 and drawn > 25  # the cameras look at the cloud
+    console = [line for line in res.stderr.splitlines() if "CONSOLE" in line or "Uncaught" in line]
+    assert not console, console

@@ -1,0 +1,56 @@
+"""Query quality of a fitted scene under each choice of negatives, mean filter and threshold: the
+table the relevancy defaults (`render.negatives`, `evaluate.relevancy_threshold`) were chosen from,
+on the validation scene `configs/val.yaml` (never on the demo the README reports).
+
+    .venv/bin/python scripts/choose_relevancy.py configs/val.yaml
+
+Reads render's latent maps and stored negatives, the autoencoder's g(T) and the ground truth; the
+metrics are `stages.evaluate.relevancy_scores`, the relevancy `stages.render.class_relevancy`.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import sys
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+THRESHOLDS = (0.3, 0.4, 0.5, 0.6, 0.7)
+FILTERS = (1, 10, 30)
+
+
+def main(config: str) -> None:
+    import torch
+
+    from pipeline.api import session
+    from stages.evaluate import relevancy_scores
+    from stages.render import class_relevancy
+
+    torch.set_num_threads(1)
+    s = session(config)
+    ingest, render, ae, features = (s.open_latest(n) for n in ("ingest", "render", "autoencoder", "features"))
+    gt_names = ingest.strings("class_names")
+    vocab = features.strings("class_names") if "class_names" in features else gt_names
+    maps = torch.as_tensor(np.asarray(render["latent_maps"][...], np.float32))  # [V, H, W, k]
+    text = torch.as_tensor(ae.np("text_latents").astype(np.float32))
+    canonical = torch.as_tensor(render.np("canonical_latents").astype(np.float32))
+    iou_labels = s.open_latest("evaluate").attrs.get("miou")
+    print(f"{config}: label mIoU {iou_labels:.3f}")
+    print(f"{'negatives':<11} {'filter':>6} {'loc_acc':>8}  " + "  ".join(f"mIoU@{t:g}" for t in THRESHOLDS))
+    for negatives in ("canonical", "vocabulary"):
+        with torch.no_grad():
+            rel = torch.stack([class_relevancy(F, text, canonical, negatives == "vocabulary") for F in maps])
+        fake = {"relevancy": rel.numpy()}
+        for filter_px in FILTERS:
+            rows = [relevancy_scores(ingest, fake, vocab, gt_names, t, filter_px) for t in THRESHOLDS]
+            print(f"{negatives:<11} {filter_px:>6} {rows[0]['loc_acc']:>8.3f}  "
+                  + "  ".join(f"{r['relevancy_miou']:>8.3f}" for r in rows))
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 2:
+        sys.exit("usage: choose_relevancy.py CONFIG")
+    main(sys.argv[1])
