@@ -32,3 +32,8 @@ def test_cli_and_stage_modules_import_no_heavy_library():
 def test_minilm_encoder_does_not_import_sentence_transformers():
     mods = imported_after("from backends.text import MiniLMTextEncoder\nMiniLMTextEncoder().encode(['sofa'])")
     assert "transformers" in mods and "sentence_transformers" not in mods and "sklearn" not in mods
+
+
+def test_the_one_shot_query_path_imports_neither_torch_nor_transformers():
+    mods = imported_after("import pipeline.cli, apps.query, apps.view, semantic.light, backends.minilm_numpy")
+    assert not set(mods) & {"torch", "transformers", "viser", "scipy", "cv2"}, sorted(set(mods) & {"torch", "transformers", "viser", "scipy", "cv2"})
