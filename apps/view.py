@@ -265,8 +265,9 @@ class Viewer:
             selected = select_gaussians(latents, q, negs, self.threshold, opac, self.min_opacity)
             self.state.query, self.state.relevancy, self.state.selected = text, rel.numpy(), selected.numpy()
             self.state.cluster = None  # its largest cluster: computed when the mask view needs it
-            if self.mode.value not in ("relevancy", "mask"):
-                self.mode.value = "relevancy"  # its on_update recolours too, to the same colours
+            if self.state.mode not in ("relevancy", "mask"):
+                self.state.mode = "relevancy"
+                self.mode.value = "relevancy"  # set_mode then sees the mode unchanged and does nothing
             self._recolour()
             ms = (time.perf_counter() - t0) * 1000.0
             self.state.last_query_ms = ms
@@ -281,6 +282,8 @@ class Viewer:
 
     def set_mode(self, mode: str) -> None:
         with self._lock:
+            if mode == self.state.mode:
+                return
             self.state.mode = mode
             self._recolour()
         self._render_request.set()
@@ -368,7 +371,7 @@ class Viewer:
                 "/scene", centers=a["means"], covariances=covariances(a["log_scales"], a["quats"]),
                 rgbs=dc_rgb(a["sh"]).astype(np.float32) / 255.0, opacities=sigmoid(a["opacity_logits"])[:, None])
             self._show_box(False)
-        self.mode.value = "rgb"
+        self.mode.value = "rgb"  # state.mode is already rgb: no second recolour
         for b in (self.export_button, self.remove_button, self.recolour_button):
             b.disabled = True
         self.edit_note.content = f"{'removed' if op == 'remove' else 'recoloured'} {n} Gaussians (in this viewer only; " \
