@@ -22,6 +22,8 @@ from typing import Any, List, Optional
 import numpy as np
 import typer
 
+from semantic.colours import RELEVANCY_THRESHOLD
+
 GEOMETRY = ("means", "log_scales", "quats", "opacity_logits", "sh")
 
 
@@ -151,7 +153,7 @@ class Querier:
     rendered fields of the chosen views and the Gaussians as tensors. `answer(text, folder)` is the
     per-query work of `econsg query` (embed, score, select, write the PNGs), one-shot or interactive."""
 
-    def __init__(self, scene: LoadedScene, views: list[int], score=None, threshold: float = 0.5,
+    def __init__(self, scene: LoadedScene, views: list[int], score=None, threshold: float = RELEVANCY_THRESHOLD,
                  min_opacity: float = 0.1):
         import cv2  # noqa: F401 - what `answer` uses, imported here so that a query's time is its own
         import torch
@@ -294,7 +296,7 @@ def register(app: typer.Typer) -> None:
         view: Optional[List[int]] = typer.Option(None, "--view", help="Ingest view index (repeatable; default: the test views)."),
         out: Optional[Path] = typer.Option(None, "--out", help="PNG folder (default outputs/<scene>/queries/<text>; with several queries, one sub-folder per text)."),
         ply: Optional[Path] = typer.Option(None, "--ply", help="Write the selected Gaussians to this PLY (one query only)."),
-        threshold: float = typer.Option(0.5, "--threshold", help="Relevancy above which a pixel / Gaussian matches."),
+        threshold: float = typer.Option(RELEVANCY_THRESHOLD, "--threshold", help="Relevancy above which a pixel / Gaussian matches (chosen on the validation scene)."),
         min_opacity: float = typer.Option(0.1, "--min-opacity", help="Ignore Gaussians more transparent than this."),
         negatives: str = typer.Option("vocabulary", "--negatives", help="'vocabulary': LERF's canonical phrases + the scene classes the text is not; 'canonical': LERF's alone."),
         set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a param: stage.param=value."),

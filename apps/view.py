@@ -26,6 +26,8 @@ from typing import Any, List, Optional
 import numpy as np
 import typer
 
+from semantic.colours import RELEVANCY_THRESHOLD
+
 SH_C0 = 0.28209479177387814
 TRAIN_RGB, TEST_RGB = (150, 150, 150), (255, 140, 0)
 PANE_HEIGHT = 120  # px of the rendered-image pane (our CPU rasteriser: small and quick)
@@ -83,7 +85,7 @@ class Viewer:
     loads the query machinery in the background (`ready` is set when it is loaded)."""
 
     def __init__(self, config: Path, overrides: list[str], host: str = "127.0.0.1", port: int = 8080,
-                 threshold: float = 0.5, min_opacity: float = 0.1, verbose: bool = False):
+                 threshold: float = RELEVANCY_THRESHOLD, min_opacity: float = 0.1, verbose: bool = False):
         self.config, self.overrides = Path(config), list(overrides)
         self.threshold, self.min_opacity = threshold, min_opacity
         self.ready = threading.Event()
@@ -441,7 +443,7 @@ def register(app: typer.Typer) -> None:
         config: Path = typer.Argument(..., help="A scene config, e.g. configs/demo.yaml."),
         port: int = typer.Option(8080, "--port", help="Port to listen on."),
         host: str = typer.Option("127.0.0.1", "--host", help="Address to listen on (0.0.0.0: every interface)."),
-        threshold: float = typer.Option(0.5, "--threshold", help="Relevancy above which a Gaussian is selected."),
+        threshold: float = typer.Option(RELEVANCY_THRESHOLD, "--threshold", help="Relevancy above which a Gaussian is selected (chosen on the validation scene)."),
         min_opacity: float = typer.Option(0.1, "--min-opacity", help="Ignore Gaussians more transparent than this."),
         set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a param: stage.param=value."),
     ) -> None:

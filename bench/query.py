@@ -7,6 +7,9 @@ fitted scene (else skipped, with the reason printed). Run from the repository ro
   PNGs of the test views), over a few texts. Target: < 1 s.
 - `query_cold_s`: median wall seconds of a fresh `econsg query configs/demo.yaml sofa` subprocess,
   end to end (interpreter start, imports, opening the scene, loading the text encoder, the query).
+  A one-shot query of the test views takes the torch-free path (apps.query.LightQuerier). Target: < 2 s.
+- `query_cold_torch_s`: the same with `ECONSG_QUERY_TORCH=1`, the torch + transformers path every
+  query took before (and interactive ones, or ones of other views, still take).
 """
 
 from __future__ import annotations
@@ -50,11 +53,12 @@ def warm_seconds(config: Path = CONFIG, texts=TEXTS) -> list[float]:
         return [querier.answer(t, Path(tmp) / slug(t))[1] for t in texts]
 
 
-def cold_seconds(config: Path = CONFIG, text: str = "sofa", runs: int = COLD_RUNS) -> list[float]:
+def cold_seconds(config: Path = CONFIG, text: str = "sofa", runs: int = COLD_RUNS, torch_path: bool = False) -> list[float]:
     """Wall seconds of `runs` fresh `econsg query CONFIG TEXT` processes (PNGs to a temporary folder)."""
     script = Path(sys.executable).with_name("econsg")
     cmd = [str(script)] if script.is_file() else [sys.executable, "-m", "pipeline.cli"]
-    env = {**os.environ, "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
+    env = {**os.environ, "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE"),
+           "ECONSG_QUERY_TORCH": "1" if torch_path else "0"}
     out = []
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(runs):
@@ -73,9 +77,11 @@ def run() -> list[tuple[str, float, str]]:
         return []
     warm = warm_seconds()
     cold = cold_seconds()
-    print(f"  bench.query: warm {', '.join(f'{s:.3f}' for s in warm)} s; cold {', '.join(f'{s:.2f}' for s in cold)} s",
-          file=sys.stderr)
-    return [("query_warm_s", statistics.median(warm), "s"), ("query_cold_s", statistics.median(cold), "s")]
+    cold_torch = cold_seconds(torch_path=True)
+    print(f"  bench.query: warm {', '.join(f'{s:.3f}' for s in warm)} s; cold {', '.join(f'{s:.2f}' for s in cold)} s; "
+          f"cold through torch {', '.join(f'{s:.2f}' for s in cold_torch)} s", file=sys.stderr)
+    return [("query_warm_s", statistics.median(warm), "s"), ("query_cold_s", statistics.median(cold), "s"),
+            ("query_cold_torch_s", statistics.median(cold_torch), "s")]
 
 
 if __name__ == "__main__":

@@ -9,6 +9,11 @@ import colorsys
 import numpy as np
 
 RELEVANCY_RANGE = (0.0, 1.0)  # the scale is fixed: 0.5 means the same thing in every view and scene
+RELEVANCY_THRESHOLD = 0.3
+"""Relevancy above which a pixel or a Gaussian matches a query (`econsg query`, `econsg view`,
+`evaluate.relevancy_threshold`): chosen on the validation scene configs/val.yaml (seed 1) as the
+best relevancy_miou of 0.3 / 0.4 / 0.5 / 0.6 / 0.7 (0.627 / 0.623 / 0.598 / 0.594 / 0.554,
+scripts/choose_relevancy.py), never on the demo."""
 
 # tab20's colours, reordered so neighbouring class indices contrast; beyond 20, golden-ratio hues
 _BASE_PALETTE = (

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.stage import Context, Inputs, Outputs, StageError
+from semantic.colours import RELEVANCY_THRESHOLD
 from protocols.metrics import confusion_matrix, psnr, scores_from_confusion
 
 VERSION = 1
@@ -38,9 +39,9 @@ class Params:
     psnr_source: str = "render"
     """"render": PSNR of render's colour against the ingest images of the test views;
     "splat_rgb": the test_psnr that splat_rgb recorded."""
-    relevancy_threshold: float = 0.5
+    relevancy_threshold: float = RELEVANCY_THRESHOLD
     """Relevancy above which a pixel belongs to the query's mask (relevancy_miou); the threshold
-    `econsg query` and `econsg view` select with. Chosen on the validation scene (configs/val.yaml)."""
+    `econsg query` and `econsg view` select with, chosen on the validation scene configs/val.yaml."""
     loc_filter_px: int = 30
     """Side of the mean filter applied to a relevancy map before its peak is located (LERF: 30x30)."""
 

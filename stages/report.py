@@ -21,7 +21,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from pipeline.stage import ArtifactView, Context, Inputs, Outputs, StageError
-from semantic.colours import UNLABELLED_RGB, class_colour, palette, relevancy_legend, relevancy_rgb  # noqa: F401
+from semantic.colours import (RELEVANCY_THRESHOLD, UNLABELLED_RGB, class_colour, palette,  # noqa: F401
+                              relevancy_legend, relevancy_rgb)
 
 VERSION = 1
 INPUTS = ("ingest", "features", "assign", "splat_rgb", "splat_semantic", "render", "evaluate")
@@ -301,7 +302,9 @@ def novel_view_section(inputs: Mapping[str, ArtifactView], params: Params) -> st
     names = list(gt_names) + [f"{n} (not in GT)" for n in vocab]
     negatives = ("LERF's canonical phrases and the vocabulary's other classes"
                  if render.attrs.get("relevancy_negatives", "canonical") == "vocabulary" else "LERF's canonical phrases")
-    threshold = float((inputs["evaluate"].params.get("relevancy_threshold", 0.5) if "evaluate" in inputs else 0.5))
+    evaluate = inputs.get("evaluate")
+    threshold = float(evaluate.params.get("relevancy_threshold", RELEVANCY_THRESHOLD)) if evaluate is not None \
+        else RELEVANCY_THRESHOLD
     head = (f"<p>Relevancy query: <strong>{esc(vocab[query])}</strong> (LERF relevancy against {negatives}; "
             f"one fixed turbo scale from 0 to 1 in every view, as in <code>econsg view</code>; the white tick "
             f"is the selection threshold {threshold:g}):</p>"

@@ -76,7 +76,7 @@ def test_light_querier_answers_as_the_torch_querier(scene, monkeypatch, tmp_path
     from stages.render import scene_arrays
     lightq = query_app.LightQuerier(Session(), s["ingest"], s["render"], s["features"], s["autoencoder"],
                                     s["splat_semantic"].np("latents").astype(np.float32),
-                                    scene_arrays(s["splat_rgb"], s["splat_semantic"]), views, "vocabulary", 0.5, 0.1)
+                                    scene_arrays(s["splat_rgb"], s["splat_semantic"]), views, "vocabulary", query_app.RELEVANCY_THRESHOLD, 0.1)
     a, _ = heavy.answer(text, tmp_path / "torch", tmp_path / "torch.ply")
     b, _ = lightq.answer(text, tmp_path / "light", tmp_path / "light.ply")
     assert a[0] == b[0] and int(a[0].split(":")[1].split()[0]) > 0
