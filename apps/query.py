@@ -22,9 +22,8 @@ from typing import Any, List, Optional
 import numpy as np
 import typer
 
+from gaussians.params import STORED as GEOMETRY
 from semantic.colours import RELEVANCY_THRESHOLD
-
-GEOMETRY = ("means", "log_scales", "quats", "opacity_logits", "sh")
 
 
 @dataclass

@@ -1,10 +1,8 @@
 """The colours a person reads relevancy and classes by, shared by the report, the viewer and
 `econsg query`'s PNGs: one fixed relevancy scale (turbo over [0, 1], never rescaled per view, with
-the selection threshold marked on its legend) and one colour per class index."""
+the selection threshold marked on its legend); class colours are pipeline.visual's."""
 
 from __future__ import annotations
-
-import colorsys
 
 import numpy as np
 
@@ -15,30 +13,7 @@ RELEVANCY_THRESHOLD = 0.3
 best relevancy_miou of 0.3 / 0.4 / 0.5 / 0.6 / 0.7 (0.627 / 0.623 / 0.598 / 0.594 / 0.554,
 scripts/choose_relevancy.py), never on the demo."""
 
-# tab20's colours, reordered so neighbouring class indices contrast; beyond 20, golden-ratio hues
-_BASE_PALETTE = (
-    (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
-    (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207), (174, 199, 232), (255, 187, 120),
-    (152, 223, 138), (255, 152, 150), (197, 176, 213), (196, 156, 148), (247, 182, 210), (199, 199, 199),
-    (219, 219, 141), (158, 218, 229),
-)
-UNLABELLED_RGB = (0, 0, 0)
-
-
-def class_colour(index: int) -> tuple[int, int, int]:
-    """The fixed colour of class `index` (RGB 0..255); black for unlabelled (< 0)."""
-    if index < 0:
-        return UNLABELLED_RGB
-    if index < len(_BASE_PALETTE):
-        return _BASE_PALETTE[index]
-    h = (index * 0.618033988749895) % 1.0
-    r, g, b = colorsys.hsv_to_rgb(h, 0.65, 0.9)
-    return int(r * 255), int(g * 255), int(b * 255)
-
-
-def palette(num_classes: int) -> np.ndarray:
-    """[C + 1, 3] u8: row c is class c, the last row unlabelled (so index -1 picks it)."""
-    return np.array([class_colour(c) for c in range(num_classes)] + [UNLABELLED_RGB], dtype=np.uint8)
+from pipeline.visual import UNLABELLED_RGB, class_colour, palette  # noqa: F401 - the one class palette
 
 
 def relevancy_rgb(values: np.ndarray) -> np.ndarray:  # [...] in [0, 1] -> [..., 3] u8

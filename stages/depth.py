@@ -22,9 +22,10 @@ from typing import Any, Callable, Iterator
 import numpy as np
 
 from pipeline.stage import Context, Inputs, Outputs, StageError
+from pipeline.config import between, non_negative, one_of
 
 VERSION = 1
-INPUTS = ("ingest", "splat_rgb")
+INPUTS = ("ingest", "sfm", "splat_rgb")
 
 SOURCES = ("auto", "dataset", "render", "patchmatch")
 
@@ -138,7 +139,9 @@ def _render_depth(params: Params, inputs: Inputs, ingest, ctx: Context) -> Calla
     if "splat_rgb" not in inputs:
         raise StageError("depth.source: 'render' needs the splat_rgb artifact among the inputs")
     splat = inputs["splat_rgb"]
-    for name in ("means", "log_scales", "quats", "opacity_logits"):
+    from gaussians.params import GEOMETRY
+
+    for name in GEOMETRY:
         if name not in splat:
             raise StageError(f"splat_rgb.{name}: missing array; depth 'render' needs means, log_scales, quats, opacity_logits")
     device = torch.device(ctx.device if ctx.device.startswith("cuda") and torch.cuda.is_available() else "cpu")
@@ -232,8 +235,6 @@ def _patchmatch_depth(params: Params, inputs: Inputs, ingest, ctx: Context, tmp:
     import cv2
     import pycolmap
 
-    if "sfm" not in inputs:
-        raise StageError("depth.source: 'patchmatch' needs the sfm artifact (points and tracks) among the inputs")
     train = np.asarray(ingest.np("train"), dtype=np.int64)
     height, width = ingest["images"].shape[1:3]
     dense = patchmatch_workspace(ingest, inputs["sfm"], train, tmp)
@@ -289,3 +290,11 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     out.stream("depth", (num_views, height, width), np.float32, ("view", "y", "x"), frames.depth_frames())
     out.stream("valid", (num_views, height, width), np.bool_, ("view", "y", "x"), frames.valid_frames())
     return out
+
+
+# Checked when the config loads (pipeline/config.py), before any stage runs.
+RANGES = {
+    "source": one_of(*SOURCES), "min_alpha": between(0, 1, hi_open=True),
+    "near": non_negative(), "patchmatch_window_radius": between(1), "patchmatch_num_iterations": between(1),
+    "patchmatch_min_num_consistent": non_negative(),
+}

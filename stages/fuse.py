@@ -13,9 +13,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.stage import Context, Inputs, Outputs, StageError
+from pipeline.config import positive
 
 VERSION = 1
-INPUTS = ("ingest", "sfm", "depth", "assign")
+INPUTS = ("ingest", "sfm", "depth", "features", "assign")
 
 
 @dataclass(frozen=True)
@@ -32,8 +33,9 @@ class Params:
 
 
 def _pixel(xy: np.ndarray) -> np.ndarray:
-    """Image coordinates -> integer pixel (centres at integers, OpenCV)."""
-    return np.floor(xy + 0.5).astype(np.int64)
+    from geometry.cameras import pixel_of
+
+    return pixel_of(xy)
 
 
 def view_observations(points: np.ndarray,  # [P, 3] world
@@ -43,21 +45,10 @@ def view_observations(points: np.ndarray,  # [P, 3] world
                       valid: np.ndarray,  # [H, W] bool
                       tolerance: float,
                       ) -> tuple[np.ndarray, np.ndarray]:  # point ids [n], flat pixel ids [n]
-    """Points of one view that project in bounds and are not occluded (per its depth map)."""
-    H, W = depth.shape
-    w2c = np.linalg.inv(c2w)
-    cam = points @ w2c[:3, :3].T + w2c[:3, 3]
-    z = cam[:, 2]
-    front = z > 1e-6
-    uv = np.full((len(points), 2), -1.0)
-    uv[front] = (cam[front, :2] / z[front, None]) @ K[:2, :2].T + K[:2, 2]
-    px = _pixel(uv)
-    inb = front & (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H)
-    ids = np.nonzero(inb)[0]
-    u, v = px[ids, 0], px[ids, 1]
-    d = depth[v, u]
-    ok = valid[v, u] & np.isfinite(d) & (np.abs(z[ids] - d) <= tolerance * np.abs(d))
-    return ids[ok], (v * W + u)[ok]
+    """Points of one view that project in bounds and lie on its depth surface (geometry.observed)."""
+    from geometry.cameras import observed
+
+    return observed(points, K, c2w, depth, valid, tolerance, two_sided=True)
 
 
 class FeatureFusion:
@@ -100,7 +91,7 @@ class FeatureFusion:
 
 
 def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
-    ingest, sfm, depth, assign = (inputs[s] for s in INPUTS)
+    ingest, sfm, depth, features, assign = (inputs[s] for s in INPUTS)
     points = np.asarray(sfm["points"][...], np.float64)
     if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
         raise StageError(f"sfm.points: expected a non-empty (point, 3) array, got {points.shape}")
@@ -110,10 +101,7 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     if len(track_ptr) != len(points) + 1:
         raise StageError(f"sfm.track_ptr: expected {len(points) + 1} entries (points + 1), got {len(track_ptr)}")
     table = np.asarray(assign["features"][...])
-    if "features" in inputs and "text_embeddings" in inputs["features"]:
-        num_classes = int(inputs["features"]["text_embeddings"].shape[0])
-    else:
-        num_classes = len(ingest.strings("class_names"))
+    num_classes = int(features["text_embeddings"].shape[0])
     W, H = int(ingest.attrs["width"]), int(ingest.attrs["height"])
     track_point = np.repeat(np.arange(len(points)), np.diff(track_ptr))
     track_pix = _pixel(track_xy)
@@ -144,3 +132,7 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     out.attrs.update(num_observed=int(observed.sum()), num_points=int(len(points)),
                      mean_observations=float(counts[observed].mean()) if observed.any() else 0.0)
     return out
+
+
+# Checked when the config loads (pipeline/config.py), before any stage runs.
+RANGES = {"depth_tolerance": positive()}
