@@ -87,11 +87,13 @@ def test_train_view_miou_matches_vocabulary_to_ground_truth_by_name():
     out = Outputs()
     out.add("labels", to_vocab[np.maximum(old.np("labels"), 0)].astype(np.int16), ("test_view", "y", "x"))
     out.add("rgb", old.np("rgb"), ("test_view", "y", "x", "rgb"))
-    out.add("relevancy", old.np("relevancy"), ("test_view", "class", "y", "x"))
+    rel = np.zeros((old.np("relevancy").shape[0], len(order), *old.np("relevancy").shape[2:]), np.float16)
+    rel[:, to_vocab] = old.np("relevancy")  # one map per vocabulary class; "sofa" lights nothing
+    out.add("relevancy", rel, ("test_view", "class", "y", "x"))
     out.attrs.update(render_ms=3.5, duration_s=0.75)
     arts["render"] = memory_artifact("render", out)
     got = json.loads(evaluate.run(evaluate.Params(), Inputs(arts), Context()).files["metrics.json"])
-    for k in ("miou", "miou_2d_raw", "miou_2d_crr"):
+    for k in ("miou", "miou_2d_raw", "miou_2d_crr", "loc_acc", "relevancy_miou"):
         assert got[k] == pytest.approx(base[k]), k
 
 
