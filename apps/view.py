@@ -232,7 +232,7 @@ class Viewer:
     def _legend_html(self) -> str:
         import html
 
-        from semantic.colours import class_colour
+        from pipeline.visual import class_colour
 
         rows = "".join(
             f'<div style="display:flex;align-items:center;gap:6px;font-size:12px">'
@@ -258,6 +258,7 @@ class Viewer:
                 else f"Queries unavailable: {self.load_error}"
             return None
         t0 = time.perf_counter()
+        torch.set_num_threads(1)  # per calling thread (OpenMP): viser's callback threads start at the default
         with self._lock:
             check_query(text)
             q, negs = self.score(text)
@@ -292,7 +293,8 @@ class Viewer:
 
     def colours(self) -> tuple[np.ndarray, np.ndarray]:
         """(rgb [N, 3] u8, opacity [N] in [0, 1]) of every Gaussian in the current mode."""
-        from semantic.colours import palette, relevancy_rgb
+        from pipeline.visual import palette
+        from semantic.colours import relevancy_rgb
 
         st = self.state
         rgb, opacity = dc_rgb(st.arrays["sh"]), sigmoid(st.arrays["opacity_logits"])
@@ -386,7 +388,8 @@ class Viewer:
         """[h, w, 3] u8 of the scene from camera-to-world `c2w` (OpenCV axes) by our rasteriser."""
         import torch
 
-        from semantic.colours import palette, relevancy_rgb
+        from pipeline.visual import palette
+        from semantic.colours import relevancy_rgb
         from semantic.relevancy import argmax_labels, lerf_relevancy
         from semantic.rendering import Camera, Geometry, render_channels, render_rgb
 
