@@ -28,7 +28,7 @@ ORDER = (
 )
 
 # Commands beyond the pipeline's own, each a module with `register(app)`.
-COMMANDS = ("apps.export", "apps.query", "apps.edit", "apps.ablation")
+COMMANDS = ("apps.export", "apps.query", "apps.edit", "apps.ablation", "apps.view")
 
 # --- the composition root: what this project hands the core (pipeline/project.py) -------------
 # Top-level packages whose code enters the stage keys (pipeline/ is the core: a library to them).
