@@ -37,6 +37,7 @@ class LoadedScene:
     space: Any  # semantic.query.FieldSpace
     vocabulary_text: np.ndarray  # [C, D] T
     vocabulary_field: Any  # [C, k] tensor, T in the field's space
+    edits: tuple = ()  # (op, text, key) of the edits applied to `arrays` (apps.edit.EditResult.apply)
 
     def scorer(self, negatives: str = "vocabulary"):
         """text -> (query [k], negatives [K', k]) in the field's space; the text encoder loads once.

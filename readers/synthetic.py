@@ -412,8 +412,12 @@ def render_view(scene, parts: list[Part], K: np.ndarray, c2w: np.ndarray, width:
 
 
 def generate(options: RoomOptions, progress: Callable[..., Iterable] = no_progress,
-             views: Sequence[int] | None = None) -> Scene:
-    """Render the synthetic scene: the views of the camera path listed in `views` (all by default)."""
+             views: Sequence[int] | None = None, omit_classes: Sequence[str] = ()) -> Scene:
+    """Render the synthetic scene: the views of the camera path listed in `views` (all by default).
+
+    `omit_classes` leaves every part of those classes out at render time, the layout of the rest
+    unchanged (ground truth for object removal: the room without the sofa, shadows included);
+    labels still index CLASS_NAMES."""
     if options.width < 8 or options.height < 8:
         raise StageError(f"scene.width/scene.height: expected at least 8x8 pixels, got {options.width}x{options.height}")
     if options.num_views < 1:
@@ -421,7 +425,10 @@ def generate(options: RoomOptions, progress: Callable[..., Iterable] = no_progre
     if not 10.0 <= options.fov_deg <= 150.0:
         raise StageError(f"scene.fov_deg: expected a horizontal field of view in [10, 150] degrees, got {options.fov_deg}")
     views = list(range(options.num_views)) if views is None else [int(v) for v in views]
-    parts = build_room(options.seed, options.ceiling)
+    unknown = sorted(set(omit_classes) - set(CLASS_NAMES))
+    if unknown:
+        raise StageError(f"omit_classes: unknown class {unknown[0]!r}; expected some of {', '.join(CLASS_NAMES)}")
+    parts = [p for p in build_room(options.seed, options.ceiling) if CLASS_NAMES[p.cls] not in omit_classes]
     scene = _scene(parts)
     w, h = options.width, options.height
     fx = (w / 2) / np.tan(np.radians(options.fov_deg) / 2)

@@ -59,6 +59,23 @@ def field_loss(rendered: Tensor,  # [H, W, k] F
     return lambda_2d * ce + lambda_sem * l2, ce, l2
 
 
+def blend_votes(geom: Geometry, labelled: Iterable[tuple[Camera, Tensor]],  # (camera, [H, W] i64, -1 none)
+                num_classes: int) -> Tensor:  # [N, C]
+    """votes[i, c] = sum over the pixels p labelled c of Gaussian i's blending weight
+    w_i(p) = alpha_i(p) T_i(p), over every (camera, label map): the gradient of
+    sum_p <F(p), onehot(Y(p))> with respect to its channel values (one forward and backward pass
+    of the rasteriser per view)."""
+    n = geom.means.shape[0]
+    votes = torch.zeros(n, num_classes)
+    for camera, labels in labelled:
+        values = torch.zeros(n, num_classes, requires_grad=True)
+        rendered = render_channels(geom, values, camera)
+        onehot = F.one_hot(labels.clamp(min=0), num_classes).to(rendered.dtype) * (labels >= 0)[..., None]
+        (rendered * onehot).sum().backward()
+        votes += values.grad
+    return votes
+
+
 def consensus_labels(geom: Geometry, views: Sequence["TrainView"], num_classes: int,
                      min_weight: float = 0.5) -> tuple[list[Tensor], Tensor]:
     """Multi-view consistent labels for the train views -> (one [H, W] i64 map per view, -1 where
@@ -70,14 +87,7 @@ def consensus_labels(geom: Geometry, views: Sequence["TrainView"], num_classes: 
     channel values, so one forward and backward pass of the rasteriser per view computes it.
     """
     n = geom.means.shape[0]
-    votes = torch.zeros(n, num_classes)
-    for view in views:
-        values = torch.zeros(n, num_classes, requires_grad=True)
-        rendered = render_channels(geom, values, view.camera)
-        labels = view.labels
-        onehot = F.one_hot(labels.clamp(min=0), num_classes).to(rendered.dtype) * (labels >= 0)[..., None]
-        (rendered * onehot).sum().backward()
-        votes += values.grad
+    votes = blend_votes(geom, [(view.camera, view.labels) for view in views], num_classes)
     best = votes.argmax(dim=1)
     best[votes.sum(dim=1) <= 0] = -1
     onehot_g = F.one_hot(best.clamp(min=0), num_classes).float() * (best >= 0)[:, None]

@@ -159,7 +159,7 @@ def test_missing_stage_names_the_stage_to_run(cli):
 
 def test_edit_removes_the_lamp(cli):
     invoke, tmp, s, _ = cli
-    res = invoke("edit", "demo.yaml", "--remove", "lamp", "--out", str(tmp / "e"))
+    res = invoke("edit", "demo.yaml", "--remove", "lamp", "--no-fill", "--out", str(tmp / "e"))
     assert res.exit_code == 0, res.output
     from gaussians.ply import read_ply
     kept = read_ply(tmp / "e" / "edited.ply")
@@ -168,7 +168,7 @@ def test_edit_removes_the_lamp(cli):
     assert kept["latents"].shape[1] == 6
     import cv2
     v = int(s["ingest"].np("test")[0])
-    img = cv2.imread(str(tmp / "e" / f"view{v:03d}.png"))[..., ::-1]
+    img = cv2.imread(str(tmp / "e" / f"view{v:03d}_edited.png"))[..., ::-1]
     gt = s["ingest"].np("labels")[v]
     assert img[gt == 1].mean() < 30  # lamp gone: black background there
     assert img[gt == 0][:, 0].mean() > 150  # the red sofa stays
@@ -176,11 +176,11 @@ def test_edit_removes_the_lamp(cli):
 
 def test_edit_recolors_the_sofa(cli):
     invoke, tmp, s, _ = cli
-    res = invoke("edit", "demo.yaml", "--recolor", "sofa", "--color", "0,255,0", "--out", str(tmp / "r"))
+    res = invoke("edit", "demo.yaml", "--recolor", "sofa", "--color", "0,255,0", "--max-fraction", "0.6", "--out", str(tmp / "r"))
     assert res.exit_code == 0, res.output
     import cv2
     v = int(s["ingest"].np("test")[0])
-    img = cv2.imread(str(tmp / "r" / f"view{v:03d}.png"))[..., ::-1].astype(float)
+    img = cv2.imread(str(tmp / "r" / f"view{v:03d}_edited.png"))[..., ::-1].astype(float)
     gt = s["ingest"].np("labels")[v]
     inner = gt.copy()
     inner[:, :3] = -1; inner[:, -3:] = -1; inner[:3] = -1; inner[-3:] = -1
@@ -188,3 +188,130 @@ def test_edit_recolors_the_sofa(cli):
     assert sofa[:, 1].mean() > 180 and sofa[:, 0].mean() < 60
     lamp = img[(inner == 1)]
     assert lamp[:, 2].mean() > 150  # lamp still blue
+
+
+# --- complete selection, filling, cache, bad input (apps.edit.edit_scene, semantic.edit) -------
+
+def _loaded(cli):
+    from apps.query import load_scene
+    return load_scene("demo.yaml", [])
+
+
+def _sofa_latent(scene):
+    q, negs = scene.scorer()("sofa")
+    return q
+
+
+def test_footprint_vote_recovers_gaussians_whose_latent_misses(cli):
+    """Lamp Gaussians given the sofa's latent are missed by rule 1 and found by their footprint in
+    the CRR masks (rule 2); no sofa Gaussian is taken."""
+    from semantic.edit import EditOptions
+    *_, s, _ = cli
+    scene = _loaded(cli)
+    cls = gaussian_classes(s)
+    lamp = np.flatnonzero(cls == 1)
+    broken = lamp[::4]
+    latents = scene.latents.copy()
+    latents[broken] = latents[np.flatnonzero(cls == 0)[len(cls) // 4]]
+    scene.latents = latents
+    res = edit_app.edit_scene(scene, "lamp", "remove", EditOptions(max_fraction=0.9, masks="crr", fill=False))
+    assert res.selected[broken].all()
+    assert res.selected[cls == 1].mean() > 0.97 and not res.selected[cls == 0].any()
+    assert res.counts["footprint"] >= len(broken)
+    assert res.counts["total"] == int(res.selected.sum())
+    latent_only = edit_app.edit_scene(scene, "lamp", "remove", EditOptions(max_fraction=0.9, masks="crr", fill=False, footprint=False))
+    assert not latent_only.selected[broken].any()  # the rule that found them is rule 2
+    assert latent_only.counts["footprint"] == 0
+
+
+def test_cluster_adds_unseen_gaussians_inside_the_object(cli):
+    """Gaussians hidden behind the lamp (no training view sees them) belong to its 3D cluster."""
+    from semantic.edit import EditOptions
+    *_, s, _ = cli
+    scene = _loaded(cli)
+    cls = gaussian_classes(s)
+    lamp = np.flatnonzero(cls == 1)[::7]
+    extra = {n: np.asarray(a)[lamp].copy() for n, a in scene.arrays.items()}
+    extra["means"][:, 2] += 0.02  # just behind the opaque lamp plane, in its cells
+    extra["log_scales"][:] = np.log(0.01)
+    extra["opacity_logits"][:] = -6.0  # faint and behind an opaque plane: no view sees them
+    scene.arrays = {n: np.concatenate([scene.arrays[n], extra[n]]) for n in scene.arrays}
+    scene.latents = np.concatenate([scene.latents, np.zeros((len(lamp), scene.latents.shape[1]), np.float32)])
+    res = edit_app.edit_scene(scene, "lamp", "remove", EditOptions(max_fraction=0.9, masks="crr", fill=False))
+    hidden = np.arange(len(cls), len(cls) + len(lamp))
+    assert res.selected[hidden].mean() > 0.9
+    assert res.counts["cluster"] >= 0.9 * len(lamp)
+    off = edit_app.edit_scene(scene, "lamp", "remove", EditOptions(max_fraction=0.9, masks="crr", fill=False, cluster=False))
+    assert not off.selected[hidden].any()
+
+
+def test_fill_inpaints_the_hole_and_freezes_the_rest(cli):
+    from semantic.edit import EditOptions
+    *_, s, _ = cli
+    scene = _loaded(cli)
+    cls = gaussian_classes(s)
+    plain = edit_app.edit_scene(scene, "lamp", "remove", EditOptions(max_fraction=0.9, fill=False))
+    res = edit_app.edit_scene(scene, "lamp", "remove", EditOptions(max_fraction=0.9, iterations=30, max_new=300))
+    assert res.counts["seeded"] > 50 and res.counts["hole_pixels"] > 0
+    n_rest = int((~res.selected).sum()) - res.counts["hidden_dropped"]
+    assert len(res.arrays["means"]) == n_rest + res.counts["seeded"]
+    assert res.arrays["latents"].shape == (len(res.arrays["means"]), scene.latents.shape[1])
+    # frozen Gaussians exactly as they were; seeded ones moved by the fine-tune
+    keep = ~res.selected
+    for n in ("means", "sh", "opacity_logits"):
+        frozen = np.asarray(scene.arrays[n])[keep][:n_rest]
+        got = res.arrays[n][:n_rest]
+        same = np.all(np.isclose(frozen, got, atol=0, rtol=0).reshape(len(got), -1), axis=1)
+        assert same.mean() > 0.5
+    v = int(s["ingest"].np("test")[0])
+    gt = s["ingest"].np("labels")[v]
+    before = edit_app.render_scene_rgb(plain.arrays, s["ingest"], [v])[v]
+    after = edit_app.render_scene_rgb(res.arrays, s["ingest"], [v])[v]
+    inner = (gt == 1)
+    inner[:, -4:] = False
+    assert before[inner].mean() < 30  # removal alone leaves the dark hole
+    assert after[inner].mean() > 60  # the fill paints it from what surrounds it
+    sofa = gt == 0
+    assert np.abs(after[sofa].astype(int) - before[sofa].astype(int)).mean() < 12
+
+
+class _Planned:
+    def __init__(self, key):
+        self.key = key
+
+
+def test_edit_is_cached_and_removing_twice_is_a_no_op(cli, tmp_path):
+    from pipeline.store import Store
+    from semantic.edit import EditOptions
+    scene = _loaded(cli)
+    scene.session.store = Store(tmp_path / "cache", "toy")
+    scene.session.plan = {n: _Planned(f"{n}-key") for n in edit_app.EDIT_INPUTS}
+    opts = EditOptions(max_fraction=0.9, iterations=10, max_new=100)
+    first = edit_app.edit_scene(scene, "lamp", "remove", opts)
+    assert not first.cached and first.key and scene.session.store.exists("edit", first.key)
+    second = edit_app.edit_scene(scene, "lamp", "remove", opts)
+    assert second.cached and second.key == first.key
+    for n in first.arrays:
+        np.testing.assert_array_equal(first.arrays[n], second.arrays[n])
+    assert second.counts == first.counts
+    other = edit_app.edit_scene(scene, "lamp", "remove", EditOptions(max_fraction=0.9, iterations=11, max_new=100))
+    assert other.key != first.key  # options are part of the key
+    edited = first.apply(scene)
+    again = edit_app.edit_scene(edited, "lamp", "remove", opts)
+    assert again.noop and "already removed" in again.summary()
+    assert len(edited.latents) == len(first.arrays["latents"])
+
+
+@pytest.mark.parametrize("args, text", [
+    (("--remove", "lamp", "--threshold", "0.999"), "selects 0 of 221 Gaussians"),
+    (("--remove", "lamp", "--threshold", "0.0"), "of 221 Gaussians ("),
+    (("--remove", "lamp", "--masks", "gt"), "--masks"),
+])
+def test_edit_selecting_nothing_or_most_of_the_scene_is_a_clear_error(cli, args, text):
+    invoke, tmp, *_ = cli
+    res = invoke("edit", "demo.yaml", *args, "--out", str(tmp / "bad"))
+    assert res.exit_code in (1, 2) and text in res.output, res.output
+    assert "Traceback" not in res.output
+    if "selects" in text:
+        assert res.exit_code == 1
+        assert not (tmp / "bad" / "edited.ply").exists()

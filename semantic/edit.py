@@ -1,0 +1,311 @@
+"""Object removal that leaves the room: a complete selection, then the revealed hole filled.
+
+Selection (`select_object`), three rules, each counted:
+1. latent: Gaussians whose own latent is relevant to the text (`semantic.query.select_gaussians`);
+2. footprint: Gaussians whose blending weight over the training views falls mostly inside the
+   object's 2D masks (a vote by blending weight, `semantic.field.blend_votes`, as the consensus
+   labels are voted), the masks being the rendered field's relevancy or the CRR labels;
+3. cluster: Gaussians never seen in any training view (no blending weight anywhere) whose centre
+   lies in a cell of the object's 3D cluster (the inside of the object: no view can vote for it).
+Only the largest 26-connected cluster of rules 1-2 is kept (strays elsewhere are dropped).
+
+Filling (`fill_removed`): the training views are rendered without the object; the pixels of the
+object's footprint that the remaining Gaussians do not cover (or cover only with Gaussians no
+training view ever saw, which are dropped) are inpainted in 2D (colour and depth, OpenCV's
+Telea); new Gaussians are seeded on the inpainted depth with the inpainted colour; then the new
+Gaussians and the remaining ones that lie mostly inside the hole are fine-tuned on those views
+with the 3DGS loop of `gaussians.train.fit` (colour and geometry, no density control), every
+other Gaussian frozen (its gradient zeroed, so Adam never moves it).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from semantic.field import blend_votes
+from semantic.rendering import Camera, Geometry, render_channels, view_colors
+
+
+@dataclass(frozen=True)
+class EditOptions:
+    """Everything an edit's result depends on besides the scene and the text (its cache params)."""
+
+    threshold: float = 0.5
+    """Relevancy above which a Gaussian's own latent (rule 1) or a pixel of the field (masks) matches."""
+    min_opacity: float = 0.1
+    """Rule 1 ignores Gaussians more transparent than this."""
+    negatives: str = "vocabulary"
+    """'vocabulary' or 'canonical' negatives of the relevancy (as for `econsg query`)."""
+    masks: str = "field"
+    """The object's 2D masks in the training views: 'field' (the rendered field's relevancy above
+    `threshold`) or 'crr' (the CRR labels of `assign` equal to the vocabulary class nearest the text)."""
+    footprint: bool = True
+    """Rule 2: add Gaussians whose blending weight falls mostly inside the masks."""
+    inside_fraction: float = 0.5
+    """Rule 2: the fraction of a Gaussian's training blending weight that must fall inside the masks."""
+    cluster: bool = True
+    """Rule 3 (unseen Gaussians in the object's cells) and the largest-cluster filter."""
+    cell_fraction: float = 0.03
+    """Cell of the 3D cluster grid, as a fraction of the scene's extent."""
+    min_seen_weight: float = 0.05
+    """A Gaussian whose blending weight summed over all training pixels is below this was never seen."""
+    fill: bool = True
+    """Remove only (False, as before), or inpaint the revealed hole and fine-tune (True)."""
+    iterations: int = 300
+    """Fine-tune steps (one training view each)."""
+    hole_alpha: float = 0.5
+    """A pixel belongs to the object's footprint where the removed Gaussians' opacity there exceeds this."""
+    cover_alpha: float = 0.8
+    """A footprint pixel is kept as rendered (not inpainted) where the remaining Gaussians cover it this much."""
+    dilate_px: int = 2
+    """The footprint is grown by this many pixels (the object's anti-aliased edge)."""
+    inpaint_radius: float = 5.0
+    """OpenCV inpainting radius in pixels."""
+    max_new: int = 4000
+    """New Gaussians seeded in the hole, at most (spread over the training views)."""
+    new_opacity: float = 0.7
+    """Opacity of the seeded Gaussians."""
+    max_fraction: float = 0.5
+    """A selection of more than this fraction of the Gaussians is refused."""
+    seed: int = 0
+    """Seed of the sampled hole pixels and the view order."""
+
+
+MASK_SOURCES = ("field", "crr")
+
+
+def check_options(o: EditOptions) -> None:
+    if o.masks not in MASK_SOURCES:
+        raise ValueError(f"--masks: expected 'field' or 'crr', got {o.masks!r}")
+    if o.negatives not in ("vocabulary", "canonical"):
+        raise ValueError(f"--negatives: expected 'vocabulary' or 'canonical', got {o.negatives!r}")
+    if o.iterations < 0:
+        raise ValueError(f"--iterations: expected a count >= 0, got {o.iterations}")
+    if not 0.0 < o.max_fraction <= 1.0:
+        raise ValueError(f"max_fraction: expected a fraction in (0, 1], got {o.max_fraction}")
+
+
+@dataclass
+class Selection:
+    selected: np.ndarray  # [N] bool, the object
+    counts: dict[str, int]  # how many each rule added, and the strays dropped
+    seen_weight: np.ndarray  # [N] blending weight summed over the training pixels
+
+
+def _cells(means: np.ndarray, selected: np.ndarray, cell_fraction: float) -> np.ndarray:  # [N, 3] i64
+    """Grid cells of every Gaussian: a fraction of the scene's 1..99-percentile extent, but no
+    finer than twice the median spacing of the selected centres (so a sparse object stays one
+    26-connected cluster)."""
+    from scipy.spatial import cKDTree
+
+    spread = np.percentile(means, 99, axis=0) - np.percentile(means, 1, axis=0)
+    cell = float(spread.max()) * cell_fraction
+    pts = means[selected]
+    if len(pts) > 1:
+        d, _ = cKDTree(pts).query(pts, k=2)
+        cell = max(cell, 2.0 * float(np.median(d[:, 1])))
+    return np.floor((means - means.min(0)) / max(cell, 1e-6)).astype(np.int64)
+
+
+def _flat(cells: np.ndarray) -> np.ndarray:  # [M, 3] i64 -> [M] one integer per cell
+    return (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]  # cells are >= 0 (`_cells`)
+
+
+def _largest_cluster(cells: np.ndarray, selected: np.ndarray) -> np.ndarray:  # [N] bool
+    """The selected Gaussians of the largest 26-connected cluster of the cells they occupy."""
+    from scipy import ndimage
+
+    ijk = cells[selected]
+    ijk = ijk - ijk.min(0)
+    grid = np.zeros(tuple(ijk.max(0) + 1), bool)
+    grid[tuple(ijk.T)] = True
+    labels, _ = ndimage.label(grid, structure=np.ones((3, 3, 3), bool))
+    lab = labels[tuple(ijk.T)]
+    out = np.zeros(len(cells), bool)
+    out[np.flatnonzero(selected)[lab == np.bincount(lab).argmax()]] = True
+    return out
+
+
+def select_object(geom: Geometry, latent_sel: np.ndarray,  # [N] bool, rule 1
+                  masks: Sequence[tuple[Camera, Tensor]],  # (camera, [H, W] bool) per training view
+                  options: EditOptions) -> Selection:
+    """The object's Gaussians by the three rules of the module docstring."""
+    latent_sel = np.asarray(latent_sel, bool)
+    votes = blend_votes(geom, [(cam, m.long()) for cam, m in masks], 2).numpy()  # [N, (outside, inside)]
+    seen = votes.sum(1)
+    footprint = np.zeros_like(latent_sel)
+    if options.footprint:
+        footprint = (seen >= options.min_seen_weight) & (votes[:, 1] > options.inside_fraction * seen)
+    union = latent_sel | footprint
+    counts = {"latent": int(latent_sel.sum()), "footprint": int((footprint & ~latent_sel).sum())}
+    means = geom.means.detach().double().numpy()
+    if options.cluster and union.any():
+        cells = _cells(means, union, options.cell_fraction)
+        kept = _largest_cluster(cells, union)
+        counts["strays_dropped"] = int((union & ~kept).sum())
+        occupied = np.unique(cells[kept], axis=0)
+        in_cells = np.isin(_flat(cells), _flat(occupied))
+        inside = in_cells & (seen < options.min_seen_weight) & ~kept
+        counts["cluster"] = int(inside.sum())
+        selected = kept | inside
+    else:
+        counts["strays_dropped"], counts["cluster"] = 0, 0
+        selected = union
+    counts["total"] = int(selected.sum())
+    return Selection(selected, counts, seen)
+
+
+@dataclass
+class FillResult:
+    arrays: dict[str, np.ndarray]  # the edited scene: GEOMETRY + latents
+    counts: dict[str, int] = field(default_factory=dict)
+    loss: list[float] = field(default_factory=list)
+
+
+def _render_aux(geom: Geometry, sh: Tensor, cam: Camera, extra: Tensor | None = None,  # [N, E]
+                background: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+    """(rgb [H, W, 3], alpha [H, W], expected z-depth [H, W] (0 where alpha is 0), extra [H, W, E])."""
+    z = (geom.means @ cam.viewmat[:3, :3].T + cam.viewmat[:3, 3])[:, 2:3]
+    ones = torch.ones_like(z)
+    parts = [view_colors(sh, geom.means, cam.center), ones, z] + ([extra] if extra is not None else [])
+    bg = torch.zeros(sum(p.shape[1] for p in parts))
+    if background is not None:
+        bg[:3] = background
+    out = render_channels(geom, torch.cat(parts, 1), cam, bg)
+    alpha = out[..., 3]
+    depth = torch.where(alpha > 1e-3, out[..., 4] / alpha.clamp_min(1e-3), torch.zeros_like(alpha))
+    return out[..., :3].clamp(0, 1), alpha, depth, (out[..., 5:] if extra is not None else None)
+
+
+def _lift(cam: Camera, ys: np.ndarray, xs: np.ndarray, z: np.ndarray) -> np.ndarray:  # [M, 3] world
+    K = cam.K.double().numpy()
+    c2w = np.linalg.inv(cam.viewmat.double().numpy())
+    y = (ys - K[1, 2]) / K[1, 1]
+    x = (xs - K[0, 2] - K[0, 1] * y) / K[0, 0]
+    p = np.stack([x * z, y * z, z], -1)
+    return p @ c2w[:3, :3].T + c2w[:3, 3]
+
+
+def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the full scene
+                 selection: Selection,
+                 cameras: Sequence[Camera], images: np.ndarray,  # [V, H, W, 3] u8 training views
+                 background: Tensor | None, options: EditOptions,
+                 log: Callable[[str], None] = lambda msg: None) -> FillResult:
+    """The scene without the object, its revealed hole inpainted and fine-tuned (module docstring)."""
+    import cv2
+    from scipy.spatial import cKDTree
+
+    from gaussians.model import GaussianModel, knn_initial_scales, inverse_sigmoid
+    from gaussians.sh import rgb_to_sh
+    from gaussians.train import TrainConfig, fit
+
+    sel = selection.selected
+    t = {n: torch.as_tensor(np.asarray(a, np.float32)) for n, a in arrays.items()}
+    full = Geometry.from_raw(t["means"], t["log_scales"], t["quats"], t["opacity_logits"])
+    # Gaussians no training view saw, close to the object: what stood behind and under it, never
+    # fitted (the dark residue); they go with it and the hole is refitted.
+    means = t["means"].double().numpy()
+    lo, hi = means[sel].min(0), means[sel].max(0)
+    pad = 0.15 * (hi - lo).max() + 0.05 * (np.percentile(means, 99, 0) - np.percentile(means, 1, 0)).max()
+    near = np.all((means >= lo - pad) & (means <= hi + pad), axis=1)
+    hidden = near & ~sel & (selection.seen_weight < options.min_seen_weight)
+    drop = sel | hidden
+    keep = ~drop
+    rest = {n: a[keep] for n, a in t.items()}
+    rest_geom = full.subset(torch.as_tensor(keep))
+    counts = {"hidden_dropped": int(hidden.sum())}
+    rng = np.random.default_rng(options.seed)
+    H, W = images.shape[1:3]
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * options.dilate_px + 1,) * 2)
+    targets, holes, new_pts, new_rgb = [], [], [], []
+    per_view = max(1, options.max_new // max(len(cameras), 1))
+    obj = torch.as_tensor(drop, dtype=torch.float32)[:, None]
+    with torch.no_grad():
+        for cam, img in zip(cameras, images):
+            footprint = render_channels(full, obj, cam, torch.zeros(1))[..., 0].numpy() > options.hole_alpha
+            footprint = cv2.dilate(footprint.astype(np.uint8), kernel) > 0
+            rgb, alpha, depth, _ = _render_aux(rest_geom, rest["sh"], cam, None, background)
+            rgb8 = (rgb.numpy() * 255.0 + 0.5).astype(np.uint8)
+            hole = footprint & (alpha.numpy() < options.cover_alpha)
+            target = np.where(footprint[..., None], rgb8, img)
+            hole8 = hole.astype(np.uint8)
+            if hole.any():
+                target = cv2.inpaint(np.ascontiguousarray(target), hole8, options.inpaint_radius, cv2.INPAINT_TELEA)
+                d = depth.numpy().astype(np.float32)
+                d = cv2.inpaint(np.where(hole, 0.0, d).astype(np.float32), hole8, options.inpaint_radius, cv2.INPAINT_TELEA)
+                ys, xs = np.nonzero(hole & (d > 0))
+                if len(ys):
+                    pick = rng.choice(len(ys), size=min(per_view, len(ys)), replace=False)
+                    new_pts.append(_lift(cam, ys[pick].astype(np.float64), xs[pick].astype(np.float64), d[ys[pick], xs[pick]]))
+                    new_rgb.append(target[ys[pick], xs[pick]])
+            targets.append(target)
+            holes.append(hole)
+    counts["hole_pixels"] = int(sum(h.sum() for h in holes))
+    new_pts_a = np.concatenate(new_pts) if new_pts else np.zeros((0, 3))
+    new_rgb_a = np.concatenate(new_rgb) if new_rgb else np.zeros((0, 3), np.uint8)
+    counts["seeded"] = len(new_pts_a)
+    # the remaining Gaussians mostly inside the hole are refitted with the new ones
+    votes = blend_votes(rest_geom, [(c, torch.as_tensor(h).long()) for c, h in zip(cameras, holes)], 2).numpy()
+    in_hole = (votes[:, 1] > 0.5 * votes.sum(1)) & (votes[:, 1] > 0)
+    counts["refitted"] = int(in_hole.sum())
+
+    n_rest, n_new = int(keep.sum()), len(new_pts_a)
+    sh = rest["sh"]
+    if n_new:
+        rest_means = rest["means"].double().numpy()
+        _, nn = cKDTree(rest_means).query(new_pts_a, k=1) if n_rest else (None, np.zeros(n_new, np.int64))
+        scales = knn_initial_scales(np.concatenate([new_pts_a, rest_means[in_hole]]))[:n_new]
+        new_sh = torch.zeros(n_new, sh.shape[1], 3)
+        new_sh[:, 0] = rgb_to_sh(torch.as_tensor(new_rgb_a, dtype=torch.float32) / 255.0)
+        quats = torch.zeros(n_new, 4)
+        quats[:, 0] = 1.0
+        grown = {
+            "means": torch.cat([rest["means"], torch.as_tensor(new_pts_a, dtype=torch.float32)]),
+            "log_scales": torch.cat([rest["log_scales"], torch.log(torch.as_tensor(scales, dtype=torch.float32))[:, None].repeat(1, 3)]),
+            "quats": torch.cat([rest["quats"], quats]),
+            "opacity_logits": torch.cat([rest["opacity_logits"], torch.full((n_new,), inverse_sigmoid(options.new_opacity))]),
+            "sh": torch.cat([sh, new_sh]),
+            "latents": torch.cat([rest["latents"], rest["latents"][torch.as_tensor(nn)]]),
+        }
+    else:
+        grown = dict(rest)
+    trainable = torch.cat([torch.as_tensor(in_hole), torch.ones(n_new, dtype=torch.bool)])
+    loss: list[float] = []
+    if options.iterations > 0 and bool(trainable.any()):
+        model = GaussianModel.from_arrays({n: grown[n] for n in ("means", "log_scales", "quats", "opacity_logits", "sh")})
+        for p in model.params_dict().values():
+            shape = (-1,) + (1,) * (p.ndim - 1)
+            m = trainable.to(p.dtype).reshape(shape)
+            p.register_hook(lambda g, m=m: g * m)
+        cfg = TrainConfig(iterations=options.iterations, lr_means_init=1.6e-4, lr_means_final=1.6e-5,
+                          lr_sh_dc=1e-2, lr_scales=1e-2, sh_increase_frac=1e-9, densify_from_frac=1.0,
+                          densify_until_frac=0.0, opacity_reset_frac=0.0, seed=options.seed)
+        viewmats = torch.stack([c.viewmat for c in cameras])
+        Ks = torch.stack([c.K for c in cameras])
+        imgs = torch.as_tensor(np.stack(targets).astype(np.float32) / 255.0)
+        loss = fit(model, imgs, viewmats, Ks, cfg, background=background).loss
+        out = model.to_arrays()
+        grown = {**{n: torch.as_tensor(a) for n, a in out.items()}, "latents": grown["latents"]}
+        # frozen rows exactly as they were (to_arrays renormalises quaternions)
+        for n in ("means", "log_scales", "quats", "opacity_logits", "sh"):
+            grown[n][:n_rest][~trainable[:n_rest]] = rest[n][~trainable[:n_rest]]
+    log(f"filled: {counts['hole_pixels']} hole pixels, {n_new} Gaussians seeded, {counts['refitted']} refitted, "
+        f"{options.iterations} steps")
+    return FillResult({n: a.detach().numpy().astype(np.float32) for n, a in grown.items()}, counts, loss)
+
+
+def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """PSNR in dB of two u8 images over the pixels of `mask` (all by default); nan for no pixel."""
+    d = (np.asarray(a, np.float64) - np.asarray(b, np.float64)) / 255.0
+    if mask is not None:
+        d = d[np.asarray(mask, bool)]
+    if d.size == 0:
+        return float("nan")
+    mse = float(np.mean(d ** 2))
+    return float("inf") if mse == 0 else -10.0 * math.log10(mse)
