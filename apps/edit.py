@@ -168,14 +168,19 @@ def edit_scene(scene: LoadedScene, text: str, op: str, options=None, color: tupl
     latents = torch.as_tensor(np.asarray(scene.latents, np.float32))
     latent_sel = select_gaussians(latents, q, negs, options.threshold, geom.opacities, options.min_opacity).numpy()
     cameras = [Camera.from_ingest(ingest, v) for v in train]
+    ds = max(1, options.vote_downsample)
+    small = [Camera.from_ingest(ingest, v, ds) for v in train]  # the votes need no full resolution
     masks = []
-    if options.masks == "crr":
+    if not options.footprint:  # the vote still gives each Gaussian's seen weight, for rule 3 and the fill
+        if options.cluster or (options.fill and op == "remove"):
+            masks = [(cam, torch.zeros(cam.height, cam.width, dtype=torch.bool)) for cam in small]
+    elif options.masks == "crr":
         cls = _nearest_class(scene, text)
         labels = scene.session.open_latest("assign")["labels"]
-        masks = [(cam, torch.as_tensor(np.asarray(labels[v]) == cls)) for cam, v in zip(cameras, train)]
+        masks = [(cam, torch.as_tensor(np.asarray(labels[v])[::ds, ::ds] == cls)) for cam, v in zip(small, train)]
     else:
         with torch.no_grad():
-            for cam in cameras:
+            for cam in small:
                 masks.append((cam, relevancy_map(render_channels(geom, latents, cam), q, negs) > options.threshold))
     selection = select_object(geom, latent_sel, masks, options)
     n, count = len(latents), int(selection.selected.sum())

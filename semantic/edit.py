@@ -73,8 +73,10 @@ class EditOptions:
     """Opacity of the seeded Gaussians."""
     max_fraction: float = 0.5
     """A selection of more than this fraction of the Gaussians is refused."""
+    vote_downsample: int = 2
+    """The blending-weight votes (footprint rule, refitted Gaussians) are taken at 1/this resolution."""
     seed: int = 0
-    """Seed of the sampled hole pixels and the view order."""
+    """Seed of the sampled hole pixels, the plane fits and the view order."""
 
 
 MASK_SOURCES = ("field", "crr")
@@ -168,28 +170,78 @@ class FillResult:
     loss: list[float] = field(default_factory=list)
 
 
-def _render_aux(geom: Geometry, sh: Tensor, cam: Camera, extra: Tensor | None = None,  # [N, E]
-                background: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
-    """(rgb [H, W, 3], alpha [H, W], expected z-depth [H, W] (0 where alpha is 0), extra [H, W, E])."""
-    z = (geom.means @ cam.viewmat[:3, :3].T + cam.viewmat[:3, 3])[:, 2:3]
-    ones = torch.ones_like(z)
-    parts = [view_colors(sh, geom.means, cam.center), ones, z] + ([extra] if extra is not None else [])
-    bg = torch.zeros(sum(p.shape[1] for p in parts))
-    if background is not None:
-        bg[:3] = background
-    out = render_channels(geom, torch.cat(parts, 1), cam, bg)
-    alpha = out[..., 3]
-    depth = torch.where(alpha > 1e-3, out[..., 4] / alpha.clamp_min(1e-3), torch.zeros_like(alpha))
-    return out[..., :3].clamp(0, 1), alpha, depth, (out[..., 5:] if extra is not None else None)
+def fit_planes(points: np.ndarray, tol: float, min_inliers: int, max_planes: int = 3,
+               rng: np.random.Generator | None = None, trials: int = 256) -> list[tuple[np.ndarray, float]]:
+    """Up to `max_planes` planes (unit normal n, offset d: n.x + d = 0) found one after another by
+    RANSAC in `points` [P, 3], each with at least `min_inliers` points within `tol`, refined by a
+    least-squares fit of its inliers."""
+    rng = rng or np.random.default_rng(0)
+    rest = np.asarray(points, np.float64)
+    planes: list[tuple[np.ndarray, float]] = []
+    for _ in range(max_planes):
+        if len(rest) < max(min_inliers, 3):
+            break
+        idx = rng.integers(0, len(rest), (trials, 3))
+        a, b, c = rest[idx[:, 0]], rest[idx[:, 1]], rest[idx[:, 2]]
+        n = np.cross(b - a, c - a)
+        norm = np.linalg.norm(n, axis=1)
+        ok = norm > 1e-12
+        if not ok.any():
+            break
+        n, a = n[ok] / norm[ok, None], a[ok]
+        d = -np.sum(n * a, 1)
+        inliers = np.abs(rest @ n.T + d) < tol  # [P, trials]
+        best = int(inliers.sum(0).argmax())
+        inl = inliers[:, best]
+        if inl.sum() < min_inliers:
+            break
+        P = rest[inl]
+        centre = P.mean(0)
+        normal = np.linalg.svd(P - centre, full_matrices=False)[2][2]
+        offset = -float(normal @ centre)
+        planes.append((normal, offset))
+        rest = rest[np.abs(rest @ normal + offset) >= tol]
+    return planes
 
 
-def _lift(cam: Camera, ys: np.ndarray, xs: np.ndarray, z: np.ndarray) -> np.ndarray:  # [M, 3] world
+def _rays(cam: Camera) -> tuple[np.ndarray, np.ndarray]:  # origin [3], directions [H, W, 3] (unit camera z)
     K = cam.K.double().numpy()
     c2w = np.linalg.inv(cam.viewmat.double().numpy())
-    y = (ys - K[1, 2]) / K[1, 1]
-    x = (xs - K[0, 2] - K[0, 1] * y) / K[0, 0]
-    p = np.stack([x * z, y * z, z], -1)
-    return p @ c2w[:3, :3].T + c2w[:3, 3]
+    v, u = np.mgrid[0:cam.height, 0:cam.width].astype(np.float64)
+    y = (v - K[1, 2]) / K[1, 1]
+    x = (u - K[0, 2] - K[0, 1] * y) / K[0, 0]
+    d_cam = np.stack([x, y, np.ones_like(x)], -1)
+    return c2w[:3, 3], d_cam @ c2w[:3, :3].T
+
+
+def plane_depths(cam: Camera, planes, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """[P, H, W] z-depth at which each pixel's ray meets each plane inside the box lo..hi (inf elsewhere)."""
+    o, d = _rays(cam)
+    out = np.full((len(planes), cam.height, cam.width), np.inf)
+    for k, (n, off) in enumerate(planes):
+        denom = d @ n
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = -(o @ n + off) / denom
+        p = o + t[..., None] * d
+        inside = np.all((p >= lo) & (p <= hi), -1) & (t > 0.05) & np.isfinite(t)
+        out[k][inside] = t[inside]
+    return out
+
+
+def _inpaint_by_surface(cv2, target: np.ndarray, hole: np.ndarray, surface: np.ndarray,  # [H, W] i64, -1 none
+                        known_surface: np.ndarray, radius: float) -> np.ndarray:
+    """Inpaint the hole of each surface from the known pixels of the same surface only (the floor
+    from the floor, the wall from the wall: no smear across the edge between them); hole pixels of
+    no surface from everything known."""
+    out = target.copy()
+    for k in np.unique(surface[hole]):
+        mine = hole & (surface == k)
+        known = (known_surface == k) & ~hole if k >= 0 else ~hole
+        if not known.any():
+            known = ~hole
+        filled = cv2.inpaint(np.ascontiguousarray(target), (~known).astype(np.uint8), radius, cv2.INPAINT_TELEA)
+        out[mine] = filled[mine]
+    return out
 
 
 def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the full scene
@@ -201,9 +253,10 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
     import cv2
     from scipy.spatial import cKDTree
 
-    from gaussians.model import GaussianModel, knn_initial_scales, inverse_sigmoid
-    from gaussians.sh import rgb_to_sh
-    from gaussians.train import TrainConfig, fit
+    import raster
+    from gaussians.model import GaussianModel, inverse_sigmoid, knn_initial_scales
+    from gaussians.sh import rgb_to_sh, sh_colors
+    from gaussians.train import TrainConfig, camera_centers, fit
 
     sel = selection.selected
     t = {n: torch.as_tensor(np.asarray(a, np.float32)) for n, a in arrays.items()}
@@ -212,15 +265,21 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
     # fitted (the dark residue); they go with it and the hole is refitted.
     means = t["means"].double().numpy()
     lo, hi = means[sel].min(0), means[sel].max(0)
-    pad = 0.15 * (hi - lo).max() + 0.05 * (np.percentile(means, 99, 0) - np.percentile(means, 1, 0)).max()
+    extent = float((np.percentile(means, 99, 0) - np.percentile(means, 1, 0)).max())
+    pad = 0.15 * float((hi - lo).max()) + 0.05 * extent
     near = np.all((means >= lo - pad) & (means <= hi + pad), axis=1)
-    hidden = near & ~sel & (selection.seen_weight < options.min_seen_weight)
+    seen = selection.seen_weight >= options.min_seen_weight
+    hidden = near & ~sel & ~seen
     drop = sel | hidden
     keep = ~drop
     rest = {n: a[keep] for n, a in t.items()}
     rest_geom = full.subset(torch.as_tensor(keep))
     counts = {"hidden_dropped": int(hidden.sum())}
     rng = np.random.default_rng(options.seed)
+    # the surfaces the object stood on and against: planes through the seen Gaussians around it
+    ring = np.all((means >= lo - 2 * pad) & (means <= hi + 2 * pad), axis=1) & keep & seen
+    planes = fit_planes(means[ring], tol=0.01 * extent, min_inliers=max(20, int(0.15 * ring.sum())), rng=rng)
+    counts["planes"] = len(planes)
     H, W = images.shape[1:3]
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * options.dilate_px + 1,) * 2)
     targets, holes, new_pts, new_rgb = [], [], [], []
@@ -230,74 +289,115 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         for cam, img in zip(cameras, images):
             footprint = render_channels(full, obj, cam, torch.zeros(1))[..., 0].numpy() > options.hole_alpha
             footprint = cv2.dilate(footprint.astype(np.uint8), kernel) > 0
-            rgb, alpha, depth, _ = _render_aux(rest_geom, rest["sh"], cam, None, background)
-            rgb8 = (rgb.numpy() * 255.0 + 0.5).astype(np.uint8)
-            hole = footprint & (alpha.numpy() < options.cover_alpha)
+            res = raster.render(rest_geom.means, rest_geom.quats, rest_geom.scales, rest_geom.opacities,
+                                view_colors(rest["sh"], rest_geom.means, cam.center), cam.viewmat, cam.K,
+                                cam.width, cam.height, background)
+            alpha, depth = res.alpha.numpy(), res.depth.numpy()
+            rgb8 = (res.image.clamp(0, 1).numpy() * 255.0 + 0.5).astype(np.uint8)
+            hole = footprint & (alpha < options.cover_alpha)
             target = np.where(footprint[..., None], rgb8, img)
-            hole8 = hole.astype(np.uint8)
             if hole.any():
-                target = cv2.inpaint(np.ascontiguousarray(target), hole8, options.inpaint_radius, cv2.INPAINT_TELEA)
-                d = depth.numpy().astype(np.float32)
-                d = cv2.inpaint(np.where(hole, 0.0, d).astype(np.float32), hole8, options.inpaint_radius, cv2.INPAINT_TELEA)
-                ys, xs = np.nonzero(hole & (d > 0))
+                hole8 = hole.astype(np.uint8)
+                d_fill = cv2.inpaint(np.where(hole, 0.0, depth).astype(np.float32), hole8, options.inpaint_radius,
+                                     cv2.INPAINT_TELEA)
+                surface = np.full((H, W), -1, np.int64)
+                known_surface = np.full((H, W), -1, np.int64)
+                if planes:
+                    pd = plane_depths(cam, planes, lo - pad, hi + pad)  # [P, H, W]
+                    nearest = pd.argmin(0)
+                    z = np.take_along_axis(pd, nearest[None], 0)[0]
+                    on = np.isfinite(z)
+                    surface[on] = nearest[on]
+                    d_fill = np.where(hole & on, z, d_fill)
+                    agree = np.abs(pd - depth[None]) < 0.03 * np.maximum(depth[None], 1e-3)
+                    known_surface = np.where(agree.any(0) & (alpha > 0.5), agree.argmax(0), -1)
+                target = _inpaint_by_surface(cv2, target, hole, surface, known_surface, options.inpaint_radius)
+                ys, xs = np.nonzero(hole & (d_fill > 0))
                 if len(ys):
                     pick = rng.choice(len(ys), size=min(per_view, len(ys)), replace=False)
-                    new_pts.append(_lift(cam, ys[pick].astype(np.float64), xs[pick].astype(np.float64), d[ys[pick], xs[pick]]))
+                    new_pts.append(_lift(cam, ys[pick].astype(np.float64), xs[pick].astype(np.float64),
+                                         d_fill[ys[pick], xs[pick]].astype(np.float64)))
                     new_rgb.append(target[ys[pick], xs[pick]])
             targets.append(target)
             holes.append(hole)
     counts["hole_pixels"] = int(sum(h.sum() for h in holes))
     new_pts_a = np.concatenate(new_pts) if new_pts else np.zeros((0, 3))
     new_rgb_a = np.concatenate(new_rgb) if new_rgb else np.zeros((0, 3), np.uint8)
-    counts["seeded"] = len(new_pts_a)
+    n_new = len(new_pts_a)
+    counts["seeded"] = n_new
     # the remaining Gaussians mostly inside the hole are refitted with the new ones
-    votes = blend_votes(rest_geom, [(c, torch.as_tensor(h).long()) for c, h in zip(cameras, holes)], 2).numpy()
+    s = max(1, options.vote_downsample)
+    votes = blend_votes(rest_geom, [(_downsampled(c, s), torch.as_tensor(h[::s, ::s]).long())
+                                    for c, h in zip(cameras, holes)], 2).numpy()
     in_hole = (votes[:, 1] > 0.5 * votes.sum(1)) & (votes[:, 1] > 0)
     counts["refitted"] = int(in_hole.sum())
 
-    n_rest, n_new = int(keep.sum()), len(new_pts_a)
+    n_rest = int(keep.sum())
     sh = rest["sh"]
+    new_latents = rest["latents"][:0]
+    train = {n: rest[n][torch.as_tensor(in_hole)] for n in ("means", "log_scales", "quats", "opacity_logits", "sh")}
     if n_new:
         rest_means = rest["means"].double().numpy()
-        _, nn = cKDTree(rest_means).query(new_pts_a, k=1) if n_rest else (None, np.zeros(n_new, np.int64))
+        nn = cKDTree(rest_means).query(new_pts_a, k=1)[1] if n_rest else np.zeros(n_new, np.int64)
         scales = knn_initial_scales(np.concatenate([new_pts_a, rest_means[in_hole]]))[:n_new]
         new_sh = torch.zeros(n_new, sh.shape[1], 3)
         new_sh[:, 0] = rgb_to_sh(torch.as_tensor(new_rgb_a, dtype=torch.float32) / 255.0)
         quats = torch.zeros(n_new, 4)
         quats[:, 0] = 1.0
-        grown = {
-            "means": torch.cat([rest["means"], torch.as_tensor(new_pts_a, dtype=torch.float32)]),
-            "log_scales": torch.cat([rest["log_scales"], torch.log(torch.as_tensor(scales, dtype=torch.float32))[:, None].repeat(1, 3)]),
-            "quats": torch.cat([rest["quats"], quats]),
-            "opacity_logits": torch.cat([rest["opacity_logits"], torch.full((n_new,), inverse_sigmoid(options.new_opacity))]),
-            "sh": torch.cat([sh, new_sh]),
-            "latents": torch.cat([rest["latents"], rest["latents"][torch.as_tensor(nn)]]),
-        }
-    else:
-        grown = dict(rest)
-    trainable = torch.cat([torch.as_tensor(in_hole), torch.ones(n_new, dtype=torch.bool)])
+        grown = {"means": torch.as_tensor(new_pts_a, dtype=torch.float32),
+                 "log_scales": torch.log(torch.as_tensor(scales, dtype=torch.float32))[:, None].repeat(1, 3),
+                 "quats": quats, "opacity_logits": torch.full((n_new,), inverse_sigmoid(options.new_opacity)),
+                 "sh": new_sh}
+        train = {n: torch.cat([train[n], grown[n]]) for n in train}
+        new_latents = rest["latents"][torch.as_tensor(nn)]
     loss: list[float] = []
-    if options.iterations > 0 and bool(trainable.any()):
-        model = GaussianModel.from_arrays({n: grown[n] for n in ("means", "log_scales", "quats", "opacity_logits", "sh")})
-        for p in model.params_dict().values():
-            shape = (-1,) + (1,) * (p.ndim - 1)
-            m = trainable.to(p.dtype).reshape(shape)
-            p.register_hook(lambda g, m=m: g * m)
+    if options.iterations > 0 and len(train["means"]):
+        # only the hole's Gaussians are parameters; every other one is drawn, as it is, beside them
+        model = GaussianModel.from_arrays(train)
+        frozen = full.subset(torch.as_tensor(keep)).subset(torch.as_tensor(~in_hole))
+        frozen_sh = rest["sh"][torch.as_tensor(~in_hole)]
+        degree = int(round(math.sqrt(sh.shape[1]))) - 1
+
+        def render(means, quats, scales, opacities, colors, viewmat, K, width, height, background=None):
+            campos = camera_centers(viewmat[None])[0]
+            fc = sh_colors(degree, frozen_sh, frozen.means, campos)
+            return raster.render(torch.cat([frozen.means, means]), torch.cat([frozen.quats, quats]),
+                                 torch.cat([frozen.scales, scales]), torch.cat([frozen.opacities, opacities]),
+                                 torch.cat([fc, colors]), viewmat, K, width, height, background)
+
         cfg = TrainConfig(iterations=options.iterations, lr_means_init=1.6e-4, lr_means_final=1.6e-5,
                           lr_sh_dc=1e-2, lr_scales=1e-2, sh_increase_frac=1e-9, densify_from_frac=1.0,
                           densify_until_frac=0.0, opacity_reset_frac=0.0, seed=options.seed)
         viewmats = torch.stack([c.viewmat for c in cameras])
         Ks = torch.stack([c.K for c in cameras])
         imgs = torch.as_tensor(np.stack(targets).astype(np.float32) / 255.0)
-        loss = fit(model, imgs, viewmats, Ks, cfg, background=background).loss
-        out = model.to_arrays()
-        grown = {**{n: torch.as_tensor(a) for n, a in out.items()}, "latents": grown["latents"]}
-        # frozen rows exactly as they were (to_arrays renormalises quaternions)
-        for n in ("means", "log_scales", "quats", "opacity_logits", "sh"):
-            grown[n][:n_rest][~trainable[:n_rest]] = rest[n][~trainable[:n_rest]]
-    log(f"filled: {counts['hole_pixels']} hole pixels, {n_new} Gaussians seeded, {counts['refitted']} refitted, "
-        f"{options.iterations} steps")
-    return FillResult({n: a.detach().numpy().astype(np.float32) for n, a in grown.items()}, counts, loss)
+        loss = fit(model, imgs, viewmats, Ks, cfg, background=background, render=render).loss
+        model.active_sh_degree = model.max_sh_degree
+        train = {n: torch.as_tensor(a) for n, a in model.to_arrays().items()}
+    # the remaining Gaussians in their order (the refitted ones updated), then the seeded ones
+    out = {n: rest[n].clone() for n in ("means", "log_scales", "quats", "opacity_logits", "sh")}
+    n_in = int(in_hole.sum())
+    for n in out:
+        out[n][torch.as_tensor(in_hole)] = train[n][:n_in]
+        out[n] = torch.cat([out[n], train[n][n_in:]])
+    out["latents"] = torch.cat([rest["latents"], new_latents])
+    log(f"filled: {counts['hole_pixels']} hole pixels on {len(planes)} planes, {n_new} Gaussians seeded, "
+        f"{counts['refitted']} refitted, {options.iterations} steps")
+    return FillResult({n: a.detach().numpy().astype(np.float32) for n, a in out.items()}, counts, loss)
+
+
+def _lift(cam: Camera, ys: np.ndarray, xs: np.ndarray, z: np.ndarray) -> np.ndarray:  # [M, 3] world
+    o, d = _rays(cam)
+    return o + z[:, None] * d[ys.astype(np.int64), xs.astype(np.int64)]
+
+
+def _downsampled(cam: Camera, s: int) -> Camera:
+    """The camera keeping every s-th pixel from 0 (as Camera.from_ingest's `downsample`)."""
+    if s <= 1:
+        return cam
+    K = cam.K.clone()
+    K[:2] /= s
+    return Camera(cam.viewmat, K, (cam.width + s - 1) // s, (cam.height + s - 1) // s)
 
 
 def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:

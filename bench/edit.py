@@ -1,0 +1,106 @@
+"""Object removal on the demo room (configs/demo.yaml) against the room rendered without the object,
+measured only when the cache holds the fitted scene (else skipped, with the reason printed).
+
+For the sofa, the bed and the table, on the demo's test views: PSNR inside the revealed region (the
+object's pixels by the ground-truth labels: evaluation only) and outside it, against the synthetic
+room rendered without that object (`readers.synthetic.generate(omit_classes=...)`), for today's
+removal (the Gaussians whose own latent is relevant, dropped: `EditOptions(footprint=False,
+cluster=False, fill=False)`) and for `apps.edit.edit_scene`'s default removal (complete selection,
+inpaint, fine-tune). Edits are computed into a temporary cache, so every figure is this run's.
+
+- `edit_hole_psnr_db`: mean over the three of the revealed-region PSNR after. Target >= 22 dB.
+- `edit_hole_psnr_gain_db`: mean of after minus today's removal. Target >= 6 dB.
+- `edit_outside_psnr_drop_db`: mean of (unedited scene's outside PSNR) minus (after's). Target <= 0.1 dB.
+- `edit_remove_s`: the slowest of the three removals with fine-tune, seconds. Target < 60 s.
+Per object, the same figures with the object's name, and the pictures (scene | today's removal |
+filled | truth per test view) in outputs/demo/edits/remove_<object>/.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+CONFIG = Path(os.environ.get("ECONSG_BENCH_EDIT_CONFIG", "configs/demo.yaml"))
+OBJECTS = ("sofa", "bed", "table")
+
+
+def skip_reason(config: Path = CONFIG) -> str | None:
+    if not config.is_file():
+        return f"{config} does not exist (run from the repository root)"
+    from pipeline.api import RunError, session
+    from pipeline.graph import GraphError
+
+    try:
+        s = session(config)
+        for stage in ("ingest", "features", "assign", "splat_rgb", "autoencoder", "splat_semantic"):
+            s.open_latest(stage)
+    except (RunError, GraphError) as exc:
+        return f"the demo scene is not computed or is stale in the cache ({exc})"
+    return None
+
+
+def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=print) -> dict[str, dict]:
+    """object -> figures (before / after / unedited, inside / outside, seconds, counts)."""
+    from apps.edit import edit_folder, edit_scene, removal_scores, render_scene_rgb, truth_without, write_pictures
+    from apps.query import load_scene
+    from pipeline.store import Store
+    from semantic.edit import EditOptions
+
+    scene = load_scene(config, [])
+    score = scene.scorer("vocabulary")
+    views = scene.ingest.np("test").tolist()
+    unedited = {**scene.arrays, "latents": scene.latents}
+    today = EditOptions(footprint=False, cluster=False, fill=False)
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        scene.session.store = Store(Path(tmp), scene.session.scene)  # this run's edits, not the cache's
+        for obj in objects:
+            truth = truth_without(scene, obj, views)
+            before = edit_scene(scene, obj, "remove", today, score=score)
+            after = edit_scene(scene, obj, "remove", EditOptions(), score=score)
+            b = removal_scores(scene, before.arrays, obj, views, truth, unedited)
+            a = removal_scores(scene, after.arrays, obj, views, truth)
+            row = {"before_hole_db": b["hole_psnr_db"], "after_hole_db": a["hole_psnr_db"],
+                   "before_outside_db": b["outside_psnr_db"], "after_outside_db": a["outside_psnr_db"],
+                   "unedited_outside_db": b["unedited_outside_psnr_db"], "seconds": after.seconds,
+                   "region_pixels": a["region_pixels"], "before_count": int(before.selected.sum()),
+                   "counts": after.counts}
+            out[obj] = row
+            log(f"  {obj}: hole {row['before_hole_db']:.2f} -> {row['after_hole_db']:.2f} dB, outside "
+                f"{row['unedited_outside_db']:.3f} (unedited) / {row['before_outside_db']:.3f} / "
+                f"{row['after_outside_db']:.3f} dB, {row['seconds']:.1f} s; {after.summary()}")
+            if pictures:
+                bg = scene.ingest.attrs.get("background")
+                write_pictures(edit_folder(scene.session, "remove", obj), views, {
+                    "scene": render_scene_rgb(unedited, scene.ingest, views, bg),
+                    "removed": render_scene_rgb(before.arrays, scene.ingest, views, bg),
+                    "filled": render_scene_rgb(after.arrays, scene.ingest, views, bg), "truth": truth})
+    return out
+
+
+def run() -> list[tuple[str, float, str]]:
+    why = skip_reason()
+    if why:
+        print(f"  bench.edit: skipped: {why}", file=sys.stderr)
+        return []
+    rows = measure(log=lambda m: print(m, file=sys.stderr))
+    mean = lambda f: sum(f(r) for r in rows.values()) / len(rows)  # noqa: E731
+    figures = [
+        ("edit_hole_psnr_db", mean(lambda r: r["after_hole_db"]), "dB"),
+        ("edit_hole_psnr_gain_db", mean(lambda r: r["after_hole_db"] - r["before_hole_db"]), "dB"),
+        ("edit_outside_psnr_drop_db", mean(lambda r: r["unedited_outside_db"] - r["after_outside_db"]), "dB"),
+        ("edit_remove_s", max(r["seconds"] for r in rows.values()), "s"),
+    ]
+    for obj, r in rows.items():
+        figures += [(f"edit_{obj}_hole_before_db", r["before_hole_db"], "dB"),
+                    (f"edit_{obj}_hole_after_db", r["after_hole_db"], "dB"),
+                    (f"edit_{obj}_outside_drop_db", r["unedited_outside_db"] - r["after_outside_db"], "dB")]
+    return figures
+
+
+if __name__ == "__main__":
+    for name, value, unit in run():
+        print(f"{name:34s} {value:10.3f} {unit}")
