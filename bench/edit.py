@@ -12,6 +12,8 @@ inpaint, fine-tune). Edits are computed into a temporary cache, so every figure 
 - `edit_hole_psnr_gain_db`: mean of after minus today's removal. Target >= 6 dB.
 - `edit_outside_psnr_drop_db`: mean of (unedited scene's outside PSNR) minus (after's). Target <= 0.1 dB.
 - `edit_remove_s`: the slowest of the three removals with fine-tune, seconds. Target < 60 s.
+- `edit_hole_oracle_blur4_db`: mean revealed-region PSNR of the truth blurred by 4 px (a ceiling
+  for smooth fills: no inpainting knows the hidden texture).
 Per object, the same figures with the object's name, and the pictures (scene | today's removal |
 filled | truth per test view) in outputs/demo/edits/remove_<object>/.
 """
@@ -42,6 +44,22 @@ def skip_reason(config: Path = CONFIG) -> str | None:
     return None
 
 
+def oracle_smooth_psnr(scene, obj: str, views: list[int], truth: dict, sigma: float = 4.0) -> float:
+    """Revealed-region PSNR of the truth itself blurred by a Gaussian of `sigma` px: what a fill
+    that knew the hidden surfaces' colour but not their texture would score (a ceiling for any
+    smooth inpainting; the room's wallpaper dots and floor planks are finer than that)."""
+    import cv2
+    import numpy as np
+
+    from semantic.edit import psnr
+
+    cls = [str(c) for c in scene.ingest.strings("class_names")].index(obj)
+    R = np.stack([np.asarray(scene.ingest["labels"][v]) == cls for v in views])
+    T = np.stack([truth[v] for v in views])
+    B = np.stack([cv2.GaussianBlur(truth[v], (0, 0), sigma) for v in views])
+    return psnr(B, T, R)
+
+
 def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=print) -> dict[str, dict]:
     """object -> figures (before / after / unedited, inside / outside, seconds, counts)."""
     from apps.edit import edit_folder, edit_scene, removal_scores, render_scene_rgb, truth_without, write_pictures
@@ -62,16 +80,18 @@ def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=p
             before = edit_scene(scene, obj, "remove", today, score=score)
             after = edit_scene(scene, obj, "remove", EditOptions(), score=score)
             b = removal_scores(scene, before.arrays, obj, views, truth, unedited)
+            oracle = oracle_smooth_psnr(scene, obj, views, truth)
             a = removal_scores(scene, after.arrays, obj, views, truth)
             row = {"before_hole_db": b["hole_psnr_db"], "after_hole_db": a["hole_psnr_db"],
                    "before_outside_db": b["outside_psnr_db"], "after_outside_db": a["outside_psnr_db"],
                    "unedited_outside_db": b["unedited_outside_psnr_db"], "seconds": after.seconds,
                    "region_pixels": a["region_pixels"], "before_count": int(before.selected.sum()),
-                   "counts": after.counts}
+                   "counts": after.counts, "oracle_db": oracle}
             out[obj] = row
             log(f"  {obj}: hole {row['before_hole_db']:.2f} -> {row['after_hole_db']:.2f} dB, outside "
                 f"{row['unedited_outside_db']:.3f} (unedited) / {row['before_outside_db']:.3f} / "
-                f"{row['after_outside_db']:.3f} dB, {row['seconds']:.1f} s; {after.summary()}")
+                f"{row['after_outside_db']:.3f} dB, {row['seconds']:.1f} s; truth blurred (4 px) {oracle:.2f} dB; "
+                f"{after.summary()}")
             if pictures:
                 bg = scene.ingest.attrs.get("background")
                 write_pictures(edit_folder(scene.session, "remove", obj), views, {
@@ -93,6 +113,7 @@ def run() -> list[tuple[str, float, str]]:
         ("edit_hole_psnr_gain_db", mean(lambda r: r["after_hole_db"] - r["before_hole_db"]), "dB"),
         ("edit_outside_psnr_drop_db", mean(lambda r: r["unedited_outside_db"] - r["after_outside_db"]), "dB"),
         ("edit_remove_s", max(r["seconds"] for r in rows.values()), "s"),
+        ("edit_hole_oracle_blur4_db", mean(lambda r: r["oracle_db"]), "dB"),
     ]
     for obj, r in rows.items():
         figures += [(f"edit_{obj}_hole_before_db", r["before_hole_db"], "dB"),

@@ -308,9 +308,19 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                     z = np.take_along_axis(pd, nearest[None], 0)[0]
                     on = np.isfinite(z)
                     surface[on] = nearest[on]
+                    # a footprint pixel the remaining Gaussians draw off the surface that should be
+                    # there (a wall Gaussian hanging in front of the floor it hid) is part of the hole
+                    off = footprint & on & (np.abs(depth - z) > 0.12 * z)
+                    if off.any():
+                        hole = hole | off
+                        hole8 = hole.astype(np.uint8)
+                        d_fill = cv2.inpaint(np.where(hole, 0.0, depth).astype(np.float32), hole8,
+                                             options.inpaint_radius, cv2.INPAINT_TELEA)
                     d_fill = np.where(hole & on, z, d_fill)
-                    agree = np.abs(pd - depth[None]) < 0.03 * np.maximum(depth[None], 1e-3)
-                    known_surface = np.where(agree.any(0) & (alpha > 0.5), agree.argmax(0), -1)
+                    unbounded = plane_depths(cam, planes, np.full(3, -np.inf), np.full(3, np.inf))
+                    # rendered depth sits a few per cent in front of the surface (blending): a loose match
+                    rel = np.abs(unbounded - depth[None]) / np.maximum(depth[None], 1e-3)
+                    known_surface = np.where((rel.min(0) < 0.12) & (alpha > 0.5), rel.argmin(0), -1)
                 target = _inpaint_by_surface(cv2, target, hole, surface, known_surface, options.inpaint_radius)
                 ys, xs = np.nonzero(hole & (d_fill > 0))
                 if len(ys):

@@ -88,3 +88,19 @@ def test_bad_options():
         generate(RoomOptions(num_views=0))
     with pytest.raises(StageError, match="scene.width"):
         generate(RoomOptions(width=4))
+
+
+def test_omitting_a_class_reveals_what_stood_behind_it():
+    """The room without the sofa (ground truth of a removal): no sofa pixel, the rest of the layout
+    unchanged, and where the sofa stood the wall or floor behind it."""
+    opts = RoomOptions(width=48, height=36, num_views=48)
+    views = [16, 24]
+    full, empty = generate(opts, views=views), generate(opts, views=views, omit_classes=("sofa",))
+    sofa = CLASS_NAMES.index("sofa")
+    assert (full.labels == sofa).sum() > 20 and not (empty.labels == sofa).any()
+    kept = full.labels != sofa
+    np.testing.assert_array_equal(empty.labels[kept], full.labels[kept])
+    assert set(np.unique(empty.labels[~kept])) <= {CLASS_NAMES.index("wall"), CLASS_NAMES.index("floor")}
+    assert (empty.depth[~kept] > full.depth[~kept]).all()
+    with pytest.raises(StageError, match="omit_classes.*'couch'"):
+        generate(opts, views=[0], omit_classes=("couch",))
