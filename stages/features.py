@@ -20,9 +20,12 @@ from backends.scoring import classify
 from backends.text import check_vocabulary, checkpoint_files, make_text_encoder, prompts_for
 from backends.vlm_simulated import SimulatedVLM, feature_shape, simulate_view
 from pipeline.stage import Context, Inputs, Outputs, StageError
+from pipeline.config import between, positive, non_negative, unit, one_of
 
 VERSION = 1
 INPUTS = ("ingest",)
+# the `simulated` backend builds its features from the ground-truth labels (and only it reads them)
+READS_GROUND_TRUTH = True
 
 
 @dataclass(frozen=True)
@@ -53,6 +56,9 @@ class Params:
     """Precomputed backend: folder of per-view .npy/.npz files (sorted = ingest order); files enter the key."""
     text_embeddings: str = field(default="", metadata={"key": False})
     """Precomputed backend: [K, D] .npy of the vocabulary's embeddings; default features_dir/text_embeddings.npy."""
+    precomputed_source: str = ""
+    """Precomputed backend: what made the feature files (e.g. 'OpenSeg ViT-L/14'), as the report
+    states it; empty = the report says the config does not tell."""
     seed: int = 0
     """Seed of the simulated corruptions (each view draws from (seed, view))."""
     boundary_blur: float = 1.5
@@ -218,4 +224,18 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
                      feature_scale=scale, temperature=float(params.temperature),
                      text_encoder=encoder.name if params.backend != "precomputed" else "precomputed",
                      num_classes=len(names))
+    if params.backend == "precomputed":
+        out.attrs["precomputed_source"] = params.precomputed_source
     return out
+
+
+# Checked when the config loads (pipeline/config.py), before any stage runs.
+RANGES = {
+    "backend": one_of("simulated", "clip", "precomputed"), "text_encoder": one_of("auto", "minilm", "clip"),
+    "feature_scale": between(1, 64), "temperature": positive(), "clip_short_side": between(16),
+    "boundary_blur": non_negative(), "confusion_prob": unit(), "confusion_strength": unit(),
+    "confusion_top_k": between(1), "confusion_max_area": unit(), "min_object_px": non_negative(),
+    "missed_per_view": non_negative(), "missed_size": unit(), "missed_background_prob": unit(),
+    "lowconf_fraction": unit(), "lowconf_strength": unit(), "lowconf_class_weight": unit(),
+    "noise_std": non_negative(),
+}

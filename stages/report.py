@@ -12,7 +12,6 @@ ablation driver can regenerate the page with its table without rerunning the sta
 from __future__ import annotations
 
 import base64
-import colorsys
 import html
 import io
 from dataclasses import dataclass
@@ -21,20 +20,15 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from pipeline.stage import ArtifactView, Context, Inputs, Outputs, StageError
+from pipeline.visual import class_colour, labels_to_rgb, png_bytes
+from pipeline.config import between, non_negative
 
-VERSION = 1
-INPUTS = ("ingest", "features", "assign", "splat_rgb", "splat_semantic", "render", "evaluate")
+VERSION = 2
+INPUTS = ("ingest", "features", "assign", "splat_rgb", "autoencoder", "splat_semantic", "render", "evaluate")
+READS_GROUND_TRUTH = True  # the GT label panels beside the predictions
 
 FURNITURE = ("chair", "sofa", "couch", "table", "bed", "desk", "cabinet", "shelf", "bookshelf",
              "stool", "bench", "nightstand", "dresser", "tv-stand", "counter", "lamp")
-# tab20's colours, reordered so neighbouring class indices contrast; beyond 20, golden-ratio hues
-_BASE_PALETTE = (
-    (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
-    (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207), (174, 199, 232), (255, 187, 120),
-    (152, 223, 138), (255, 152, 150), (197, 176, 213), (196, 156, 148), (247, 182, 210), (199, 199, 199),
-    (219, 219, 141), (158, 218, 229),
-)
-UNLABELLED_RGB = (0, 0, 0)
 
 
 @dataclass(frozen=True)
@@ -52,27 +46,9 @@ class Params:
 
 # -- colours and images ---------------------------------------------------------------------------
 
-def class_colour(index: int) -> tuple[int, int, int]:
-    """The fixed colour of class `index` (RGB 0..255); black for unlabelled (< 0)."""
-    if index < 0:
-        return UNLABELLED_RGB
-    if index < len(_BASE_PALETTE):
-        return _BASE_PALETTE[index]
-    h = (index * 0.618033988749895) % 1.0
-    r, g, b = colorsys.hsv_to_rgb(h, 0.65, 0.9)
-    return int(r * 255), int(g * 255), int(b * 255)
-
-
-def palette(num_classes: int) -> np.ndarray:
-    """[C + 1, 3] u8: row c is class c, the last row unlabelled (so index -1 picks it)."""
-    return np.array([class_colour(c) for c in range(num_classes)] + [UNLABELLED_RGB], dtype=np.uint8)
-
-
 def colourise_labels(labels: np.ndarray, num_classes: int) -> np.ndarray:
-    """[H, W] class indices (-1 or out of range = unlabelled) -> [H, W, 3] u8."""
-    lab = np.asarray(labels, dtype=np.int64)
-    lab = np.where((lab >= 0) & (lab < num_classes), lab, -1)
-    return palette(num_classes)[lab]
+    """[H, W] class indices (-1 or out of range = unlabelled) -> [H, W, 3] u8 (pipeline.visual's palette)."""
+    return labels_to_rgb(labels, num_classes)
 
 
 def colourise_scalar(values: np.ndarray) -> tuple[np.ndarray, float, float]:
@@ -106,15 +82,7 @@ def resize_to(image: np.ndarray, shape: tuple[int, int], nearest: bool) -> np.nd
 
 def png_data_uri(rgb: np.ndarray) -> str:
     """An [H, W, 3] (or [H, W]) u8 image as a data: URI of a PNG."""
-    import cv2
-
-    img = np.ascontiguousarray(np.asarray(rgb, dtype=np.uint8))
-    if img.ndim == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-    ok, buf = cv2.imencode(".png", img)
-    if not ok:
-        raise StageError("report: PNG encoding failed")
-    return "data:image/png;base64," + base64.b64encode(buf.tobytes()).decode("ascii")
+    return "data:image/png;base64," + base64.b64encode(png_bytes(rgb)).decode("ascii")
 
 
 def figure_data_uri(fig) -> str:
@@ -196,8 +164,14 @@ def simulated_notice(features: ArtifactView | None) -> str:
             "numbers below measure is how well the method (CRR, the 3D latent space, the semantic "
             "Gaussians) repairs those corruptions and carries labels to unseen views — <em>not</em> how "
             "well OpenSeg, LSeg or CLIP would segment these images.</div>")
-    return (f'<div class="notice">2D features from the <code>{esc(backend)}</code> backend '
-            "(a real model; not simulated).</div>")
+    if backend == "precomputed":
+        source = str(features.attrs.get("precomputed_source") or "")
+        said = (f"made by <strong>{esc(source)}</strong>, as the config states (<code>features.precomputed_source</code>)"
+                if source else "made by a model the config does not name (set <code>features.precomputed_source</code>); "
+                               "this page cannot tell whether they came from a real VLM or were simulated elsewhere")
+        return f'<div class="notice">2D features read from precomputed files, {said}.</div>'
+    return (f'<div class="notice">2D features from the <code>{esc(backend)}</code> backend: a model '
+            "ran on these images (not simulated).</div>")
 
 
 def metrics_section(evaluate: ArtifactView | None) -> str:
@@ -395,25 +369,23 @@ def curves_section(inputs: Mapping[str, ArtifactView]) -> str:
     return img_tag(uri, "training curves")
 
 
-def timings_section(inputs: Mapping[str, ArtifactView], stage_actions: Mapping[str, str] | None) -> str:
-    try:
-        from stages import ORDER
-    except ImportError:
-        ORDER = ()
-    names = sorted(inputs, key=lambda n: (ORDER.index(n) if n in ORDER else len(ORDER), n))
+def timings_section(inputs: Mapping[str, ArtifactView]) -> str:
+    """Recorded duration and peak memory of every upstream artifact (their provenance, in graph
+    order), not of this run: the page is keyed by its inputs, and a cached stage costs nothing."""
+    if hasattr(inputs, "provenance"):
+        provenance = inputs.provenance()
+    else:
+        provenance = {n: a.attrs for n, a in inputs.items()}
     rows, total = [], 0.0
-    for name in names:
-        a = inputs[name].attrs
+    for name, a in provenance.items():
         d = a.get("duration_s")
         total += float(d or 0.0)
-        action = (stage_actions or {}).get(name) or ("cached" if a.get("cached") is True else
-                                                     "ran" if a.get("cached") is False else "—")
-        rows.append([name, "—" if d is None else f"{float(d):.2f}", action,
+        rows.append([name, "—" if d is None else f"{float(d):.2f}",
                      "—" if a.get("peak_rss_gb") is None else f"{float(a['peak_rss_gb']):.2f}"])
-    rows.append(["total", f"{total:.2f}", "", ""])
-    return (table(["stage", "seconds (when it ran)", "this run", "peak memory GB"], rows)
+    rows.append(["total", f"{total:.2f}", ""])
+    return (table(["stage", "seconds (when its artifact was made)", "peak memory GB"], rows)
             + "<p>Seconds are the recorded duration of the run that produced each artifact; a cached stage "
-              "cost nothing this time.</p>")
+              "cost nothing on a later run.</p>")
 
 
 CSS = """
@@ -444,12 +416,10 @@ window.addEventListener('load', function () {
 
 
 def build_report(inputs: Mapping[str, ArtifactView], params: Params = Params(),
-                 ablation_markdown: str | None = None, stage_actions: Mapping[str, str] | None = None,
-                 scene: str = "") -> str:
+                 ablation_markdown: str | None = None, scene: str = "") -> str:
     """The whole report page as HTML text, from the artifacts (any subset of INPUTS).
 
     ablation_markdown: the ablation table (markdown) to include, when the ablation driver has one.
-    stage_actions: stage name -> "cached" or "ran" for the run that produced the page.
     """
     ingest = inputs.get("ingest")
     scene = scene or (ingest.attrs.get("scene", "") if ingest is not None else "")
@@ -467,7 +437,7 @@ def build_report(inputs: Mapping[str, ArtifactView], params: Params = Params(),
         "<h2>Per-class IoU (test views)</h2>", class_iou_section(inputs.get("evaluate")),
         "<h2>CRR on train views: raw VLM labels | CRR labels | GT</h2>", train_view_section(inputs, params),
         '<h2>Training curves</h2><div class="curves">', curves_section(inputs), "</div>",
-        "<h2>Stage timings</h2>", timings_section(inputs, stage_actions),
+        "<h2>Stage timings</h2>", timings_section(inputs),
     ]
     if ablation_markdown:
         sections += ["<h2>Ablation</h2>", markdown_table_to_html(ablation_markdown)]
@@ -480,7 +450,10 @@ def build_report(inputs: Mapping[str, ArtifactView], params: Params = Params(),
 def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     if params.max_test_views < 1 or params.train_views_shown < 0 or params.panel_width < 16:
         raise StageError("report: expected max_test_views >= 1, train_views_shown >= 0, panel_width >= 16")
-    actions = getattr(ctx, "stage_actions", None)
     out = Outputs()
-    out.files["report.html"] = build_report(inputs, params, stage_actions=actions, scene=ctx.scene).encode("utf-8")
+    out.files["report.html"] = build_report(inputs, params, scene=ctx.scene).encode("utf-8")
     return out
+
+
+# Checked when the config loads (pipeline/config.py), before any stage runs.
+RANGES = {"max_test_views": between(1), "train_views_shown": non_negative(), "panel_width": between(16)}
