@@ -28,7 +28,7 @@ from apps.query import GEOMETRY, LoadedScene, load_scene, slug
 EDIT_VERSION = 1
 EDIT_STAGE = "edit"  # the folder of edit artifacts in the cache, beside the stages'
 OPS = ("remove", "recolor")
-# first-party modules an edit runs: their source is part of the key, as a stage's is
+# first-party modules an edit runs, when the session has no code index: their source is part of the key
 EDIT_SOURCES = ("apps/edit.py", "semantic/edit.py", "semantic/field.py", "semantic/query.py",
                 "gaussians/train.py", "gaussians/model.py", "gaussians/densify.py", "gaussians/losses.py")
 EDIT_INPUTS = ("ingest", "splat_rgb", "splat_semantic", "autoencoder", "features", "assign")
@@ -83,8 +83,12 @@ def _edit_key(scene: LoadedScene, text: str, op: str, options, color) -> str | N
         return None
     from pipeline.keys import canonical_json, file_source_hash, sha256_text, stage_key
 
-    root = Path(__file__).resolve().parent.parent
-    source = sha256_text(canonical_json([file_source_hash(root / p) for p in EDIT_SOURCES]))
+    graph = getattr(scene.session, "graph", None)
+    if graph is not None and hasattr(graph, "code_index"):  # every first-party file an edit runs, as for a stage
+        source = graph.code_index().closure(__name__).code
+    else:
+        root = Path(__file__).resolve().parent.parent
+        source = sha256_text(canonical_json([file_source_hash(root / p) for p in EDIT_SOURCES]))
     inputs = {s: plan[s].key for s in EDIT_INPUTS if s in plan}
     inputs["edits"] = canonical_json([e[2] for e in scene.edits])
     params = {"op": op, "text": text, "color": list(color) if color is not None else None,
