@@ -322,7 +322,10 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                     rel = np.abs(unbounded - depth[None]) / np.maximum(depth[None], 1e-3)
                     known_surface = np.where((rel.min(0) < 0.12) & (alpha > 0.5), rel.argmin(0), -1)
                 target = _inpaint_by_surface(cv2, target, hole, surface, known_surface, options.inpaint_radius)
-                ys, xs = np.nonzero(hole & (d_fill > 0))
+                # seeds only on a surface found around the object (a depth inpainted across the hole
+                # puts them in mid-air, where other views see them outside it)
+                seedable = hole & (d_fill > 0) & ((surface >= 0) if planes else True)
+                ys, xs = np.nonzero(seedable)
                 if len(ys):
                     pick = rng.choice(len(ys), size=min(per_view, len(ys)), replace=False)
                     new_pts.append(_lift(cam, ys[pick].astype(np.float64), xs[pick].astype(np.float64),
