@@ -7,6 +7,14 @@ from one fixed point light under the ceiling plus ambient, with ray-cast shadows
 view-independent. Depth is the exact z-depth of the pixel-centre ray; labels are the class of the
 part hit by it.
 
+With `layout: family` the seed also varies the room's size, which furniture it holds (and how
+many chairs and plants), each piece's size, the mirroring of the plan, the surface patterns and the
+camera path (`FamilyPlan`); `layout: fixed` (the default, the demo) is the one room above, where the
+seed only jitters positions and colours. `SPLITS` divides the family's seeds once into validation
+scenes (the only ones any default may be chosen on) and test scenes (reported, never tuned on).
+`novel_views` > 0 renders that many extra views on a second, held-out camera path (higher, tighter,
+looking elsewhere) after the main path's views.
+
 World frame: z up, metres, floor at z = 0, the room centred on the origin.
 """
 
@@ -31,6 +39,24 @@ ROOM_HEIGHT = 2.6
 LIGHT_POS = np.array([0.3, -0.2, 2.0])
 
 
+SPLITS = {"validation": tuple(range(100, 112)), "test": tuple(range(1, 13))}
+"""Seeds of `layout: family` scenes, split once: defaults may be chosen on validation scenes only;
+test scenes are reported and never tuned on. The demo (`layout: fixed`, seed 0) counts as a test
+scene too."""
+
+LAYOUTS = ("fixed", "family")
+
+
+def split_of(seed: int, layout: str = "family") -> str:
+    """'validation', 'test' or 'unsplit' for a scene seed."""
+    if layout == "fixed":
+        return "test" if seed == 0 else "unsplit"
+    for name, seeds in SPLITS.items():
+        if seed in seeds:
+            return name
+    return "unsplit"
+
+
 @dataclass(frozen=True)
 class RoomOptions:
     seed: int = 0
@@ -40,6 +66,49 @@ class RoomOptions:
     fov_deg: float = 75.0
     ceiling: bool = True
     supersample: int = 2
+    layout: str = "fixed"
+    novel_views: int = 0
+
+
+@dataclass(frozen=True)
+class FamilyPlan:
+    """What `layout: family` draws from the seed (identity for `layout: fixed`)."""
+
+    scale_x: float = 1.0
+    scale_y: float = 1.0
+    mirror_x: bool = False
+    mirror_y: bool = False
+    include: tuple[str, ...] = ("bed", "sofa", "table", "shelf", "cabinet", "lamp", "plants")
+    chairs: int = 2
+    plants: int = 2
+    piece_scale: tuple[float, ...] = ()  # per included piece, in build order
+    tint: float = 1.0
+    swap_patterns: bool = False
+    cam_radius: float = 1.0
+    cam_height: float = 1.4
+    cam_target: float = 0.6
+    cam_direction: int = 1
+
+    @staticmethod
+    def draw(seed: int, layout: str) -> "FamilyPlan":
+        if layout not in LAYOUTS:
+            raise StageError(f"scene.layout: expected one of {LAYOUTS}, got {layout!r}")
+        if layout == "fixed":
+            return FamilyPlan()
+        rng = np.random.default_rng([int(seed), 31337])
+        optional = ["bed", "sofa", "shelf", "cabinet", "lamp", "plants"]
+        keep = [n for n in optional if rng.random() < 0.75]
+        while len(keep) < 3:  # at least three of the wall pieces
+            extra = [n for n in optional if n not in keep]
+            keep.append(extra[int(rng.integers(len(extra)))])
+        include = tuple(["table"] + keep)
+        return FamilyPlan(
+            scale_x=float(rng.uniform(0.88, 1.12)), scale_y=float(rng.uniform(0.88, 1.12)),
+            mirror_x=bool(rng.random() < 0.5), mirror_y=bool(rng.random() < 0.5), include=include,
+            chairs=int(rng.integers(1, 5)), plants=int(rng.integers(1, 4)),
+            piece_scale=tuple(float(x) for x in rng.uniform(0.8, 1.2, 16)), tint=float(rng.uniform(1.5, 3.0)),
+            swap_patterns=True, cam_radius=float(rng.uniform(0.85, 1.05)), cam_height=float(rng.uniform(1.2, 1.6)),
+            cam_target=float(rng.uniform(0.4, 0.8)), cam_direction=int(rng.choice([-1, 1])))
 
 
 @dataclass
@@ -54,12 +123,19 @@ class Part:
     seed: int
 
 
+SWAPPABLE = ("wood", "paint", "fabric", "metal")
+
+
 class _Builder:
-    def __init__(self, rng: np.random.Generator):
+    def __init__(self, rng: np.random.Generator, plan: "FamilyPlan | None" = None):
         self.rng = rng
+        self.plan = plan or FamilyPlan()
         self.parts: list[Part] = []
+        self.prng = np.random.default_rng(int(rng.integers(1 << 30))) if self.plan.swap_patterns else None
 
     def _add(self, mesh: "o3d.geometry.TriangleMesh", cls: str, color, pattern: str) -> None:
+        if self.prng is not None and pattern in SWAPPABLE and self.prng.random() < 0.3:
+            pattern = SWAPPABLE[int(self.prng.integers(len(SWAPPABLE)))]
         self.parts.append(Part(np.asarray(mesh.vertices, np.float32), np.asarray(mesh.triangles, np.uint32),
                                CLASS_NAMES.index(cls), np.clip(np.asarray(color, np.float64), 0, 1), pattern,
                                int(self.rng.integers(1 << 30))))
@@ -88,14 +164,37 @@ class _Builder:
         return float(self.rng.uniform(-scale, scale))
 
     def tint(self, rgb, amount: float = 0.08) -> np.ndarray:
+        amount = amount * self.plan.tint
         return np.clip(np.asarray(rgb, float) + self.rng.uniform(-amount, amount, 3), 0.03, 0.97)
 
+    def piece(self, start: int, index: int, X: float, Y: float) -> None:
+        """Scale the parts from `start` on about their footprint's centre (family), kept inside the room."""
+        if not self.plan.piece_scale or start >= len(self.parts):
+            return
+        f = self.plan.piece_scale[index % len(self.plan.piece_scale)]
+        group = self.parts[start:]
+        allv = np.concatenate([p.vertices for p in group])
+        c = np.array([(allv[:, 0].min() + allv[:, 0].max()) / 2, (allv[:, 1].min() + allv[:, 1].max()) / 2, 0.0])
+        scale = np.array([f, f, 0.5 + 0.5 * f])
+        lo = (allv - c) * scale + c
+        shift = np.zeros(3)
+        for ax, half in ((0, X - 0.02), (1, Y - 0.02)):
+            if lo[:, ax].min() < -half:
+                shift[ax] = -half - lo[:, ax].min()
+            elif lo[:, ax].max() > half:
+                shift[ax] = half - lo[:, ax].max()
+        for p in group:
+            p.vertices = (((p.vertices - c) * scale + c) + shift).astype(np.float32)
 
-def build_room(seed: int = 0, ceiling: bool = True) -> list[Part]:
+
+def build_room(seed: int = 0, ceiling: bool = True, layout: str = "fixed") -> list[Part]:
     """The room's primitives, laid out so a camera circling the centre never enters an object."""
+    plan = FamilyPlan.draw(seed, layout)
     rng = np.random.default_rng(seed)
-    b = _Builder(rng)
-    X, Y, H, T = ROOM_HALF_X, ROOM_HALF_Y, ROOM_HEIGHT, 0.1
+    b = _Builder(rng, plan)
+    X, Y, H, T = ROOM_HALF_X * plan.scale_x, ROOM_HALF_Y * plan.scale_y, ROOM_HEIGHT, 0.1
+    inc = set(plan.include)
+    piece = iter(range(100))
 
     b.box((-X - T, -Y - T, -T), (X + T, Y + T, 0), "floor", b.tint((0.62, 0.42, 0.25)), "wood")
     wall = b.tint((0.80, 0.76, 0.66), 0.06)
@@ -105,92 +204,120 @@ def build_room(seed: int = 0, ceiling: bool = True) -> list[Part]:
     b.box((-X, Y, 0), (X, Y + T, H), "wall", b.tint(wall, 0.04), "wallpaper")
 
     # bed in the (+x, +y) corner, head against the +y wall
-    bx0, bx1 = 1.95 + b.jitter(0.05), 3.4
-    by0, by1 = 0.95 + b.jitter(0.05), Y - 0.03
-    wood = b.tint((0.45, 0.28, 0.16))
-    b.box((bx0, by0, 0), (bx1, by1, 0.32), "bed", wood, "wood")
-    b.box((bx0 + 0.04, by0 + 0.04, 0.32), (bx1 - 0.04, by1 - 0.1, 0.54), "bed", b.tint((0.35, 0.45, 0.75)), "fabric")
-    b.box((bx0, by1 - 0.1, 0), (bx1, by1, 1.05), "bed", wood, "wood")
-    b.box((bx0 + 0.15, by1 - 0.55, 0.54), (bx1 - 0.15, by1 - 0.15, 0.68), "bed", b.tint((0.92, 0.9, 0.85)), "fabric")
+    if 'bed' in inc:
+        start = len(b.parts)
+        bx0, bx1 = 1.95 + b.jitter(0.05), 3.4
+        by0, by1 = 0.95 + b.jitter(0.05), Y - 0.03
+        wood = b.tint((0.45, 0.28, 0.16))
+        b.box((bx0, by0, 0), (bx1, by1, 0.32), "bed", wood, "wood")
+        b.box((bx0 + 0.04, by0 + 0.04, 0.32), (bx1 - 0.04, by1 - 0.1, 0.54), "bed", b.tint((0.35, 0.45, 0.75)), "fabric")
+        b.box((bx0, by1 - 0.1, 0), (bx1, by1, 1.05), "bed", wood, "wood")
+        b.box((bx0 + 0.15, by1 - 0.55, 0.54), (bx1 - 0.15, by1 - 0.15, 0.68), "bed", b.tint((0.92, 0.9, 0.85)), "fabric")
+        b.piece(start, next(piece), X, Y)
 
     # sofa against the -x wall
-    sy = 0.2 + b.jitter(0.15)
-    red = b.tint((0.72, 0.18, 0.16))
-    b.box((-X + 0.05, sy - 1.0, 0), (-X + 0.95, sy + 1.0, 0.42), "sofa", red, "fabric")
-    b.box((-X + 0.05, sy - 1.0, 0.42), (-X + 0.3, sy + 1.0, 0.92), "sofa", red, "fabric")
-    for y0 in (sy - 1.0, sy + 0.8):
-        b.box((-X + 0.05, y0, 0.42), (-X + 0.95, y0 + 0.2, 0.65), "sofa", b.tint(red, 0.04), "fabric")
-    for y0 in (sy - 0.78, sy + 0.02):
-        b.box((-X + 0.32, y0, 0.42), (-X + 0.92, y0 + 0.76, 0.5), "sofa", b.tint((0.8, 0.5, 0.2)), "fabric")
+    if 'sofa' in inc:
+        start = len(b.parts)
+        sy = 0.2 + b.jitter(0.15)
+        red = b.tint((0.72, 0.18, 0.16))
+        b.box((-X + 0.05, sy - 1.0, 0), (-X + 0.95, sy + 1.0, 0.42), "sofa", red, "fabric")
+        b.box((-X + 0.05, sy - 1.0, 0.42), (-X + 0.3, sy + 1.0, 0.92), "sofa", red, "fabric")
+        for y0 in (sy - 1.0, sy + 0.8):
+            b.box((-X + 0.05, y0, 0.42), (-X + 0.95, y0 + 0.2, 0.65), "sofa", b.tint(red, 0.04), "fabric")
+        for y0 in (sy - 0.78, sy + 0.02):
+            b.box((-X + 0.32, y0, 0.42), (-X + 0.92, y0 + 0.76, 0.5), "sofa", b.tint((0.8, 0.5, 0.2)), "fabric")
+        b.piece(start, next(piece), X, Y)
 
     # table in the middle with two chairs
-    tx, ty = b.jitter(0.1), b.jitter(0.1)
-    tw, td = 0.6 + b.jitter(0.05), 0.4 + b.jitter(0.03)
-    top = b.tint((0.55, 0.35, 0.2))
-    b.box((tx - tw, ty - td, 0.72), (tx + tw, ty + td, 0.77), "table", top, "wood")
-    for sx_, sy_ in ((-1, -1), (-1, 1), (1, -1), (1, 1)):
-        b.cylinder((tx + sx_ * (tw - 0.07), ty + sy_ * (td - 0.07)), 0.0, 0.72, 0.035, "table", b.tint(top, 0.03), "wood")
-    chair_colors = (b.tint((0.25, 0.6, 0.3)), b.tint((0.9, 0.75, 0.2)))
-    for side, color in zip((-1, 1), chair_colors):
-        cy = ty + side * (td + 0.35)
-        cx = tx + b.jitter(0.2)
-        b.box((cx - 0.22, cy - 0.22, 0.43), (cx + 0.22, cy + 0.22, 0.48), "chair", color, "paint")
-        for lx, ly in ((-1, -1), (-1, 1), (1, -1), (1, 1)):
-            b.box((cx + lx * 0.19 - 0.025, cy + ly * 0.19 - 0.025, 0), (cx + lx * 0.19 + 0.025, cy + ly * 0.19 + 0.025, 0.43),
-                  "chair", b.tint(color, 0.04), "paint")
-        by = cy + side * 0.19
-        b.box((cx - 0.22, by - 0.03, 0.48), (cx + 0.22, by + 0.03, 0.95), "chair", color, "paint")
+    if 'table' in inc:
+        start = len(b.parts)
+        tx, ty = b.jitter(0.1), b.jitter(0.1)
+        tw, td = 0.6 + b.jitter(0.05), 0.4 + b.jitter(0.03)
+        top = b.tint((0.55, 0.35, 0.2))
+        b.box((tx - tw, ty - td, 0.72), (tx + tw, ty + td, 0.77), "table", top, "wood")
+        for sx_, sy_ in ((-1, -1), (-1, 1), (1, -1), (1, 1)):
+            b.cylinder((tx + sx_ * (tw - 0.07), ty + sy_ * (td - 0.07)), 0.0, 0.72, 0.035, "table", b.tint(top, 0.03), "wood")
+        chair_colors = (b.tint((0.25, 0.6, 0.3)), b.tint((0.9, 0.75, 0.2)))
+        shifts = (0.0, 0.0) if plan.chairs <= 2 else (-0.3, -0.3, 0.3, 0.3)
+        for side, color, shift in zip((-1, 1, -1, 1)[:max(plan.chairs, 1)], chair_colors * 2, shifts):
+            cy = ty + side * (td + 0.35)
+            cx = tx + shift + b.jitter(0.2 if plan.chairs <= 2 else 0.05)
+            b.box((cx - 0.22, cy - 0.22, 0.43), (cx + 0.22, cy + 0.22, 0.48), "chair", color, "paint")
+            for lx, ly in ((-1, -1), (-1, 1), (1, -1), (1, 1)):
+                b.box((cx + lx * 0.19 - 0.025, cy + ly * 0.19 - 0.025, 0), (cx + lx * 0.19 + 0.025, cy + ly * 0.19 + 0.025, 0.43),
+                      "chair", b.tint(color, 0.04), "paint")
+            by = cy + side * 0.19
+            b.box((cx - 0.22, by - 0.03, 0.48), (cx + 0.22, by + 0.03, 0.95), "chair", color, "paint")
+        b.piece(start, next(piece), X, Y)
 
     # bookshelf against the -y wall, with books
-    shx0 = -2.9 + b.jitter(0.1)
-    shx1, shd, shh = shx0 + 1.2, 0.38, 1.9
-    sw = b.tint((0.35, 0.22, 0.12))
-    b.box((shx0, -Y, 0), (shx0 + 0.04, -Y + shd, shh), "shelf", sw, "wood")
-    b.box((shx1 - 0.04, -Y, 0), (shx1, -Y + shd, shh), "shelf", sw, "wood")
-    b.box((shx0, -Y, 0), (shx1, -Y + 0.02, shh), "shelf", b.tint(sw, 0.03), "wood")
-    levels = np.linspace(0.05, shh - 0.03, 5)
-    for z in levels:
-        b.box((shx0, -Y, z - 0.03), (shx1, -Y + shd, z), "shelf", sw, "wood")
-    for z0, z1 in zip(levels[:-1], levels[1:]):
-        x = shx0 + 0.06
-        while x < shx1 - 0.12:
-            w = float(rng.uniform(0.03, 0.08))
-            h = float(rng.uniform(0.55, 0.9)) * (z1 - z0 - 0.03)
-            b.box((x, -Y + 0.04, z0), (x + w, -Y + shd - 0.04 - float(rng.uniform(0, 0.08)), z0 + h), "shelf",
-                  rng.uniform(0.1, 0.9, 3), "paint")
-            x += w + float(rng.uniform(0.0, 0.03))
+    if 'shelf' in inc:
+        start = len(b.parts)
+        shx0 = -2.9 + b.jitter(0.1)
+        shx1, shd, shh = shx0 + 1.2, 0.38, 1.9
+        sw = b.tint((0.35, 0.22, 0.12))
+        b.box((shx0, -Y, 0), (shx0 + 0.04, -Y + shd, shh), "shelf", sw, "wood")
+        b.box((shx1 - 0.04, -Y, 0), (shx1, -Y + shd, shh), "shelf", sw, "wood")
+        b.box((shx0, -Y, 0), (shx1, -Y + 0.02, shh), "shelf", b.tint(sw, 0.03), "wood")
+        levels = np.linspace(0.05, shh - 0.03, 5)
+        for z in levels:
+            b.box((shx0, -Y, z - 0.03), (shx1, -Y + shd, z), "shelf", sw, "wood")
+        for z0, z1 in zip(levels[:-1], levels[1:]):
+            x = shx0 + 0.06
+            while x < shx1 - 0.12:
+                w = float(rng.uniform(0.03, 0.08))
+                h = float(rng.uniform(0.55, 0.9)) * (z1 - z0 - 0.03)
+                b.box((x, -Y + 0.04, z0), (x + w, -Y + shd - 0.04 - float(rng.uniform(0, 0.08)), z0 + h), "shelf",
+                      rng.uniform(0.1, 0.9, 3), "paint")
+                x += w + float(rng.uniform(0.0, 0.03))
+        b.piece(start, next(piece), X, Y)
 
     # cabinet with drawers against the +x wall, a television on it
-    cy0 = -2.1 + b.jitter(0.1)
-    cy1 = cy0 + 1.3
-    cab = b.tint((0.85, 0.85, 0.82))
-    b.box((X - 0.5, cy0, 0), (X - 0.02, cy1, 0.85), "cabinet", cab, "paint")
-    for z0 in (0.08, 0.34, 0.6):
-        for y0, y1 in ((cy0 + 0.05, (cy0 + cy1) / 2 - 0.02), ((cy0 + cy1) / 2 + 0.02, cy1 - 0.05)):
-            b.box((X - 0.53, y0, z0), (X - 0.5, y1, z0 + 0.22), "cabinet", b.tint((0.3, 0.45, 0.6)), "paint")
-            b.box((X - 0.56, (y0 + y1) / 2 - 0.08, z0 + 0.09), (X - 0.53, (y0 + y1) / 2 + 0.08, z0 + 0.13), "cabinet",
-                  (0.75, 0.65, 0.3), "metal")
-    tvy = (cy0 + cy1) / 2
-    b.box((X - 0.3, tvy - 0.15, 0.85), (X - 0.15, tvy + 0.15, 0.9), "television", (0.12, 0.12, 0.14), "metal")
-    b.box((X - 0.25, tvy - 0.03, 0.9), (X - 0.2, tvy + 0.03, 1.05), "television", (0.12, 0.12, 0.14), "metal")
-    b.box((X - 0.3, tvy - 0.55, 1.05), (X - 0.24, tvy + 0.55, 1.68), "television", (0.1, 0.1, 0.12), "screen")
+    if 'cabinet' in inc:
+        start = len(b.parts)
+        cy0 = -2.1 + b.jitter(0.1)
+        cy1 = cy0 + 1.3
+        cab = b.tint((0.85, 0.85, 0.82))
+        b.box((X - 0.5, cy0, 0), (X - 0.02, cy1, 0.85), "cabinet", cab, "paint")
+        for z0 in (0.08, 0.34, 0.6):
+            for y0, y1 in ((cy0 + 0.05, (cy0 + cy1) / 2 - 0.02), ((cy0 + cy1) / 2 + 0.02, cy1 - 0.05)):
+                b.box((X - 0.53, y0, z0), (X - 0.5, y1, z0 + 0.22), "cabinet", b.tint((0.3, 0.45, 0.6)), "paint")
+                b.box((X - 0.56, (y0 + y1) / 2 - 0.08, z0 + 0.09), (X - 0.53, (y0 + y1) / 2 + 0.08, z0 + 0.13), "cabinet",
+                      (0.75, 0.65, 0.3), "metal")
+        tvy = (cy0 + cy1) / 2
+        b.box((X - 0.3, tvy - 0.15, 0.85), (X - 0.15, tvy + 0.15, 0.9), "television", (0.12, 0.12, 0.14), "metal")
+        b.box((X - 0.25, tvy - 0.03, 0.9), (X - 0.2, tvy + 0.03, 1.05), "television", (0.12, 0.12, 0.14), "metal")
+        b.box((X - 0.3, tvy - 0.55, 1.05), (X - 0.24, tvy + 0.55, 1.68), "television", (0.1, 0.1, 0.12), "screen")
+        b.piece(start, next(piece), X, Y)
 
     # floor lamp in the (-x, +y) corner
-    lx, ly = -X + 0.45 + b.jitter(0.05), Y - 0.45 + b.jitter(0.05)
-    metal = b.tint((0.2, 0.2, 0.22), 0.03)
-    b.cylinder((lx, ly), 0.0, 0.04, 0.2, "lamp", metal, "metal")
-    b.cylinder((lx, ly), 0.04, 1.45, 0.025, "lamp", metal, "metal")
-    b.cylinder((lx, ly), 1.4, 1.75, 0.24, "lamp", b.tint((0.95, 0.85, 0.55)), "fabric")
+    if 'lamp' in inc:
+        start = len(b.parts)
+        lx, ly = -X + 0.45 + b.jitter(0.05), Y - 0.45 + b.jitter(0.05)
+        metal = b.tint((0.2, 0.2, 0.22), 0.03)
+        b.cylinder((lx, ly), 0.0, 0.04, 0.2, "lamp", metal, "metal")
+        b.cylinder((lx, ly), 0.04, 1.45, 0.025, "lamp", metal, "metal")
+        b.cylinder((lx, ly), 1.4, 1.75, 0.24, "lamp", b.tint((0.95, 0.85, 0.55)), "fabric")
+        b.piece(start, next(piece), X, Y)
 
     # plants: one in the (+x, -y) corner, one against the +y wall
-    for px, py in ((X - 0.45, -Y + 0.45), (-0.9 + b.jitter(0.2), Y - 0.4)):
-        b.cylinder((px, py), 0.0, 0.42, 0.2, "plant", b.tint((0.7, 0.35, 0.2)), "paint")
-        for _ in range(7):
-            off = rng.normal(0, 0.13, 3)
-            b.sphere((px + off[0], py + off[1], 0.78 + abs(off[2]) * 2.0), float(rng.uniform(0.14, 0.22)), "plant",
-                     b.tint((0.18, 0.5, 0.18), 0.07), "leaf")
+    if 'plants' in inc:
+        start = len(b.parts)
+        spots = ((X - 0.45, -Y + 0.45), (-0.9 + b.jitter(0.2), Y - 0.4), (0.9, -Y + 0.4))
+        for px, py in spots[:plan.plants]:
+            b.cylinder((px, py), 0.0, 0.42, 0.2, "plant", b.tint((0.7, 0.35, 0.2)), "paint")
+            for _ in range(7):
+                off = rng.normal(0, 0.13, 3)
+                b.sphere((px + off[0], py + off[1], 0.78 + abs(off[2]) * 2.0), float(rng.uniform(0.14, 0.22)), "plant",
+                         b.tint((0.18, 0.5, 0.18), 0.07), "leaf")
+        b.piece(start, next(piece), X, Y)
+
     if ceiling:  # last, so the flag leaves the rest of the layout unchanged
         b.box((-X - T, -Y - T, H), (X + T, Y + T, H + T), "ceiling", b.tint((0.93, 0.93, 0.90), 0.03), "plaster")
+    if plan.mirror_x or plan.mirror_y:
+        flip = np.array([-1.0 if plan.mirror_x else 1.0, -1.0 if plan.mirror_y else 1.0, 1.0], np.float32)
+        for part in b.parts:
+            part.vertices = part.vertices * flip
     return b.parts
 
 
@@ -310,16 +437,22 @@ def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
     return c2w
 
 
-def camera_path(num_views: int, seed: int = 0) -> np.ndarray:
+def camera_path(num_views: int, seed: int = 0, layout: str = "fixed", novel: bool = False) -> np.ndarray:
     """c2w [N, 4, 4]: cameras on an ellipse inside the free floor space, each looking across the
-    room past its centre, so every view holds the far wall's furniture."""
-    rng = np.random.default_rng(seed + 7919)
+    room past its centre, so every view holds the far wall's furniture. `novel`: the held-out path
+    (0.3 m higher, 0.75 of the radius, its own phase and gaze), for novel views off the training one."""
+    plan = FamilyPlan.draw(seed, layout)
+    rng = np.random.default_rng(seed + 7919 + (104729 if novel else 0))
     phase = float(rng.uniform(0, 2 * np.pi))
+    r = plan.cam_radius * (0.75 if novel else 1.0)
+    sx, sy = r * plan.scale_x, r * plan.scale_y
+    height = plan.cam_height + (0.3 if novel else 0.0)
+    gaze = plan.cam_target * (0.5 if novel else 1.0)
     out = np.zeros((num_views, 4, 4))
     for i in range(num_views):
-        theta = phase + 2 * np.pi * i / num_views
-        eye = np.array([1.7 * np.cos(theta), 1.35 * np.sin(theta), 1.4 + 0.12 * np.sin(2 * theta + 1.0)])
-        target = np.array([-0.6 * eye[0], -0.6 * eye[1], 0.85]) + rng.normal(0, 0.15, 3)
+        theta = phase + plan.cam_direction * 2 * np.pi * i / num_views
+        eye = np.array([1.7 * sx * np.cos(theta), 1.35 * sy * np.sin(theta), height + 0.12 * np.sin(2 * theta + 1.0)])
+        target = np.array([-gaze * eye[0], -gaze * eye[1], 0.85]) + rng.normal(0, 0.15, 3)
         out[i] = look_at(eye, target)
     return out
 
@@ -420,13 +553,19 @@ def generate(options: RoomOptions, progress: Callable[..., Iterable] = no_progre
         raise StageError(f"scene.num_views: expected at least 1 view, got {options.num_views}")
     if not 10.0 <= options.fov_deg <= 150.0:
         raise StageError(f"scene.fov_deg: expected a horizontal field of view in [10, 150] degrees, got {options.fov_deg}")
-    views = list(range(options.num_views)) if views is None else [int(v) for v in views]
-    parts = build_room(options.seed, options.ceiling)
+    if options.novel_views < 0:
+        raise StageError(f"scene.novel_views: expected 0 or a positive count, got {options.novel_views}")
+    total = options.num_views + options.novel_views
+    views = list(range(total)) if views is None else [int(v) for v in views]
+    parts = build_room(options.seed, options.ceiling, options.layout)
     scene = _scene(parts)
     w, h = options.width, options.height
     fx = (w / 2) / np.tan(np.radians(options.fov_deg) / 2)
     K = intrinsics(fx, fx, (w - 1) / 2, (h - 1) / 2)
-    c2w = camera_path(options.num_views, options.seed)[views]
+    paths = [camera_path(options.num_views, options.seed, options.layout)]
+    if options.novel_views:
+        paths.append(camera_path(options.novel_views, options.seed, options.layout, novel=True))
+    c2w = np.concatenate(paths)[views]
     images, depths, labels = [], [], []
     for i in progress(range(len(views)), total=len(views), desc="render room", unit="view"):
         img, dep, lab = render_view(scene, parts, K, c2w[i], w, h, options.supersample)
@@ -435,4 +574,5 @@ def generate(options: RoomOptions, progress: Callable[..., Iterable] = no_progre
         labels.append(lab)
     return Scene(images=np.stack(images), K=np.repeat(K[None], len(views), 0), c2w=c2w,
                  depth=np.stack(depths), labels=np.stack(labels), class_names=list(CLASS_NAMES),
-                 frame_names=[f"view{v:03d}" for v in views])
+                 frame_names=[f"view{v:03d}" if v < options.num_views else f"novel{v - options.num_views:03d}"
+                              for v in views])

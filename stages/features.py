@@ -81,6 +81,50 @@ class Params:
     """Simulated: how much the distractor leans to one random class (per view) rather than a random direction."""
     noise_std: float = 0.05
     """Simulated: norm of the additive i.i.d. Gaussian noise per feature (features are unit vectors)."""
+    model: str = "v1"
+    """Simulated: 'v1' (every corruption drawn per view, the fields above) or 'v2' (view-consistent
+    errors of real dense VLMs, the fields below; backends/vlm_simulated_v2.py says which published
+    failure each switch stands for). v1 stays the default so the demo's figures keep their meaning;
+    `make study` runs v2."""
+    temperature_rule: str = "auto"
+    """'fixed' (use `temperature`), 'margin' (derived from the features: median top-1 - top-2 cosine
+    over up to 4 evenly spaced views / ln(K - 1), backends/vlm_simulated_v2.py `margin_temperature`),
+    or 'auto' (margin for simulated v2, whose modality gap leaves a fixed temperature meaningless;
+    fixed otherwise)."""
+    open_vocabulary: str = "scannet20"
+    """Simulated v2: 'scannet20' (query ScanNet's 20 classes mapped to the scene's by name, plus the
+    scene's classes the list lacks; the rest are distractors) or 'none' (the scene's classes only)."""
+    consistent_confusion: bool = True
+    """Simulated v2: scene-level confusions of classes with their nearest class in text space."""
+    consistent_confusion_classes: float = 0.5
+    """Simulated v2: fraction of the scene's classes given a consistent confusion."""
+    consistent_confusion_views: float = 0.8
+    """Simulated v2: fraction of the views (drawn per view) in which a confused class is confused."""
+    consistent_confusion_strength: float = 0.75
+    """Simulated v2: share of the confused part's mass moved to the partner class."""
+    patch_stride: int = 8
+    """Simulated v2: patch size in image pixels the features are computed at (0 or 1 = off)."""
+    modality_gap: bool = True
+    """Simulated v2: image features = a mix of text embeddings plus a shared offset and a component
+    outside the text span (low cosine range, like CLIP's)."""
+    gap_text_weight: float = 0.3
+    """Simulated v2: weight a of the text-space part."""
+    gap_offset_weight: float = 0.8
+    """Simulated v2: weight b of the shared offset."""
+    gap_perp_weight: float = 0.5
+    """Simulated v2: weight c of the component outside span(T)."""
+    absorb_small: bool = True
+    """Simulated v2: small / thin objects take their surroundings' label, in runs of neighbouring views."""
+    absorb_prob: float = 0.6
+    """Simulated v2: fraction of the views in which a class's small / thin objects are absorbed."""
+    absorb_area: float = 0.01
+    """Simulated v2: objects below this fraction of the image count as small."""
+    absorb_thin_px: float = 3.0
+    """Simulated v2: objects whose largest inscribed radius is below this many pixels count as thin."""
+    absorb_corr_views: float = 6.0
+    """Simulated v2: correlation length, in views, of absorption along the camera path."""
+    per_view_weight: float = 0.3
+    """Simulated v2: v1's per-view corruptions at this fraction of v1's default rates (0 = off)."""
 
 
 def raw_inputs(params: Params) -> list[Path]:
@@ -93,6 +137,21 @@ def raw_inputs(params: Params) -> list[Path]:
 
         files += [f for f in PrecomputedFeatures(params.features_dir, params.text_embeddings).files() if f.is_file()]
     return files
+
+
+def _simulator_v2(params: Params):
+    from backends.vlm_simulated_v2 import SimulatedVLMv2
+
+    return SimulatedVLMv2(
+        feature_scale=params.feature_scale, consistent_confusion=params.consistent_confusion,
+        consistent_confusion_classes=params.consistent_confusion_classes,
+        consistent_confusion_views=params.consistent_confusion_views,
+        consistent_confusion_strength=params.consistent_confusion_strength, patch_stride=params.patch_stride,
+        modality_gap=params.modality_gap, gap_text_weight=params.gap_text_weight,
+        gap_offset_weight=params.gap_offset_weight, gap_perp_weight=params.gap_perp_weight,
+        absorb_small=params.absorb_small, absorb_prob=params.absorb_prob, absorb_area=params.absorb_area,
+        absorb_thin_px=params.absorb_thin_px, absorb_corr_views=params.absorb_corr_views,
+        per_view_weight=params.per_view_weight, noise_std=params.noise_std, seed=params.seed)
 
 
 def _simulator(params: Params) -> SimulatedVLM:
@@ -152,16 +211,31 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
             raise StageError("features.backend: 'simulated' builds features from ground-truth labels, and this scene "
                              "has none (ingest has_labels is false); set features.backend=clip with "
                              "features.checkpoint=PATH, or features.backend=precomputed")
+        if params.model not in ("v1", "v2"):
+            raise StageError(f"features.model: expected 'v1' or 'v2', got {params.model!r}")
         names = check_vocabulary(class_names, "ingest.class_names")
         encoder = make_text_encoder("minilm" if params.text_encoder == "auto" else params.text_encoder,
                                     params.checkpoint)
-        text = encoder.encode(prompts_for(names, params.prompt_template))
-        sim = _simulator(params)
         labels_gt = ingest["labels"]
         fh, fw = feature_shape(H, W, scale)
+        if params.model == "v1":
+            text = encoder.encode(prompts_for(names, params.prompt_template))
+            sim = _simulator(params)
 
-        def compute(v: int) -> np.ndarray:
-            return simulate_view(np.asarray(labels_gt[v]).astype(np.int64), text, v, sim)
+            def compute(v: int) -> np.ndarray:
+                return simulate_view(np.asarray(labels_gt[v]).astype(np.int64), text, v, sim)
+        else:
+            from backends.vlm_simulated_v2 import ScenePlan, simulate_view_v2, vocabulary
+
+            try:
+                names, embed, num_scene = vocabulary(names, params.open_vocabulary)
+            except ValueError as err:
+                raise StageError(str(err)) from None
+            text = encoder.encode(prompts_for(embed, params.prompt_template))
+            plan = ScenePlan(_simulator_v2(params), text, num_scene, N)
+
+            def compute(v: int) -> np.ndarray:
+                return simulate_view_v2(np.asarray(labels_gt[v]).astype(np.int64), plan, v)
 
     elif params.backend == "clip":
         from backends.vlm_clip import MaskCLIPFeatures
@@ -206,7 +280,22 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
         raise StageError(f"features.backend: unknown backend {params.backend!r}; expected simulated, clip or precomputed")
 
     D = int(text.shape[1])
-    frames = _Frames(compute, N, text, params.temperature)
+    rule = params.temperature_rule
+    if rule not in ("auto", "fixed", "margin"):
+        raise StageError(f"features.temperature_rule: expected 'auto', 'fixed' or 'margin', got {rule!r}")
+    if rule == "auto":
+        rule = "margin" if params.backend == "simulated" and params.model == "v2" else "fixed"
+    temperature = float(params.temperature)
+    if rule == "margin":
+        from backends.vlm_simulated_v2 import margin_temperature
+
+        calib = sorted({int(round(i * (N - 1) / 3)) for i in range(min(4, N))})
+        cached = {v: compute(v) for v in calib}
+        temperature = margin_temperature([cached[v] for v in calib], text)
+        ctx.log(f"features: temperature {temperature:.4f} by the margin rule over views {calib}")
+        base = compute
+        compute = lambda v: cached.pop(v) if v in cached else base(v)  # noqa: E731
+    frames = _Frames(compute, N, text, temperature)
     out = Outputs()
     out.stream("features", (N, fh, fw, D), np.float16, ("view", "fy", "fx", "feat"),
                frames.iter_features(ctx.progress))
@@ -215,7 +304,8 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     out.add("text_embeddings", text.astype(np.float32), ("class", "feat"))
     out.add("class_names", np.asarray(names, dtype=object), ("class",))
     out.attrs.update(backend=params.backend, simulated=params.backend == "simulated", feature_dim=D,
-                     feature_scale=scale, temperature=float(params.temperature),
+                     feature_scale=scale, temperature=temperature, temperature_rule=rule,
+                     simulator_model=params.model if params.backend == "simulated" else None,
                      text_encoder=encoder.name if params.backend != "precomputed" else "precomputed",
                      num_classes=len(names))
     return out

@@ -61,6 +61,13 @@ class Params:
     """synthetic: close the room with a ceiling."""
     supersample: int = 2
     """synthetic: sub-samples per pixel side for anti-aliased edges (depth and labels stay exact)."""
+    layout: str = "fixed"
+    """synthetic: 'fixed' (the demo's room; the seed jitters it) or 'family' (the seed varies layout,
+    furniture set, sizes, patterns and camera path; readers/synthetic.py SPLITS says which seeds are
+    validation and which test scenes)."""
+    novel_views: int = 0
+    """synthetic: > 0 renders this many test views on a second, held-out camera path; they are then the
+    test views and `test_every` is ignored (0: test views are every test_every-th of the one path)."""
 
 
 def _check_format(params: Params) -> None:
@@ -79,8 +86,10 @@ def raw_inputs(params: Params) -> list[Path]:
 def _synthetic(params: Params, ctx: Context) -> Scene:
     h, w = scaled_size(params.height, params.width, params.downscale)
     options = RoomOptions(seed=params.seed, width=w, height=h, num_views=params.num_views, fov_deg=params.fov_deg,
-                          ceiling=params.ceiling, supersample=params.supersample)
-    return generate(options, ctx.progress, views=select_frames(params.num_views, params))
+                          ceiling=params.ceiling, supersample=params.supersample, layout=params.layout,
+                          novel_views=params.novel_views)
+    views = select_frames(params.num_views, params) + list(range(params.num_views, params.num_views + params.novel_views))
+    return generate(options, ctx.progress, views=views)
 
 
 def split(num_views: int, test_every: int) -> tuple[np.ndarray, np.ndarray]:
@@ -108,7 +117,11 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     if scene.labels is not None:
         check_class_names(scene.class_names, f"{params.path or params.format}: class list")
     n, h, w = scene.images.shape[:3]
-    train, test = split(n, params.test_every)
+    if params.format == "synthetic" and params.novel_views > 0:
+        test = np.arange(n - params.novel_views, n, dtype=np.int64)
+        train = np.arange(n - params.novel_views, dtype=np.int64)
+    else:
+        train, test = split(n, params.test_every)
 
     out = Outputs()
     out.add("images", scene.images, ("view", "y", "x", "rgb"))
