@@ -70,7 +70,7 @@ def load_scene(config: Path, overrides: list[str]) -> LoadedScene:
 
     s = session(config, overrides)
     ingest, rgb, sem = s.open_latest("ingest"), s.open_latest("splat_rgb"), s.open_latest("splat_semantic")
-    full = sem.attrs.get("latent_mode", "autoencoder") == "full"
+    full = sem.attrs.get("latent_mode", "autoencoder") in ("full", "lift")
     ae = None if full else s.open_latest("autoencoder")
     features = s.open_latest("features")
     try:

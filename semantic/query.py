@@ -41,7 +41,7 @@ class FieldSpace:
             if text_encoder == "precomputed":
                 raise StageError("render.text_encoder: the vocabulary came with precomputed features; name the text "
                                  "encoder that made them ('minilm' or 'clip')")
-        if splat_semantic.attrs.get("latent_mode", "autoencoder") == "full":
+        if splat_semantic.attrs.get("latent_mode", "autoencoder") in ("full", "lift"):
             return cls(None, text_encoder, checkpoint, template)
         if autoencoder is None:
             raise StageError("autoencoder: the latent field needs the autoencoder artifact; run the autoencoder stage")

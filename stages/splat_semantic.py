@@ -7,6 +7,11 @@ the train views with L = lambda_2d * CE(cos(F, g(T)) / t, Y) + lambda_sem * L2(F
 `latent_mode` "full" is the Feature-3DGS-like baseline: no autoencoder, the field lives in D,
 starts from M, and is fitted against T and F2D_crr directly; its time and memory per step are
 recorded, and it stops with a StageError when its estimated memory exceeds `max_memory_gb`.
+
+`latent_mode` "lift" is the training-free baseline (the idea of Occam's LGS): no autoencoder and no
+fitting; each Gaussian's D-dim feature is the blending-weighted mean of the 2D features (assign's
+table) of every train pixel it contributes to, sum_p w_i(p) f(p) / sum_p w_i(p), computed by one
+forward and backward pass of the rasteriser per view (`lift_features`).
 """
 
 from __future__ import annotations
@@ -61,6 +66,31 @@ def estimate_step_bytes(num_gaussians: int, channels: int, pixels: int) -> int:
     return 4 * channels * (4 * num_gaussians + 8 * pixels)
 
 
+def lift_features(geom, views, table, init):
+    """Training-free field [N, D]: blending-weighted mean of the train pixels' features per Gaussian
+    (the gradient of sum_p <F(p), f(p)> with respect to the Gaussians' values is sum_p w_i(p) f(p));
+    Gaussians no pixel reaches keep `init`. Rows are unit length."""
+    import torch
+
+    from semantic.rendering import render_channels
+
+    n, D = geom.means.shape[0], table.shape[1]
+    acc = torch.zeros(n, D + 1)
+    for view in views:
+        values = torch.zeros(n, D + 1, requires_grad=True)
+        rendered = render_channels(geom, values, view.camera)
+        idx = view.feature_index
+        target = torch.zeros(*idx.shape, D + 1)
+        ok = idx >= 0
+        target[ok, :D] = table[idx[ok]].float()
+        target[ok, D] = 1.0
+        (rendered * target).sum().backward()
+        acc += values.grad
+    weight = acc[:, D:]
+    out = torch.where(weight > 1e-8, acc[:, :D] / weight.clamp(min=1e-8), init)
+    return out / out.norm(dim=1, keepdim=True).clamp(min=1e-12)
+
+
 def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     import psutil
     import torch
@@ -68,8 +98,8 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     from semantic.field import TrainView, consensus_labels, fit_field, nearest_point_init
     from semantic.rendering import Camera, Geometry
 
-    if params.latent_mode not in ("autoencoder", "full"):
-        raise StageError(f"splat_semantic.latent_mode: expected 'autoencoder' or 'full', got {params.latent_mode!r}")
+    if params.latent_mode not in ("autoencoder", "full", "lift"):
+        raise StageError(f"splat_semantic.latent_mode: expected 'autoencoder', 'full' or 'lift', got {params.latent_mode!r}")
     if params.downsample < 1:
         raise StageError(f"splat_semantic.downsample: expected >= 1, got {params.downsample}")
     ingest, rgb, sfm, ae, assign = (inputs[s] for s in INPUTS)
@@ -83,7 +113,7 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
         table = torch.as_tensor(np.asarray(ae["feature_latents"][...], np.float32))
     else:
         if "fuse" not in inputs or "features" not in inputs:
-            raise StageError("splat_semantic.latent_mode: 'full' needs the fuse and features artifacts upstream")
+            raise StageError(f"splat_semantic.latent_mode: {params.latent_mode!r} needs the fuse and features artifacts upstream")
         point_values = np.asarray(inputs["fuse"]["features"][...], np.float32)
         text = torch.as_tensor(np.asarray(inputs["features"]["text_embeddings"][...], np.float32))
         table = torch.as_tensor(np.asarray(assign["features"][...], np.float32))
@@ -111,6 +141,18 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
                                image))
     agree: list[float] = []
     gaussian_class = None
+    if params.latent_mode == "lift":
+        import time
+
+        geom = Geometry.from_raw(raw["means"], raw["log_scales"], raw["quats"], raw["opacity_logits"])
+        t0 = time.perf_counter()
+        lifted = lift_features(geom, views, table, init)
+        out = Outputs()
+        out.add("latents", lifted.numpy().astype(np.float32), ("gaussian", "latent"))
+        out.add("init_latents", init.numpy().astype(np.float32), ("gaussian", "latent"))
+        out.attrs.update(latent_dim=int(k), latent_mode="lift", iterations=0, num_gaussians=int(N),
+                         refined_geometry=False, lift_s=time.perf_counter() - t0, fit_width=W, fit_height=H)
+        return out
     if params.consensus_labels:
         geom = Geometry.from_raw(raw["means"], raw["log_scales"], raw["quats"], raw["opacity_logits"])
         maps, gaussian_class = consensus_labels(geom, views, int(text.shape[0]))

@@ -1,0 +1,357 @@
+"""`make study`: the paper's claims over many procedural test scenes, with 95 % confidence intervals.
+
+Every row (Table 5: w/o CRR, w/o step a, w/o step d, full; Table 4: d = 3 / 6 / 16 / 32 and no
+autoencoder; the LangSplat-like baseline; a training-free baseline that lifts the raw 2D features onto
+the Gaussians by their blending weights, no autoencoder and no field training; a depth row, the
+semantic path on splat_rgb's rendered depth) runs on every scene of `configs/study.yaml` with
+`scene.seed` taken from readers/synthetic.py SPLITS (test scenes unless --split validation). Rows are
+`--set` overrides run through the runner (pipeline.api), so a row reruns only the stages it changes
+and a second `make study` reruns nothing. Written: outputs/study.md and outputs/study.json (per-scene
+values, means, 95 % t-intervals, and each claim marked holds / does not hold / undecided by the
+interval of its paired per-scene difference).
+
+`python -m apps.study simulator` measures simulator v2: raw 2D mIoU of the features alone on the
+validation scenes, with every failure alone and all together (outputs/simulator.md/.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+from apps.ablation import KNOBS as ABLATION_KNOBS
+
+KNOBS: dict[str, list[str]] = dict(ABLATION_KNOBS)
+KNOBS.update({
+    "latent_dim_3": ["autoencoder.latent_dim=3"],
+    "training_free": ["assign.crr=false", "splat_semantic.latent_mode=lift"],
+    "render_depth": ["depth.source=render"],
+})
+
+
+@dataclass(frozen=True)
+class Row:
+    table: str
+    name: str
+    knobs: tuple[str, ...]
+
+
+FULL = "full: econSG (CRR, d = 6)"
+ROWS: tuple[Row, ...] = (
+    Row("Tables 4, 5", FULL, ()),
+    Row("Table 5", "w/o CRR", ("crr_off",)),
+    Row("Table 5", "w. CRR (w/o step a)", ("crr_without_step_a",)),
+    Row("Table 5", "w. CRR (w/o step d)", ("crr_without_step_d",)),
+    Row("Table 4", "d = 3", ("latent_dim_3",)),
+    Row("Table 4", "d = 16", ("latent_dim_16",)),
+    Row("Table 4", "d = 32", ("latent_dim_32",)),
+    Row("Table 4", "no autoencoder (field at the VLM's D)", ("no_autoencoder",)),
+    Row("baseline", "LangSplat-like (2D autoencoder, d = 3)", ("langsplat_like",)),
+    Row("baseline", "training-free lift (raw 2D features, blending weights)", ("training_free",)),
+    Row("depth", "full on splat_rgb's rendered depth", ("render_depth",)),
+)
+METRICS = ("miou", "macc", "miou_2d_raw", "miou_2d_crr", "train_s")
+
+
+@dataclass
+class Cell:
+    seed: int
+    status: str
+    message: str = ""
+    values: dict = field(default_factory=dict)
+    ran: list[str] = field(default_factory=list)
+
+
+def scene_overrides(seed: int) -> list[str]:
+    return ["scene.layout=family", f"scene.seed={seed}"]
+
+
+def overrides_for(row: Row) -> list[str]:
+    out: list[str] = []
+    for k in row.knobs:
+        out += KNOBS[k]
+    return out
+
+
+def variant(row: Row) -> str:
+    slug = "".join(c if c.isalnum() else "-" for c in row.name.lower())
+    return "study-" + "-".join(p for p in slug.split("-") if p)
+
+
+def interval(values: Sequence[float]) -> tuple[float, float, float]:
+    """(mean, low, high) of the 95 % Student-t interval of the mean (low = high = mean for one value)."""
+    vals = [float(v) for v in values if v is not None and not math.isnan(float(v))]
+    if not vals:
+        return (math.nan, math.nan, math.nan)
+    n = len(vals)
+    mean = sum(vals) / n
+    if n < 2:
+        return (mean, mean, mean)
+    from scipy import stats
+
+    sd = math.sqrt(sum((v - mean) ** 2 for v in vals) / (n - 1))
+    half = float(stats.t.ppf(0.975, n - 1)) * sd / math.sqrt(n)
+    return (mean, mean - half, mean + half)
+
+
+def verdict(diffs: Sequence[float], margin: float = 0.0) -> str:
+    """A claim 'a - b > margin': holds if the 95 % interval of the paired differences lies above the
+    margin, does not hold if it lies below, undecided otherwise (or with fewer than 2 scenes)."""
+    vals = [d for d in diffs if d is not None and not math.isnan(d)]
+    if len(vals) < 2:
+        return "undecided"
+    _, lo, hi = interval(vals)
+    if lo > margin:
+        return "holds"
+    if hi < margin:
+        return "does not hold"
+    return "undecided"
+
+
+def run_cell(row: Row, seed: int, config: Path, runner, progress: bool) -> Cell:
+    overrides = scene_overrides(seed) + overrides_for(row)
+    cell = Cell(seed, "ok")
+    try:
+        result = runner.run(config, overrides, until="evaluate", variant=variant(row), progress=progress)
+        ev = runner.open_latest(config, "evaluate", overrides)
+    except Exception as exc:  # a failing row is a finding
+        text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        cell.status = "out of memory" if "max_memory_gb" in text or "memory" in text.lower() else "failed"
+        cell.message = text
+        return cell
+    cell.ran = [r.name for r in result.results if r.action == "ran"]
+    a = ev.attrs
+    timings = a.get("timings_s") or {}
+    cell.values = {k: a.get(k) for k in ("miou", "macc", "miou_2d_raw", "miou_2d_crr")}
+    cell.values["train_s"] = round(sum(float(timings.get(s, 0.0)) for s in ("autoencoder", "splat_semantic")), 3)
+    return cell
+
+
+def _col(cells: dict[str, dict[int, Cell]], row: str, metric: str, seeds: Sequence[int]) -> list[float | None]:
+    out = []
+    for s in seeds:
+        c = cells.get(row, {}).get(s)
+        v = c.values.get(metric) if c is not None and c.status == "ok" else None
+        out.append(None if v is None else float(v))
+    return out
+
+
+def _paired(a: list, b: list) -> list[float]:
+    return [x - y for x, y in zip(a, b) if x is not None and y is not None]
+
+
+def claims(cells: dict[str, dict[int, Cell]], seeds: Sequence[int]) -> list[dict]:
+    """Each paper claim / issue target with its paired differences and verdict."""
+    m = lambda row, metric="miou": _col(cells, row, metric, seeds)  # noqa: E731
+    out = []
+
+    def add(text, diffs, margin=0.0, extra=""):
+        mean, lo, hi = interval(diffs)
+        out.append({"claim": text, "verdict": verdict(diffs, margin), "mean_diff": mean, "ci": [lo, hi],
+                    "margin": margin, "scenes": len(diffs), "note": extra})
+
+    full, wo = m(FULL), m("w/o CRR")
+    add("CRR lifts 2D mIoU by at least 0.10 (train views: CRR labels - raw VLM labels)",
+        _paired(m(FULL, "miou_2d_crr"), m(FULL, "miou_2d_raw")), 0.10)
+    add("3D novel-view mIoU >= CRR 2D mIoU (full)", _paired(full, m(FULL, "miou_2d_crr")), 0.0)
+    add("Table 5: full econSG > w/o CRR (3D novel-view mIoU)", _paired(full, wo))
+    (mf, lf, hf), (mw, lw, hw) = interval(full), interval(wo)
+    out.append({"claim": "full econSG above w/o CRR with non-overlapping 95 % intervals",
+                "verdict": "holds" if lf > hw else ("does not hold" if hf < lw else "undecided"),
+                "mean_diff": mf - mw, "ci": [lf, hf], "margin": None, "scenes": len(full),
+                "note": f"full [{lf:.3f}, {hf:.3f}] vs w/o CRR [{lw:.3f}, {hw:.3f}]"})
+    add("Table 5: full > w/o step a", _paired(full, m("w. CRR (w/o step a)")))
+    add("Table 5: full > w/o step d", _paired(full, m("w. CRR (w/o step d)")))
+    add("Table 5: w/o step a > w/o CRR", _paired(m("w. CRR (w/o step a)"), wo))
+    add("Table 5: w/o step d > w/o CRR", _paired(m("w. CRR (w/o step d)"), wo))
+    for d in ("d = 3", "d = 16", "d = 32"):
+        diffs = _paired(full, m(d))
+        mean, lo, hi = interval(diffs)
+        v = "holds" if diffs and len(diffs) > 1 and lo > -0.02 and hi < 0.02 else \
+            ("does not hold" if diffs and len(diffs) > 1 and (lo > 0.02 or hi < -0.02) else "undecided")
+        out.append({"claim": f"Table 4 plateau: d = 6 within 2 mIoU points of {d}", "verdict": v, "mean_diff": mean,
+                    "ci": [lo, hi], "margin": 0.02, "scenes": len(diffs), "note": "holds = interval inside ±0.02"})
+    add("econSG >= LangSplat-like (3D mIoU)", _paired(full, m("LangSplat-like (2D autoencoder, d = 3)")))
+    add("econSG >= training-free lift (3D mIoU)", _paired(full, m("training-free lift (raw 2D features, blending weights)")))
+    add("full on dataset depth > full on rendered depth", _paired(full, m("full on splat_rgb's rendered depth")))
+    return out
+
+
+def write(cells, seeds, rows, split, out_dir: Path, wall_s: float, config: Path) -> str:
+    data = {"split": split, "seeds": list(seeds), "config": str(config), "wall_s": round(wall_s, 1), "rows": []}
+    lines = [f"# Study over {len(seeds)} {split} scenes (seeds {', '.join(map(str, seeds))})", "",
+             f"Config `{config}` with `scene.layout=family scene.seed=S`; wall time of this run {wall_s:.0f} s. "
+             "Values are means with 95 % Student-t intervals over scenes; per-scene values follow.", "",
+             "| table | row | 3D mIoU | 3D mAcc | 2D mIoU raw | 2D mIoU CRR | train s | scenes ok |",
+             "|---|---|---|---|---|---|---|---|"]
+    for row in rows:
+        entry = {"table": row.table, "name": row.name, "overrides": overrides_for(row), "per_scene": {}, "summary": {}}
+        cols = []
+        for metric in METRICS:
+            vals = _col(cells, row.name, metric, seeds)
+            mean, lo, hi = interval([v for v in vals if v is not None])
+            entry["summary"][metric] = {"mean": mean, "ci": [lo, hi]}
+            fmt = "{:.3f}" if metric != "train_s" else "{:.1f}"
+            cols.append("—" if math.isnan(mean) else f"{fmt.format(mean)} [{fmt.format(lo)}, {fmt.format(hi)}]")
+        for s in seeds:
+            c = cells.get(row.name, {}).get(s)
+            if c is not None:
+                entry["per_scene"][str(s)] = asdict(c)
+        ok = sum(1 for s in seeds if cells.get(row.name, {}).get(s) and cells[row.name][s].status == "ok")
+        lines.append(f"| {row.table} | {row.name} | " + " | ".join(cols) + f" | {ok}/{len(seeds)} |")
+        data["rows"].append(entry)
+    cl = claims(cells, seeds)
+    data["claims"] = cl
+    lines += ["", "## Claims", "", "| claim | verdict | mean difference [95 % CI] | scenes |", "|---|---|---|---|"]
+    for c in cl:
+        lo, hi = c["ci"]
+        diff = "—" if math.isnan(c["mean_diff"]) else f"{c['mean_diff']:+.3f} [{lo:+.3f}, {hi:+.3f}]"
+        lines.append(f"| {c['claim']} | **{c['verdict']}** | {diff} | {c['scenes']} |")
+    lines += ["", "## Per-scene 3D mIoU", "", "| row | " + " | ".join(map(str, seeds)) + " |",
+              "|---|" + "---|" * len(seeds)]
+    for row in rows:
+        vals = _col(cells, row.name, "miou", seeds)
+        lines.append(f"| {row.name} | " + " | ".join("—" if v is None else f"{v:.3f}" for v in vals) + " |")
+    failed = [(r, s, c) for r, by in cells.items() for s, c in by.items() if c.status != "ok"]
+    if failed:
+        lines += ["", "## Cells that did not run", ""] + [f"- {r}, seed {s}: {c.status}: {c.message}" for r, s, c in failed]
+    md = "\n".join(lines) + "\n"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "study.md").write_text(md, encoding="utf-8")
+    (out_dir / "study.json").write_text(json.dumps(data, indent=2, default=float) + "\n", encoding="utf-8")
+    return md
+
+
+def run_study(config: Path, seeds: Sequence[int], rows: Sequence[Row] = ROWS, split: str = "test",
+              runner=None, progress: bool = False, log=print, out_dir: Path | None = None) -> str:
+    if runner is None:
+        from pipeline import api as runner
+    from pipeline.store import outputs_root
+
+    out_dir = out_dir or outputs_root()
+    t0 = time.perf_counter()
+    cells: dict[str, dict[int, Cell]] = {}
+    for s in seeds:  # scene by scene, so a cut-short study still has whole scenes
+        for row in rows:
+            t = time.perf_counter()
+            cell = run_cell(row, s, config, runner, progress)
+            cells.setdefault(row.name, {})[s] = cell
+            log(f"[study] seed {s} | {row.name}: {cell.status} miou={cell.values.get('miou')} "
+                f"ran={','.join(cell.ran) or '-'} ({time.perf_counter() - t:.0f} s)")
+        write(cells, [x for x in seeds if x in cells[rows[0].name]], rows, split, out_dir, time.perf_counter() - t0, config)
+    return write(cells, seeds, rows, split, out_dir, time.perf_counter() - t0, config)
+
+
+# ------------------------------------------------------------------------------------------------
+# simulator v2 alone: raw 2D mIoU of its features, each failure alone and all together
+
+SWITCHES_OFF = {"consistent_confusion": False, "patch_stride": 0, "modality_gap": False, "absorb_small": False,
+                "open_vocabulary": "none", "per_view_weight": 0.0}
+SIM_ROWS = {
+    "v1 (today's simulator, defaults)": None,
+    "v2: no failure (clean, feature_scale 4)": {},
+    "v2: view-consistent confusions alone": {"consistent_confusion": True},
+    "v2: patch features (stride 8) alone": {"patch_stride": 8},
+    "v2: modality gap alone": {"modality_gap": True},
+    "v2: context absorption alone": {"absorb_small": True},
+    "v2: open vocabulary (ScanNet 20) alone": {"open_vocabulary": "scannet20"},
+    "v2: per-view randomness (0.3 of v1) alone": {"per_view_weight": 0.3},
+    "v2: all (defaults)": "defaults",
+}
+
+
+def simulator_table(seeds: Sequence[int], width: int = 128, height: int = 96, num_views: int = 16,
+                    out_dir: Path | None = None, log=print) -> str:
+    import dataclasses
+
+    import numpy as np
+
+    from backends.text import make_text_encoder
+    from backends.vlm_simulated import SimulatedVLM, simulate_view
+    from backends.vlm_simulated_v2 import ScenePlan, SimulatedVLMv2, margin_temperature, simulate_view_v2, vocabulary
+    from backends.scoring import classify
+    from pipeline.store import outputs_root
+    from readers.synthetic import CLASS_NAMES, RoomOptions, generate
+    from stages.assign import miou, upsample_labels
+
+    enc = make_text_encoder("minilm", "")
+    results: dict[str, list[float]] = {k: [] for k in SIM_ROWS}
+    extra: dict[str, list[float]] = {"temperature": [], "top1_cos": []}
+    for seed in seeds:
+        sc = generate(RoomOptions(seed=seed, width=width, height=height, num_views=num_views, layout="family"))
+        for name, sw in SIM_ROWS.items():
+            if sw is None:
+                text = enc.encode(list(CLASS_NAMES))
+                feats = [simulate_view(sc.labels[v].astype(np.int64), text, v, SimulatedVLM(seed=0)) for v in range(num_views)]
+                t = 0.15
+            else:
+                kw = {} if sw == "defaults" else dict(SWITCHES_OFF, **sw)
+                vocab = kw.pop("open_vocabulary", "scannet20")
+                _, embed, ks = vocabulary(list(CLASS_NAMES), vocab)
+                text = enc.encode(embed)
+                cfg = dataclasses.replace(SimulatedVLMv2(), **kw)
+                plan = ScenePlan(cfg, text, ks, num_views)
+                feats = [simulate_view_v2(sc.labels[v].astype(np.int64), plan, v) for v in range(num_views)]
+                t = margin_temperature(feats[:: max(1, num_views // 4)], text)
+            labs = [classify(f, text, t)[0] for f in feats]
+            pred = np.stack([upsample_labels(l, 4, height, width) for l in labs])
+            results[name].append(miou(sc.labels, pred, text.shape[0]))
+            if sw == "defaults":
+                extra["temperature"].append(t)
+                cos = np.concatenate([f.reshape(-1, text.shape[1]) for f in feats]) @ text.T
+                extra["top1_cos"].append(float(np.median(cos.max(axis=1))))
+        log(f"[simulator] seed {seed}: " + ", ".join(f"{k.split(':')[-1].strip()} {v[-1]:.3f}" for k, v in results.items()))
+    lines = [f"# Simulator v2: raw 2D mIoU of the features alone ({len(seeds)} validation scenes, seeds "
+             f"{', '.join(map(str, seeds))}; {width}x{height}, {num_views} views each)", "",
+             "| features | raw 2D mIoU mean [95 % CI] | per scene |", "|---|---|---|"]
+    for k, v in results.items():
+        mean, lo, hi = interval(v)
+        lines.append(f"| {k} | {mean:.3f} [{lo:.3f}, {hi:.3f}] | " + ", ".join(f"{x:.3f}" for x in v) + " |")
+    tm, tl, th = interval(extra["temperature"])
+    cm, _, _ = interval(extra["top1_cos"])
+    lines += ["", f"v2 defaults: temperature by the margin rule {tm:.4f} [{tl:.4f}, {th:.4f}]; median top-1 "
+                  f"image-text cosine {cm:.3f}."]
+    md = "\n".join(lines) + "\n"
+    out_dir = out_dir or outputs_root()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "simulator.md").write_text(md, encoding="utf-8")
+    (out_dir / "simulator.json").write_text(json.dumps({"seeds": list(seeds), "miou_2d_raw": results, **extra},
+                                                       indent=2) + "\n", encoding="utf-8")
+    return md
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from readers.synthetic import SPLITS
+
+    parser = argparse.ArgumentParser(prog="python -m apps.study", description=__doc__.split("\n\n")[0])
+    parser.add_argument("what", nargs="?", default="study", choices=("study", "simulator"))
+    parser.add_argument("--config", default="configs/study.yaml")
+    parser.add_argument("--split", default="test", choices=tuple(SPLITS))
+    parser.add_argument("--scenes", type=int, default=8, help="how many scenes of the split (in SPLITS order)")
+    parser.add_argument("--rows", default="", help="comma-separated substrings: only matching rows (full always runs)")
+    parser.add_argument("--progress", action="store_true")
+    args = parser.parse_args(argv)
+    seeds = list(SPLITS[args.split][: args.scenes])
+    if args.what == "simulator":
+        print(simulator_table(seeds))
+        return 0
+    config = Path(args.config)
+    if not config.exists():
+        print(f"error: --config {config} not found", file=sys.stderr)
+        return 2
+    rows = ROWS
+    if args.rows:
+        wanted = [w.strip().lower() for w in args.rows.split(",") if w.strip()]
+        rows = tuple(r for r in ROWS if r.name == FULL or any(w in r.name.lower() for w in wanted))
+    print(run_study(config, seeds, rows, args.split, progress=args.progress))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
