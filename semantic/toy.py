@@ -96,7 +96,10 @@ def two_class_scene(feature_dim: int = 16, width: int = 32, height: int = 24, nu
                                      labels=(flab, ("view", "fy", "fx")), confidence=(np.ones(flab.shape, np.float32), ("view", "fy", "fx"))),
                     dict(backend="toy", simulated=True, feature_dim=feature_dim, feature_scale=2))
     table = noisy(np.stack([T[0], T[1]])).astype(np.float16)
-    assign = _art("assign", dict(labels=(labels, ("view", "y", "x")), feature_index=(labels.astype(np.int32), ("view", "y", "x")),
+    # like the real stage: CRR labels on the train views only, none (-1) on the held-out test views
+    y = labels.copy()
+    y[test] = -1
+    assign = _art("assign", dict(labels=(y, ("view", "y", "x")), feature_index=(y.astype(np.int32), ("view", "y", "x")),
                                  features=(table, ("row", "feat"))), dict(miou_2d_raw=1.0, miou_2d_crr=1.0))
     splat_rgb = _art("splat_rgb", {n: (a, ("gaussian",) + tuple(f"d{i}" for i in range(a.ndim - 1))) for n, a in geometry.items()},
                      dict(num_gaussians=N, sh_degree=0))

@@ -74,7 +74,9 @@ def upstream(has_labels: bool = True, simulated: bool = True) -> dict:
             "text_embeddings": (np.eye(3, 8, dtype=np.float32), ("class", "feat")),
         }, {"backend": "simulated" if simulated else "clip", "simulated": simulated, "feature_dim": 8,
             "feature_scale": 2}, 1.25),
-        "assign": _artifact("assign", {"labels": (labels, ("view", "y", "x"))},
+        # like the real stage: CRR labels on the train views only, -1 on the test views
+        "assign": _artifact("assign", {"labels": (np.where(np.isin(np.arange(4), TRAIN)[:, None, None], labels, -1)
+                                                  .astype(np.int16), ("view", "y", "x"))},
                             {"miou_2d_raw": 0.61, "miou_2d_crr": 0.83} if has_labels else {}, 2.0),
         "splat_rgb": _artifact("splat_rgb", {
             "means": (rng.normal(size=(50, 3)).astype(np.float32), ("gaussian", "xyz")),
