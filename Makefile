@@ -5,13 +5,14 @@ PY := .venv/bin/python
 STAMP := .venv/.econsg-installed
 RASTER_STAMP := build/raster_ext/.built
 
-.PHONY: setup scene test bench ablation clean-cache help
+.PHONY: setup scene test bench ablation study clean-cache help
 
 help:
 	@echo "make scene [SCENE=demo|room0|lego]  set up .venv if needed, run configs/\$$SCENE.yaml"
 	@echo "make test                           set up .venv if needed, run the test suite"
 	@echo "make bench                          benchmarks: a table, and outputs/bench.json"
 	@echo "make ablation [SCENE=demo]          the paper's Table 4/5 rows on one scene"
+	@echo "make study [STUDY_SCENES=8]         Table 4/5 rows and baselines over procedural test scenes, 95% CIs"
 
 $(STAMP): pyproject.toml scripts/setup_venv.sh
 	@scripts/setup_venv.sh
@@ -34,6 +35,11 @@ bench: setup
 
 ablation: setup
 	$(PY) -m apps.ablation configs/$(SCENE).yaml
+
+STUDY_SCENES ?= 8
+study: setup
+	$(PY) -m apps.study simulator --split validation --scenes $(STUDY_SCENES)
+	nice -n 10 $(PY) -m apps.study --split test --scenes $(STUDY_SCENES)
 
 clean-cache:
 	rm -rf cache/$(SCENE) outputs/$(SCENE)
