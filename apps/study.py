@@ -43,18 +43,18 @@ class Row:
 
 
 FULL = "full: econSG (CRR, d = 6)"
-ROWS: tuple[Row, ...] = (
+ROWS: tuple[Row, ...] = (  # in the order they run per scene: the targets' rows first, the costliest last
     Row("Tables 4, 5", FULL, ()),
     Row("Table 5", "w/o CRR", ("crr_off",)),
     Row("Table 5", "w. CRR (w/o step a)", ("crr_without_step_a",)),
     Row("Table 5", "w. CRR (w/o step d)", ("crr_without_step_d",)),
+    Row("baseline", "LangSplat-like (2D autoencoder, d = 3)", ("langsplat_like",)),
+    Row("baseline", "training-free lift (raw 2D features, blending weights)", ("training_free",)),
     Row("Table 4", "d = 3", ("latent_dim_3",)),
     Row("Table 4", "d = 16", ("latent_dim_16",)),
     Row("Table 4", "d = 32", ("latent_dim_32",)),
-    Row("Table 4", "no autoencoder (field at the VLM's D)", ("no_autoencoder",)),
-    Row("baseline", "LangSplat-like (2D autoencoder, d = 3)", ("langsplat_like",)),
-    Row("baseline", "training-free lift (raw 2D features, blending weights)", ("training_free",)),
     Row("depth", "full on splat_rgb's rendered depth", ("render_depth",)),
+    Row("Table 4", "no autoencoder (field at the VLM's D)", ("no_autoencoder",)),
 )
 METRICS = ("miou", "macc", "miou_2d_raw", "miou_2d_crr", "train_s")
 

@@ -1,101 +1,76 @@
 import json
 from pathlib import Path
-from types import SimpleNamespace
 
-import numpy as np
 import pytest
 
 from apps import ablation
-from pipeline.runner import RunError, RunResult, StageResult
-from pipeline.stage import ArtifactView, Context, Inputs, memory_artifact
-from stages import evaluate, report
-from tests.stages import _eval_scene as scene
 
-STAGES = ["ingest", "features", "assign", "splat_rgb", "splat_semantic", "render", "evaluate"]
-KNOBS = dict(ablation.KNOBS, crr_off=["assign.mode=raw"], crr_without_step_a=["confidence.tau1=0.0"],
-             crr_without_step_d=["prompt.backend=none"])
-# the mIoU each fake row scores, keyed by its first override
-MIOU = {"assign.mode=raw": 0.30, "confidence.tau1=0.0": 0.50, "prompt.backend=none": 0.60,
-        "autoencoder.latent_dim=16": 0.705, "autoencoder.latent_dim=32": 0.71,
-        "autoencoder.mode=2d": 0.55, None: 0.70}
-CHANGED = {"assign.mode=raw": "assign", "confidence.tau1=0.0": "confidence", "prompt.backend=none": "prompt",
-           "autoencoder.latent_dim=16": "autoencoder", "autoencoder.latent_dim=32": "autoencoder",
-           "autoencoder.mode=2d": "autoencoder"}
+TINY = """
+name: tinyablation
+scene: {format: synthetic, width: 96, height: 72, num_views: 32, test_every: 8}
+splat_rgb: {iterations: 150, max_gaussians: 8000, init_depth_points: 8000}
+autoencoder: {epochs: 10}
+splat_semantic: {iterations: 60}
+"""
+REAL_ROWS = (ablation.ROWS[0], ablation.ROWS[2], ablation.ROWS[-1])  # w/o CRR, w/o step d, full
 
 
-class FakeRunner:
-    """Stands in for pipeline.api: rows rerun from the stage their override changes."""
+@pytest.fixture(scope="module")
+def real(tmp_path_factory):
+    """A real tiny ablation: three rows through the runner on a small synthetic room."""
+    import os
 
-    def __init__(self, out_dir: Path):
-        self.out_dir = out_dir
-        self.calls = []
-        arts = scene.upstream()
-        out = evaluate.run(evaluate.Params(), Inputs(arts), Context())
-        # as the runner stores published files
-        out.add("published__metrics.json", np.frombuffer(out.files["metrics.json"], np.uint8), ("byte",))
-        arts["evaluate"] = memory_artifact("evaluate", out)
-        self.arts = arts
-
-    def session(self, config):
-        graph = SimpleNamespace(ancestors=lambda name: STAGES)
-        return SimpleNamespace(outputs_dir=self.out_dir, scene="demo", graph=graph,
-                               params={"report": report.Params(max_test_views=1, train_views_shown=1)})
-
-    def run(self, config, overrides, until=None, variant="", progress=True):
-        self.calls.append((tuple(overrides), until, variant))
-        if "splat_semantic.latent_mode=full" in overrides:
-            raise RunError("stage splat_semantic failed: estimated 40.0 GB per step exceeds splat_semantic.max_memory_gb = 16")
-        first = overrides[0] if overrides else None
-        start = STAGES.index(CHANGED[first]) if first in CHANGED and CHANGED[first] in STAGES else len(STAGES) - 3
-        names = STAGES + (["report"] if until == "report" else [])
-        return RunResult("demo", [StageResult(n, "ran" if i >= start and overrides else "cached", 0.1, "k")
-                                  for i, n in enumerate(names)])
-
-    def open_latest(self, config, stage, overrides=()):
-        art = self.arts[stage]
-        if stage != "evaluate":
-            return art
-        first = overrides[0] if overrides else None
-        timings = {"autoencoder": 2.0, "splat_semantic": 10.0 if first != "autoencoder.latent_dim=32" else 14.0,
-                   "render": 0.5}
-        attrs = dict(art.attrs, miou=MIOU[first], macc=MIOU[first] + 0.1, timings_s=timings, render_ms=4.0)
-        return ArtifactView("evaluate", "k", {n: art[n] for n in art.names()}, attrs)
-
-
-def test_rows_table_checks_and_files(tmp_path):
-    runner = FakeRunner(tmp_path)
+    root = tmp_path_factory.mktemp("ablation")
+    cfg = root / "tinyablation.yaml"
+    cfg.write_text(TINY)
+    old = {k: os.environ.get(k) for k in ("ECONSG_CACHE", "ECONSG_OUTPUTS")}
+    os.environ["ECONSG_CACHE"] = str(root / "cache")
+    os.environ["ECONSG_OUTPUTS"] = str(root / "outputs")
     logs = []
-    results = ablation.run_ablation("configs/demo.yaml", knobs=KNOBS, runner=runner, progress=False, log=logs.append)
-    by = {r.name: r for r in results}
-    assert by["no autoencoder (field at the VLM's D)"].status == "out of memory"
-    assert by["w/o CRR"].miou == 0.30 and by["w/o CRR"].train_s == 12.0 and by["w/o CRR"].query_ms == 4.0
-    # the full row runs last, through report, on the plain pointers; the others on their own variants
-    assert runner.calls[-1] == ((), "report", "")
-    assert all(v.startswith("ablation-") for _, _, v in runner.calls[:-1])
-    md = (tmp_path / "ablation.md").read_text()
-    assert "| Table 5 | w/o CRR | 30.0 | 40.0 |" in md
-    assert "Table 5 ordering (w/o CRR < w/o a < w/o d < full): holds" in md
-    assert "within 2 mIoU points: holds (spread 1.00 points)" in md
-    assert "no autoencoder runs out of memory" in md
-    # a row reruns only what its override changes; the full row after `make scene` reruns nothing
-    assert "| assign, splat_rgb, splat_semantic, render, evaluate |" in md
-    assert "nothing (all cached)" in md
-    data = json.loads((tmp_path / "ablation.json").read_text())
-    assert [r["name"] for r in data["rows"]] == [r.name for r in ablation.ROWS]
-    page = (tmp_path / "report.html").read_text()
-    assert "<h2>Ablation</h2>" in page and "w. CRR (w/o step d)" in page and "<td>cached</td>" in page
-    assert json.loads((tmp_path / "metrics.json").read_text())["miou"] == pytest.approx(0.89, abs=0.01)
-    assert md in logs[-2]
+    results = ablation.run_ablation(cfg, rows=REAL_ROWS, progress=False, log=logs.append)
+    yield dict(cfg=cfg, root=root, results=results, logs=logs)
+    for k, v in old.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
 
 
-def test_unset_knob_is_reported_not_run(tmp_path):
-    runner = FakeRunner(tmp_path)
+@pytest.mark.slow
+def test_real_rows_table_checks_and_files(real):
+    by = {r.name: r for r in real["results"]}
+    assert [r.status for r in real["results"]] == ["ok", "ok", "ok"], [(r.name, r.message) for r in real["results"]]
+    wo, wo_d, full = by["w/o CRR"], by["w. CRR (w/o step d)"], by[ablation.FULL_ROW]
+    for r in (wo, wo_d, full):
+        assert 0.0 < r.miou <= 1.0 and 0.0 < r.macc <= 1.0 and r.latent_dim == 6
+        assert r.train_s > 0 and r.query_ms > 0
+    # rows rerun only what their override changes: w/o CRR starts at assign, w/o step d at prompt;
+    # geometry is fitted once, by the first row
+    assert "splat_rgb" in wo.ran and "assign" in wo.ran and "prompt" not in wo.ran
+    assert wo_d.ran[0] == "prompt" and "splat_rgb" in wo_d.cached and "features" in wo_d.cached
+    assert "assign" in full.ran and "report" in full.ran and "splat_rgb" in full.cached
+    # the three rows' 3D results are different fits, not one number copied
+    assert len({round(r.miou, 6) for r in (wo, wo_d, full)}) == 3
+    out = real["root"] / "outputs" / "tinyablation"
+    md = (out / "ablation.md").read_text()
+    assert f"| Table 5 | w/o CRR | {100 * wo.miou:.1f} | {100 * wo.macc:.1f} |" in md
+    assert "Table 5 ordering: not checked (rows missing: w. CRR (w/o step a))" in md
+    data = json.loads((out / "ablation.json").read_text())
+    assert [r["name"] for r in data["rows"]] == [r.name for r in REAL_ROWS]
+    assert json.loads((out / "metrics.json").read_text())["miou"] == pytest.approx(full.miou)
+    assert "<h2>Ablation</h2>" in (out / "report.html").read_text()
+    assert md in real["logs"][-2]
+
+
+@pytest.mark.slow
+def test_real_rerun_reruns_nothing_and_unset_knob_is_reported(real):
     knobs = dict(ablation.KNOBS, crr_off=None)
-    results = ablation.run_ablation("c.yaml", rows=ablation.ROWS[:1] + ablation.ROWS[-1:], knobs=knobs,
-                                    runner=runner, progress=False, log=lambda m: None)
+    results = ablation.run_ablation(real["cfg"], rows=REAL_ROWS[:1] + REAL_ROWS[-1:], knobs=knobs,
+                                    progress=False, log=lambda m: None)
     assert results[0].status == "not configured" and "crr_off" in results[0].message
-    assert len(runner.calls) == 1
-    assert "Table 5 ordering: not checked" in (tmp_path / "ablation.md").read_text()
+    assert results[1].status == "ok" and results[1].ran == [] and "splat_semantic" in results[1].cached
+    assert results[1].miou == pytest.approx(real["results"][-1].miou)
+    assert "Table 5 ordering: not checked" in (real["root"] / "outputs" / "tinyablation" / "ablation.md").read_text()
 
 
 def test_row_table_names_known_knobs():
