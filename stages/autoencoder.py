@@ -21,9 +21,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.stage import Context, Inputs, Outputs, StageError
+from pipeline.config import between, positive, one_of
 
 VERSION = 1
-INPUTS = ("features", "fuse", "assign")
+INPUTS = ("ingest", "features", "fuse", "assign")
 
 
 @dataclass(frozen=True)
@@ -95,14 +96,14 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
         raise StageError(f"autoencoder.latent_dim: expected one of {LATENT_DIMS}, got {params.latent_dim}")
     if params.mode not in ("3d", "2d"):
         raise StageError(f"autoencoder.mode: expected '3d' or '2d', got {params.mode!r}")
-    features, fuse, assign = (inputs[s] for s in INPUTS)
+    ingest, features, fuse, assign = (inputs[s] for s in INPUTS)
     T = np.asarray(features["text_embeddings"][...], np.float32)
     M = np.asarray(fuse["features"][...], np.float32)
     observed = np.asarray(fuse["observed"][...], bool)
     if M.shape[1] != T.shape[1]:
         raise StageError(f"fuse.features: feature dim {M.shape[1]} differs from features.text_embeddings {T.shape[1]}")
     table = np.asarray(assign["features"][...])
-    train = np.asarray(inputs["ingest"]["train"][...], np.int64) if "ingest" in inputs else np.arange(assign["labels"].shape[0])
+    train = np.asarray(ingest["train"][...], np.int64)
     if params.mode == "3d":
         if not observed.any():
             raise StageError("fuse.observed: no SfM point saw a CRR feature; nothing to train the autoencoder on")
@@ -138,3 +139,11 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
                      train_latent_accuracy=acc_latent, train_decoded_accuracy=acc_decoded,
                      train_reconstruction_cos=recon_cos)
     return out
+
+
+# Checked when the config loads (pipeline/config.py), before any stage runs.
+RANGES = {
+    "latent_dim": one_of(3, 6, 16, 32),  # semantic/autoencoder.py LATENT_DIMS (tested equal)
+    "mode": one_of("3d", "2d"), "epochs": between(1),
+    "batch_size": between(1), "lr": positive(), "temperature": positive(), "max_samples": between(1),
+}
