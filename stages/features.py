@@ -327,5 +327,10 @@ RANGES = {
     "confusion_top_k": between(1), "confusion_max_area": unit(), "min_object_px": non_negative(),
     "missed_per_view": non_negative(), "missed_size": unit(), "missed_background_prob": unit(),
     "lowconf_fraction": unit(), "lowconf_strength": unit(), "lowconf_class_weight": unit(),
-    "noise_std": non_negative(),
+    "noise_std": non_negative(), "model": one_of("v1", "v2"), "temperature_rule": one_of("auto", "fixed", "margin"),
+    "open_vocabulary": one_of("scannet20", "none"), "consistent_confusion_classes": unit(),
+    "consistent_confusion_views": unit(), "consistent_confusion_strength": unit(), "patch_stride": between(0, 256),
+    "gap_text_weight": non_negative(), "gap_offset_weight": non_negative(), "gap_perp_weight": non_negative(),
+    "absorb_prob": unit(), "absorb_area": unit(), "absorb_thin_px": non_negative(), "absorb_corr_views": positive(),
+    "per_view_weight": non_negative(),
 }

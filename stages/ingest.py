@@ -151,4 +151,5 @@ RANGES = {
     "downscale": between(1), "test_every": non_negative(), "max_views": non_negative(),
     "frame_stride": between(1), "width": between(8, 8192), "height": between(8, 8192),
     "num_views": between(2, 100_000), "fov_deg": between(1, 179), "supersample": between(1, 8),
+    "layout": one_of("fixed", "family"), "novel_views": non_negative(),
 }

@@ -190,6 +190,6 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
 # Checked when the config loads (pipeline/config.py), before any stage runs.
 RANGES = {
     "iterations": between(1), "lr": positive(), "lambda_2d": non_negative(), "lambda_sem": non_negative(),
-    "temperature": positive(), "latent_mode": one_of("autoencoder", "full"), "downsample": between(1),
+    "temperature": positive(), "latent_mode": one_of("autoencoder", "full", "lift"), "downsample": between(1),
     "max_memory_gb": positive(),
 }
