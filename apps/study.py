@@ -237,14 +237,21 @@ def run_study(config: Path, seeds: Sequence[int], rows: Sequence[Row] = ROWS, sp
     out_dir = out_dir or outputs_root()
     t0 = time.perf_counter()
     cells: dict[str, dict[int, Cell]] = {}
-    for s in seeds:  # scene by scene, so a cut-short study still has whole scenes
-        for row in rows:
-            t = time.perf_counter()
-            cell = run_cell(row, s, config, runner, progress)
-            cells.setdefault(row.name, {})[s] = cell
-            log(f"[study] seed {s} | {row.name}: {cell.status} miou={cell.values.get('miou')} "
-                f"ran={','.join(cell.ran) or '-'} ({time.perf_counter() - t:.0f} s)")
-        write(cells, [x for x in seeds if x in cells[rows[0].name]], rows, split, out_dir, time.perf_counter() - t0, config)
+    # two passes: Table 5 and the baselines over every scene first, then Table 4 and the depth row,
+    # so a study cut short still has the headline claims on as many scenes as it reached
+    first = [r for r in rows if r.table in ("Tables 4, 5", "Table 5", "baseline")]
+    passes = [first, [r for r in rows if r not in first]]
+    for group in passes:
+        for s in seeds:
+            for row in group:
+                t = time.perf_counter()
+                cell = run_cell(row, s, config, runner, progress)
+                cells.setdefault(row.name, {})[s] = cell
+                log(f"[study] seed {s} | {row.name}: {cell.status} miou={cell.values.get('miou')} "
+                    f"2d raw={cell.values.get('miou_2d_raw')} crr={cell.values.get('miou_2d_crr')} "
+                    f"ran={','.join(cell.ran) or '-'} ({time.perf_counter() - t:.0f} s) {cell.message}")
+            done = [x for x in seeds if x in cells.get(rows[0].name, {})]
+            write(cells, done, rows, split, out_dir, time.perf_counter() - t0, config)
     return write(cells, seeds, rows, split, out_dir, time.perf_counter() - t0, config)
 
 
