@@ -333,11 +333,73 @@ def simulator_table(seeds: Sequence[int], width: int = 128, height: int = 96, nu
     return md
 
 
+# ------------------------------------------------------------------------------------------------
+# validation runs of the 2D CRR knobs: one knob at a time off the default, train-view 2D mIoU
+
+VALIDATION_GRID: dict[str, list[str]] = {
+    "confidence.tau1": ["0.3", "0.6"],          # paper 0.45
+    "assign.tau2": ["0.45", "0.75"],             # paper 0.6
+    "backproject.voxel_size": ["0.06", "0.24"],  # default 0.12
+    "prompt.max_box_fraction": ["1.0"],          # default 0.25
+    "prompt.mask_hint": ["false"],               # default true
+    "assign.boundary_band": ["0.0"],             # default 3 px (0 = no limit)
+    "assign.min_iou": ["0.3"],                   # default 0.5
+    "assign.fallback": ["kept", "raw"],          # default voted
+}
+
+
+def validate_knobs(config: Path, seeds: Sequence[int], runner=None, out_dir: Path | None = None, log=print) -> str:
+    """Train-view CRR 2D mIoU of every setting in VALIDATION_GRID (and the defaults) on `seeds`
+    (validation scenes): runs through `assign` only, scored with stages/evaluate.py train_view_miou."""
+    if runner is None:
+        from pipeline import api as runner
+    from pipeline.store import outputs_root
+    from stages.evaluate import train_view_miou
+
+    settings = [("defaults", [])] + [(f"{k}={v}", [f"{k}={v}"]) for k, vs in VALIDATION_GRID.items() for v in vs]
+    table: dict[str, list[float | None]] = {name: [] for name, _ in settings}
+    raw: list[float | None] = []
+    for s in seeds:
+        for name, ov in settings:
+            overrides = scene_overrides(s) + ov
+            t = time.perf_counter()
+            try:
+                runner.run(config, overrides, until="assign", variant="validate", progress=False)
+                ingest = runner.open_latest(config, "ingest", overrides)
+                feats = runner.open_latest(config, "features", overrides)
+                assign = runner.open_latest(config, "assign", overrides)
+                names = list(feats.strings("class_names"))
+                gt = list(ingest.strings("class_names"))
+                value = train_view_miou(ingest, assign["labels"], names, gt)
+                if name == "defaults":
+                    raw.append(train_view_miou(ingest, feats["labels"], names, gt, int(feats.attrs.get("feature_scale", 1))))
+            except Exception as exc:  # noqa: BLE001 - a failing setting is a finding
+                log(f"[validate] seed {s} {name}: failed: {str(exc).splitlines()[0] if str(exc) else exc}")
+                value = None
+            table[name].append(value)
+            log(f"[validate] seed {s} {name}: CRR 2D mIoU {value} ({time.perf_counter() - t:.0f} s)")
+    lines = [f"# Validation runs of the CRR knobs (train-view 2D mIoU; validation seeds {', '.join(map(str, seeds))})", "",
+             f"Raw VLM labels (defaults): {', '.join('—' if v is None else f'{v:.3f}' for v in raw)}", "",
+             "| setting | CRR 2D mIoU mean | minus defaults, per scene |", "|---|---|---|"]
+    base = table["defaults"]
+    for name, vals in table.items():
+        ok = [v for v in vals if v is not None]
+        mean = sum(ok) / len(ok) if ok else math.nan
+        diffs = [f"{v - b:+.3f}" if v is not None and b is not None else "—" for v, b in zip(vals, base)]
+        lines.append(f"| {name} | {mean:.3f} | {', '.join(diffs)} |")
+    md = "\n".join(lines) + "\n"
+    out_dir = out_dir or outputs_root()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "validation.md").write_text(md, encoding="utf-8")
+    (out_dir / "validation.json").write_text(json.dumps({"seeds": list(seeds), "raw": raw, "crr": table}, indent=2) + "\n")
+    return md
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from readers.synthetic import SPLITS
 
     parser = argparse.ArgumentParser(prog="python -m apps.study", description=__doc__.split("\n\n")[0])
-    parser.add_argument("what", nargs="?", default="study", choices=("study", "simulator"))
+    parser.add_argument("what", nargs="?", default="study", choices=("study", "simulator", "validate"))
     parser.add_argument("--config", default="configs/study.yaml")
     parser.add_argument("--split", default="test", choices=tuple(SPLITS))
     parser.add_argument("--scenes", type=int, default=8, help="how many scenes of the split (in SPLITS order)")
@@ -349,6 +411,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(simulator_table(seeds))
         return 0
     config = Path(args.config)
+    if args.what == "validate":
+        print(validate_knobs(config, list(SPLITS["validation"][: args.scenes])))
+        return 0
     if not config.exists():
         print(f"error: --config {config} not found", file=sys.stderr)
         return 2

@@ -7,7 +7,7 @@ from apps import ablation
 
 TINY = """
 name: tinyablation
-scene: {format: synthetic, width: 96, height: 72, num_views: 32, test_every: 8}
+scene: {format: synthetic, width: 128, height: 96, num_views: 24, test_every: 6}
 splat_rgb: {iterations: 150, max_gaussians: 8000, init_depth_points: 8000}
 autoencoder: {epochs: 10}
 splat_semantic: {iterations: 60}
@@ -44,9 +44,9 @@ def test_real_rows_table_checks_and_files(real):
     for r in (wo, wo_d, full):
         assert 0.0 < r.miou <= 1.0 and 0.0 < r.macc <= 1.0 and r.latent_dim == 6
         assert r.train_s > 0 and r.query_ms > 0
-    # rows rerun only what their override changes: w/o CRR starts at assign, w/o step d at prompt;
-    # geometry is fitted once, by the first row
-    assert "splat_rgb" in wo.ran and "assign" in wo.ran and "prompt" not in wo.ran
+    # rows rerun only what their override changes: the first row runs every stage, w/o step d starts
+    # at prompt, the full row at assign; geometry is fitted once, by the first row
+    assert wo.ran[:3] == ["ingest", "sfm", "splat_rgb"] and "assign" in wo.ran and wo.cached == []
     assert wo_d.ran[0] == "prompt" and "splat_rgb" in wo_d.cached and "features" in wo_d.cached
     assert "assign" in full.ran and "report" in full.ran and "splat_rgb" in full.cached
     # the three rows' 3D results are different fits, not one number copied
