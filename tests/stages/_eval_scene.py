@@ -40,9 +40,11 @@ def raw_labels() -> np.ndarray:
 
 
 def crr_labels() -> np.ndarray:
-    """CRR's labels: the ground truth with the chair's left 2 columns called wall."""
+    """CRR's labels: the ground truth with the chair's left 2 columns called wall, on the train views
+    only; like the real stage, the held-out test views get none (-1)."""
     y = gt_labels().copy()
     y[:, 8:20, 10:12] = 0
+    y[TEST] = -1
     return y
 
 
