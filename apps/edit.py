@@ -276,7 +276,7 @@ def removal_scores(scene: LoadedScene, edited: dict, class_name: str, views: lis
 
 def write_pictures(folder: Path, views: list[int], renders: dict[str, dict[int, np.ndarray]]) -> list[Path]:
     """One PNG per view and kind (`view003_<kind>.png`) and a strip of them side by side."""
-    import cv2
+    from pipeline.visual import save_png
 
     folder.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -284,12 +284,12 @@ def write_pictures(folder: Path, views: list[int], renders: dict[str, dict[int, 
         row = []
         for kind, imgs in renders.items():
             p = folder / f"view{v:03d}_{kind}.png"
-            cv2.imwrite(str(p), imgs[v][..., ::-1])
+            save_png(imgs[v], p)
             paths.append(p)
-            row.append(imgs[v][..., ::-1])
+            row.append(imgs[v])
         if len(row) > 1:
             p = folder / f"view{v:03d}_compare.png"
-            cv2.imwrite(str(p), np.concatenate(row, 1))
+            save_png(np.concatenate(row, 1), p)
             paths.append(p)
     return paths
 

@@ -126,17 +126,18 @@ def since_start() -> float:
 
 
 def write_pngs(out_dir: Path, view: int, relevancy: np.ndarray, mask: np.ndarray, rgb: np.ndarray) -> list[Path]:
-    """relevancy (turbo colour map), mask (white = selected) and the mask over the picture."""
-    import cv2
+    """relevancy (the fixed [0, 1] turbo scale of report and viewer), mask (white = selected) and
+    the mask over the picture (red), through the one PNG writer."""
+    from pipeline.visual import save_png
+    from semantic.colours import relevancy_rgb
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    rel8 = np.clip(relevancy * 255.0, 0, 255).astype(np.uint8)
-    heat = cv2.applyColorMap(rel8, cv2.COLORMAP_TURBO)
-    overlay = rgb[..., ::-1].astype(np.float32)
-    overlay[mask] = 0.45 * overlay[mask] + 0.55 * np.array([0, 0, 255], np.float32)
+    overlay = np.asarray(rgb, np.float32).copy()
+    overlay[mask] = 0.45 * overlay[mask] + 0.55 * np.array([255, 0, 0], np.float32)
     paths = [out_dir / f"view{view:03d}_{n}.png" for n in ("relevancy", "mask", "overlay")]
-    for p, img in zip(paths, (heat, mask.astype(np.uint8) * 255, overlay.astype(np.uint8))):
-        cv2.imwrite(str(p), img)
+    for p, img in zip(paths, (relevancy_rgb(np.clip(relevancy, 0, 1)), mask.astype(np.uint8) * 255,
+                              overlay.astype(np.uint8))):
+        save_png(img, p)
     return paths
 
 

@@ -33,7 +33,7 @@ COMMANDS = ("apps.export", "apps.query", "apps.edit", "apps.ablation", "apps.vie
 # --- the composition root: what this project hands the core (pipeline/project.py) -------------
 # Top-level packages whose code enters the stage keys (pipeline/ is the core: a library to them).
 FIRST_PARTY = ("stages", "backends", "gaussians", "geometry", "raster", "readers", "semantic",
-               "protocols", "visual", "apps")
+               "protocols", "apps")
 # Third-party modules whose version changes numbers: import name -> distribution.
 NUMERICS = {
     "numpy": "numpy", "torch": "torch", "zarr": "zarr", "open3d": "open3d-cpu",
