@@ -15,7 +15,7 @@ inpaint, fine-tune). Edits are computed into a temporary cache, so every figure 
 - `edit_hole_oracle_blur4_db`: mean revealed-region PSNR of the truth blurred by 4 px (a ceiling
   for smooth fills: no inpainting knows the hidden texture).
 Per object, the same figures with the object's name, and the pictures (scene | today's removal |
-filled | truth per test view) in outputs/demo/edits/remove_<object>/.
+filled | truth per test view) in outputs/demo/edits/remove_<object>-<hash>/ (`apps.edit.edit_folder`).
 """
 
 from __future__ import annotations
