@@ -239,7 +239,8 @@ def test_edits_of_one_slug_get_their_own_folders(cli):
     outs = []
     for args in (("--recolor", "sofa", "--color", "0,255,0"), ("--recolor", "sofa", "--color", "255,0,0"),
                  ("--remove", "sofa")):
-        res = invoke("edit", "demo.yaml", *args, "--view", "0")
+        # the toy sofa is 53 % of the toy scene's Gaussians
+        res = invoke("edit", "demo.yaml", *args, "--view", "0", "--no-fill", "--max-fraction", "0.6")
         assert res.exit_code == 0, res.output
         outs.append(res.output.rsplit(" in ", 1)[1].strip())
     assert len(set(outs)) == 3
