@@ -9,6 +9,7 @@ scene:
   num_views: 48
   test_every: 8
 splat_rgb:
-  iterations: 1500       # raise for sharper colour; every schedule scales with it
-  max_gaussians: 40000   # starts full: SfM points + pixels lifted with the exact depth (init: auto)
+  train:                 # the 3DGS fit (gaussians/config.py); `--set splat_rgb.train.iterations=...`
+    iterations: 1500     # raise for sharper colour; every schedule scales with it
+    max_gaussians: 40000 # starts full: SfM points + pixels lifted with the exact depth (init: auto)
   init_depth_points: 40000

@@ -12,8 +12,7 @@ scene:
 features:
   model: v2
 splat_rgb:
-  iterations: 300
-  max_gaussians: 12000
+  train: {iterations: 300, max_gaussians: 12000}
   init_depth_points: 12000
 splat_semantic:
   iterations: 200

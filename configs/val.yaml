@@ -10,6 +10,5 @@ scene:
   num_views: 48
   test_every: 8
 splat_rgb:
-  iterations: 1500
-  max_gaussians: 40000
+  train: {iterations: 1500, max_gaussians: 40000}
   init_depth_points: 40000

@@ -30,34 +30,8 @@ class NonFiniteError(RuntimeError):
         self.what = what
 
 
-@dataclass(frozen=True)
-class TrainConfig:
-    """Hyper-parameters of `fit`; defaults are those of the 3DGS reference (30k-iteration schedule)."""
-
-    iterations: int = 30_000
-    lr_means_init: float = 1.6e-4  # times the scene extent
-    lr_means_final: float = 1.6e-6  # times the scene extent, reached at the last iteration
-    lr_sh_dc: float = 2.5e-3
-    lr_sh_rest: float = 2.5e-3 / 20.0
-    lr_opacity: float = 0.05
-    lr_scales: float = 5e-3
-    lr_quats: float = 1e-3
-    lambda_dssim: float = 0.2
-    sh_degree: int = 3
-    sh_increase_frac: float = 1_000 / 30_000  # raise the active degree every this fraction of the run
-    densify_from_frac: float = 500 / 30_000
-    densify_until_frac: float = 15_000 / 30_000
-    densify_interval_frac: float = 100 / 30_000
-    densify_min_interval: int = 1
-    opacity_reset_frac: float = 3_000 / 30_000
-    densify_grad_threshold: float = 2e-4
-    percent_dense: float = 0.01
-    min_opacity: float = 0.005
-    max_world_size: float = 0.1
-    max_screen_size: float = 0.0
-    max_gaussians: int = 0
-    random_background: bool = False
-    seed: int = 0
+# the config lives in a torch-free module so stage modules can nest it
+from gaussians.config import TrainConfig  # noqa: E402
 
 
 @dataclass

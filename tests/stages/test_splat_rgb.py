@@ -10,6 +10,7 @@ import raster
 from gaussians.model import GaussianModel
 from gaussians.train import render_view
 from pipeline.stage import Context, Inputs, Outputs, StageError, memory_artifact
+from gaussians.config import TrainConfig
 from stages import splat_rgb
 
 W, H = 32, 24
@@ -59,9 +60,15 @@ def tiny_inputs(background=(1.0, 1.0, 1.0), n_points=40) -> Inputs:
     return Inputs({"ingest": memory_artifact("ingest", ingest), "sfm": memory_artifact("sfm", sfm)})
 
 
-FAST = splat_rgb.Params(iterations=40, sh_degree=1, lr_sh_dc=0.03, lr_means_init=1.6e-3, lr_means_final=1.6e-4,
-                        densify_from_frac=0.2, densify_until_frac=0.7, densify_interval_frac=0.1,
-                        densify_min_interval=1, opacity_reset_frac=0.0, max_gaussians=200)
+FAST = splat_rgb.Params(train=TrainConfig(iterations=40, sh_degree=1, lr_sh_dc=0.03, lr_means_init=1.6e-3,
+                                          lr_means_final=1.6e-4, densify_from_frac=0.2, densify_until_frac=0.7,
+                                          densify_interval_frac=0.1, densify_min_interval=1, opacity_reset_frac=0.0,
+                                          max_gaussians=200))
+
+
+def fast(**train):
+    """FAST with some of its 3DGS fit's fields changed."""
+    return dataclasses.replace(FAST, train=dataclasses.replace(FAST.train, **train))
 
 
 @pytest.fixture(scope="module")
@@ -81,7 +88,7 @@ def test_outputs_follow_the_schema(fitted):
     assert {k: (a.data.shape, a.dims) for k, a in out.arrays.items()} == want
     assert out.arrays["test_renders"].data.dtype == np.uint8
     assert out.arrays["means"].data.dtype == np.float32
-    assert set(out.attrs) == {"test_psnr", "test_ssim", "num_gaussians", "sh_degree"}
+    assert set(out.attrs) == {"test_psnr", "test_ssim", "num_gaussians", "sh_degree", "reproducible"}
     assert out.attrs["sh_degree"] == 1 and 40 < n <= 200
     np.testing.assert_allclose(np.linalg.norm(out.arrays["quats"].data, axis=1), 1.0, atol=1e-5)
 
@@ -94,7 +101,7 @@ def test_fit_improves_and_scores_the_held_out_view(fitted):
 
 
 def test_deterministic_given_the_seed():
-    p = dataclasses.replace(FAST, iterations=15, densify_from_frac=0.3, densify_interval_frac=0.3)
+    p = fast(iterations=15, densify_from_frac=0.3, densify_interval_frac=0.3)
     a, b = (splat_rgb.run(p, tiny_inputs(), Context()) for _ in range(2))
     for k in ("means", "sh", "loss"):
         np.testing.assert_array_equal(a.arrays[k].data, b.arrays[k].data)
@@ -107,28 +114,28 @@ def test_progress_goes_through_the_context():
         seen.update(total=total, desc=desc)
         return iter(iterable)
 
-    splat_rgb.run(dataclasses.replace(FAST, iterations=3), tiny_inputs(), Context(progress_factory=factory))
+    splat_rgb.run(fast(iterations=3), tiny_inputs(), Context(progress_factory=factory))
     assert seen == {"total": 3, "desc": "splat_rgb"}
 
 
 def test_nonfinite_stops_with_the_iteration():
-    with pytest.raises(StageError, match="iteration 0 .*splat_rgb.lr_"):
-        splat_rgb.run(dataclasses.replace(FAST, iterations=5, lr_opacity=float("inf")), tiny_inputs(), Context())
+    with pytest.raises(StageError, match=r"iteration \d+ .*splat_rgb.train.lr_"):
+        splat_rgb.run(fast(iterations=5, lr_means_init=1e38), tiny_inputs(), Context())
 
 
 def test_bad_input_is_named():
     with pytest.raises(StageError, match="sfm.points"):
         splat_rgb.run(FAST, tiny_inputs(n_points=3), Context())
     with pytest.raises(StageError, match="splat_rgb.random_background"):
-        splat_rgb.run(dataclasses.replace(FAST, random_background=True), tiny_inputs(), Context())
-    with pytest.raises(StageError, match="splat_rgb.sh_degree"):
-        splat_rgb.run(dataclasses.replace(FAST, sh_degree=4), tiny_inputs(), Context())
+        splat_rgb.run(fast(random_background=True), tiny_inputs(), Context())
+    with pytest.raises(StageError, match="splat_rgb.train.sh_degree"):
+        splat_rgb.run(fast(sh_degree=4), tiny_inputs(), Context())
 
 
 @pytest.mark.parametrize("background", [(1.0, 1.0, 1.0), None])
 def test_renders_over_the_ingest_background(background):
     inputs = tiny_inputs(background=background)
-    out = splat_rgb.run(dataclasses.replace(FAST, iterations=3), inputs, Context())
+    out = splat_rgb.run(fast(iterations=3), inputs, Context())
     gt = inputs["ingest"]["images"][2]
     render = out.arrays["test_renders"].data[0]
     if background is None:
@@ -158,7 +165,7 @@ def _with_depth(inputs: Inputs) -> Inputs:
 def test_depth_init_lifts_valid_pixels_of_the_train_views():
     inputs = _with_depth(tiny_inputs())
     ing = inputs["ingest"]
-    p = dataclasses.replace(FAST, init="auto", init_depth_points=64, max_gaussians=0)
+    p = dataclasses.replace(fast(max_gaussians=0), init="auto", init_depth_points=64)
     points, colors = splat_rgb.initial_points(p, ing, inputs["sfm"], np.array([0, 1, 3, 4]), lambda m: None)
     assert len(points) == 40 + 64 and colors.dtype == np.uint8
     lifted = points[40:]
@@ -166,7 +173,7 @@ def test_depth_init_lifts_valid_pixels_of_the_train_views():
     z_cam = [((np.linalg.inv(c) @ np.c_[lifted, np.ones(len(lifted))].T).T[:, 2]) for c in ing.np("c2w")[[0, 1, 3, 4]]]
     assert np.all(np.min(np.abs(np.stack(z_cam) - 2.5), axis=0) < 1e-4)
     # capped by max_gaussians, and 'sfm' or a scene without depth keeps the SfM points alone
-    capped = dataclasses.replace(p, max_gaussians=50)
+    capped = dataclasses.replace(p, train=dataclasses.replace(p.train, max_gaussians=50))
     assert len(splat_rgb.initial_points(capped, ing, inputs["sfm"], np.array([0, 1, 3, 4]), print)[0]) == 50
     sfm_only = dataclasses.replace(p, init="sfm")
     assert len(splat_rgb.initial_points(sfm_only, ing, inputs["sfm"], np.array([0, 1]), print)[0]) == 40
