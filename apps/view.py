@@ -172,6 +172,7 @@ class Viewer:
             kind = "test" if v in test else "train"
             frustum = self.server.scene.add_camera_frustum(
                 f"/cameras/{kind}/{v:04d}", fov=self.fov_y, aspect=self.aspect, scale=0.03 * extent,
+                thickness=1.5, thickness_units="screen",  # thin lines: the room stays visible through them
                 color=TEST_RGB if v in test else TRAIN_RGB, wxyz=matrix_to_wxyz(c2w[v, :3, :3]),
                 position=c2w[v, :3, 3])
             frustum.on_click(lambda event, v=v: self.jump_to(v, event.client))
