@@ -11,7 +11,6 @@ Gaussians whose own latent is relevant (count and bounding box printed; `--ply` 
 from __future__ import annotations
 
 import os
-import re
 import statistics
 import sys
 import time
@@ -22,6 +21,7 @@ from typing import Any, List, Optional
 import numpy as np
 import typer
 
+from apps.naming import output_folder, slug  # noqa: F401 - slug: what edit imports from here
 from gaussians.params import STORED as GEOMETRY
 from semantic.colours import RELEVANCY_THRESHOLD
 
@@ -38,6 +38,7 @@ class LoadedScene:
     space: Any  # semantic.query.FieldSpace
     vocabulary_text: np.ndarray  # [C, D] T
     vocabulary_field: Any  # [C, k] tensor, T in the field's space
+    edits: tuple = ()  # (op, text, key) of the edits applied to `arrays` (apps.edit.EditResult.apply)
 
     def scorer(self, negatives: str = "vocabulary"):
         """text -> (query [k], negatives [K', k]) in the field's space; the text encoder loads once.
@@ -71,7 +72,7 @@ def load_scene(config: Path, overrides: list[str]) -> LoadedScene:
 
     s = session(config, overrides)
     ingest, rgb, sem = s.open_latest("ingest"), s.open_latest("splat_rgb"), s.open_latest("splat_semantic")
-    full = sem.attrs.get("latent_mode", "autoencoder") == "full"
+    full = sem.attrs.get("latent_mode", "autoencoder") in ("full", "lift")
     ae = None if full else s.open_latest("autoencoder")
     features = s.open_latest("features")
     try:
@@ -124,22 +125,19 @@ def since_start() -> float:
         return time.time() - psutil.Process().create_time()
 
 
-def slug(text: str) -> str:
-    return re.sub(r"[^a-z0-9]+", "_", text.lower()).strip("_")[:60] or "query"
-
-
 def write_pngs(out_dir: Path, view: int, relevancy: np.ndarray, mask: np.ndarray, rgb: np.ndarray) -> list[Path]:
-    """relevancy (turbo colour map), mask (white = selected) and the mask over the picture."""
-    import cv2
+    """relevancy (the fixed [0, 1] turbo scale of report and viewer), mask (white = selected) and
+    the mask over the picture (red), through the one PNG writer."""
+    from pipeline.visual import save_png
+    from semantic.colours import relevancy_rgb
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    rel8 = np.clip(relevancy * 255.0, 0, 255).astype(np.uint8)
-    heat = cv2.applyColorMap(rel8, cv2.COLORMAP_TURBO)
-    overlay = rgb[..., ::-1].astype(np.float32)
-    overlay[mask] = 0.45 * overlay[mask] + 0.55 * np.array([0, 0, 255], np.float32)
+    overlay = np.asarray(rgb, np.float32).copy()
+    overlay[mask] = 0.45 * overlay[mask] + 0.55 * np.array([255, 0, 0], np.float32)
     paths = [out_dir / f"view{view:03d}_{n}.png" for n in ("relevancy", "mask", "overlay")]
-    for p, img in zip(paths, (heat, mask.astype(np.uint8) * 255, overlay.astype(np.uint8))):
-        cv2.imwrite(str(p), img)
+    for p, img in zip(paths, (relevancy_rgb(np.clip(relevancy, 0, 1)), mask.astype(np.uint8) * 255,
+                              overlay.astype(np.uint8))):
+        save_png(img, p)
     return paths
 
 
@@ -293,7 +291,7 @@ def register(app: typer.Typer) -> None:
         texts: Optional[List[str]] = typer.Argument(None, help="One or more free-text queries, e.g. \"a soft couch\" (optional with --interactive)."),
         interactive: bool = typer.Option(False, "--interactive", "-i", help="After the texts given (if any), read one query per line from standard input (a terminal or a pipe), loading the scene and text encoder once; an empty line or the end of input ends."),
         view: Optional[List[int]] = typer.Option(None, "--view", help="Ingest view index (repeatable; default: the test views)."),
-        out: Optional[Path] = typer.Option(None, "--out", help="PNG folder (default outputs/<scene>/queries/<text>; with several queries, one sub-folder per text)."),
+        out: Optional[Path] = typer.Option(None, "--out", help="PNG folder (default outputs/<scene>/queries/<slug>-<hash of text and options>; with several queries, one such sub-folder per text)."),
         ply: Optional[Path] = typer.Option(None, "--ply", help="Write the selected Gaussians to this PLY (one query only)."),
         threshold: float = typer.Option(RELEVANCY_THRESHOLD, "--threshold", help="Relevancy above which a pixel / Gaussian matches (chosen on the validation scene)."),
         min_opacity: float = typer.Option(0.1, "--min-opacity", help="Ignore Gaussians more transparent than this."),
@@ -344,7 +342,9 @@ def register(app: typer.Typer) -> None:
         one_folder = out is not None and len(texts) == 1 and not interactive
 
         def answer(text: str) -> float:
-            folder = base if one_folder else base / slug(text)
+            options = {"views": views, "threshold": threshold, "min_opacity": min_opacity,
+                       "negatives": negatives, "set": sorted(set_ or [])}
+            folder = base if one_folder else output_folder(base, text, options)
             lines, seconds = querier.answer(text, folder, ply)
             for line in lines:
                 typer.echo(line)

@@ -26,7 +26,8 @@ from rich.console import Console
 from .config import ConfigError, param_docs
 from .graph import Graph, GraphError
 from .progress import ProgressUI, format_table
-from .runner import RunError, Session
+from .integrity import check as check_artifact, summary
+from .runner import DataError, RunError, Session, check_folder, scene_lock
 from .project import ProjectError, load_project
 from .store import Store, cache_root, dir_size
 
@@ -46,6 +47,21 @@ def fail(msg: str, code: int = 1) -> None:
     raise typer.Exit(code)
 
 
+def _os_error(exc: OSError) -> str:
+    """One line for a file-system failure: the path and what the OS said."""
+    where = exc.filename or "a file"
+    what = exc.strerror or str(exc)
+    hint = {28: " (the disk is full)", 30: " (read-only file system)", 13: " (no permission to write there)"}
+    return f"{where}: {what}{hint.get(exc.errno or 0, '')}"
+
+
+def _cache_folder(root: Path) -> None:
+    try:
+        check_folder(root, "cache", "ECONSG_CACHE")
+    except DataError as exc:
+        fail(str(exc), 1)
+
+
 def _session(config: Path, overrides: Optional[List[str]]) -> Session:
     try:
         return Session(config, overrides or [])
@@ -53,11 +69,27 @@ def _session(config: Path, overrides: Optional[List[str]]) -> Session:
         fail(str(exc), 2)
     except RunError as exc:
         fail(str(exc), 1)
+    except OSError as exc:
+        fail(_os_error(exc), 1)
+    except UnicodeDecodeError as exc:
+        fail(f"{config}: not UTF-8 text (byte {exc.start}); expected a YAML scene config", 2)
     raise AssertionError
 
 
+def _check_cache() -> None:
+    """An object-store cache must answer before anything runs: a clear error naming the URL."""
+    from .objstore import CacheError, check, is_remote
+
+    root = cache_root()
+    if is_remote(root):
+        try:
+            check(str(root))
+        except CacheError as exc:
+            fail(str(exc), 2)
+
+
 @app.command()
-def run(config: Path = ConfigArg,
+def run(configs: Optional[List[Path]] = typer.Argument(None, help="Scene config(s), e.g. configs/demo.yaml."),
         until: Optional[str] = typer.Option(None, "--until", help="Run this stage and what it needs."),
         only: Optional[str] = typer.Option(None, "--only", help="Run only this stage, from cached inputs."),
         force: Optional[List[str]] = typer.Option(None, "--force", help="Rerun this stage and its descendants."),
@@ -65,17 +97,44 @@ def run(config: Path = ConfigArg,
         no_wait: bool = typer.Option(False, "--no-wait", help="Fail instead of waiting for a run on the same scene."),
         device: str = typer.Option("auto", "--device", help="auto, cpu or cuda (not part of any key)."),
         variant: str = typer.Option("", "--variant", help="Name the pointers of this run latest.<variant> (ablations)."),
+        suite: Optional[Path] = typer.Option(None, "--suite", help="A suite file: configs x rows of --set overrides."),
+        executor: str = typer.Option("local", "--executor", help="local (in this process) or dask."),
+        scheduler: Optional[str] = typer.Option(None, "--scheduler", help="A running Dask scheduler, e.g. tcp://host:8786 (implies --executor dask)."),
+        workers: Optional[int] = typer.Option(None, "--workers", help="LocalCluster workers (default: sized to this machine)."),
+        threads_per_worker: Optional[int] = typer.Option(None, "--threads-per-worker", help="LocalCluster threads per worker."),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress display.")) -> None:
-    """Run the stale stages of a scene config, in order, and print what ran."""
+    """Run the stale stages of one or many scene configs (or a suite) and print what ran."""
     if until and only:
         fail("--until and --only exclude each other", 2)
+    configs = list(configs or [])
+    if not configs and not suite:
+        fail("give a scene config (econsg run configs/demo.yaml) or --suite FILE", 2)
+    if executor not in ("local", "dask"):
+        fail(f"--executor {executor!r}: expected local or dask", 2)
+    _check_cache()
+    if len(configs) == 1 and not suite and executor == "local" and not scheduler:
+        _run_one(configs[0], until, only, force, set_, no_wait, device, variant, quiet)
+        return
+    _run_many(configs, suite, until, only, force, set_, no_wait, device, variant, executor, scheduler,
+              workers, threads_per_worker, quiet)
+
+
+def _run_one(config, until, only, force, set_, no_wait, device, variant, quiet) -> None:
     s = _session(config, set_)
+    for opt, name in [("--until", until), ("--only", only)] + [("--force", f) for f in force or []]:
+        if name is not None:
+            try:
+                s.graph[name]
+            except GraphError as exc:
+                fail(f"{opt} {name}: {exc}", 2)
     ui = ProgressUI(console=err, enabled=not quiet)
     try:
         result = s.run(until=until, only=only, force=force or [], variant=variant, wait=not no_wait,
                        ui=ui, device=device)
     except (RunError, GraphError) as exc:
         fail(str(exc), 1)
+    except OSError as exc:
+        fail(_os_error(exc), 1)
     except KeyboardInterrupt:
         fail("interrupted; finished stages are cached, the interrupted one left no artifact", 130)
     if not result.ran:
@@ -86,16 +145,112 @@ def run(config: Path = ConfigArg,
         err.print("outputs: " + ", ".join(str(p) for p in published), highlight=False)
 
 
+def _run_many(configs, suite, until, only, force, set_, no_wait, device, variant, executor, scheduler,
+              workers, threads_per_worker, quiet) -> None:
+    from .executors import ExecutorError, make_executor
+    from .suite import SuiteError, inline_suite, jobs, load_suite
+
+    try:
+        plan = load_suite(suite) if suite else inline_suite(configs, set_ or [], until, only, variant, force or [])
+        if suite and configs:
+            plan.configs += inline_suite(configs).configs
+        if suite and (set_ or until or only or force or variant):
+            for row in plan.rows:  # command-line options apply to every row of the suite
+                row.overrides += list(set_ or [])
+                row.until, row.only = until or row.until, only or row.only
+                row.force += list(force or [])
+                row.variant = variant or row.variant
+        todo = jobs(plan, lambda c, o: Session(c, o))
+    except SuiteError as exc:
+        fail(str(exc), 2)
+    except (ConfigError, GraphError, RunError) as exc:
+        fail(str(exc), 2)
+    ui = ProgressUI(console=err, enabled=not quiet)
+    ex = make_executor(executor, scheduler, workers, threads_per_worker)
+    if hasattr(ex, "log"):
+        ex.log = ui.log
+    try:
+        result = ex.run(todo, ui, device=device, wait=not no_wait)
+    except (ExecutorError, RunError, GraphError) as exc:
+        fail(str(exc), 1)
+    except KeyboardInterrupt:
+        fail("interrupted; finished stages are cached, the interrupted ones left no artifact", 130)
+    finally:
+        if hasattr(ex, "close"):
+            ex.close()
+    if not result.ran and not result.failed:
+        err.print(f"all {len(result.rows)} stages of {len(todo)} runs are cached; nothing to run")
+    out.print(result.table(), highlight=False)
+    for r in result.rows:
+        if r.action == "failed":
+            err.print(f"[bold red]error:[/] {r.error} (scene {r.scene}" + (f", row {r.label}" if r.label else "")
+                      + f", worker {r.worker})", highlight=False)
+    if result.failed:
+        raise typer.Exit(1)
+
+
 @app.command()
 def status(config: Path = ConfigArg, set_: Optional[List[str]] = SetOpt) -> None:
     """Each stage: fresh, stale or missing, and why."""
+    _check_cache()
     s = _session(config, set_)
     rows = []
     for st in s.status():
         rows.append([st.name, st.state, st.key[:12], "; ".join(st.reasons)])
-    out.print(format_table(rows, ["stage", "state", "key", "why"]), highlight=False)
+    out.print(format_table(rows, ["stage", "state", "key", "why"]), highlight=False, markup=False)
     for name, why in s.graph.skipped.items():
         out.print(f"{name}: not in the graph ({why})", highlight=False)
+
+
+@app.command()
+def verify(config: Optional[Path] = typer.Argument(None, help="A scene config; without one, every artifact in the cache."),
+           stage: Optional[str] = typer.Argument(None, help="Only this stage's artifact."),
+           report_only: bool = typer.Option(False, "--report-only", help="Leave damaged artifacts in place."),
+           set_: Optional[List[str]] = SetOpt) -> None:
+    """Check every checksum of the artifacts (of a config, or the whole cache); exit 1 on damage.
+
+    A damaged artifact is moved aside (`.damaged-<key>-<time>.zarr`), so the next run recomputes it."""
+    if config is None:
+        from .objstore import is_remote, list_scenes, open_store
+
+        root = cache_root()
+        if stage:
+            fail("verify: a STAGE needs a CONFIG before it", 2)
+        if is_remote(root):
+            _check_cache()
+            stores = [open_store(root, sc) for sc in list_scenes(root)]
+            found = [(store, st, key, store.check(st, key, deep=True)) for store in stores
+                     for st, key, _ in store.artifacts() if store.present(st, key)]
+        else:
+            _cache_folder(root)
+            stores = [Store(root, sc.name) for sc in sorted(p for p in root.iterdir() if p.is_dir())] if root.exists() else []
+            found = [(store, st, key, check_artifact(path, deep=True)) for store in stores
+                     for st, key, path in store.artifacts()]
+    else:
+        s = _session(config, set_)
+        try:
+            found = [(s.store, name, key, damages) for name, key, damages in s.verify(stage)]
+        except GraphError as exc:
+            fail(str(exc), 2)
+    damaged = 0
+    for store, name, key, damages in found:
+        label = f"{store.scene}/{name}"
+        if not damages:
+            out.print(f"ok       {label} {key[:12]}", highlight=False, markup=False)
+            continue
+        damaged += 1
+        line = f"damaged  {label} {key[:12]}: {summary(damages, limit=10)}"
+        if not report_only:
+            try:
+                with scene_lock(store, True, lambda msg: err.print(msg, highlight=False)):
+                    moved = store.move_aside(name, key)
+                line += f"; moved aside to {moved.name}, the next run recomputes it"
+            except OSError as exc:
+                line += f"; could not move it aside ({_os_error(exc)})"
+        out.print(line, highlight=False, markup=False)
+    out.print(f"{len(found)} artifacts checked, {damaged} damaged", highlight=False)
+    if damaged:
+        raise typer.Exit(1)
 
 
 @app.command()
@@ -155,10 +310,13 @@ def show(config: Path = ConfigArg, stage: str = typer.Argument(..., help="The st
          out_path: Optional[Path] = typer.Option(None, "--out", help="Where to write the PNG."),
          set_: Optional[List[str]] = SetOpt) -> None:
     """An artifact: its zarr tree, attributes and array statistics; `--png` draws an array."""
+    _check_cache()
     s = _session(config, set_)
     try:
         art = s.open_latest(stage)
-    except (RunError, GraphError) as exc:
+    except GraphError as exc:
+        fail(str(exc), 2)
+    except RunError as exc:
         fail(str(exc), 1)
     path = s.store.artifact_path(stage, art.key)
     if png:
@@ -167,7 +325,8 @@ def show(config: Path = ConfigArg, stage: str = typer.Argument(..., help="The st
         _show_png(s, art, array, frame, out_path)
         return
     names = [array] if array else art.names()
-    out.print(f"[bold]{stage}[/] {path}  ({dir_size(path) / 2 ** 20:.2f} MiB)", highlight=False)
+    size = s.store.size(stage, art.key) if hasattr(s.store, "size") else dir_size(path)
+    out.print(f"[bold]{stage}[/] {path}  ({size / 2 ** 20:.2f} MiB)", highlight=False)
     for name in names:
         try:
             a = art[name]
@@ -236,28 +395,76 @@ def _show_png(s: Session, art, array: str, frames: Optional[List[int]], out_path
 
 @app.command()
 def gc(dry_run: bool = typer.Option(False, "--dry-run", help="List what would go, delete nothing."),
-       scene: Optional[str] = typer.Option(None, "--scene", help="Only this scene.")) -> None:
-    """Delete artifacts that no `latest` pointer names (and leftovers of killed runs)."""
+       scene: Optional[str] = typer.Option(None, "--scene", help="Only this scene."),
+       no_wait: bool = typer.Option(False, "--no-wait", help="Fail instead of waiting for a run on the same scene."),
+       upload_grace: float = typer.Option(3600.0, "--upload-grace", help="s3:// only: keep uncommitted uploads younger than this many seconds (a writer may be at work).")) -> None:
+    """Delete artifacts that no `latest` pointer names, damaged copies moved aside, and leftovers
+    of killed runs; holds each scene's lock, so a run in progress keeps its inputs."""
+    from .objstore import is_remote
+
     root = cache_root()
+    if is_remote(root):
+        _gc_remote(str(root), dry_run, scene, no_wait, upload_grace)
+        return
+    _cache_folder(root)
     if not root.exists():
         out.print(f"no cache at {root}")
         return
     scenes = [scene] if scene else sorted(p.name for p in root.iterdir() if p.is_dir())
+    if scene and not (root / scene).is_dir():
+        fail(f"--scene {scene}: no such scene in {root}", 2)
     freed, count = 0, 0
+    try:
+        for sc in scenes:
+            store = Store(root, sc)
+            with scene_lock(store, not no_wait, lambda msg: err.print(msg, highlight=False)):
+                if not dry_run:
+                    store.clean_stale_temporaries()
+                named = store.pointers()
+                doomed = [path for stage, key, path in store.artifacts() if key not in named.get(stage, set())]
+                doomed += sorted(store.scene_dir.glob("*/.damaged-*.zarr"))
+                for path in doomed:
+                    size = dir_size(path)
+                    freed += size
+                    count += 1
+                    out.print(f"{'would delete' if dry_run else 'deleted'} {path} ({size / 2 ** 20:.2f} MiB)", highlight=False)
+                    if not dry_run:
+                        shutil.rmtree(path, ignore_errors=True)
+    except RunError as exc:
+        fail(str(exc), 1)
+    except OSError as exc:
+        fail(_os_error(exc), 1)
+    out.print(f"{'would free' if dry_run else 'freed'} {freed / 2 ** 20:.2f} MiB in {count} artifacts", highlight=False)
+
+
+def _gc_remote(url: str, dry_run: bool, scene: Optional[str], no_wait: bool, grace: float) -> None:
+    """`gc` on an s3:// cache: unnamed artifacts (marker first, then data) and uploads no marker
+    names (killed, lost races, damaged and set aside) once older than `grace` seconds."""
+    from .objstore import list_scenes, open_store
+
+    _check_cache()
+    scenes = [scene] if scene else list_scenes(url)
+    freed, count = 0, 0
+    verb = "would delete" if dry_run else "deleted"
     for sc in scenes:
-        store = Store(root, sc)
-        if not dry_run:
-            store.clean_stale_temporaries()
-        named = store.pointers()
-        for stage, key, path in store.artifacts():
-            if key in named.get(stage, set()):
-                continue
-            size = dir_size(path)
-            freed += size
-            count += 1
-            out.print(f"{'would delete' if dry_run else 'deleted'} {path} ({size / 2 ** 20:.2f} MiB)", highlight=False)
-            if not dry_run:
-                shutil.rmtree(path, ignore_errors=True)
+        store = open_store(url, sc)
+        with scene_lock(store, not no_wait, lambda msg: err.print(msg, highlight=False)):
+            named = store.pointers()
+            for stage, key, path in store.artifacts():
+                for upload, size in store.orphan_uploads(stage, key, grace):
+                    freed += size
+                    count += 1
+                    out.print(f"{verb} {path}/{upload} (uncommitted upload, {size / 2 ** 20:.2f} MiB)", highlight=False)
+                    if not dry_run:
+                        store.remove_upload(stage, key, upload)
+                if key in named.get(stage, set()) or not store.exists(stage, key):
+                    continue
+                size = store.size(stage, key)
+                freed += size
+                count += 1
+                out.print(f"{verb} {path} ({size / 2 ** 20:.2f} MiB)", highlight=False)
+                if not dry_run:
+                    store.remove(stage, key)
     out.print(f"{'would free' if dry_run else 'freed'} {freed / 2 ** 20:.2f} MiB in {count} artifacts", highlight=False)
 
 
