@@ -6,8 +6,8 @@ A viser server shows the Gaussians of the fitted scene as splats, the training (
   scored against it in latent space exactly as `econsg query` scores it (`semantic.query`), and the
   splats are recoloured by relevancy on the fixed scale of `semantic.colours`, legend below;
 - a mask view: only the selected Gaussians, their bounding box and count; export the selection as
-  PLY, remove it or recolour it (`semantic.query.remove_gaussians` / `recolor_gaussians`, the code
-  `econsg edit` runs);
+  PLY, remove it or recolour it (`apps.edit.edit_scene`, the code `econsg edit` runs: complete
+  selection, the hole filled, the edit cached);
 - a label view: every Gaussian coloured by its class over the vocabulary, with the legend;
 - a rendered image of the current camera from our own rasteriser (RGB, labels or relevancy).
 
@@ -88,6 +88,7 @@ class Viewer:
                  threshold: float = RELEVANCY_THRESHOLD, min_opacity: float = 0.1, verbose: bool = False):
         self.config, self.overrides = Path(config), list(overrides)
         self.threshold, self.min_opacity = threshold, min_opacity
+        self.max_fraction = 0.5  # an edit of more than this share of the Gaussians is refused (as econsg edit)
         self.ready = threading.Event()
         self.load_error: str | None = None
         self.scene = None  # apps.query.LoadedScene, once loaded
@@ -217,6 +218,7 @@ class Viewer:
             self.export_button.on_click(lambda _e: self.export_selection())
             self.remove_button = gui.add_button("Remove selection", disabled=True)
             self.remove_button.on_click(lambda _e: self.edit_selection("remove"))
+            self.fill_checkbox = gui.add_checkbox("Fill the hole on remove (inpaint + fine-tune, ~1 min; cached)", True)
             self.colour_picker = gui.add_rgb("Recolour to", (255, 0, 0))
             self.recolour_button = gui.add_button("Recolour selection", disabled=True)
             self.recolour_button.on_click(lambda _e: self.edit_selection("recolor"))
@@ -351,23 +353,29 @@ class Viewer:
         return path
 
     def edit_selection(self, op: str) -> None:
-        from semantic.query import recolor_gaussians, remove_gaussians
+        """Remove or recolour what the current query describes with `apps.edit.edit_scene`, the code
+        `econsg edit` runs (complete selection, hole filled, the edit cached): not a copy of it."""
+        from apps.edit import EditError, edit_scene
+        from apps.query import GEOMETRY
+        from semantic.edit import EditOptions
 
         with self._lock:
             st = self.state
-            if st.selected is None or not st.selected.any():
+            if st.selected is None or not st.selected.any() or self.scene is None:
                 return
-            scene = {**st.arrays, "latents": st.latents}
-            if st.labels is not None:
-                scene["labels"] = st.labels
-            n = int(st.selected.sum())
-            if op == "remove":
-                edited = remove_gaussians(scene, st.selected)
-            else:
-                edited = recolor_gaussians(scene, st.selected, tuple(int(c) for c in self.colour_picker.value))
-            st.latents = edited.pop("latents")
-            st.labels = edited.pop("labels", None)
-            st.arrays = edited
+            color = tuple(int(c) for c in self.colour_picker.value) if op == "recolor" else None
+            options = EditOptions(threshold=self.threshold, min_opacity=self.min_opacity,
+                                  fill=bool(self.fill_checkbox.value), max_fraction=self.max_fraction)
+            self.edit_note.content = f"{op} {st.query!r}: working ..."
+            try:
+                result = edit_scene(self.scene, st.query, op, options, color, score=self.score)
+            except EditError as exc:
+                self.edit_note.content = f"not edited: {exc}"
+                return
+            self.scene = result.apply(self.scene)
+            st.arrays = {n: np.asarray(result.arrays[n]) for n in GEOMETRY}
+            st.latents = np.asarray(result.arrays["latents"])
+            st.labels = self._labels_of(st.latents)
             st.relevancy = st.selected = st.cluster = None
             st.mode = "rgb"
             self.splats.remove()
@@ -376,12 +384,21 @@ class Viewer:
                 "/scene", centers=a["means"], covariances=covariances(a["log_scales"], a["quats"]),
                 rgbs=dc_rgb(a["sh"]).astype(np.float32) / 255.0, opacities=sigmoid(a["opacity_logits"])[:, None])
             self._show_box(False)
+            self.last_edit = result
         self.mode.value = "rgb"  # state.mode is already rgb: no second recolour
         for b in (self.export_button, self.remove_button, self.recolour_button):
             b.disabled = True
-        self.edit_note.content = f"{'removed' if op == 'remove' else 'recoloured'} {n} Gaussians (in this viewer only; " \
-                                 "`econsg edit` writes an edited PLY)"
+        self.edit_note.content = result.summary()
         self._render_request.set()
+
+    def _labels_of(self, latents: np.ndarray) -> np.ndarray | None:
+        import torch
+
+        from semantic.relevancy import argmax_labels
+
+        if self.scene is None:
+            return None
+        return argmax_labels(torch.as_tensor(latents), self.scene.vocabulary_field).numpy()
 
     # -- the rendered-image pane ---------------------------------------------------------------------
 

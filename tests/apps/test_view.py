@@ -86,13 +86,22 @@ def test_labels_view_export_and_edits_use_the_shared_code(viewer):
     from gaussians.ply import read_ply
     assert len(read_ply(path)["means"]) == n_lamp > 0
     n = len(v.state.latents)
+    v.fill_checkbox.value = False  # the fill's fine-tune is issue 16's test; here: the shared code path
     v.edit_selection("remove")
-    assert len(v.state.latents) == len(v.state.arrays["means"]) == n - n_lamp
+    removed = int(v.last_edit.selected.sum())
+    assert removed >= n_lamp  # edit_scene's complete selection holds at least the query's
+    assert len(v.state.latents) == len(v.state.arrays["means"]) == n - removed
+    assert v.scene.edits[-1][:2] == ("remove", "lamp")  # recorded as econsg edit records it
     v.run_query("lamp")
     assert int(v.state.selected.sum()) < 0.1 * n_lamp  # the lamp is gone
     v.run_query("sofa")
     v.colour_picker.value = (0, 255, 0)
+    v.edit_selection("recolor")  # the lamp gone, the toy scene is all sofa: refused, as econsg edit does
+    assert v.edit_note.content.startswith("not edited:") and "more than 50%" in v.edit_note.content
+    v.max_fraction = 1.0
+    v.run_query("sofa")
     v.edit_selection("recolor")
+    assert not v.edit_note.content.startswith("not edited"), v.edit_note.content
     from apps.view import dc_rgb
     sofa = dc_rgb(v.state.arrays["sh"])[(v.state.arrays["means"][:, 0] <= 0)]
     assert (sofa[:, 1] > 200).mean() > 0.9
