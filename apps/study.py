@@ -91,8 +91,8 @@ def interval(values: Sequence[float]) -> tuple[float, float, float]:
         return (math.nan, math.nan, math.nan)
     n = len(vals)
     mean = sum(vals) / n
-    if n < 2:
-        return (mean, mean, mean)
+    if n < 2:  # no interval from one scene
+        return (mean, math.nan, math.nan)
     from scipy import stats
 
     sd = math.sqrt(sum((v - mean) ** 2 for v in vals) / (n - 1))
@@ -114,12 +114,23 @@ def verdict(diffs: Sequence[float], margin: float = 0.0) -> str:
     return "undecided"
 
 
-def run_cell(row: Row, seed: int, config: Path, runner, progress: bool) -> Cell:
+def run_cell(row: Row, seed: int, config: Path, runner, progress: bool, collect: bool = False) -> Cell:
+    """Run one row on one scene (collect: only read an evaluate artifact a run left; none = 'not run')."""
     overrides = scene_overrides(seed) + overrides_for(row)
     cell = Cell(seed, "ok")
+    if collect:
+        try:
+            ev = runner.open_latest(config, "evaluate", overrides)
+        except Exception:  # noqa: BLE001 - not run yet
+            return Cell(seed, "not run", "no evaluate artifact for these params yet")
+
+        class _Done:
+            results: list = []
+        result = _Done()
     try:
-        result = runner.run(config, overrides, until="evaluate", variant=variant(row), progress=progress)
-        ev = runner.open_latest(config, "evaluate", overrides)
+        if not collect:
+            result = runner.run(config, overrides, until="evaluate", variant=variant(row), progress=progress)
+            ev = runner.open_latest(config, "evaluate", overrides)
     except Exception as exc:  # a failing row is a finding
         text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         cell.status = "out of memory" if "max_memory_gb" in text or "memory" in text.lower() else "failed"
@@ -198,7 +209,13 @@ def write(cells, seeds, rows, split, out_dir: Path, wall_s: float, config: Path)
             mean, lo, hi = interval([v for v in vals if v is not None])
             entry["summary"][metric] = {"mean": mean, "ci": [lo, hi]}
             fmt = "{:.3f}" if metric != "train_s" else "{:.1f}"
-            cols.append("—" if math.isnan(mean) else f"{fmt.format(mean)} [{fmt.format(lo)}, {fmt.format(hi)}]")
+            n = sum(1 for v in vals if v is not None)
+            if math.isnan(mean):
+                cols.append("—")
+            elif math.isnan(lo):
+                cols.append(f"{fmt.format(mean)} (n = {n}, no interval)")
+            else:
+                cols.append(f"{fmt.format(mean)} [{fmt.format(lo)}, {fmt.format(hi)}]")
         for s in seeds:
             c = cells.get(row.name, {}).get(s)
             if c is not None:
@@ -211,14 +228,24 @@ def write(cells, seeds, rows, split, out_dir: Path, wall_s: float, config: Path)
     lines += ["", "## Claims", "", "| claim | verdict | mean difference [95 % CI] | scenes |", "|---|---|---|---|"]
     for c in cl:
         lo, hi = c["ci"]
-        diff = "—" if math.isnan(c["mean_diff"]) else f"{c['mean_diff']:+.3f} [{lo:+.3f}, {hi:+.3f}]"
+        if math.isnan(c["mean_diff"]):
+            diff = "—"
+        elif math.isnan(lo):
+            diff = f"{c['mean_diff']:+.3f} (no interval)"
+        else:
+            diff = f"{c['mean_diff']:+.3f} [{lo:+.3f}, {hi:+.3f}]"
         lines.append(f"| {c['claim']} | **{c['verdict']}** | {diff} | {c['scenes']} |")
     lines += ["", "## Per-scene 3D mIoU", "", "| row | " + " | ".join(map(str, seeds)) + " |",
               "|---|" + "---|" * len(seeds)]
     for row in rows:
         vals = _col(cells, row.name, "miou", seeds)
         lines.append(f"| {row.name} | " + " | ".join("—" if v is None else f"{v:.3f}" for v in vals) + " |")
-    failed = [(r, s, c) for r, by in cells.items() for s, c in by.items() if c.status != "ok"]
+    failed = [(r, s, c) for r, by in cells.items() for s, c in by.items() if c.status not in ("ok", "not run")]
+    not_run = [(r, s) for r, by in cells.items() for s, c in by.items() if c.status == "not run"]
+    if not_run:
+        lines += ["", "## Cells not run (the run was stopped before them)", ""]
+        for r in dict.fromkeys(r for r, _ in not_run):
+            lines.append(f"- {r}: seeds {', '.join(str(s) for rr, s in not_run if rr == r)}")
     if failed:
         lines += ["", "## Cells that did not run", ""] + [f"- {r}, seed {s}: {c.status}: {c.message}" for r, s, c in failed]
     md = "\n".join(lines) + "\n"
@@ -229,7 +256,8 @@ def write(cells, seeds, rows, split, out_dir: Path, wall_s: float, config: Path)
 
 
 def run_study(config: Path, seeds: Sequence[int], rows: Sequence[Row] = ROWS, split: str = "test",
-              runner=None, progress: bool = False, log=print, out_dir: Path | None = None) -> str:
+              runner=None, progress: bool = False, log=print, out_dir: Path | None = None,
+              collect: bool = False) -> str:
     if runner is None:
         from pipeline import api as runner
     from pipeline.store import outputs_root
@@ -245,7 +273,7 @@ def run_study(config: Path, seeds: Sequence[int], rows: Sequence[Row] = ROWS, sp
         for s in seeds:
             for row in group:
                 t = time.perf_counter()
-                cell = run_cell(row, s, config, runner, progress)
+                cell = run_cell(row, s, config, runner, progress, collect)
                 cells.setdefault(row.name, {})[s] = cell
                 log(f"[study] seed {s} | {row.name}: {cell.status} miou={cell.values.get('miou')} "
                     f"2d raw={cell.values.get('miou_2d_raw')} crr={cell.values.get('miou_2d_crr')} "
@@ -405,6 +433,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--scenes", type=int, default=8, help="how many scenes of the split (in SPLITS order)")
     parser.add_argument("--rows", default="", help="comma-separated substrings: only matching rows (full always runs)")
     parser.add_argument("--progress", action="store_true")
+    parser.add_argument("--collect", action="store_true",
+                        help="run nothing: tabulate the cells earlier runs finished (the rest are 'not run')")
     args = parser.parse_args(argv)
     seeds = list(SPLITS[args.split][: args.scenes])
     if args.what == "simulator":
@@ -421,7 +451,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.rows:
         wanted = [w.strip().lower() for w in args.rows.split(",") if w.strip()]
         rows = tuple(r for r in ROWS if r.name == FULL or any(w in r.name.lower() for w in wanted))
-    print(run_study(config, seeds, rows, args.split, progress=args.progress))
+    print(run_study(config, seeds, rows, args.split, progress=args.progress, collect=args.collect))
     return 0
 
 
