@@ -375,3 +375,26 @@ def test_worker_killed_mid_stage_is_retried_and_a_worker_that_always_dies_fails_
     assert "scene dies" in rows[("dies", "right")].error
     assert rows[("dies", "join")].action == "skipped"
     assert [rows[("other", n)].action for n in ("ingest", "left", "right", "join")] == ["ran"] * 4
+
+
+def test_damaged_artifact_in_the_bucket_is_detected_set_aside_and_recomputed(env):
+    """The integrity manifest works over the object store too (pipeline/integrity.py via zarr)."""
+    import obstore
+
+    from pipeline.cli import app
+
+    cfg = str(env["cfgs"][0])
+    assert CliRunner().invoke(app, ["run", cfg, "-q"]).exit_code == 0
+    s = Session(cfg)
+    key = s.plan["right"].key
+    upload = s.store._upload_of("right", key)
+    chunk = f"sa/right/{key}.zarr/{upload}/plus/c/0"
+    obstore.put(s.store.base, chunk, b"garbage")  # another size than the manifest says
+    r = CliRunner().invoke(app, ["verify", cfg, "--report-only"])
+    assert r.exit_code == 1 and "damaged  sa/right" in r.stdout, r.output
+    r = CliRunner().invoke(app, ["run", cfg, "-q"])
+    assert r.exit_code == 0, r.output
+    assert [l.split()[1] for l in r.stdout.splitlines()[2:]] == ["cached", "cached", "ran", "cached"]
+    s = Session(cfg)
+    assert s.store._upload_of("right", key) != upload
+    np.testing.assert_array_equal(s.open_latest("right").np("plus"), np.arange(4) + 1)
