@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from semantic.autoencoder import cosine_logits, masked_cross_entropy
-from semantic.rendering import Camera, Geometry, render_channels, view_colors
+from semantic.rendering import Camera, FrozenRenderer, Geometry, render_channels, view_colors
 
 
 def nearest_point_init(means: np.ndarray,  # [N, 3] Gaussian centres
@@ -59,6 +59,23 @@ def field_loss(rendered: Tensor,  # [H, W, k] F
     return lambda_2d * ce + lambda_sem * l2, ce, l2
 
 
+def blend_votes(geom: Geometry, labelled: Iterable[tuple[Camera, Tensor]],  # (camera, [H, W] i64, -1 none)
+                num_classes: int) -> Tensor:  # [N, C]
+    """votes[i, c] = sum over the pixels p labelled c of Gaussian i's blending weight
+    w_i(p) = alpha_i(p) T_i(p), over every (camera, label map): the gradient of
+    sum_p <F(p), onehot(Y(p))> with respect to its channel values (one forward and backward pass
+    of the rasteriser per view)."""
+    n = geom.means.shape[0]
+    votes = torch.zeros(n, num_classes)
+    for camera, labels in labelled:
+        values = torch.zeros(n, num_classes, requires_grad=True)
+        rendered = render_channels(geom, values, camera)
+        onehot = F.one_hot(labels.clamp(min=0), num_classes).to(rendered.dtype) * (labels >= 0)[..., None]
+        (rendered * onehot).sum().backward()
+        votes += values.grad
+    return votes
+
+
 def consensus_labels(geom: Geometry, views: Sequence["TrainView"], num_classes: int,
                      min_weight: float = 0.5) -> tuple[list[Tensor], Tensor]:
     """Multi-view consistent labels for the train views -> (one [H, W] i64 map per view, -1 where
@@ -70,14 +87,7 @@ def consensus_labels(geom: Geometry, views: Sequence["TrainView"], num_classes: 
     channel values, so one forward and backward pass of the rasteriser per view computes it.
     """
     n = geom.means.shape[0]
-    votes = torch.zeros(n, num_classes)
-    for view in views:
-        values = torch.zeros(n, num_classes, requires_grad=True)
-        rendered = render_channels(geom, values, view.camera)
-        labels = view.labels
-        onehot = F.one_hot(labels.clamp(min=0), num_classes).to(rendered.dtype) * (labels >= 0)[..., None]
-        (rendered * onehot).sum().backward()
-        votes += values.grad
+    votes = blend_votes(geom, [(view.camera, view.labels) for view in views], num_classes)
     best = votes.argmax(dim=1)
     best[votes.sum(dim=1) <= 0] = -1
     onehot_g = F.one_hot(best.clamp(min=0), num_classes).float() * (best >= 0)[:, None]
@@ -131,8 +141,13 @@ def fit_field(geometry_raw: dict[str, Tensor],  # means, log_scales, quats, opac
         for n, r in geo_lr.items():
             raw[n].requires_grad_(True)
             groups.append({"params": [raw[n]], "lr": r})
-    opt = torch.optim.Adam(groups)
+    opt = torch.optim.Adam(groups, fused=True)  # one C++ pass (gaussians/train.py make_optimizer)
     frozen = None if refine_geometry else Geometry.from_raw(raw["means"], raw["log_scales"], raw["quats"], raw["opacity_logits"])
+    # fixed geometry: each view's projection and binning order once, not every step
+    frozen_render = FrozenRenderer(frozen) if frozen is not None else None
+    targets: dict[int, Tensor] = {}  # each view's g(F2D_crr) image, gathered on first use
+    pixels = sum(int(v.feature_index.numel()) for v in views)
+    cache_targets = 4 * pixels * int(target_table.shape[1]) <= 512 * 2**20  # not the full-D baseline
     k = values.shape[1]
     losses, ces, sems, times = [], [], [], []
     for _ in progress(range(iterations)):
@@ -145,10 +160,15 @@ def fit_field(geometry_raw: dict[str, Tensor],  # means, log_scales, quats, opac
             out = render_channels(geom, colors, view.camera, bg)
             rgb, rendered = out[..., :3], out[..., 3:]
         else:
-            rendered = render_channels(geom, values, view.camera)
+            rendered = frozen_render(values, view.camera)
         fi = view.feature_index
-        target = target_table[fi.clamp(min=0)]
-        loss, ce, l2 = field_loss(rendered, view.labels, target, fi >= 0, text, temperature, lambda_2d, lambda_sem)
+        target = targets.get(id(view))
+        if target is None:
+            target = target_table[fi.clamp(min=0)]
+            if cache_targets:
+                targets[id(view)] = target
+        with torch.profiler.record_function("field_loss"):  # a named region for bench/profile.py
+            loss, ce, l2 = field_loss(rendered, view.labels, target, fi >= 0, text, temperature, lambda_2d, lambda_sem)
         if refine_geometry and view.image is not None:
             loss = loss + (rgb - view.image).abs().mean()
         opt.zero_grad(set_to_none=True)
