@@ -150,6 +150,41 @@ def list_scenes(root: Any) -> list[str]:
     return sorted(p.rstrip("/").rsplit("/", 1)[-1] for p in listing["common_prefixes"])
 
 
+class _UploadFiles:
+    """One upload's objects for pipeline/integrity.py: sizes from one listing (not a HEAD per
+    object, as through zarr's store API), reads and writes through obstore."""
+
+    def __init__(self, base, prefix: str):
+        self.base, self.prefix = base, prefix.strip("/")
+
+    def sizes(self) -> dict[str, int]:
+        import obstore
+
+        lead = self.prefix + "/"
+        return {o["path"][len(lead):]: int(o["size"]) for batch in obstore.list(self.base, lead) for o in batch}
+
+    def size(self, key: str) -> int | None:
+        return self.sizes().get(key)
+
+    def sizes_of(self, keys) -> dict[str, int | None]:
+        have = self.sizes()
+        return {k: have.get(k) for k in keys}
+
+    def read(self, key: str) -> bytes | None:
+        import obstore
+        from obstore.exceptions import NotFoundError
+
+        try:
+            return bytes(obstore.get(self.base, _join(self.prefix, key)).bytes())
+        except (NotFoundError, FileNotFoundError):
+            return None
+
+    def write(self, key: str, data: bytes) -> None:
+        import obstore
+
+        obstore.put(self.base, _join(self.prefix, key), data)
+
+
 class _Aside(str):
     """Where a damaged artifact was set aside; `.name` as for a Path."""
 
@@ -233,7 +268,17 @@ class ObjectCacheStore(Store):
         upload = self._upload_of(stage, key)
         if upload is None:
             return [integrity.Damage("<artifact>", "not committed")]
-        return integrity.check(self._zarr(stage, key, upload, read_only=True), deep=deep, first_only=False)
+        # an upload is immutable (a rewrite gets a new id): once it passed the cheap check on this
+        # machine, that is remembered; `verify` (deep) always reads everything
+        memo = self.scene_dir / ".checked" / stage / f"{key}-{upload}"
+        if not deep and memo.exists():
+            return []
+        files = _UploadFiles(self.base, _join(self._artifact(stage, key), upload))
+        damages = integrity.check(files, deep=deep, first_only=False)
+        if not damages:
+            memo.parent.mkdir(parents=True, exist_ok=True)
+            memo.touch()
+        return damages
 
     def move_aside(self, stage: str, key: str) -> "_Aside":
         """Set a damaged artifact aside: its marker is kept as `damaged-<time>.json` and removed,
@@ -334,7 +379,7 @@ class ObjectCacheStore(Store):
                 self._write_array(group, name, spec, progress)
             extra = finalize() if finalize else {}
             group.update_attributes(self._root_attrs(outputs, attrs, extra))  # one PUT
-            integrity.write_manifest(zstore)  # the checksums, last before the marker
+            integrity.write_manifest(_UploadFiles(self.base, _join(self._artifact(stage, key), upload)))  # last before the marker
             marker = json.dumps({"upload": upload, "stage": stage, "key": key}).encode()
             self._commit(stage, key, marker, replace)
         except AlreadyExistsError:  # another writer of the same key committed first: reuse theirs
