@@ -81,7 +81,8 @@ def test_outputs_follow_the_schema(fitted):
     assert {k: (a.data.shape, a.dims) for k, a in out.arrays.items()} == want
     assert out.arrays["test_renders"].data.dtype == np.uint8
     assert out.arrays["means"].data.dtype == np.float32
-    assert set(out.attrs) == {"test_psnr", "test_ssim", "num_gaussians", "sh_degree"}
+    assert set(out.attrs) == {"test_psnr", "test_ssim", "num_gaussians", "sh_degree", "reproducible"}
+    assert out.attrs["reproducible"] is True  # CPU: fixed-order gradient sums
     assert out.attrs["sh_degree"] == 1 and 40 < n <= 200
     np.testing.assert_allclose(np.linalg.norm(out.arrays["quats"].data, axis=1), 1.0, atol=1e-5)
 
