@@ -35,6 +35,7 @@ from .keys import KEY_SCHEME, CanonicalError, CodeIndex, FileFingerprints, canon
 from .integrity import Damage, summary
 from .progress import ProgressUI, format_table
 from .stage import Context, Inputs, Outputs, StageError, key_params
+from .objstore import is_remote, local_state_dir, open_store
 from .store import Store, cache_root, outputs_root
 
 PUBLISHED_PREFIX = "published__"
@@ -160,23 +161,26 @@ class Session:
     """A config resolved against the graph: params and keys of every stage, and the store."""
 
     def __init__(self, config_path: str | Path, overrides: Iterable[str] = (), package: str | None = None,
-                 cache: Path | None = None, outputs: Path | None = None):
+                 cache: Path | str | None = None, outputs: Path | None = None):
         self.graph = Graph.load(package)
         self.project = self.graph.project
         self.config: Config = load_config(config_path)
         self.overrides = list(overrides)
         self.params = resolve_params(self.graph, self.config, self.overrides)
-        self.cache = Path(cache) if cache else cache_root()
+        root = cache if cache else cache_root()
+        self.cache = root if is_remote(root) else Path(root)  # a folder or s3://bucket/prefix
         self.outputs_dir = (Path(outputs) if outputs else outputs_root()) / self.config.name
-        check_folder(self.cache, "cache", "ECONSG_CACHE")
+        if not is_remote(self.cache):
+            check_folder(self.cache, "cache", "ECONSG_CACHE")
         check_folder(self.outputs_dir.parent, "outputs", "ECONSG_OUTPUTS")
         self._intact: set[tuple[str, str]] = set()  # artifacts that passed the cheap check
         self._damaged: set[tuple[str, str]] = set()  # artifacts this session moved aside
         self._active: dict[str, Any] = {}  # the arguments of the run in progress
-        self.store = Store(self.cache, self.config.name, self.project.frame_dims)
-        self.fingerprints = FileFingerprints(self.cache / ".fingerprints.json")
+        self.store = open_store(self.cache, self.config.name, self.project.frame_dims)
+        local = local_state_dir(self.cache)  # this machine's memos (the cache folder itself, or a temp dir)
+        self.fingerprints = FileFingerprints(local / ".fingerprints.json")
         self.graph.use_code_index(CodeIndex(self.project.root, self.project.first_party,
-                                            self.cache / ".code-index.json"))
+                                            local / ".code-index.json"))
         self.plan: dict[str, Planned] = {}
         for name, spec in self.graph.stages.items():
             params = self.params[name]
@@ -330,7 +334,11 @@ class Session:
                             results.append(StageResult(name, "cached", time.perf_counter() - t0, planned.key))
                             continue
                     self._active = dict(ui=ui, variant=variant, device=device, threads=threads)
-                    self._run_stage(name, planned, ui, variant, device, threads)
+                    try:
+                        self._run_stage(name, planned, ui, variant, device, threads)
+                    except RunError as exc:  # the stages done so far, for a many-scene table
+                        exc.results = results + [StageResult(name, "failed", time.perf_counter() - t0, planned.key)]
+                        raise
                     results.append(StageResult(name, "ran", time.perf_counter() - t0, planned.key))
         return RunResult(self.scene, results)
 

@@ -26,8 +26,10 @@ from .stage import GROUND_TRUTH_ATTR, Array, ArtifactView, Outputs, Stream
 LATEST = "latest"
 
 
-def cache_root() -> Path:
-    return Path(os.environ.get("ECONSG_CACHE") or Path.cwd() / "cache")
+def cache_root() -> Path | str:
+    """The cache folder, or an object-store URL (`s3://bucket/prefix`, see pipeline/objstore.py)."""
+    root = os.environ.get("ECONSG_CACHE") or ""
+    return root.rstrip("/") if "://" in root else Path(root or Path.cwd() / "cache")
 
 
 def outputs_root() -> Path:
@@ -167,8 +169,7 @@ class Store:
             for name, spec in outputs.arrays.items():
                 self._write_array(group, name, spec, progress)
             extra = finalize() if finalize else {}
-            group.attrs.update(_jsonable({**outputs.attrs, **attrs, **extra,
-                                          GROUND_TRUTH_ATTR: outputs.ground_truth_names()}))
+            group.attrs.update(self._root_attrs(outputs, attrs, extra))
             integrity.write_manifest(tmp)
             if final.exists():
                 if replace:
@@ -184,6 +185,11 @@ class Store:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
         return final
+
+    @staticmethod
+    def _root_attrs(outputs: Outputs, attrs: dict, extra: dict) -> dict:
+        """The root attributes of an artifact (shared by every store backend)."""
+        return _jsonable({**outputs.attrs, **attrs, **extra, GROUND_TRUTH_ATTR: outputs.ground_truth_names()})
 
     def _chunks(self, shape: tuple[int, ...], dims: tuple[str, ...], chunks: tuple[int, ...] | None):
         if chunks:
