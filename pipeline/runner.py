@@ -226,7 +226,13 @@ class Session:
                 if damages:
                     out.append(StageStatus(name, "damaged", planned.key, [f"damaged: {summary(damages)}"]))
                 else:
-                    out.append(StageStatus(name, "fresh", planned.key))
+                    note = []
+                    try:
+                        if self.store.read_attrs(name, planned.key).get("reproducible") is False:
+                            note = ["fresh, but not bit-reproducible (made where float atomics reorder sums, e.g. CUDA)"]
+                    except (OSError, ValueError):
+                        pass
+                    out.append(StageStatus(name, "fresh", planned.key, note))
                 continue
             latest = self.store.latest(name)
             if latest is None or not self.store.exists(name, latest):

@@ -180,3 +180,22 @@ def test_a_cached_run_republishes_files_another_artifact_overwrote(toy):
     before = target.stat().st_mtime_ns
     assert Session(toy["cfg"]).run().ran == []
     assert target.stat().st_mtime_ns == before  # already the right one: not rewritten
+
+
+def test_status_says_when_a_fresh_artifact_is_not_bit_reproducible(toy):
+    import json
+
+    s = Session(toy["cfg"])
+    s.run()
+    key = s.plan["double"].key
+    root_meta = s.store.artifact_path("double", key) / "zarr.json"
+    meta = json.loads(root_meta.read_text())
+    meta["attributes"]["reproducible"] = False
+    root_meta.write_text(json.dumps(meta))
+    # rewrite the manifest's record of the root metadata, as a CUDA run would have written it
+    from pipeline.integrity import LocalFiles, write_manifest
+
+    write_manifest(LocalFiles(s.store.artifact_path("double", key)))
+    st = {x.name: x for x in Session(toy["cfg"]).status()}
+    assert st["double"].state == "fresh" and "not bit-reproducible" in st["double"].reasons[0]
+    assert st["ingest"].reasons == []
