@@ -237,15 +237,10 @@ class CodeIndex:
         self.root = Path(root).resolve()
         self.first_party = tuple(first_party)
         self.memo_path = memo_path
-        self._memo: dict[str, list] = {}
+        self._memo: dict[str, list] = _load_memo(memo_path)
         self._dirty = False
         self._info: dict[str, _FileInfo] = {}
         self._closures: dict[str, Closure] = {}
-        if memo_path is not None and memo_path.exists():
-            try:
-                self._memo = json.loads(memo_path.read_text())
-            except (OSError, ValueError):
-                self._memo = {}
 
     def _module_file(self, dotted: str) -> tuple[Path, bool] | None:
         rel = Path(*dotted.split("."))
@@ -327,16 +322,8 @@ class CodeIndex:
         return result
 
     def save(self) -> None:
-        if not self._dirty or self.memo_path is None:
-            return
-        try:
-            self.memo_path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = self.memo_path.with_name(f".{self.memo_path.name}.{os.getpid()}.tmp")
-            tmp.write_text(json.dumps(self._memo))
-            os.replace(tmp, self.memo_path)
-        except OSError:
-            return  # a memo is an optimisation; a read-only cache only costs re-parsing
-        self._dirty = False
+        if self._dirty and _save_memo(self.memo_path, self._memo):
+            self._dirty = False
 
 
 def code_changes(old: Mapping[str, str], new: Mapping[str, str]) -> list[str]:
@@ -356,6 +343,30 @@ def code_changes(old: Mapping[str, str], new: Mapping[str, str]) -> list[str]:
     return out
 
 
+def _load_memo(path: Path | None) -> dict:
+    if path is None or not path.exists():
+        return {}
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _save_memo(path: Path | None, memo: dict) -> bool:
+    """Write a memo atomically; False when it cannot be written (a memo is an optimisation: a
+    read-only cache only costs re-hashing)."""
+    if path is None:
+        return False
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(memo))
+        os.replace(tmp, path)
+    except OSError:
+        return False
+    return True
+
+
 class FileFingerprints:
     """Content hashes of raw input files, re-hashed only when size or mtime changed.
 
@@ -364,13 +375,8 @@ class FileFingerprints:
 
     def __init__(self, memo_path: Path | None):
         self.memo_path = memo_path
-        self._memo: dict[str, list] = {}
+        self._memo: dict[str, list] = _load_memo(memo_path)
         self._dirty = False
-        if memo_path is not None and memo_path.exists():
-            try:
-                self._memo = json.loads(memo_path.read_text())
-            except (OSError, ValueError):
-                self._memo = {}
 
     def content_hash(self, path: Path) -> str:
         path = Path(path)
@@ -389,13 +395,5 @@ class FileFingerprints:
         return digest
 
     def save(self) -> None:
-        if not self._dirty or self.memo_path is None:
-            return
-        try:
-            self.memo_path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = self.memo_path.with_name(f".{self.memo_path.name}.{os.getpid()}.tmp")
-            tmp.write_text(json.dumps(self._memo))
-            os.replace(tmp, self.memo_path)
-        except OSError:
-            return
-        self._dirty = False
+        if self._dirty and _save_memo(self.memo_path, self._memo):
+            self._dirty = False
