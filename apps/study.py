@@ -435,6 +435,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--progress", action="store_true")
     parser.add_argument("--collect", action="store_true",
                         help="run nothing: tabulate the cells earlier runs finished (the rest are 'not run')")
+    parser.add_argument("--executor", default="local", choices=("local", "dask"),
+                        help="dask: run every (row, scene) cell's stale stages as one Dask suite first")
+    parser.add_argument("--scheduler", default=None, help="a running Dask scheduler (implies --executor dask)")
     args = parser.parse_args(argv)
     seeds = list(SPLITS[args.split][: args.scenes])
     if args.what == "simulator":
@@ -451,8 +454,31 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.rows:
         wanted = [w.strip().lower() for w in args.rows.split(",") if w.strip()]
         rows = tuple(r for r in ROWS if r.name == FULL or any(w in r.name.lower() for w in wanted))
+    if (args.executor == "dask" or args.scheduler) and not args.collect:
+        prerun_on_executor(config, seeds, rows, args.scheduler, progress=args.progress)
     print(run_study(config, seeds, rows, args.split, progress=args.progress, collect=args.collect))
     return 0
+
+
+def prerun_on_executor(config: Path, seeds: Sequence[int], rows: Sequence[Row], scheduler: str | None,
+                       progress: bool = False) -> int:
+    """Every (row, scene) cell as one Dask suite (pipeline/suite.py, pipeline/executors.py): shared
+    stages once, cells in parallel; the study's own pass then finds them cached. Returns failures."""
+    from pipeline.executors import DaskExecutor
+    from pipeline.progress import ProgressUI
+    from pipeline.runner import Session
+    from pipeline.suite import Suite, SuiteRow, jobs
+
+    suite_rows = [SuiteRow(f"{row.name} / seed {seed}", scene_overrides(seed) + overrides_for(row), "evaluate",
+                           None, variant(row)) for seed in seeds for row in rows]
+    ex = DaskExecutor(scheduler=scheduler)
+    try:
+        result = ex.run(jobs(Suite(None, [config], suite_rows), lambda c, o: Session(c, o)),
+                        ProgressUI(enabled=progress))
+    finally:
+        ex.close()
+    print(result.table(), file=sys.stderr)
+    return len(result.failed)
 
 
 if __name__ == "__main__":
