@@ -63,7 +63,8 @@ def stale_after(project: Path, rel: str, old: str, new: str) -> set[str]:
 
 CASES = [
     # (file, a numeric constant, its edit, the stage whose descendants must go stale)
-    ("gaussians/train.py", "lr_means_init: float = 1.6e-4", "lr_means_init: float = 1.7e-4", "splat_rgb"),
+    ("gaussians/train.py", "eps=1e-15", "eps=1e-14", "splat_rgb"),
+    ("gaussians/config.py", "lr_means_init: float = 1.6e-4", "lr_means_init: float = 1.7e-4", "splat_rgb"),
     ("backends/vlm_simulated.py", "confusion_top_k: int = 3", "confusion_top_k: int = 4", "features"),
     ("raster/csrc/rasterize.cpp", "constexpr int TILE = 16;", "constexpr int TILE = 16 + 0;", "splat_rgb"),
 ]
