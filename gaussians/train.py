@@ -30,34 +30,8 @@ class NonFiniteError(RuntimeError):
         self.what = what
 
 
-@dataclass(frozen=True)
-class TrainConfig:
-    """Hyper-parameters of `fit`; defaults are those of the 3DGS reference (30k-iteration schedule)."""
-
-    iterations: int = 30_000
-    lr_means_init: float = 1.6e-4  # times the scene extent
-    lr_means_final: float = 1.6e-6  # times the scene extent, reached at the last iteration
-    lr_sh_dc: float = 2.5e-3
-    lr_sh_rest: float = 2.5e-3 / 20.0
-    lr_opacity: float = 0.05
-    lr_scales: float = 5e-3
-    lr_quats: float = 1e-3
-    lambda_dssim: float = 0.2
-    sh_degree: int = 3
-    sh_increase_frac: float = 1_000 / 30_000  # raise the active degree every this fraction of the run
-    densify_from_frac: float = 500 / 30_000
-    densify_until_frac: float = 15_000 / 30_000
-    densify_interval_frac: float = 100 / 30_000
-    densify_min_interval: int = 1
-    opacity_reset_frac: float = 3_000 / 30_000
-    densify_grad_threshold: float = 2e-4
-    percent_dense: float = 0.01
-    min_opacity: float = 0.005
-    max_world_size: float = 0.1
-    max_screen_size: float = 0.0
-    max_gaussians: int = 0
-    random_background: bool = False
-    seed: int = 0
+# the config lives in a torch-free module so stage modules can nest it
+from gaussians.config import TrainConfig  # noqa: E402
 
 
 @dataclass
@@ -68,11 +42,13 @@ class FitResult:
 
 def make_optimizer(model: GaussianModel, cfg: TrainConfig, extent: float,
                    extra: dict[str, float] | None = None) -> torch.optim.Adam:
-    """Adam with one named group per per-Gaussian tensor (densify edits them by name)."""
+    """Adam with one named group per per-Gaussian tensor (densify edits them by name). torch's
+    fused Adam: one C++ pass over every tensor (4-5x faster than the per-op path on the CPU for
+    20k Gaussians: bench/profile.py's optimizer row), same update rule."""
     lrs = {"means": cfg.lr_means_init * extent, "log_scales": cfg.lr_scales, "quats": cfg.lr_quats,
            "opacity_logits": cfg.lr_opacity, "sh_dc": cfg.lr_sh_dc, "sh_rest": cfg.lr_sh_rest, **(extra or {})}
     groups = [{"params": [getattr(model, name)], "lr": lr, "name": name} for name, lr in lrs.items()]
-    return torch.optim.Adam(groups, lr=0.0, eps=1e-15)
+    return torch.optim.Adam(groups, lr=0.0, eps=1e-15, fused=True)
 
 
 def position_lr(it: int, cfg: TrainConfig, extent: float) -> float:
@@ -158,9 +134,10 @@ def fit(model: GaussianModel, images: Tensor, viewmats: Tensor, Ks: Tensor, cfg:
         if bad is not None:
             raise NonFiniteError(it, f"parameter {bad!r}")
         if schedule.densify_now(it):
-            dc.densify_and_prune(model, optimizer, stats, cfg.densify_grad_threshold, extent, cfg.percent_dense,
-                                 cfg.min_opacity, schedule.prune_large_now(it), cfg.max_world_size,
-                                 cfg.max_screen_size, cfg.max_gaussians, split_gen)
+            with torch.profiler.record_function("densify"):  # a named region for bench/profile.py
+                dc.densify_and_prune(model, optimizer, stats, cfg.densify_grad_threshold, extent, cfg.percent_dense,
+                                     cfg.min_opacity, schedule.prune_large_now(it), cfg.max_world_size,
+                                     cfg.max_screen_size, cfg.max_gaussians, split_gen)
             stats = dc.GradStats(model.num_gaussians, device)
         if schedule.reset_now(it):
             dc.reset_opacity(model, optimizer)

@@ -4,6 +4,11 @@ A stage runs when no artifact exists under its key (or `--force` names it or an 
 Its inputs are opened read-only at their current keys; what it returns is written atomically with
 provenance; its published files go to `outputs/<scene>/`. A lock per scene serialises runs on
 the same scene; different scenes run in parallel.
+
+No stage reads a damaged artifact: before an artifact is used (cached, or as an input) its
+checksum manifest gets the cheap check (`pipeline.integrity`); a damaged one is moved aside
+(`.damaged-<key>-<time>.zarr`, kept) and recomputed. A stage that fails while reading its inputs
+gets them checked in depth; a damaged one is healed the same way and the stage runs once more.
 """
 
 from __future__ import annotations
@@ -26,9 +31,11 @@ import numpy as np
 
 from .config import Config, load_config, resolve_params
 from .graph import Graph
-from .keys import KEY_SCHEME, CodeIndex, FileFingerprints, canonical_json, code_changes, stage_key
+from .keys import KEY_SCHEME, CanonicalError, CodeIndex, FileFingerprints, canonical_json, code_changes, stage_key
+from .integrity import Damage, summary
 from .progress import ProgressUI, format_table
 from .stage import Context, Inputs, Outputs, StageError, key_params
+from .objstore import is_remote, local_state_dir, open_store
 from .store import Store, cache_root, outputs_root
 
 PUBLISHED_PREFIX = "published__"
@@ -36,6 +43,11 @@ PUBLISHED_PREFIX = "published__"
 
 class RunError(Exception):
     """A run that cannot go on; the message says which stage and why."""
+
+
+class DataError(RunError):
+    """Found while setting up: a problem of the data or the file system (exit 1), not of the
+    command line or config (exit 2)."""
 
 
 @dataclass
@@ -53,7 +65,7 @@ class Planned:
 @dataclass
 class StageStatus:
     name: str
-    state: str  # fresh | stale | missing
+    state: str  # fresh | stale | missing | damaged
     key: str
     reasons: list[str] = field(default_factory=list)
 
@@ -149,18 +161,26 @@ class Session:
     """A config resolved against the graph: params and keys of every stage, and the store."""
 
     def __init__(self, config_path: str | Path, overrides: Iterable[str] = (), package: str | None = None,
-                 cache: Path | None = None, outputs: Path | None = None):
+                 cache: Path | str | None = None, outputs: Path | None = None):
         self.graph = Graph.load(package)
         self.project = self.graph.project
         self.config: Config = load_config(config_path)
         self.overrides = list(overrides)
         self.params = resolve_params(self.graph, self.config, self.overrides)
-        self.cache = Path(cache) if cache else cache_root()
+        root = cache if cache else cache_root()
+        self.cache = root if is_remote(root) else Path(root)  # a folder or s3://bucket/prefix
         self.outputs_dir = (Path(outputs) if outputs else outputs_root()) / self.config.name
-        self.store = Store(self.cache, self.config.name, self.project.frame_dims)
-        self.fingerprints = FileFingerprints(self.cache / ".fingerprints.json")
+        if not is_remote(self.cache):
+            check_folder(self.cache, "cache", "ECONSG_CACHE")
+        check_folder(self.outputs_dir.parent, "outputs", "ECONSG_OUTPUTS")
+        self._intact: set[tuple[str, str]] = set()  # artifacts that passed the cheap check
+        self._damaged: set[tuple[str, str]] = set()  # artifacts this session moved aside
+        self._active: dict[str, Any] = {}  # the arguments of the run in progress
+        self.store = open_store(self.cache, self.config.name, self.project.frame_dims)
+        local = local_state_dir(self.cache)  # this machine's memos (the cache folder itself, or a temp dir)
+        self.fingerprints = FileFingerprints(local / ".fingerprints.json")
         self.graph.use_code_index(CodeIndex(self.project.root, self.project.first_party,
-                                            self.cache / ".code-index.json"))
+                                            local / ".code-index.json"))
         self.plan: dict[str, Planned] = {}
         for name, spec in self.graph.stages.items():
             params = self.params[name]
@@ -175,16 +195,23 @@ class Session:
             try:
                 raw = spec.raw_inputs(params)
             except StageError as exc:
-                raise RunError(str(exc)) from None
+                raise DataError(str(exc)) from None
             for p in raw:
                 try:
                     files.append(self.fingerprints.content_hash(p))
                 except OSError as exc:
-                    raise RunError(f"{name}: cannot read raw input {p}: {exc.strerror or exc}") from None
-            key = stage_key(name, spec.version, code, kp, inputs, files, libraries)
+                    raise DataError(f"{name}: cannot read raw input {p}: {exc.strerror or exc}") from None
+            try:
+                key = stage_key(name, spec.version, code, kp, inputs, files, libraries)
+            except CanonicalError as exc:  # NaN / inf in a param: no key can name it
+                raise RunError(f"{config_path}: {self.project.section(name)}: "
+                               f"{str(exc).replace('value.params.', '')}") from None
             self.plan[name] = Planned(name, key, params, kp, inputs, files, code, libraries)
-        self.fingerprints.save()
-        self.graph.code_index().save()
+        try:
+            self.fingerprints.save()
+            self.graph.code_index().save()
+        except OSError:
+            pass  # a read-only cache still answers status; the memos only save re-hashing
 
     @property
     def scene(self) -> str:
@@ -194,15 +221,65 @@ class Session:
     def status(self) -> list[StageStatus]:
         out: list[StageStatus] = []
         for name, planned in self.plan.items():
-            if self.store.exists(name, planned.key):
-                out.append(StageStatus(name, "fresh", planned.key))
+            if self.store.present(name, planned.key):
+                damages = self.store.check(name, planned.key)
+                if damages:
+                    out.append(StageStatus(name, "damaged", planned.key, [f"damaged: {summary(damages)}"]))
+                else:
+                    note = []
+                    try:
+                        if self.store.read_attrs(name, planned.key).get("reproducible") is False:
+                            note = ["fresh, but not bit-reproducible (made where float atomics reorder sums, e.g. CUDA)"]
+                    except (OSError, ValueError):
+                        pass
+                    out.append(StageStatus(name, "fresh", planned.key, note))
                 continue
             latest = self.store.latest(name)
             if latest is None or not self.store.exists(name, latest):
                 out.append(StageStatus(name, "missing", planned.key, ["never run"]))
                 continue
-            out.append(StageStatus(name, "stale", planned.key, self._reasons(name, latest)))
+            try:
+                reasons = self._reasons(name, latest)
+            except (OSError, ValueError, AttributeError):
+                reasons = [f"the previous artifact {latest[:12]} is unreadable"]
+            out.append(StageStatus(name, "stale", planned.key, reasons))
         return out
+
+    # integrity -------------------------------------------------------------------------------
+    def _usable(self, name: str, key: str, log) -> bool:
+        """The artifact is there and passes the cheap check; a damaged one is moved aside."""
+        if (name, key) in self._intact:
+            return True
+        if not self.store.present(name, key):
+            return False
+        damages = self.store.check(name, key)
+        if damages:
+            self._set_aside(name, key, damages, log)
+            return False
+        self._intact.add((name, key))
+        return True
+
+    def _set_aside(self, name: str, key: str, damages: list[Damage], log) -> None:
+        self._intact.discard((name, key))
+        self._damaged.add((name, key))
+        moved = self.store.move_aside(name, key)
+        log(f"[bold yellow]![/] {name}: artifact {key[:12]} is damaged ({summary(damages)}); "
+            f"moved aside to {moved.name}, recomputing")
+
+    def _heal_inputs(self, name: str, exc: BaseException, stages: Iterable[str], log) -> bool:
+        """After `name` failed with `exc`: check the artifacts it read in depth; move the damaged
+        ones aside. True when one was (the caller recomputes and retries)."""
+        healed = False
+        for a in stages:
+            key = self.plan[a].key
+            if not self.store.present(a, key):
+                continue
+            damages = self.store.check(a, key, deep=True)
+            if damages:
+                log(f"[bold yellow]![/] {name}: reading {a} failed ({type(exc).__name__}: {exc})")
+                self._set_aside(a, key, damages, log)
+                healed = True
+        return healed
 
     def _reasons(self, name: str, old_key: str) -> list[str]:
         spec = self.graph[name]
@@ -239,31 +316,8 @@ class Session:
             return self.graph.ancestors(until) + [until]
         return self.graph.names
 
-    @contextlib.contextmanager
     def lock(self, wait: bool, log) -> Any:
-        self.store.scene_dir.mkdir(parents=True, exist_ok=True)
-        path = self.store.scene_dir / ".lock"
-        with open(path, "a+") as fh:
-            try:
-                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                fh.seek(0)
-                holder = fh.read().strip() or "another process"
-                if not wait:
-                    raise RunError(f"scene {self.scene!r} is being run by {holder} (lock {path}); "
-                                   "try again later or drop --no-wait to wait") from None
-                log(f"waiting for {holder} to finish running scene {self.scene!r} (lock {path}) ...")
-                fcntl.flock(fh, fcntl.LOCK_EX)
-            fh.seek(0)
-            fh.truncate()
-            fh.write(f"pid {os.getpid()}\n")
-            fh.flush()
-            try:
-                yield
-            finally:
-                fh.seek(0)
-                fh.truncate()
-                fcntl.flock(fh, fcntl.LOCK_UN)
+        return scene_lock(self.store, wait, log)
 
     def run(self, until: str | None = None, only: str | None = None, force: Iterable[str] = (),
             variant: str = "", wait: bool = True, ui: ProgressUI | None = None,
@@ -281,30 +335,59 @@ class Session:
                 for name in selected:
                     planned = self.plan[name]
                     t0 = time.perf_counter()
-                    if self.store.exists(name, planned.key) and name not in forced:
-                        self.store.set_latest(name, planned.key, variant)
-                        self._republish(name, planned.key)
-                        results.append(StageResult(name, "cached", time.perf_counter() - t0, planned.key))
-                        continue
-                    self._run_stage(name, planned, ui, variant, device, threads)
+                    if name not in forced and self._usable(name, planned.key, ui.warn):
+                        if self._cached(name, planned.key, variant, ui.warn):
+                            results.append(StageResult(name, "cached", time.perf_counter() - t0, planned.key))
+                            continue
+                    self._active = dict(ui=ui, variant=variant, device=device, threads=threads)
+                    try:
+                        self._run_stage(name, planned, ui, variant, device, threads)
+                    except RunError as exc:  # the stages done so far, for a many-scene table
+                        exc.results = results + [StageResult(name, "failed", time.perf_counter() - t0, planned.key)]
+                        raise
                     results.append(StageResult(name, "ran", time.perf_counter() - t0, planned.key))
         return RunResult(self.scene, results)
+
+    def _cached(self, name: str, key: str, variant: str, log) -> bool:
+        """Point `latest` at a cached artifact and bring back its files; False when reading it
+        failed on damage (moved aside, to be recomputed)."""
+        self.store.set_latest(name, key, variant)
+        try:
+            self._republish(name, key)
+        except Exception as exc:  # noqa: BLE001 - a read that fails on damage heals; others raise
+            if not self._heal_inputs(name, exc, [name], log):
+                raise
+            return False
+        return True
 
     def _open_inputs(self, name: str) -> Inputs:
         """The declared INPUTS of `name` (fenced from ground truth unless it may read it) and the
         provenance attributes of all its ancestors."""
         spec = self.graph[name]
         artifacts, provenance = {}, {}
+        log = self._active.get("ui", ProgressUI(enabled=False)).warn
         for a in self.graph.ancestors(name):
             key = self.plan[a].key
-            if not self.store.exists(a, key):
-                raise RunError(f"{name}: its input {a} is missing for this config "
-                               f"(run `econsg run {self.config.path} --until {a}` first)")
+            if not self._usable(a, key, log):
+                if not self._active or (a, key) not in self._damaged:
+                    raise RunError(f"{name}: its input {a} is missing for this config "
+                                   f"(run `econsg run {self.config.path} --until {a}` first)")
+                self._recompute(a)
             if a in spec.inputs:
-                artifacts[a] = self.store.open(a, key)
+                try:
+                    artifacts[a] = self.store.open(a, key)
+                except Exception as exc:  # noqa: BLE001 - metadata that parses but zarr refuses
+                    self._set_aside(a, key, [Damage("<artifact>", f"does not open: {type(exc).__name__}: {exc}")], log)
+                    self._recompute(a)
+                    artifacts[a] = self.store.open(a, key)
             provenance[a] = self.store.read_attrs(a, key)
         return Inputs(artifacts, reader=name, provenance=provenance, ground_truth=spec.reads_ground_truth,
                       declared=spec.inputs)
+
+    def _recompute(self, name: str) -> None:
+        """Run an input stage again (its artifact was damaged) within this run."""
+        a = self._active
+        self._run_stage(name, self.plan[name], a["ui"], a["variant"], a["device"], a["threads"])
 
     def _resolve_device(self, device: str) -> str:
         resolve = self.project.resolve_device
@@ -313,7 +396,18 @@ class Session:
         return resolve(device)
 
     def _run_stage(self, name: str, planned: Planned, ui: ProgressUI, variant: str, device: str,
-                   threads: int | None) -> None:
+                   threads: int | None, retry: bool = True) -> None:
+        try:
+            self._run_stage_once(name, planned, ui, variant, device, threads)
+        except (StageError, RunError):
+            raise
+        except Exception as exc:  # noqa: BLE001 - a failed read of a damaged input heals; others raise
+            if not (retry and self._heal_inputs(name, exc, self.graph[name].inputs, ui.warn)):
+                raise
+            self._run_stage(name, planned, ui, variant, device, threads, retry=False)
+
+    def _run_stage_once(self, name: str, planned: Planned, ui: ProgressUI, variant: str, device: str,
+                        threads: int | None) -> None:
         spec = self.graph[name]
         inputs = self._open_inputs(name)
         ui.stage = name
@@ -345,6 +439,7 @@ class Session:
                              progress=ui.factory, replace=True, finalize=lambda: {
                                  "duration_s": round(time.perf_counter() - t0, 3),
                                  "peak_rss_gb": round(rss.peak / 2 ** 30, 3)})
+        self._intact.add((name, planned.key))
         self.store.set_latest(name, planned.key, variant)
         self._publish(outputs.files, name, planned.key)
         seconds = time.perf_counter() - t0
@@ -394,7 +489,63 @@ class Session:
         """The artifact of `stage` for this config, or a clear error naming what to run."""
         self.graph[stage]
         key = self.plan[stage].key
-        if not self.store.exists(stage, key):
+        if not self.store.present(stage, key):
             raise RunError(f"stage {stage} has not been run for {self.config.path} with these params "
                            f"(run `econsg run {self.config.path} --until {stage}`)")
-        return self.store.open(stage, key)
+        damages = self.store.check(stage, key)
+        if damages:
+            raise RunError(f"stage {stage}: its artifact {key[:12]} is damaged ({summary(damages)}); "
+                           f"`econsg run {self.config.path}` moves it aside and recomputes it")
+        try:
+            return self.store.open(stage, key)
+        except Exception as exc:  # noqa: BLE001 - metadata zarr refuses
+            raise RunError(f"stage {stage}: its artifact {key[:12]} does not open ({type(exc).__name__}: "
+                           f"{exc}); `econsg verify {self.config.path} {stage}` checks it") from None
+
+    def verify(self, stage: str | None = None) -> list[tuple[str, str, list[Damage]]]:
+        """Deep check of this config's artifacts (or one stage's): (stage, key, damages) each;
+        stages not run yet are left out."""
+        names = [self.graph[stage].name] if stage else self.graph.names
+        out = []
+        for name in names:
+            key = self.plan[name].key
+            if self.store.present(name, key):
+                out.append((name, key, self.store.check(name, key, deep=True)))
+        return out
+
+
+@contextlib.contextmanager
+def scene_lock(store: Store, wait: bool, log) -> Any:
+    """Hold the scene's lock (`cache/<scene>/.lock`): runs and `gc` of one scene never overlap."""
+    store.scene_dir.mkdir(parents=True, exist_ok=True)
+    path = store.scene_dir / ".lock"
+    with open(path, "a+") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.seek(0)
+            holder = fh.read().strip() or "another process"
+            if not wait:
+                raise RunError(f"scene {store.scene!r} is being run by {holder} (lock {path}); "
+                               "try again later or drop --no-wait to wait") from None
+            log(f"waiting for {holder} to finish running scene {store.scene!r} (lock {path}) ...")
+            fcntl.flock(fh, fcntl.LOCK_EX)
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"pid {os.getpid()}\n")
+        fh.flush()
+        try:
+            yield
+        finally:
+            fh.seek(0)
+            fh.truncate()
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def check_folder(path: Path, what: str, env: str) -> None:
+    """The cache / outputs root must be a folder (or not exist yet): a one-line error otherwise."""
+    for p in [path, *path.parents]:
+        if p.exists():
+            if not p.is_dir():
+                raise DataError(f"{what} folder {path}: {p} is a file, not a folder (set {env} to a folder)")
+            return
