@@ -313,7 +313,11 @@ def simulator_table(seeds: Sequence[int], width: int = 128, height: int = 96, nu
     from backends.scoring import classify
     from pipeline.store import outputs_root
     from readers.synthetic import CLASS_NAMES, RoomOptions, generate
-    from stages.assign import miou, upsample_labels
+    from protocols.metrics import confusion_matrix, scores_from_confusion
+    from stages.assign import upsample_labels
+
+    def miou(gt, pred, k):
+        return scores_from_confusion(*confusion_matrix(gt, pred, k)).miou
 
     enc = make_text_encoder("minilm", "")
     results: dict[str, list[float]] = {k: [] for k in SIM_ROWS}

@@ -36,6 +36,7 @@ The pipeline of one view (labels [H, W] -> features [fh, fw, D], fh = ceil(H / s
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -44,21 +45,45 @@ import numpy as np
 class SimulatedVLM:
     """Corruption knobs (see the module docstring for what each does)."""
 
-    feature_scale: int = 4
     boundary_blur: float = 1.5
+    """Gaussian sigma, in feature pixels, smoothing class fractions across boundaries (bleeding)."""
     confusion_prob: float = 0.35
+    """Probability that an object (connected class component) is given a confusable class, per view."""
     confusion_strength: float = 0.75
+    """A confused object moves U(confusion_strength, 1) of its mass to the other class."""
     confusion_top_k: int = 3
+    """The confusable class is drawn from the k nearest classes in text space."""
     confusion_max_area: float = 0.35
+    """Objects covering more than this fraction of the image are never confused."""
     missed_per_view: float = 1.0
+    """Mean (Poisson) number of missed rectangles per view."""
     missed_size: float = 0.3
+    """Side of a missed rectangle, U(0.5, 1) times this fraction of the shorter side."""
     missed_background_prob: float = 0.5
+    """A missed rectangle becomes the view's dominant class with this probability, else noise."""
     lowconf_fraction: float = 0.5
+    """Fraction of each view on which features are mixed with a random direction."""
     lowconf_strength: float = 0.9
+    """The largest weight of the distractor mixed in there (1 = the distractor alone)."""
     lowconf_class_weight: float = 0.6
+    """How much the distractor leans to one random class (per view) rather than a random direction."""
     noise_std: float = 0.05
+    """Norm of the additive i.i.d. Gaussian noise per feature (features are unit vectors)."""
     min_object_px: int = 64
+    """Objects smaller than this many image pixels are never confused."""
     seed: int = 0
+    """Seed of the simulated corruptions (each view draws from (seed, view))."""
+
+    # checked when a config loads (pipeline/config.py: features.simulated.*)
+    RANGES: ClassVar[dict] = {
+        "boundary_blur": {"range": (0, None, False, False)}, "confusion_prob": {"range": (0, 1, False, False)},
+        "confusion_strength": {"range": (0, 1, False, False)}, "confusion_top_k": {"range": (1, None, False, False)},
+        "confusion_max_area": {"range": (0, 1, False, False)}, "min_object_px": {"range": (0, None, False, False)},
+        "missed_per_view": {"range": (0, None, False, False)}, "missed_size": {"range": (0, 1, False, False)},
+        "missed_background_prob": {"range": (0, 1, False, False)}, "lowconf_fraction": {"range": (0, 1, False, False)},
+        "lowconf_strength": {"range": (0, 1, False, False)}, "lowconf_class_weight": {"range": (0, 1, False, False)},
+        "noise_std": {"range": (0, None, False, False)}, "seed": {"range": (0, None, False, False)},
+    }
 
 
 def feature_shape(height: int, width: int, scale: int) -> tuple[int, int]:
@@ -120,7 +145,8 @@ def fill_unlabelled(labels: np.ndarray) -> np.ndarray:
     return labels[iy, ix]
 
 
-def simulate_view(labels: np.ndarray, text: np.ndarray, view: int, cfg: SimulatedVLM) -> np.ndarray:
+def simulate_view(labels: np.ndarray, text: np.ndarray, view: int, cfg: SimulatedVLM,
+                  feature_scale: int = 4) -> np.ndarray:
     """Simulated VLM features of one view, [fh, fw, D] float32, unit rows.
 
     labels: [H, W] int ground-truth class indices, -1 unlabelled; text: [K, D] unit text embeddings.
@@ -129,7 +155,7 @@ def simulate_view(labels: np.ndarray, text: np.ndarray, view: int, cfg: Simulate
     from scipy import ndimage
 
     K, D = text.shape
-    s = int(cfg.feature_scale)
+    s = int(feature_scale)
     H, W = labels.shape
     fh, fw = feature_shape(H, W, s)
     rng = np.random.default_rng([int(cfg.seed), int(view)])

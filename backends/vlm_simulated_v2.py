@@ -48,6 +48,7 @@ before anything else, so they get features like any other pixel, as a real VLM's
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -65,24 +66,54 @@ ALIASES = {"shelf": "bookshelf", "bookcase": "bookshelf", "fridge": "refrigerato
 class SimulatedVLMv2:
     """Switches and knobs of v2 (see the module docstring)."""
 
-    feature_scale: int = 4
     consistent_confusion: bool = True
+    """Scene-level confusions of classes with their nearest class in text space."""
     consistent_confusion_classes: float = 0.5
+    """Fraction of the scene's classes given a consistent confusion."""
     consistent_confusion_views: float = 0.8
+    """Fraction of the views (drawn per view) in which a confused class is confused."""
     consistent_confusion_strength: float = 0.75
+    """Share of the confused part's mass moved to the partner class."""
     patch_stride: int = 8
+    """Patch size in image pixels the features are computed at (0 or 1 = off)."""
     modality_gap: bool = True
+    """Image features = a mix of text embeddings plus a shared offset and a component outside the text
+    span (low cosine range, like CLIP's)."""
     gap_text_weight: float = 0.3
+    """Weight a of the text-space part."""
     gap_offset_weight: float = 0.8
+    """Weight b of the shared offset."""
     gap_perp_weight: float = 0.5
+    """Weight c of the component outside span(T)."""
     absorb_small: bool = True
+    """Small / thin objects take their surroundings' label, in runs of neighbouring views."""
     absorb_prob: float = 0.6
+    """Fraction of the views in which a class's small / thin objects are absorbed."""
     absorb_area: float = 0.01
+    """Objects below this fraction of the image count as small."""
     absorb_thin_px: float = 3.0
+    """Objects whose largest inscribed radius is below this many pixels count as thin."""
     absorb_corr_views: float = 6.0
+    """Correlation length, in views, of absorption along the camera path."""
     per_view_weight: float = 0.3
+    """V1's per-view corruptions at this fraction of v1's default rates (0 = off)."""
     noise_std: float = 0.05
+    """Norm of the additive i.i.d. Gaussian noise per feature (features are unit vectors)."""
     seed: int = 0
+    """Seed of the simulated corruptions (each view draws from (seed, view))."""
+
+    # checked when a config loads (pipeline/config.py: features.simulated_v2.*)
+    RANGES: ClassVar[dict] = {
+        "consistent_confusion_classes": {"range": (0, 1, False, False)},
+        "consistent_confusion_views": {"range": (0, 1, False, False)},
+        "consistent_confusion_strength": {"range": (0, 1, False, False)},
+        "patch_stride": {"range": (0, 256, False, False)}, "gap_text_weight": {"range": (0, None, False, False)},
+        "gap_offset_weight": {"range": (0, None, False, False)}, "gap_perp_weight": {"range": (0, None, False, False)},
+        "absorb_prob": {"range": (0, 1, False, False)}, "absorb_area": {"range": (0, 1, False, False)},
+        "absorb_thin_px": {"range": (0, None, False, False)}, "absorb_corr_views": {"range": (0, None, True, False)},
+        "per_view_weight": {"range": (0, None, False, False)}, "noise_std": {"range": (0, None, False, False)},
+        "seed": {"range": (0, None, False, False)},
+    }
 
 
 def vocabulary(scene_names: list[str], open_vocabulary: str) -> tuple[list[str], list[str], int]:
@@ -197,7 +228,7 @@ def _absorb(labels: np.ndarray, plan: ScenePlan, view: int) -> np.ndarray:
     return out
 
 
-def simulate_view_v2(labels: np.ndarray, plan: ScenePlan, view: int) -> np.ndarray:
+def simulate_view_v2(labels: np.ndarray, plan: ScenePlan, view: int, feature_scale: int = 4) -> np.ndarray:
     """Features of one view, [fh, fw, D] float32 unit rows (fh = ceil(H / feature_scale)).
 
     labels: [H, W] int scene class indices, -1 unlabelled.
@@ -209,7 +240,7 @@ def simulate_view_v2(labels: np.ndarray, plan: ScenePlan, view: int) -> np.ndarr
     cfg, text = plan.cfg, plan.text
     K, D = text.shape
     H, W = labels.shape
-    s = int(cfg.feature_scale)
+    s = int(feature_scale)
     fh, fw = feature_shape(H, W, s)
     rng = np.random.default_rng([int(cfg.seed), int(view), 2])
     w = float(cfg.per_view_weight)

@@ -277,11 +277,24 @@ def params(config: Path = ConfigArg, stage: Optional[str] = typer.Argument(None,
             fail(str(exc), 2)
         section = s.project.section(name)
         out.print(f"[bold]{section}[/]  ({spec.summary})")
-        resolved = s.params[name]
-        for fname, tname, default, doc in param_docs(spec.params_cls):
-            value = getattr(resolved, fname)
-            mark = "" if value == default else f"  (default {default!r})"
-            out.print(f"  {section}.{fname}: {tname} = {value!r}{mark}\n      {doc}", highlight=False)
+        _print_params(section, spec.params_cls, s.params[name])
+
+
+def _print_params(prefix: str, cls: type, resolved, indent: str = "  ", defaults=None) -> None:
+    """One line per field with value, default and help; a nested block's fields under it (their
+    defaults are the stage's, e.g. splat_rgb's CPU schedule, not the block's own)."""
+    import dataclasses
+
+    for fname, tname, default, doc in param_docs(cls):
+        value = getattr(resolved, fname)
+        if defaults is not None:
+            default = getattr(defaults, fname)
+        if dataclasses.is_dataclass(value):
+            out.print(f"{indent}{prefix}.{fname}: {tname}\n{indent}    {doc}", highlight=False)
+            _print_params(f"{prefix}.{fname}", type(value), value, indent + "  ", default)
+            continue
+        mark = "" if value == default else f"  (default {default!r})"
+        out.print(f"{indent}{prefix}.{fname}: {tname} = {value!r}{mark}\n{indent}    {doc}", highlight=False)
 
 
 def _stats(arr) -> str:

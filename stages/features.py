@@ -19,6 +19,7 @@ import numpy as np
 from backends.scoring import classify
 from backends.text import check_vocabulary, checkpoint_files, make_text_encoder, prompts_for
 from backends.vlm_simulated import SimulatedVLM, feature_shape, simulate_view
+from backends.vlm_simulated_v2 import SimulatedVLMv2
 from pipeline.stage import Context, Inputs, Outputs, StageError
 from pipeline.config import between, positive, non_negative, unit, one_of
 
@@ -59,37 +60,15 @@ class Params:
     precomputed_source: str = ""
     """Precomputed backend: what made the feature files (e.g. 'OpenSeg ViT-L/14'), as the report
     states it; empty = the report says the config does not tell."""
-    seed: int = 0
-    """Seed of the simulated corruptions (each view draws from (seed, view))."""
-    boundary_blur: float = 1.5
-    """Simulated: Gaussian sigma, in feature pixels, smoothing class fractions across boundaries (bleeding)."""
-    confusion_prob: float = 0.35
-    """Simulated: probability that an object (connected class component) is given a confusable class, per view."""
-    confusion_strength: float = 0.75
-    """Simulated: a confused object moves U(confusion_strength, 1) of its mass to the other class."""
-    confusion_top_k: int = 3
-    """Simulated: the confusable class is drawn from the k nearest classes in text space."""
-    confusion_max_area: float = 0.35
-    """Simulated: objects covering more than this fraction of the image are never confused."""
-    min_object_px: int = 64
-    """Simulated: objects smaller than this many image pixels are never confused."""
-    missed_per_view: float = 1.0
-    """Simulated: mean (Poisson) number of missed rectangles per view."""
-    missed_size: float = 0.3
-    """Simulated: side of a missed rectangle, U(0.5, 1) times this fraction of the shorter side."""
-    missed_background_prob: float = 0.5
-    """Simulated: a missed rectangle becomes the view's dominant class with this probability, else noise."""
-    lowconf_fraction: float = 0.5
-    """Simulated: fraction of each view on which features are mixed with a random direction."""
-    lowconf_strength: float = 0.9
-    """Simulated: the largest weight of the distractor mixed in there (1 = the distractor alone)."""
-    lowconf_class_weight: float = 0.6
-    """Simulated: how much the distractor leans to one random class (per view) rather than a random direction."""
-    noise_std: float = 0.05
-    """Simulated: norm of the additive i.i.d. Gaussian noise per feature (features are unit vectors)."""
+    simulated: SimulatedVLM = SimulatedVLM()
+    """The `simulated` backend's v1 corruptions (`backends/vlm_simulated.py` SimulatedVLM: one help
+    text per field there), all drawn per view: `features.simulated.confusion_prob` ..."""
+    simulated_v2: SimulatedVLMv2 = SimulatedVLMv2()
+    """The `simulated` backend's v2 failures (`backends/vlm_simulated_v2.py` SimulatedVLMv2), used when
+    `model` is 'v2': `features.simulated_v2.patch_stride` ..."""
     model: str = "v1"
-    """Simulated: 'v1' (every corruption drawn per view, the fields above) or 'v2' (view-consistent
-    errors of real dense VLMs, the fields below; backends/vlm_simulated_v2.py says which published
+    """Simulated: 'v1' (every corruption drawn per view, `simulated`) or 'v2' (view-consistent
+    errors of real dense VLMs, `simulated_v2`; backends/vlm_simulated_v2.py says which published
     failure each switch stands for). v1 stays the default so the demo's figures keep their meaning;
     `make study` runs v2."""
     temperature_rule: str = "auto"
@@ -100,37 +79,6 @@ class Params:
     open_vocabulary: str = "scannet20"
     """Simulated v2: 'scannet20' (query ScanNet's 20 classes mapped to the scene's by name, plus the
     scene's classes the list lacks; the rest are distractors) or 'none' (the scene's classes only)."""
-    consistent_confusion: bool = True
-    """Simulated v2: scene-level confusions of classes with their nearest class in text space."""
-    consistent_confusion_classes: float = 0.5
-    """Simulated v2: fraction of the scene's classes given a consistent confusion."""
-    consistent_confusion_views: float = 0.8
-    """Simulated v2: fraction of the views (drawn per view) in which a confused class is confused."""
-    consistent_confusion_strength: float = 0.75
-    """Simulated v2: share of the confused part's mass moved to the partner class."""
-    patch_stride: int = 8
-    """Simulated v2: patch size in image pixels the features are computed at (0 or 1 = off)."""
-    modality_gap: bool = True
-    """Simulated v2: image features = a mix of text embeddings plus a shared offset and a component
-    outside the text span (low cosine range, like CLIP's)."""
-    gap_text_weight: float = 0.3
-    """Simulated v2: weight a of the text-space part."""
-    gap_offset_weight: float = 0.8
-    """Simulated v2: weight b of the shared offset."""
-    gap_perp_weight: float = 0.5
-    """Simulated v2: weight c of the component outside span(T)."""
-    absorb_small: bool = True
-    """Simulated v2: small / thin objects take their surroundings' label, in runs of neighbouring views."""
-    absorb_prob: float = 0.6
-    """Simulated v2: fraction of the views in which a class's small / thin objects are absorbed."""
-    absorb_area: float = 0.01
-    """Simulated v2: objects below this fraction of the image count as small."""
-    absorb_thin_px: float = 3.0
-    """Simulated v2: objects whose largest inscribed radius is below this many pixels count as thin."""
-    absorb_corr_views: float = 6.0
-    """Simulated v2: correlation length, in views, of absorption along the camera path."""
-    per_view_weight: float = 0.3
-    """Simulated v2: v1's per-view corruptions at this fraction of v1's default rates (0 = off)."""
 
 
 def raw_inputs(params: Params) -> list[Path]:
@@ -143,33 +91,6 @@ def raw_inputs(params: Params) -> list[Path]:
 
         files += [f for f in PrecomputedFeatures(params.features_dir, params.text_embeddings).files() if f.is_file()]
     return files
-
-
-def _simulator_v2(params: Params):
-    from backends.vlm_simulated_v2 import SimulatedVLMv2
-
-    return SimulatedVLMv2(
-        feature_scale=params.feature_scale, consistent_confusion=params.consistent_confusion,
-        consistent_confusion_classes=params.consistent_confusion_classes,
-        consistent_confusion_views=params.consistent_confusion_views,
-        consistent_confusion_strength=params.consistent_confusion_strength, patch_stride=params.patch_stride,
-        modality_gap=params.modality_gap, gap_text_weight=params.gap_text_weight,
-        gap_offset_weight=params.gap_offset_weight, gap_perp_weight=params.gap_perp_weight,
-        absorb_small=params.absorb_small, absorb_prob=params.absorb_prob, absorb_area=params.absorb_area,
-        absorb_thin_px=params.absorb_thin_px, absorb_corr_views=params.absorb_corr_views,
-        per_view_weight=params.per_view_weight, noise_std=params.noise_std, seed=params.seed)
-
-
-def _simulator(params: Params) -> SimulatedVLM:
-    return SimulatedVLM(
-        feature_scale=params.feature_scale, boundary_blur=params.boundary_blur,
-        confusion_prob=params.confusion_prob, confusion_strength=params.confusion_strength,
-        confusion_top_k=params.confusion_top_k, confusion_max_area=params.confusion_max_area,
-        min_object_px=params.min_object_px,
-        missed_per_view=params.missed_per_view, missed_size=params.missed_size,
-        missed_background_prob=params.missed_background_prob, lowconf_fraction=params.lowconf_fraction,
-        lowconf_strength=params.lowconf_strength,
-        lowconf_class_weight=params.lowconf_class_weight, noise_std=params.noise_std, seed=params.seed)
 
 
 class _Frames:
@@ -226,10 +147,10 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
         fh, fw = feature_shape(H, W, scale)
         if params.model == "v1":
             text = encoder.encode(prompts_for(names, params.prompt_template))
-            sim = _simulator(params)
+            sim = params.simulated
 
             def compute(v: int) -> np.ndarray:
-                return simulate_view(np.asarray(labels_gt[v]).astype(np.int64), text, v, sim)
+                return simulate_view(np.asarray(labels_gt[v]).astype(np.int64), text, v, sim, scale)
         else:
             from backends.vlm_simulated_v2 import ScenePlan, simulate_view_v2, vocabulary
 
@@ -238,10 +159,10 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
             except ValueError as err:
                 raise StageError(str(err)) from None
             text = encoder.encode(prompts_for(embed, params.prompt_template))
-            plan = ScenePlan(_simulator_v2(params), text, num_scene, N)
+            plan = ScenePlan(params.simulated_v2, text, num_scene, N)
 
             def compute(v: int) -> np.ndarray:
-                return simulate_view_v2(np.asarray(labels_gt[v]).astype(np.int64), plan, v)
+                return simulate_view_v2(np.asarray(labels_gt[v]).astype(np.int64), plan, v, scale)
 
     elif params.backend == "clip":
         from backends.vlm_clip import MaskCLIPFeatures
@@ -323,14 +244,6 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
 RANGES = {
     "backend": one_of("simulated", "clip", "precomputed"), "text_encoder": one_of("auto", "minilm", "clip"),
     "feature_scale": between(1, 64), "temperature": positive(), "clip_short_side": between(16),
-    "boundary_blur": non_negative(), "confusion_prob": unit(), "confusion_strength": unit(),
-    "confusion_top_k": between(1), "confusion_max_area": unit(), "min_object_px": non_negative(),
-    "missed_per_view": non_negative(), "missed_size": unit(), "missed_background_prob": unit(),
-    "lowconf_fraction": unit(), "lowconf_strength": unit(), "lowconf_class_weight": unit(),
-    "noise_std": non_negative(), "model": one_of("v1", "v2"), "temperature_rule": one_of("auto", "fixed", "margin"),
-    "open_vocabulary": one_of("scannet20", "none"), "consistent_confusion_classes": unit(),
-    "consistent_confusion_views": unit(), "consistent_confusion_strength": unit(), "patch_stride": between(0, 256),
-    "gap_text_weight": non_negative(), "gap_offset_weight": non_negative(), "gap_perp_weight": non_negative(),
-    "absorb_prob": unit(), "absorb_area": unit(), "absorb_thin_px": non_negative(), "absorb_corr_views": positive(),
-    "per_view_weight": non_negative(),
-}
+    "model": one_of("v1", "v2"), "temperature_rule": one_of("auto", "fixed", "margin"),
+    "open_vocabulary": one_of("scannet20", "none"),
+}  # the simulators' own fields: SimulatedVLM.RANGES, SimulatedVLMv2.RANGES

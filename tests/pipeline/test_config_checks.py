@@ -16,12 +16,24 @@ ROOT = __import__("pathlib").Path(__file__).resolve().parents[2]
 DEMO = ROOT / "configs" / "demo.yaml"
 
 
+def _blocks(graph):
+    """(key prefix, Params class, module) of every stage and of every block nested in its Params."""
+    for name, spec in graph.stages.items():
+        todo = [(graph.project.section(name), spec.params_cls, spec.module)]
+        while todo:
+            prefix, cls, module = todo.pop()
+            yield prefix, cls, module
+            hints = typing.get_type_hints(cls)
+            for f in dataclasses.fields(cls):
+                if dataclasses.is_dataclass(hints[f.name]):
+                    todo.append((f"{prefix}.{f.name}", hints[f.name], None))
+
+
 def _bad_values(graph):
     """(override, key) for one out-of-range, non-finite or unknown-choice value of every rule."""
-    for name, spec in graph.stages.items():
-        section = graph.project.section(name)
-        rules = declared_rules(spec.params_cls, spec.module)
-        hints = typing.get_type_hints(spec.params_cls)
+    for section, cls, module in _blocks(graph):
+        rules = declared_rules(cls, module)
+        hints = typing.get_type_hints(cls)
         for field, rule in rules.items():
             key = f"{section}.{field}"
             if "choices" in rule:
@@ -32,7 +44,7 @@ def _bad_values(graph):
                     yield f"{key}={lo - 1 if hints[field] is int else lo - 0.5}", key
                 if hi is not None:
                     yield f"{key}={hi + 1 if hints[field] is int else hi + 0.5}", key
-        for f in dataclasses.fields(spec.params_cls):
+        for f in dataclasses.fields(cls):
             if hints[f.name] is float:
                 yield f"{section}.{f.name}=.nan", f"{section}.{f.name}"
 
@@ -42,7 +54,8 @@ def test_every_stage_declares_rules_and_each_rule_refuses_a_bad_value(tmp_path, 
     graph = Graph.load("econsg")
     cases = list(_bad_values(graph))
     assert len(cases) > 150
-    assert all(declared_rules(spec.params_cls, spec.module) for n, spec in graph.stages.items() if n != "render")
+    assert all(declared_rules(cls, module) for _, cls, module in _blocks(graph))
+    assert {"splat_rgb.train", "features.simulated", "features.simulated_v2"} <= {p for p, _, _ in _blocks(graph)}
     for override, key in cases:
         with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
             Session(DEMO, [override])

@@ -129,7 +129,10 @@ def test_the_crr_chain_repairs_simulated_features():
 
     ingest, depth = make_scene(num_views=8, height=60, width=80, spacing=0.12)
     arts = {"ingest": ingest, "depth": depth}
-    steps = [(features, dict(feature_scale=2, confusion_prob=0.3, confusion_max_area=0.2, min_object_px=16)),
+    from backends.vlm_simulated import SimulatedVLM
+
+    sim = SimulatedVLM(confusion_prob=0.3, confusion_max_area=0.2, min_object_px=16)
+    steps = [(features, dict(feature_scale=2, simulated=sim)),
              (confidence, {}), (backproject, dict(voxel_size=0.15)), (vote, {}), (prompt, {}), (assign, {})]
     for mod, kw in steps:
         name = mod.__name__.split(".")[-1]

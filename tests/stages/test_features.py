@@ -39,7 +39,10 @@ def test_simulated_streams_float16_features_with_consistent_labels():
     assert 0.4 < acc < 0.97  # corrupted, yet mostly right
     # Seeded: the same params give the same features; another seed does not.
     np.testing.assert_array_equal(memory_artifact("features", _run(ingest)).np("features"), F)
-    assert np.abs(memory_artifact("features", _run(ingest, seed=1)).np("features") - F).max() > 0.1
+    from backends.vlm_simulated import SimulatedVLM
+
+    reseeded = _run(ingest, simulated=SimulatedVLM(seed=1))  # the simulator's own (nested) seed
+    assert np.abs(memory_artifact("features", reseeded).np("features") - F).max() > 0.1
 
 
 def test_simulated_needs_labels():
