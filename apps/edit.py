@@ -246,10 +246,9 @@ def truth_without(scene: LoadedScene, class_name: str, views: list[int]) -> dict
     if class_name not in CLASS_NAMES:
         return None
     p = scene.session.params["ingest"]
-    h, w = scaled_size(p.height, p.width, p.downscale)
-    frames = select_frames(p.num_views, p)
-    options = RoomOptions(seed=p.seed, width=w, height=h, num_views=p.num_views, fov_deg=p.fov_deg,
-                          ceiling=p.ceiling, supersample=p.supersample)
+    h, w = scaled_size(p.synthetic.height, p.synthetic.width, p.downscale)
+    frames = select_frames(p.synthetic.num_views, p)
+    options = dataclasses.replace(p.synthetic, width=w, height=h, novel_views=0)
     room = generate(options, views=[frames[v] for v in views], omit_classes=(class_name,))
     return {v: room.images[i] for i, v in enumerate(views)}
 

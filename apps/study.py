@@ -69,7 +69,7 @@ class Cell:
 
 
 def scene_overrides(seed: int) -> list[str]:
-    return ["scene.layout=family", f"scene.seed={seed}"]
+    return ["scene.synthetic.layout=family", f"scene.synthetic.seed={seed}"]
 
 
 def overrides_for(row: Row) -> list[str]:
@@ -197,7 +197,7 @@ def claims(cells: dict[str, dict[int, Cell]], seeds: Sequence[int]) -> list[dict
 def write(cells, seeds, rows, split, out_dir: Path, wall_s: float, config: Path) -> str:
     data = {"split": split, "seeds": list(seeds), "config": str(config), "wall_s": round(wall_s, 1), "rows": []}
     lines = [f"# Study over {len(seeds)} {split} scenes (seeds {', '.join(map(str, seeds))})", "",
-             f"Config `{config}` with `scene.layout=family scene.seed=S`; wall time of this run {wall_s:.0f} s. "
+             f"Config `{config}` with `scene.synthetic.layout=family scene.synthetic.seed=S`; wall time of this run {wall_s:.0f} s. "
              "Values are means with 95 % Student-t intervals over scenes; per-scene values follow.", "",
              "| table | row | 3D mIoU | 3D mAcc | 2D mIoU raw | 2D mIoU CRR | train s | scenes ok |",
              "|---|---|---|---|---|---|---|---|"]

@@ -4,9 +4,7 @@ name: demo
 description: built-in procedural room, 160x120, 48 views, every 8th a test view
 scene:
   format: synthetic
-  width: 160
-  height: 120
-  num_views: 48
+  synthetic: {width: 160, height: 120, num_views: 48}   # the room (readers/synthetic.py RoomOptions)
   test_every: 8
 splat_rgb:
   train:                 # the 3DGS fit (gaussians/config.py); `--set splat_rgb.train.iterations=...`

@@ -1,14 +1,10 @@
-# `make study`: the base of every study scene (apps/study.py sets scene.layout=family and
-# scene.seed per scene, from readers/synthetic.py SPLITS). Small, so the study can finish on a CPU.
+# `make study`: the base of every study scene (apps/study.py sets scene.synthetic.layout=family and
+# scene.synthetic.seed per scene, from readers/synthetic.py SPLITS). Small, so the study can finish on a CPU.
 name: study
 description: procedural family rooms, 128x96, 32 training views + 4 views on a held-out path
 scene:
   format: synthetic
-  layout: family
-  width: 128
-  height: 96
-  num_views: 32
-  novel_views: 4
+  synthetic: {layout: family, width: 128, height: 96, num_views: 32, novel_views: 4}
 features:
   model: v2
 splat_rgb:

@@ -4,10 +4,7 @@ name: val
 description: built-in procedural room, seed 1, 160x120, 48 views, every 8th a test view
 scene:
   format: synthetic
-  seed: 1
-  width: 160
-  height: 120
-  num_views: 48
+  synthetic: {seed: 1, width: 160, height: 120, num_views: 48}
   test_every: 8
 splat_rgb:
   train: {iterations: 1500, max_gaussians: 40000}

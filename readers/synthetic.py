@@ -21,6 +21,7 @@ World frame: z up, metres, floor at z = 0, the room centred on the origin.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 from typing import Callable, Iterable, Sequence
 
 # open3d is imported inside the functions that need it: a cached `econsg run` never pays for it
@@ -59,15 +60,37 @@ def split_of(seed: int, layout: str = "family") -> str:
 
 @dataclass(frozen=True)
 class RoomOptions:
+    """The built-in room (`scene.format: synthetic`): what is rendered, and from where."""
+
     seed: int = 0
+    """Seed of the room layout, colours, textures and camera path."""
     width: int = 160
+    """Image width in pixels (before downscale)."""
     height: int = 120
+    """Image height in pixels (before downscale)."""
     num_views: int = 48
+    """Views on the camera path around the room."""
     fov_deg: float = 75.0
+    """Horizontal field of view in degrees."""
     ceiling: bool = True
+    """Close the room with a ceiling."""
     supersample: int = 2
+    """Sub-samples per pixel side for anti-aliased edges (depth and labels stay exact)."""
     layout: str = "fixed"
+    """'fixed' (the demo's room; the seed jitters it) or 'family' (the seed varies layout, furniture
+    set, sizes, patterns and camera path; readers/synthetic.py SPLITS says which seeds are
+    validation and which test scenes)."""
     novel_views: int = 0
+    """> 0 renders this many test views on a second, held-out camera path; they are then the test views
+    and `test_every` is ignored (0: test views are every test_every-th of the one path)."""
+
+    # checked when a config loads (pipeline/config.py: scene.synthetic.*)
+    RANGES: ClassVar[dict] = {
+        "seed": {"range": (0, None, False, False)}, "width": {"range": (8, 8192, False, False)},
+        "height": {"range": (8, 8192, False, False)}, "num_views": {"range": (1, 100_000, False, False)},
+        "fov_deg": {"range": (10, 150, False, False)}, "supersample": {"range": (1, 8, False, False)},
+        "layout": {"choices": ("fixed", "family")}, "novel_views": {"range": (0, 100_000, False, False)},
+    }
 
 
 @dataclass(frozen=True)
@@ -92,7 +115,7 @@ class FamilyPlan:
     @staticmethod
     def draw(seed: int, layout: str) -> "FamilyPlan":
         if layout not in LAYOUTS:
-            raise StageError(f"scene.layout: expected one of {LAYOUTS}, got {layout!r}")
+            raise StageError(f"scene.synthetic.layout: expected one of {LAYOUTS}, got {layout!r}")
         if layout == "fixed":
             return FamilyPlan()
         rng = np.random.default_rng([int(seed), 31337])
@@ -552,17 +575,17 @@ def generate(options: RoomOptions, progress: Callable[..., Iterable] = no_progre
     unchanged (ground truth for object removal: the room without the sofa, shadows included);
     labels still index CLASS_NAMES."""
     if options.width < 8 or options.height < 8:
-        raise StageError(f"scene.width/scene.height: expected at least 8x8 pixels, got {options.width}x{options.height}")
+        raise StageError(f"scene.synthetic.width/height: expected at least 8x8 pixels, got {options.width}x{options.height}")
     if options.num_views < 1:
-        raise StageError(f"scene.num_views: expected at least 1 view, got {options.num_views}")
+        raise StageError(f"scene.synthetic.num_views: expected at least 1 view, got {options.num_views}")
     if not 10.0 <= options.fov_deg <= 150.0:
-        raise StageError(f"scene.fov_deg: expected a horizontal field of view in [10, 150] degrees, got {options.fov_deg}")
+        raise StageError(f"scene.synthetic.fov_deg: expected a horizontal field of view in [10, 150] degrees, got {options.fov_deg}")
     if options.seed < 0:
-        raise StageError(f"scene.seed: expected a non-negative integer, got {options.seed}")
+        raise StageError(f"scene.synthetic.seed: expected a non-negative integer, got {options.seed}")
     if not 1 <= options.supersample <= 8:
-        raise StageError(f"scene.supersample: expected 1..8 sub-samples per pixel side, got {options.supersample}")
+        raise StageError(f"scene.synthetic.supersample: expected 1..8 sub-samples per pixel side, got {options.supersample}")
     if options.novel_views < 0:
-        raise StageError(f"scene.novel_views: expected 0 or a positive count, got {options.novel_views}")
+        raise StageError(f"scene.synthetic.novel_views: expected 0 or a positive count, got {options.novel_views}")
     total = options.num_views + options.novel_views
     views = list(range(total)) if views is None else [int(v) for v in views]
     unknown = sorted(set(omit_classes) - set(CLASS_NAMES))

@@ -9,6 +9,7 @@ through `raw_inputs`.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -48,27 +49,9 @@ class Params:
     """ScanNet: classes the raw labels map to, nyu40 or scannet20."""
     transforms_file: str = ""
     """transforms: file name inside path (default transforms.json, else transforms_train.json)."""
-    seed: int = 0
-    """synthetic: seed of the room layout, colours, textures and camera path."""
-    width: int = 160
-    """synthetic: image width in pixels (before downscale)."""
-    height: int = 120
-    """synthetic: image height in pixels (before downscale)."""
-    num_views: int = 48
-    """synthetic: views on the camera path around the room."""
-    fov_deg: float = 75.0
-    """synthetic: horizontal field of view in degrees."""
-    ceiling: bool = True
-    """synthetic: close the room with a ceiling."""
-    supersample: int = 2
-    """synthetic: sub-samples per pixel side for anti-aliased edges (depth and labels stay exact)."""
-    layout: str = "fixed"
-    """synthetic: 'fixed' (the demo's room; the seed jitters it) or 'family' (the seed varies layout,
-    furniture set, sizes, patterns and camera path; readers/synthetic.py SPLITS says which seeds are
-    validation and which test scenes)."""
-    novel_views: int = 0
-    """synthetic: > 0 renders this many test views on a second, held-out camera path; they are then the
-    test views and `test_every` is ignored (0: test views are every test_every-th of the one path)."""
+    synthetic: RoomOptions = RoomOptions()
+    """The built-in room's own options (`readers/synthetic.py` RoomOptions: one help text per field
+    there): `scene.synthetic.width`, `.seed`, `.layout`, ... (width and height before `downscale`)."""
 
 
 def _check_format(params: Params) -> None:
@@ -85,11 +68,10 @@ def raw_inputs(params: Params) -> list[Path]:
 
 
 def _synthetic(params: Params, ctx: Context) -> Scene:
-    h, w = scaled_size(params.height, params.width, params.downscale)
-    options = RoomOptions(seed=params.seed, width=w, height=h, num_views=params.num_views, fov_deg=params.fov_deg,
-                          ceiling=params.ceiling, supersample=params.supersample, layout=params.layout,
-                          novel_views=params.novel_views)
-    views = select_frames(params.num_views, params) + list(range(params.num_views, params.num_views + params.novel_views))
+    room = params.synthetic
+    h, w = scaled_size(room.height, room.width, params.downscale)
+    options = dataclasses.replace(room, width=w, height=h)
+    views = select_frames(room.num_views, params) + list(range(room.num_views, room.num_views + room.novel_views))
     return generate(options, ctx.progress, views=views)
 
 
@@ -118,9 +100,9 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     if scene.labels is not None:
         check_class_names(scene.class_names, f"{params.path or params.format}: class list")
     n, h, w = scene.images.shape[:3]
-    if params.format == "synthetic" and params.novel_views > 0:
-        test = np.arange(n - params.novel_views, n, dtype=np.int64)
-        train = np.arange(n - params.novel_views, dtype=np.int64)
+    if params.format == "synthetic" and params.synthetic.novel_views > 0:
+        test = np.arange(n - params.synthetic.novel_views, n, dtype=np.int64)
+        train = np.arange(n - params.synthetic.novel_views, dtype=np.int64)
     else:
         train, test = split(n, params.test_every)
 
@@ -149,7 +131,5 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
 RANGES = {
     "format": one_of(*FORMATS),
     "downscale": between(1), "test_every": non_negative(), "max_views": non_negative(),
-    "frame_stride": between(1), "width": between(8, 8192), "height": between(8, 8192),
-    "num_views": between(2, 100_000), "fov_deg": between(1, 179), "supersample": between(1, 8),
-    "layout": one_of("fixed", "family"), "novel_views": non_negative(),
-}
+    "frame_stride": between(1),
+}  # the room's own fields: readers/synthetic.py RoomOptions.RANGES

@@ -7,7 +7,7 @@ from apps import ablation
 
 TINY = """
 name: tinyablation
-scene: {format: synthetic, width: 128, height: 96, num_views: 24, test_every: 6}
+scene: {format: synthetic, synthetic: {width: 128, height: 96, num_views: 24}, test_every: 6}
 splat_rgb: {train: {iterations: 150, max_gaussians: 8000}, init_depth_points: 8000}
 autoencoder: {epochs: 10}
 splat_semantic: {iterations: 60}

@@ -12,7 +12,7 @@ from pipeline.runner import Session
 
 TINY = """
 name: tiny
-scene: {format: synthetic, width: 128, height: 96, num_views: 24, test_every: 6}
+scene: {format: synthetic, synthetic: {width: 128, height: 96, num_views: 24}, test_every: 6}
 splat_rgb: {train: {iterations: 500, max_gaussians: 20000}}
 splat_semantic: {iterations: 300}
 """

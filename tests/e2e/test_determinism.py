@@ -13,7 +13,7 @@ from pipeline.store import Store
 
 SMALL = """
 name: twice
-scene: {format: synthetic, width: 128, height: 96, num_views: 20, test_every: 5}
+scene: {format: synthetic, synthetic: {width: 128, height: 96, num_views: 20}, test_every: 5}
 splat_rgb: {train: {iterations: 60, max_gaussians: 6000}, init_depth_points: 5000}
 splat_semantic: {iterations: 40}
 autoencoder: {epochs: 5}

@@ -446,7 +446,7 @@ def test_fuzz_bad_datasets_and_options(env):
             name = f"{fmt}{k}"
             if fmt == "synthetic":
                 key, value = SYNTHETIC_BAD[k % len(SYNTHETIC_BAD)]
-                r = run_case(env, name, {"format": "synthetic", "num_views": 4, key: value})
+                r = run_case(env, name, {"format": "synthetic", "synthetic": {"num_views": 4, key: value}})
                 # a value the config accepts but the reader refuses is data (1); the lead's config
                 # checks (issue 10) refuse some of them before any stage runs (2)
                 assert_clean_failure(r, (1, 2), env / "cache", f"synthetic {key}={value}")

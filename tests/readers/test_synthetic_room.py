@@ -84,9 +84,9 @@ def test_seeded_and_deterministic():
 
 
 def test_bad_options():
-    with pytest.raises(StageError, match="scene.num_views"):
+    with pytest.raises(StageError, match="scene.synthetic.num_views"):
         generate(RoomOptions(num_views=0))
-    with pytest.raises(StageError, match="scene.width"):
+    with pytest.raises(StageError, match="scene.synthetic.width"):
         generate(RoomOptions(width=4))
 
 

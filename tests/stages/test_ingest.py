@@ -15,7 +15,16 @@ SCHEMA = {  # name: (dims, dtype) from docs/stages.md
 ATTRS = {"format", "has_depth", "has_labels", "width", "height", "num_views", "background"}
 
 
+ROOM = {"seed", "width", "height", "num_views", "fov_deg", "ceiling", "supersample", "layout", "novel_views"}
+
+
 def _run(log=None, **kw):
+    """ingest with the room's own options (scene.synthetic.*) given flat, as the tests read."""
+    from readers.synthetic import RoomOptions
+
+    room = {k: kw.pop(k) for k in list(kw) if k in ROOM}
+    if room:
+        kw["synthetic"] = RoomOptions(**room)
     out = ingest.run(ingest.Params(**kw), Inputs({}), Context(log=log))
     return out, memory_artifact("ingest", out)
 

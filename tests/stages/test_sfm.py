@@ -8,6 +8,7 @@ import pytest
 from tests.stages._textured_room import ingest_artifact
 from geometry.cameras import opencv_from_opengl, project
 from pipeline.stage import ArtifactView, Context, Inputs, Outputs, StageError, memory_artifact
+from readers.synthetic import RoomOptions
 from stages import sfm
 
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
@@ -194,7 +195,7 @@ def test_synthetic_room_registers_every_training_view():
     from stages import ingest as ingest_stage
 
     # the demo room at half its views (so twice the baseline), to keep the test short
-    params = ingest_stage.Params(format="synthetic", num_views=24, supersample=1)
+    params = ingest_stage.Params(format="synthetic", synthetic=RoomOptions(num_views=24, supersample=1))
     ingest = memory_artifact("ingest", ingest_stage.run(params, Inputs({}), Context()))
     out = _run(ingest)
     train = ingest.np("train")
