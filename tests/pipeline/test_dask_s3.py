@@ -110,15 +110,20 @@ def test_two_scenes_on_dask_into_s3_equal_a_local_run_and_rerun_is_a_no_op(env, 
     local = [Session(c, cache=tmp_path / "local-cache", outputs=tmp_path / "local-out") for c in env["cfgs"]]
     LocalExecutor().run([Job(s) for s in local], quiet())
     monkeypatch.setenv("DTOY_COUNT_DIR", str(env["counts"]))
+    # the independent branches of one scene run at the same time. Checked on one worker with two
+    # threads: where Dask places a task (data locality pulls both branches to the worker that ran
+    # ingest, and stealing may not move one within the sleep) is Dask's business, not ours
+    from distributed import LocalCluster
+
+    wide = env["tmp"] / "wide.yaml"  # branches long enough to see them overlap on a busy machine
+    wide.write_text("name: wide\nleft:\n  sleep_s: 1.5\nright:\n  sleep_s: 1.5\n")
+    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as two:
+        one = DaskExecutor(scheduler=two.scheduler_address).run([Job(Session(wide))], quiet())
+    assert [r.action for r in one.rows] == ["ran"] * 4, one.table()
+    left, right = computations(env["counts"], "left"), computations(env["counts"], "right")
+    assert left[0]["start"] < right[0]["end"] and right[0]["start"] < left[0]["end"]
     ex = DaskExecutor(scheduler=cluster.scheduler_address)
     try:
-        wide = env["tmp"] / "wide.yaml"  # branches long enough to see them overlap on a busy machine
-        wide.write_text("name: wide\nleft:\n  sleep_s: 1.5\nright:\n  sleep_s: 1.5\n")
-        one = ex.run([Job(Session(wide))], quiet())
-        assert [r.action for r in one.rows] == ["ran"] * 4, one.table()
-        # the independent branches of the scene ran at the same time, on the two workers
-        left, right = computations(env["counts"], "left"), computations(env["counts"], "right")
-        assert left[0]["start"] < right[0]["end"] and right[0]["start"] < left[0]["end"]
         both = ex.run([Job(Session(c)) for c in env["cfgs"]], quiet())
         assert [r.action for r in both.rows] == ["ran"] * 8, both.table()
         assert {r.worker for r in both.rows if r.action == "ran"} <= {w for w in cluster.scheduler_info["workers"]}
