@@ -27,8 +27,11 @@ setup: $(STAMP) $(RASTER_STAMP)
 scene: setup
 	$(PY) -m pipeline.cli run configs/$(SCENE).yaml
 
+# The Dask / S3 tests run in their own process first: each starts real clusters and a moto server,
+# and a hang there must not be able to take the rest of the suite with it (pytest-timeout bounds each test).
 test: setup
-	$(PY) -m pytest
+	$(PY) -m pytest tests/pipeline/test_dask_s3.py
+	$(PY) -m pytest --ignore=tests/pipeline/test_dask_s3.py
 
 bench: setup
 	$(PY) -m bench
