@@ -30,18 +30,9 @@ OBJECTS = ("sofa", "bed", "table")
 
 
 def skip_reason(config: Path = CONFIG) -> str | None:
-    if not config.is_file():
-        return f"{config} does not exist (run from the repository root)"
-    from pipeline.api import RunError, session
-    from pipeline.graph import GraphError
+    from bench import missing_scene
 
-    try:
-        s = session(config)
-        for stage in ("ingest", "features", "assign", "splat_rgb", "autoencoder", "splat_semantic"):
-            s.open_latest(stage)
-    except (RunError, GraphError) as exc:
-        return f"the demo scene is not computed or is stale in the cache ({exc})"
-    return None
+    return missing_scene(config, ("ingest", "features", "assign", "splat_rgb", "autoencoder", "splat_semantic"))
 
 
 def oracle_smooth_psnr(scene, obj: str, views: list[int], truth: dict, sigma: float = 4.0) -> float:

@@ -29,18 +29,9 @@ COLD_RUNS = 3
 
 def skip_reason(config: Path = CONFIG) -> str | None:
     """Why the query benchmark cannot run on `config` (None when it can)."""
-    if not config.is_file():
-        return f"{config} does not exist (run from the repository root)"
-    from pipeline.api import RunError, session
-    from pipeline.graph import GraphError
+    from bench import missing_scene
 
-    try:
-        s = session(config)
-        for stage in ("ingest", "features", "splat_rgb", "autoencoder", "splat_semantic", "render"):
-            s.open_latest(stage)
-    except (RunError, GraphError) as exc:
-        return f"the demo scene is not computed or is stale in the cache ({exc})"
-    return None
+    return missing_scene(config, ("ingest", "features", "splat_rgb", "autoencoder", "splat_semantic", "render"))
 
 
 def warm_seconds(config: Path = CONFIG, texts=TEXTS) -> list[float]:

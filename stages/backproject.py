@@ -23,10 +23,9 @@ INPUTS = ("ingest", "depth", "features", "confidence")
 @dataclass(frozen=True)
 class Params:
     voxel_size: float = 0.12
-    """Edge of a 3D pooling cell in metres (scene units). 0.12 m suits the demo room (7 x 6 m; a feature
-    pixel is ~0.1 m wide at 3 m): about one feature pixel, so each cell is reached by several views
-    (smaller cells see fewer views and vote less; on the demo 0.05 / 0.08 / 0.12 m give CRR mIoU
-    0.60 / 0.62 / 0.64 before step e's band rule). Step d restores the boundaries the cells blur."""
+    """Edge of a 3D pooling cell in metres (scene units): about one feature pixel at the room's
+    viewing distance, so each cell is reached by several views (smaller cells see fewer views and
+    vote less). Step d restores the boundaries the cells blur. Validation runs: README."""
 
 
 def feature_pixel_centres(height: int, width: int, scale: int) -> tuple[np.ndarray, np.ndarray]:

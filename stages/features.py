@@ -44,11 +44,10 @@ class Params:
     vocabulary: tuple[str, ...] = ()
     """Class names to embed; empty = ingest's class_names (the simulated backend always uses those)."""
     temperature: float = 0.15
-    """Softmax temperature of confidence = max softmax(cos(F, T) / temperature). 0.15 for 384-d MiniLM
-    class names (inter-class cosine ~0.4): with the demo's 12 classes a clean pixel scores ~0.85 while a
-    50/50 boundary mix, or a feature mostly replaced by noise, falls below tau1 = 0.45 (on the demo 0.1
-    keeps too many hesitant pixels for step a to matter, 0.2 drops too many good ones).
-    Use ~0.01 for CLIP (its logit scale is 100)."""
+    """Softmax temperature of confidence = max softmax(cos(F, T) / temperature), used when
+    `temperature_rule` is 'fixed' (v1's default). 0.15 for 384-d MiniLM class names (inter-class
+    cosine ~0.4): a clean pixel is confident while a 50/50 boundary mix, or a feature mostly replaced
+    by noise, falls below tau1. Use ~0.01 for CLIP (its logit scale is 100)."""
     checkpoint: str = field(default="", metadata={"key": False})
     """Local CLIP checkpoint directory (clip backend / clip text encoder); its files enter the key."""
     clip_short_side: int = 336

@@ -29,14 +29,14 @@ class Params:
     margin: float = 0.05
     """Each box side is grown by this fraction of the box's width/height (and at least 1 pixel)."""
     iterations: int = 3
-    """GrabCut iterations per box (3: as good as 5 on the demo, and faster)."""
+    """GrabCut iterations per box."""
     mask_hint: bool = True
     """Also hand the prompter the region P itself (GrabCut seeds its colour models with it); False = the
     box alone, as the paper prompts SAM. SAM always gets the box alone."""
     max_box_fraction: float = 0.25
     """Regions whose box covers more than this fraction of the image keep S = P (no prompt): a box that
-    is the whole image carries no hint, and it is the costliest cut (demo CRR mIoU: 0.649 at 1, 0.685
-    at 0.5, 0.686 at 0.25 — the wall's whole-image cut no longer eats the television). 1 = prompt all."""
+    is the whole image carries no hint, and it is the costliest cut (a wall's whole-image cut can eat
+    the objects in front of it). 1 = prompt all. Measured both ways: README, "Validation runs"."""
     enabled: bool = True
     """False = the 'w/o step d' ablation of Table 5: S = P, no prompter is run."""
 

@@ -33,7 +33,7 @@ class Params:
     """The 3DGS fit (`gaussians/config.py` TrainConfig: one help text per field there; set them as
     `splat_rgb.train.iterations` ...). The CPU defaults depart from 3DGS's where a short run gains:
     iterations 600 (3DGS 30000: the demo sets 1500 to stay inside its time budget), lr_sh_dc 1e-2
-    (2.5e-3; demo, 400 steps: +0.5 dB over 800 at 3DGS's rate), lr_scales 1e-2 (5e-3),
+    (2.5e-3), lr_scales 1e-2 (5e-3),
     densify_min_interval 10 (1: the gradient statistics of a short run still average over several
     views), opacity_reset_frac 0 (0.1: a short run has too few steps between resets to recover),
     max_gaussians 30000 (no cap)."""
@@ -42,8 +42,8 @@ class Params:
     init: str = "auto"
     """Initial Gaussians: 'sfm' (the SfM points, as 3DGS), 'depth' (the SfM points plus
     `init_depth_points` pixels of the training views lifted with the dataset's depth), or 'auto'
-    ('depth' when ingest has depth, else 'sfm'). A dense start is what a short CPU run lacks: on the
-    demo, 1000 steps reach 27.4 dB test PSNR from it against 24.7 dB from the 2.4k SfM points."""
+    ('depth' when ingest has depth, else 'sfm'). A dense start is what a short CPU run lacks; both
+    starts measured: README, "Where this departs from the paper"."""
     init_depth_points: int = 30_000
     """How many depth pixels 'depth' lifts, spread evenly over the training views (random pixels
     with valid depth, seeded by `seed`); capped so the start stays within `max_gaussians`."""

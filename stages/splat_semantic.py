@@ -51,8 +51,8 @@ class Params:
     """CE against multi-view consistent labels: the CRR labels Y of all train views are voted onto
     the Gaussians (by blending weight) and the per-Gaussian majority, rendered back, replaces each
     view's own Y (semantic/field.py `consensus_labels`). Not in the paper, which uses each view's Y;
-    off reproduces that. On the demo: novel-view mIoU 0.667 with it, 0.645 without (CRR on the train
-    views: 0.659), because per-view errors of Y that the other views outvote are not fitted."""
+    off reproduces that: per-view errors of Y that the other views outvote are then fitted. Both
+    settings measured: README, "Where this departs from the paper"."""
     downsample: int = 1
     """Fit at every downsample-th pixel (1 = full resolution), for CPU budgets."""
     max_memory_gb: float = field(default=16.0, metadata={"key": False})
