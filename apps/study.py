@@ -27,11 +27,18 @@ from typing import Sequence
 
 from apps.ablation import KNOBS as ABLATION_KNOBS
 
+EQUAL_BUDGET_ITERATIONS = 1600
+"""Field iterations of the equal-budget row (the study's default is configs/study.yaml's 200)."""
+
 KNOBS: dict[str, list[str]] = dict(ABLATION_KNOBS)
 KNOBS.update({
     "latent_dim_3": ["autoencoder.latent_dim=3"],
     "training_free": ["assign.crr=false", "splat_semantic.latent_mode=lift"],
     "render_depth": ["depth.source=render"],
+    # econSG given the LangSplat-like row's training budget: the field's iterations raised so that
+    # autoencoder + splat_semantic time (train_s) is about that row's; the count was set from the
+    # two rows' train_s on the validation scenes (README, "Study results"), never from test scenes
+    "equal_budget": [f"splat_semantic.iterations={EQUAL_BUDGET_ITERATIONS}"],
 })
 
 
@@ -43,12 +50,15 @@ class Row:
 
 
 FULL = "full: econSG (CRR, d = 6)"
+LANGSPLAT = "LangSplat-like (2D autoencoder, d = 3)"
+EQUAL_BUDGET = "econSG at the LangSplat-like row's budget (more field iterations)"
 ROWS: tuple[Row, ...] = (  # in the order they run per scene: the targets' rows first, the costliest last
     Row("Tables 4, 5", FULL, ()),
     Row("Table 5", "w/o CRR", ("crr_off",)),
     Row("Table 5", "w. CRR (w/o step a)", ("crr_without_step_a",)),
     Row("Table 5", "w. CRR (w/o step d)", ("crr_without_step_d",)),
-    Row("baseline", "LangSplat-like (2D autoencoder, d = 3)", ("langsplat_like",)),
+    Row("baseline", LANGSPLAT, ("langsplat_like",)),
+    Row("budget", EQUAL_BUDGET, ("equal_budget",)),
     Row("baseline", "training-free lift (raw 2D features, blending weights)", ("training_free",)),
     Row("Table 4", "d = 3", ("latent_dim_3",)),
     Row("Table 4", "d = 16", ("latent_dim_16",)),
@@ -157,6 +167,10 @@ def _paired(a: list, b: list) -> list[float]:
     return [x - y for x, y in zip(a, b) if x is not None and y is not None]
 
 
+def _present(vals: list) -> list[float]:
+    return [v for v in vals if v is not None]
+
+
 def claims(cells: dict[str, dict[int, Cell]], seeds: Sequence[int]) -> list[dict]:
     """Each paper claim / issue target with its paired differences and verdict."""
     m = lambda row, metric="miou": _col(cells, row, metric, seeds)  # noqa: E731
@@ -188,7 +202,10 @@ def claims(cells: dict[str, dict[int, Cell]], seeds: Sequence[int]) -> list[dict
             ("does not hold" if diffs and len(diffs) > 1 and (lo > 0.02 or hi < -0.02) else "undecided")
         out.append({"claim": f"Table 4 plateau: d = 6 within 2 mIoU points of {d}", "verdict": v, "mean_diff": mean,
                     "ci": [lo, hi], "margin": 0.02, "scenes": len(diffs), "note": "holds = interval inside ±0.02"})
-    add("econSG >= LangSplat-like (3D mIoU)", _paired(full, m("LangSplat-like (2D autoencoder, d = 3)")))
+    add("econSG >= LangSplat-like (3D mIoU)", _paired(full, m(LANGSPLAT)))
+    eq_s, ls_s = interval(_present(m(EQUAL_BUDGET, "train_s"))), interval(_present(m(LANGSPLAT, "train_s")))
+    add("econSG at the LangSplat-like row's budget >= LangSplat-like (3D mIoU)", _paired(m(EQUAL_BUDGET), m(LANGSPLAT)),
+        extra=f"train s {eq_s[0]:.1f} vs {ls_s[0]:.1f} (means over scenes)")
     add("econSG >= training-free lift (3D mIoU)", _paired(full, m("training-free lift (raw 2D features, blending weights)")))
     add("full on dataset depth > full on rendered depth", _paired(full, m("full on splat_rgb's rendered depth")))
     return out
@@ -225,7 +242,7 @@ def write(cells, seeds, rows, split, out_dir: Path, wall_s: float, config: Path)
         data["rows"].append(entry)
     cl = claims(cells, seeds)
     data["claims"] = cl
-    lines += ["", "## Claims", "", "| claim | verdict | mean difference [95 % CI] | scenes |", "|---|---|---|---|"]
+    lines += ["", "## Claims", "", "| claim | verdict | mean difference [95 % CI] | scenes | note |", "|---|---|---|---|---|"]
     for c in cl:
         lo, hi = c["ci"]
         if math.isnan(c["mean_diff"]):
@@ -234,7 +251,7 @@ def write(cells, seeds, rows, split, out_dir: Path, wall_s: float, config: Path)
             diff = f"{c['mean_diff']:+.3f} (no interval)"
         else:
             diff = f"{c['mean_diff']:+.3f} [{lo:+.3f}, {hi:+.3f}]"
-        lines.append(f"| {c['claim']} | **{c['verdict']}** | {diff} | {c['scenes']} |")
+        lines.append(f"| {c['claim']} | **{c['verdict']}** | {diff} | {c['scenes']} | {c['note']} |")
     lines += ["", "## Per-scene 3D mIoU", "", "| row | " + " | ".join(map(str, seeds)) + " |",
               "|---|" + "---|" * len(seeds)]
     for row in rows:
@@ -267,7 +284,7 @@ def run_study(config: Path, seeds: Sequence[int], rows: Sequence[Row] = ROWS, sp
     cells: dict[str, dict[int, Cell]] = {}
     # two passes: Table 5 and the baselines over every scene first, then Table 4 and the depth row,
     # so a study cut short still has the headline claims on as many scenes as it reached
-    first = [r for r in rows if r.table in ("Tables 4, 5", "Table 5", "baseline")]
+    first = [r for r in rows if r.table in ("Tables 4, 5", "Table 5", "baseline", "budget")]
     passes = [first, [r for r in rows if r not in first]]
     for group in passes:
         for s in seeds:

@@ -35,8 +35,14 @@ class Params:
     """"3d": train on the fused 3D contextual space M (econSG); "2d": train on per-view 2D VLM
     features before lifting (LangSplat-like baseline)."""
     epochs: int = 40
-    """Passes over the training set (the paper does not say; M is one row per SfM point, so a few
-    tens of passes converge on CPU in about a minute for 10k points)."""
+    """Passes over the training set (the paper does not say), raised when needed to reach
+    `min_steps`."""
+    min_steps: int = 1000
+    """At least this many Adam steps, whatever the number of rows: epochs is raised to
+    ceil(min_steps / batches per epoch). M holds one row per observed SfM point, so on a small scene
+    (about a thousand points at 128x96) 40 epochs are only ~80 steps, too few for g to keep the
+    classes apart (g(T) rows of different classes end up nearly parallel). The paper gives no
+    training length; chosen on validation scenes (README, "Study results"). 0 = epochs alone."""
     batch_size: int = 512
     """Rows per Adam step."""
     lr: float = 2e-3
@@ -50,6 +56,12 @@ class Params:
     """Mode "2d": at most this many feature pixels (seeded random subset)."""
     seed: int = 0
     """Seed of the initial weights, the shuffles and the "2d" subset."""
+
+
+def epochs_for(rows: int, epochs: int, batch_size: int, min_steps: int) -> int:
+    """`epochs`, raised so that epochs * ceil(rows / batch_size) >= min_steps."""
+    per_epoch = max(1, -(-int(rows) // int(batch_size)))
+    return max(int(epochs), -(-int(min_steps) // per_epoch))
 
 
 def assign_row_labels(inputs: Inputs, train: np.ndarray, rows: int, num_classes: int) -> np.ndarray:
@@ -113,10 +125,11 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
             Y = np.concatenate([Y, assign_row_labels(inputs, train, len(table), len(T))])
     else:
         X, Y = per_view_2d_samples(inputs, train, params.max_samples, params.seed)
-    ctx.log(f"autoencoder: mode {params.mode}, {len(X)} rows of dim {X.shape[1]}, d = {params.latent_dim}")
-    model, history = train_autoencoder(X, Y, T, params.latent_dim, params.epochs, params.batch_size, params.lr,
+    epochs = epochs_for(len(X), params.epochs, params.batch_size, params.min_steps)
+    ctx.log(f"autoencoder: mode {params.mode}, {len(X)} rows of dim {X.shape[1]}, d = {params.latent_dim}, {epochs} epochs")
+    model, history = train_autoencoder(X, Y, T, params.latent_dim, epochs, params.batch_size, params.lr,
                                        params.temperature, params.seed,
-                                       progress=lambda it: ctx.progress(it, total=params.epochs, desc="autoencoder"))
+                                       progress=lambda it: ctx.progress(it, total=epochs, desc="autoencoder"))
     with torch.no_grad():
         Xt = torch.from_numpy(X)
         z, o = model(Xt)
@@ -135,7 +148,8 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     out.add("loss", np.asarray(history, np.float32), ("epoch",))
     out.attrs.update(latent_dim=params.latent_dim, feature_dim=int(T.shape[1]), mode=params.mode,
                      encoder_dims=list(model.encoder_dims), decoder_dims=list(model.decoder_dims),
-                     num_train_rows=int(len(X)), final_loss=float(history[-1]) if history else None,
+                     num_train_rows=int(len(X)), epochs=int(epochs),
+                     adam_steps=int(epochs * max(1, -(-len(X) // params.batch_size))), final_loss=float(history[-1]) if history else None,
                      train_latent_accuracy=acc_latent, train_decoded_accuracy=acc_decoded,
                      train_reconstruction_cos=recon_cos)
     return out
@@ -144,6 +158,6 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
 # Checked when the config loads (pipeline/config.py), before any stage runs.
 RANGES = {
     "latent_dim": one_of(3, 6, 16, 32),  # semantic/autoencoder.py LATENT_DIMS (tested equal)
-    "mode": one_of("3d", "2d"), "epochs": between(1),
+    "mode": one_of("3d", "2d"), "epochs": between(1), "min_steps": between(0),
     "batch_size": between(1), "lr": positive(), "temperature": positive(), "max_samples": between(1),
 }

@@ -43,3 +43,16 @@ def test_rows_use_known_knobs_and_distinct_variants():
     assert all(k in study.KNOBS for r in study.ROWS for k in r.knobs)
     assert len({study.variant(r) for r in study.ROWS}) == len(study.ROWS)
     assert study.ROWS[0].name == study.FULL and study.ROWS[0].knobs == ()
+
+
+def test_equal_budget_claim_compares_the_budget_row_with_langsplat_like():
+    seeds = [1, 2, 3]
+    def cells(miou, train_s):
+        return {s: study.Cell(s, "ok", values={"miou": miou + 0.01 * s, "train_s": train_s}) for s in seeds}
+    c = {study.FULL: cells(0.3, 8.0), study.LANGSPLAT: cells(0.5, 29.0), study.EQUAL_BUDGET: cells(0.55, 28.0)}
+    by = {x["claim"]: x for x in study.claims(c, seeds)}
+    eq = by["econSG at the LangSplat-like row's budget >= LangSplat-like (3D mIoU)"]
+    assert eq["verdict"] == "holds" and eq["mean_diff"] == pytest.approx(0.05)
+    assert "28.0 vs 29.0" in eq["note"]
+    assert by["econSG >= LangSplat-like (3D mIoU)"]["verdict"] == "does not hold"
+    assert any(r.name == study.EQUAL_BUDGET and r.table == "budget" for r in study.ROWS)

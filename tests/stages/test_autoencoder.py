@@ -27,7 +27,7 @@ def latent_accuracy(z, tz, y):
 
 @pytest.mark.parametrize("mode", ["3d", "2d"])
 def test_outputs_separate_the_classes_in_latent_space(scene, mode):
-    out = autoencoder.run(autoencoder.Params(epochs=25, mode=mode, max_samples=400), Inputs(scene), Context())
+    out = autoencoder.run(autoencoder.Params(epochs=25, min_steps=0, mode=mode, max_samples=400), Inputs(scene), Context())
     a = memory_artifact("autoencoder", out)
     z, tz, fz = a.np("point_latents"), a.np("text_latents"), a.np("feature_latents")
     assert z.shape == (221, 6) and tz.shape == (2, 6) and fz.shape == (2, 6)
@@ -49,11 +49,27 @@ def test_outputs_separate_the_classes_in_latent_space(scene, mode):
 
 
 def test_assign_rows_join_the_training_set(scene):
-    out = autoencoder.run(autoencoder.Params(epochs=1, include_assign_rows=True), Inputs(scene), Context())
+    out = autoencoder.run(autoencoder.Params(epochs=1, min_steps=0, include_assign_rows=True), Inputs(scene), Context())
     assert out.attrs["num_train_rows"] == int(scene["fuse"].np("observed").sum()) + 2
 
 
 @pytest.mark.parametrize("bad, match", [(dict(latent_dim=5), "latent_dim"), (dict(mode="xyz"), "mode")])
 def test_bad_params_are_clear_errors(scene, bad, match):
     with pytest.raises(StageError, match=f"autoencoder.{match}"):
-        autoencoder.run(autoencoder.Params(epochs=1, **bad), Inputs(scene), Context())
+        autoencoder.run(autoencoder.Params(epochs=1, min_steps=0, **bad), Inputs(scene), Context())
+
+
+def test_epochs_are_raised_to_reach_min_steps():
+    # ~1000 SfM points (a 128x96 study scene): 2 batches an epoch, 40 epochs would be 80 steps
+    assert autoencoder.epochs_for(1000, 40, 512, 1000) == 500
+    assert autoencoder.epochs_for(24576, 40, 512, 1000) == 40  # 48 batches x 40 epochs already enough
+    assert autoencoder.epochs_for(1000, 40, 512, 0) == 40
+    assert autoencoder.epochs_for(512, 3, 512, 7) == 7
+
+
+def test_stage_trains_for_at_least_min_steps(scene):
+    out = autoencoder.run(autoencoder.Params(epochs=2, min_steps=30, batch_size=64), Inputs(scene), Context())
+    rows = out.attrs["num_train_rows"]
+    per_epoch = -(-rows // 64)
+    assert out.attrs["epochs"] == -(-30 // per_epoch) and out.attrs["adam_steps"] >= 30
+    assert len(memory_artifact("autoencoder", out).np("loss")) == out.attrs["epochs"]
