@@ -27,8 +27,10 @@ from typing import Sequence
 
 from apps.ablation import KNOBS as ABLATION_KNOBS
 
-EQUAL_BUDGET_ITERATIONS = 1600
-"""Field iterations of the equal-budget row (the study's default is configs/study.yaml's 200)."""
+EQUAL_BUDGET_ITERATIONS = 1300
+"""Field iterations of the equal-budget row (the study's default is configs/study.yaml's 200): 200
+plus the LangSplat-like row's extra train time over the full row's, divided by the full row's time
+per field iteration, both measured in one run on validation seed 100 (README, "Study results")."""
 
 KNOBS: dict[str, list[str]] = dict(ABLATION_KNOBS)
 KNOBS.update({
@@ -36,9 +38,10 @@ KNOBS.update({
     "training_free": ["assign.crr=false", "splat_semantic.latent_mode=lift"],
     "render_depth": ["depth.source=render"],
     # econSG given the LangSplat-like row's training budget: the field's iterations raised so that
-    # autoencoder + splat_semantic time (train_s) is about that row's; the count was set from the
-    # two rows' train_s on the validation scenes (README, "Study results"), never from test scenes
+    # autoencoder + splat_semantic time (train_s) is about that row's (EQUAL_BUDGET_ITERATIONS)
     "equal_budget": [f"splat_semantic.iterations={EQUAL_BUDGET_ITERATIONS}"],
+    # the autoencoder as it was trained before autoencoder.min_steps (40 epochs whatever the rows)
+    "ae_epochs_only": ["autoencoder.min_steps=0"],
 })
 
 
@@ -51,12 +54,14 @@ class Row:
 
 FULL = "full: econSG (CRR, d = 6)"
 LANGSPLAT = "LangSplat-like (2D autoencoder, d = 3)"
+AE_EPOCHS_ONLY = "full with autoencoder.min_steps = 0 (40 epochs only, the previous default)"
 EQUAL_BUDGET = "econSG at the LangSplat-like row's budget (more field iterations)"
 ROWS: tuple[Row, ...] = (  # in the order they run per scene: the targets' rows first, the costliest last
     Row("Tables 4, 5", FULL, ()),
     Row("Table 5", "w/o CRR", ("crr_off",)),
     Row("Table 5", "w. CRR (w/o step a)", ("crr_without_step_a",)),
     Row("Table 5", "w. CRR (w/o step d)", ("crr_without_step_d",)),
+    Row("switch", AE_EPOCHS_ONLY, ("ae_epochs_only",)),
     Row("baseline", LANGSPLAT, ("langsplat_like",)),
     Row("budget", EQUAL_BUDGET, ("equal_budget",)),
     Row("baseline", "training-free lift (raw 2D features, blending weights)", ("training_free",)),
@@ -206,6 +211,8 @@ def claims(cells: dict[str, dict[int, Cell]], seeds: Sequence[int]) -> list[dict
     eq_s, ls_s = interval(_present(m(EQUAL_BUDGET, "train_s"))), interval(_present(m(LANGSPLAT, "train_s")))
     add("econSG at the LangSplat-like row's budget >= LangSplat-like (3D mIoU)", _paired(m(EQUAL_BUDGET), m(LANGSPLAT)),
         extra=f"train s {eq_s[0]:.1f} vs {ls_s[0]:.1f} (means over scenes)")
+    add("autoencoder.min_steps 1000 > 0: full econSG above the 40-epoch autoencoder (3D mIoU)",
+        _paired(full, m(AE_EPOCHS_ONLY)))
     add("econSG >= training-free lift (3D mIoU)", _paired(full, m("training-free lift (raw 2D features, blending weights)")))
     add("full on dataset depth > full on rendered depth", _paired(full, m("full on splat_rgb's rendered depth")))
     return out
@@ -284,7 +291,7 @@ def run_study(config: Path, seeds: Sequence[int], rows: Sequence[Row] = ROWS, sp
     cells: dict[str, dict[int, Cell]] = {}
     # two passes: Table 5 and the baselines over every scene first, then Table 4 and the depth row,
     # so a study cut short still has the headline claims on as many scenes as it reached
-    first = [r for r in rows if r.table in ("Tables 4, 5", "Table 5", "baseline", "budget")]
+    first = [r for r in rows if r.table in ("Tables 4, 5", "Table 5", "baseline", "budget", "switch")]
     passes = [first, [r for r in rows if r not in first]]
     for group in passes:
         for s in seeds:
