@@ -9,7 +9,7 @@ TINY = """
 name: tinyablation
 scene: {format: synthetic, synthetic: {width: 128, height: 96, num_views: 24}, test_every: 6}
 splat_rgb: {train: {iterations: 150, max_gaussians: 8000}, init_depth_points: 8000}
-autoencoder: {epochs: 10}
+autoencoder: {epochs: 10, min_steps: 0}
 splat_semantic: {iterations: 60}
 """
 REAL_ROWS = (ablation.ROWS[0], ablation.ROWS[2], ablation.ROWS[-1])  # w/o CRR, w/o step d, full

@@ -39,7 +39,7 @@ def scene():
     query.encode_texts = lambda texts, name="minilm", checkpoint="": np.stack([table[t] for t in texts])
     try:
         s["fuse"] = memory_artifact("fuse", fuse.run(fuse.Params(), Inputs(s), Context()))
-        s["autoencoder"] = memory_artifact("autoencoder", autoencoder.run(autoencoder.Params(epochs=25), Inputs(s), Context()))
+        s["autoencoder"] = memory_artifact("autoencoder", autoencoder.run(autoencoder.Params(epochs=25, min_steps=0), Inputs(s), Context()))
         s["splat_semantic"] = memory_artifact("splat_semantic", splat_semantic.run(splat_semantic.Params(iterations=40), Inputs(s), Context()))
         s["render"] = memory_artifact("render", render.run(render.Params(), Inputs(s), Context()))
     finally:

@@ -16,7 +16,7 @@ name: twice
 scene: {format: synthetic, synthetic: {width: 128, height: 96, num_views: 20}, test_every: 5}
 splat_rgb: {train: {iterations: 60, max_gaussians: 6000}, init_depth_points: 5000}
 splat_semantic: {iterations: 40}
-autoencoder: {epochs: 5}
+autoencoder: {epochs: 5, min_steps: 0}
 """
 
 

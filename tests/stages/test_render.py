@@ -28,7 +28,7 @@ def scene():
     try:
         s = two_class_scene(feature_dim=16)
         s["fuse"] = memory_artifact("fuse", fuse.run(fuse.Params(), Inputs(s), Context()))
-        s["autoencoder"] = memory_artifact("autoencoder", autoencoder.run(autoencoder.Params(epochs=25), Inputs(s), Context()))
+        s["autoencoder"] = memory_artifact("autoencoder", autoencoder.run(autoencoder.Params(epochs=25, min_steps=0), Inputs(s), Context()))
         s["splat_semantic"] = memory_artifact("splat_semantic", splat_semantic.run(splat_semantic.Params(iterations=40), Inputs(s), Context()))
     finally:
         r.RENDER_BACKEND = saved

@@ -21,7 +21,7 @@ def dense_reference_renderer(monkeypatch):
 def scene():
     s = two_class_scene(feature_dim=16)
     s["fuse"] = memory_artifact("fuse", fuse.run(fuse.Params(), Inputs(s), Context()))
-    s["autoencoder"] = memory_artifact("autoencoder", autoencoder.run(autoencoder.Params(epochs=25), Inputs(s), Context()))
+    s["autoencoder"] = memory_artifact("autoencoder", autoencoder.run(autoencoder.Params(epochs=25, min_steps=0), Inputs(s), Context()))
     return s
 
 
