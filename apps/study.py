@@ -12,6 +12,11 @@ interval of its paired per-scene difference).
 
 `python -m apps.study simulator` measures simulator v2: raw 2D mIoU of the features alone on the
 validation scenes, with every failure alone and all together (outputs/simulator.md/.json).
+
+`python -m apps.study validate --scenes N` measures every tuned default on N validation scenes of both
+configs a default applies to (`configs/study.yaml`, family seeds; `configs/val-fixed.yaml`, the fixed
+room with validation seeds): CRR knobs through `assign`, the field's knobs through `evaluate`, one
+knob at a time (outputs/validation.md/.json, each knob's verdict by the rule in `decide`).
 """
 
 from __future__ import annotations
@@ -366,65 +371,197 @@ def simulator_table(seeds: Sequence[int], width: int = 128, height: int = 96, nu
 
 
 # ------------------------------------------------------------------------------------------------
-# validation runs of the 2D CRR knobs: one knob at a time off the default, train-view 2D mIoU
+# validation runs of the tuned defaults: one knob at a time off the default, on validation scenes of
+# both configs a default applies to; CRR knobs scored through `assign`, 3D knobs through `evaluate`
 
-VALIDATION_GRID: dict[str, list[str]] = {
-    "confidence.tau1": ["0.3", "0.6"],          # paper 0.45
-    "assign.tau2": ["0.45", "0.75"],             # paper 0.6
-    "backproject.voxel_size": ["0.06", "0.24"],  # default 0.12
-    "prompt.max_box_fraction": ["1.0"],          # default 0.25
-    "prompt.mask_hint": ["false"],               # default true
-    "assign.boundary_band": ["0.0"],             # default 3 px (0 = no limit)
-    "assign.min_iou": ["0.3"],                   # default 0.5
-    "assign.fallback": ["kept", "raw"],          # default voted
+VALIDATION_CONFIGS: dict[str, tuple[str, str]] = {  # name: (config, scene layout)
+    "study (simulator v2, family rooms)": ("configs/study.yaml", "family"),
+    "demo-like (simulator v1, the fixed room)": ("configs/val-fixed.yaml", "fixed"),
 }
+PAPER: dict[str, str] = {  # the paper's reading of each knob it speaks to (absent: the paper says nothing)
+    "confidence.tau1": "0.45", "assign.tau2": "0.6",
+    "prompt.max_box_fraction": "1.0",   # every region P is prompted
+    "prompt.mask_hint": "false",        # SAM gets the box alone
+    "assign.boundary_band": "0.0",      # a mask S paints all of itself
+    "assign.min_iou": "0.0",            # every S takes a region
+    "assign.match": "region",           # "assign ... the high confidence P to the S with the highest IoU"
+    "splat_semantic.consensus_labels": "false",  # the CE is against each view's Y
+    "splat_semantic.refine_geometry": "true",    # the joint loss with L_color
+}
+VALIDATION_GRID: dict[str, list[str]] = {  # the alternatives to each default tried (2D: through assign)
+    "confidence.tau1": ["0.3", "0.6"],
+    "assign.tau2": ["0.45", "0.75"],
+    "backproject.voxel_size": ["0.06", "0.24"],
+    "prompt.max_box_fraction": ["1.0"],
+    "prompt.mask_hint": ["false"],
+    "assign.boundary_band": ["0.0"],
+    "assign.min_iou": ["0.0", "0.3"],
+    "assign.match": ["region"],
+    "assign.fallback": ["kept", "raw"],
+}
+CONFIG_GRID: dict[str, dict[str, list[str]]] = {  # knobs that apply to one config only
+    "configs/val-fixed.yaml": {"features.temperature": ["0.05", "0.3"]},     # v1: a fixed temperature
+    "configs/study.yaml": {"features.temperature_rule": ["fixed"]},          # v2: margin rule vs 0.15
+}
+GRID_3D: dict[str, list[str]] = {  # knobs whose effect shows only in 3D (through evaluate)
+    "splat_semantic.consensus_labels": ["false"],
+    "splat_semantic.refine_geometry": ["true"],
+}
+METRICS_3D = ("miou", "loc_acc", "relevancy_miou")
 
 
-def validate_knobs(config: Path, seeds: Sequence[int], runner=None, out_dir: Path | None = None, log=print) -> str:
-    """Train-view CRR 2D mIoU of every setting in VALIDATION_GRID (and the defaults) on `seeds`
-    (validation scenes): runs through `assign` only, scored with stages/evaluate.py train_view_miou."""
+def _knob_default(key: str) -> str:
+    """The code's default of `stage.field` as the config text writes it."""
+    import dataclasses
+    import importlib
+
+    stage, name = key.split(".", 1)
+    value = {f.name: f.default for f in dataclasses.fields(importlib.import_module(f"stages.{stage}").Params)}[name]
+    return str(value).lower() if isinstance(value, bool) else str(value)
+
+
+def decide(key: str, diffs_by_config: dict[str, dict[str, list[float]]]) -> str:
+    """The rule every default is chosen by (README, "Defaults and the validation runs behind them").
+
+    diffs_by_config: {config: {alternative value: paired per-scene differences, alternative minus
+    default}}. Where the paper says what to do, the default must be the paper's value unless the
+    departure beats it: the paired 95 % interval of (departure - paper) above zero on at least one
+    config and not below zero on any. Where the paper says nothing, the default stays unless an
+    alternative beats it the same way (then the one with the largest mean gain is named)."""
+    paper = PAPER.get(key)
+    default = _knob_default(key)
+    if paper is not None and paper != default:
+        d = {c: [-x for x in alts.get(paper, [])] for c, alts in diffs_by_config.items() if alts.get(paper)}
+        if not d:
+            return f"paper {paper}: not measured"
+        wins = [c for c, v in d.items() if interval(v)[1] > 0]
+        loses = [c for c, v in d.items() if interval(v)[2] < 0]
+        if wins and not loses:
+            return f"keep {default} (departure beats paper {paper} on {len(wins)}/{len(d)} configs)"
+        return f"use paper {paper} (departure {default} does not beat it)"
+    best, gain = None, 0.0
+    alts = sorted({a for v in diffs_by_config.values() for a in v})
+    for a in alts:
+        d = {c: v[a] for c, v in diffs_by_config.items() if v.get(a)}
+        if any(interval(v)[1] > 0 for v in d.values()) and not any(interval(v)[2] < 0 for v in d.values()):
+            g = sum(interval(v)[0] for v in d.values()) / len(d)
+            if g > gain:
+                best, gain = a, g
+    tag = "paper" if paper is not None else "no paper value"
+    return f"change to {best}" if best else f"keep {default} ({tag}; no alternative beats it)"
+
+
+def _cell(runner, config: Path, overrides: list[str], until: str) -> dict:
+    from stages.evaluate import train_view_miou
+
+    runner.run(config, overrides, until=until, variant="validate", progress=False)
+    if until == "evaluate":
+        a = runner.open_latest(config, "evaluate", overrides).attrs
+        return {k: a.get(k) for k in METRICS_3D + ("miou_2d_crr",)}
+    ingest = runner.open_latest(config, "ingest", overrides)
+    feats = runner.open_latest(config, "features", overrides)
+    assign = runner.open_latest(config, "assign", overrides)
+    names, gt = list(feats.strings("class_names")), list(ingest.strings("class_names"))
+    return {"miou_2d_crr": train_view_miou(ingest, assign["labels"], names, gt),
+            "miou_2d_raw": train_view_miou(ingest, feats["labels"], names, gt, int(feats.attrs.get("feature_scale", 1)))}
+
+
+def _fmt_ci(v: Sequence[float], signed: bool = False) -> str:
+    m, lo, hi = interval(v)
+    if math.isnan(m):
+        return "—"
+    f = "{:+.3f}" if signed else "{:.3f}"
+    return f.format(m) + ("" if math.isnan(lo) else f" [{f.format(lo)}, {f.format(hi)}]")
+
+
+def validate_knobs(seeds: Sequence[int], configs: dict[str, tuple[str, str]] | None = None, levels=("assign", "evaluate"),
+                   runner=None, out_dir: Path | None = None, log=print) -> str:
+    """Every setting of VALIDATION_GRID (+ CONFIG_GRID) through `assign` (train-view CRR 2D mIoU,
+    stages/evaluate.py train_view_miou) and of GRID_3D through `evaluate` (novel-view mIoU, loc_acc,
+    relevancy_miou), one knob at a time, on validation scenes `seeds` of every config; writes
+    outputs/validation.md/.json: mean and 95 % interval per setting, the paired difference to the
+    default, and each knob's verdict by `decide`."""
     if runner is None:
         from pipeline import api as runner
     from pipeline.store import outputs_root
-    from stages.evaluate import train_view_miou
+    from readers.synthetic import split_of
 
-    settings = [("defaults", [])] + [(f"{k}={v}", [f"{k}={v}"]) for k, vs in VALIDATION_GRID.items() for v in vs]
-    table: dict[str, list[float | None]] = {name: [] for name, _ in settings}
-    raw: list[float | None] = []
-    for s in seeds:
-        for name, ov in settings:
-            overrides = scene_overrides(s) + ov
-            t = time.perf_counter()
-            try:
-                runner.run(config, overrides, until="assign", variant="validate", progress=False)
-                ingest = runner.open_latest(config, "ingest", overrides)
-                feats = runner.open_latest(config, "features", overrides)
-                assign = runner.open_latest(config, "assign", overrides)
-                names = list(feats.strings("class_names"))
-                gt = list(ingest.strings("class_names"))
-                value = train_view_miou(ingest, assign["labels"], names, gt)
-                if name == "defaults":
-                    raw.append(train_view_miou(ingest, feats["labels"], names, gt, int(feats.attrs.get("feature_scale", 1))))
-            except Exception as exc:  # noqa: BLE001 - a failing setting is a finding
-                log(f"[validate] seed {s} {name}: failed: {str(exc).splitlines()[0] if str(exc) else exc}")
-                value = None
-            table[name].append(value)
-            log(f"[validate] seed {s} {name}: CRR 2D mIoU {value} ({time.perf_counter() - t:.0f} s)")
-    lines = [f"# Validation runs of the CRR knobs (train-view 2D mIoU; validation seeds {', '.join(map(str, seeds))})", "",
-             f"Raw VLM labels (defaults): {', '.join('—' if v is None else f'{v:.3f}' for v in raw)}", "",
-             "| setting | CRR 2D mIoU mean | minus defaults, per scene |", "|---|---|---|"]
-    base = table["defaults"]
-    for name, vals in table.items():
-        ok = [v for v in vals if v is not None]
-        mean = sum(ok) / len(ok) if ok else math.nan
-        diffs = [f"{v - b:+.3f}" if v is not None and b is not None else "—" for v, b in zip(vals, base)]
-        lines.append(f"| {name} | {mean:.3f} | {', '.join(diffs)} |")
-    md = "\n".join(lines) + "\n"
+    configs = configs or VALIDATION_CONFIGS
+    results: dict = {}
+    t0 = time.perf_counter()
+    for cname, (cpath, layout) in configs.items():
+        bad = [s for s in seeds if split_of(s, layout) != "validation"]
+        if bad:
+            raise ValueError(f"validate: seeds {bad} are not validation scenes of layout {layout!r}")
+        grid = dict(VALIDATION_GRID, **CONFIG_GRID.get(cpath, {}))
+        plan = []
+        if "assign" in levels:
+            plan += [("assign", "defaults", [])] + [("assign", f"{k}={v}", [f"{k}={v}"]) for k, vs in grid.items() for v in vs]
+        if "evaluate" in levels:
+            plan += [("evaluate", "defaults", [])] + [("evaluate", f"{k}={v}", [f"{k}={v}"]) for k, vs in GRID_3D.items() for v in vs]
+        res = results.setdefault(cname, {"config": cpath, "layout": layout, "assign": {}, "evaluate": {}})
+        for s in seeds:
+            for level, name, ov in plan:
+                overrides = [f"scene.synthetic.layout={layout}", f"scene.synthetic.seed={s}"] + ov
+                t = time.perf_counter()
+                try:
+                    value = _cell(runner, Path(cpath), overrides, level)
+                except Exception as exc:  # noqa: BLE001 - a failing setting is a finding
+                    log(f"[validate] {cpath} seed {s} {name}: failed: {str(exc).splitlines()[0] if str(exc) else exc}")
+                    value = {}
+                res[level].setdefault(name, {})[str(s)] = value
+                log(f"[validate] {cpath} seed {s} {level} {name}: {value} ({time.perf_counter() - t:.0f} s)")
+    md = validation_markdown(results, seeds, time.perf_counter() - t0)
     out_dir = out_dir or outputs_root()
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "validation.md").write_text(md, encoding="utf-8")
-    (out_dir / "validation.json").write_text(json.dumps({"seeds": list(seeds), "raw": raw, "crr": table}, indent=2) + "\n")
+    (out_dir / "validation.json").write_text(json.dumps({"seeds": list(seeds), "results": results}, indent=2) + "\n")
     return md
+
+
+def validation_markdown(results: dict, seeds: Sequence[int], wall_s: float) -> str:
+    def vals(table, name, metric):
+        return [table.get(name, {}).get(str(s), {}).get(metric) for s in seeds]
+
+    lines = [f"# Validation runs of the tuned defaults (validation seeds {', '.join(map(str, seeds))}; {wall_s:.0f} s)", "",
+             "One knob at a time off the default. Means with 95 % Student-t intervals over scenes; "
+             "'minus default' is the paired per-scene difference.", ""]
+    diffs: dict[str, dict[str, dict[str, list[float]]]] = {}  # knob -> config -> alt -> diffs
+    for cname, res in results.items():
+        for level, metric, title in (("assign", "miou_2d_crr", "train-view CRR 2D mIoU, through assign"),
+                                     ("evaluate", "miou", "novel-view 3D mIoU, through evaluate")):
+            table = res[level]
+            if not table:
+                continue
+            base = vals(table, "defaults", metric)
+            extra = ""
+            if level == "assign":
+                extra = f" Raw VLM labels: {_fmt_ci([v for v in vals(table, 'defaults', 'miou_2d_raw') if v is not None])}."
+            lines += [f"## {cname}: {title} (`{res['config']}`)", "", extra.strip(), ""] if extra else \
+                     [f"## {cname}: {title} (`{res['config']}`)", ""]
+            cols = ["setting", "paper", metric, "minus default [95 % CI]", "per scene"]
+            if level == "evaluate":
+                cols[4:4] = ["loc_acc", "relevancy_miou"]
+            lines += ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+            for name in table:
+                v = vals(table, name, metric)
+                ok = [x for x in v if x is not None]
+                d = _paired(v, base)
+                key, _, alt = name.partition("=")
+                is_paper = "" if name == "defaults" else ("yes" if PAPER.get(key) == alt else "")
+                row = [f"`{name}`" if name != "defaults" else "defaults", is_paper, _fmt_ci(ok),
+                       "—" if name == "defaults" else _fmt_ci(d, signed=True),
+                       ", ".join("—" if x is None else f"{x:.3f}" for x in v)]
+                if level == "evaluate":
+                    row[4:4] = [_fmt_ci([x for x in vals(table, name, m) if x is not None]) for m in ("loc_acc", "relevancy_miou")]
+                lines.append("| " + " | ".join(row) + " |")
+                if name != "defaults" and d:
+                    diffs.setdefault(key, {}).setdefault(cname, {})[alt] = d
+            lines.append("")
+    lines += ["## Verdicts (rule: apps/study.py `decide`)", "", "| knob | paper | default | verdict |", "|---|---|---|---|"]
+    for key, by_config in diffs.items():
+        lines.append(f"| `{key}` | {PAPER.get(key, '—')} | {_knob_default(key)} | {decide(key, by_config)} |")
+    return "\n".join(lines) + "\n"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -442,6 +579,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--executor", default="local", choices=("local", "dask"),
                         help="dask: run every (row, scene) cell's stale stages as one Dask suite first")
     parser.add_argument("--scheduler", default=None, help="a running Dask scheduler (implies --executor dask)")
+    parser.add_argument("--levels", default="assign,evaluate",
+                        help="validate: 'assign' (CRR knobs, train-view 2D mIoU), 'evaluate' (3D knobs), or both")
+    parser.add_argument("--only", default="", help="validate: only the configs whose path contains this")
     args = parser.parse_args(argv)
     seeds = list(SPLITS[args.split][: args.scenes])
     if args.what == "simulator":
@@ -449,7 +589,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     config = Path(args.config)
     if args.what == "validate":
-        print(validate_knobs(config, list(SPLITS["validation"][: args.scenes])))
+        levels = tuple(x.strip() for x in args.levels.split(",") if x.strip())
+        chosen = {k: v for k, v in VALIDATION_CONFIGS.items() if not args.only or args.only in v[0]}
+        print(validate_knobs(list(SPLITS["validation"][: args.scenes]), chosen, levels))
         return 0
     if not config.exists():
         print(f"error: --config {config} not found", file=sys.stderr)

@@ -43,7 +43,8 @@ LIGHT_POS = np.array([0.3, -0.2, 2.0])
 SPLITS = {"validation": tuple(range(100, 112)), "test": tuple(range(1, 13))}
 """Seeds of `layout: family` scenes, split once: defaults may be chosen on validation scenes only;
 test scenes are reported and never tuned on. The demo (`layout: fixed`, seed 0) counts as a test
-scene too."""
+scene too; the fixed room with a validation seed (100–111: the demo's furniture with other jitters,
+colours and camera path) is a validation room of the demo's config."""
 
 LAYOUTS = ("fixed", "family")
 
@@ -51,7 +52,9 @@ LAYOUTS = ("fixed", "family")
 def split_of(seed: int, layout: str = "family") -> str:
     """'validation', 'test' or 'unsplit' for a scene seed."""
     if layout == "fixed":
-        return "test" if seed == 0 else "unsplit"
+        if seed == 0:
+            return "test"
+        return "validation" if seed in SPLITS["validation"] else "unsplit"
     for name, seeds in SPLITS.items():
         if seed in seeds:
             return name

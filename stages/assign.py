@@ -2,8 +2,11 @@
 
 {S, F2D_bar, Y_bar} <- MaxIoUScore(SelectConfident(P > tau2), S). Per training view:
 1. keep the regions P whose confidence exceeds tau2;
-2. each mask S takes the label and feature of the kept P of its view with the highest IoU; an S
-   whose best IoU is below `min_iou` (the prompter missed the object) is dropped;
+2. `match: mask` (default): each mask S takes the label and feature of the kept P of its view with
+   the highest IoU; `match: region` (the paper's wording, "assign the label and feature of the high
+   confidence P to the mask S with the highest IoU"): each kept P picks the mask S of its view with
+   the highest IoU, and an S picked by several P takes the one of highest IoU. Either way a pair
+   whose IoU is below `min_iou` (the prompter missed the object) is dropped;
 3. overlaps: masks are painted from the largest to the smallest, so a small object's mask wins
    over the large surface (wall, floor) behind it; a mask paints only within `boundary_band`
    pixels of its own region P — S moves P's boundary onto the image edge (where the voxel grid is
@@ -45,6 +48,9 @@ class Params:
     boundary_band: float = 3.0
     """A mask S paints only within this many pixels of its own region P (S moves P's boundary to the
     image edge, a few pixels at most; it cannot swallow a neighbour of similar colour). <= 0: no limit."""
+    match: str = "mask"
+    """Direction of the max-IoU matching: 'mask' (each mask S takes its best kept region P) or 'region'
+    (each kept region P gives its label to its best mask S, the paper's wording). Validation runs: README."""
 
 
 def upsample_labels(labels: np.ndarray, scale: int, height: int, width: int) -> np.ndarray:
@@ -80,6 +86,8 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
 
     if params.fallback not in ("voted", "kept", "raw", "none"):
         raise StageError(f"assign.fallback: expected 'voted', 'kept', 'raw' or 'none', got {params.fallback!r}")
+    if params.match not in ("mask", "region"):
+        raise StageError(f"assign.match: expected 'mask' or 'region', got {params.match!r}")
     ingest, feats = inputs["ingest"], inputs["features"]
     train = [int(v) for v in ingest.np("train")]
     raw = feats["labels"]  # [N, fh, fw] i16
@@ -130,8 +138,18 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
                 S = np.stack([np.asarray(masks[first + i], bool) for i in range(count)])  # [count, H, W]
                 ious = _mask_ious(S, rmap, first, count, region_area[first:first + count])
                 ious[:, ~kept[first:first + count]] = -1.0
-                best = ious.argmax(axis=1)
-                good = ious[np.arange(count), best] >= params.min_iou
+                if params.match == "region":  # each kept P picks its best S; an S keeps its best picker
+                    best = np.full(count, -1, np.int64)
+                    score = np.full(count, -np.inf)
+                    for j in np.flatnonzero(kept[first:first + count]):
+                        i = int(ious[:, j].argmax())
+                        if ious[i, j] > score[i]:
+                            best[i], score[i] = j, ious[i, j]
+                    good = (best >= 0) & (score >= params.min_iou)
+                    best = np.maximum(best, 0)
+                else:
+                    best = ious.argmax(axis=1)
+                    good = ious[np.arange(count), best] >= params.min_iou
                 areas = S.reshape(count, -1).sum(axis=1)
                 for i in sorted(np.flatnonzero(good), key=lambda i: -areas[i]):
                     r = first + int(best[i])
@@ -145,7 +163,7 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     out.add("labels", Y, ("view", "y", "x"))
     out.add("feature_index", index, ("view", "y", "x"))
     out.add("features", table, ("row", "feat"))
-    out.attrs.update(crr=bool(params.crr), tau2=float(params.tau2), num_kept_regions=num_kept,
+    out.attrs.update(crr=bool(params.crr), tau2=float(params.tau2), num_kept_regions=num_kept, match=params.match,
                      num_masks_used=num_masks_used, fallback=params.fallback,
                      # `econsg show CONFIG assign labels --png`: raw VLM labels and GT beside Y
                      show_beside={"labels": ["features/labels", "ingest/labels"]})
@@ -156,5 +174,5 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
 # Checked when the config loads (pipeline/config.py), before any stage runs.
 RANGES = {
     "tau2": unit(), "min_iou": unit(), "fallback": one_of("voted", "kept", "raw", "none"),
-    "boundary_band": non_negative(),
+    "boundary_band": non_negative(), "match": one_of("mask", "region"),
 }

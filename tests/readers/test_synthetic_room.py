@@ -104,3 +104,12 @@ def test_omitting_a_class_reveals_what_stood_behind_it():
     assert (empty.depth[~kept] > full.depth[~kept]).all()
     with pytest.raises(StageError, match="omit_classes.*'couch'"):
         generate(opts, views=[0], omit_classes=("couch",))
+
+
+def test_split_of_fixed_room_validation_seeds():
+    from readers.synthetic import SPLITS, split_of
+
+    assert split_of(0, "fixed") == "test"  # the demo
+    assert all(split_of(s, "fixed") == "validation" for s in SPLITS["validation"])
+    assert split_of(1, "fixed") == "unsplit" and split_of(99, "fixed") == "unsplit"
+    assert split_of(1) == "test" and split_of(100) == "validation" and split_of(500) == "unsplit"

@@ -144,3 +144,33 @@ def test_the_crr_chain_repairs_simulated_features():
     voted = _miou(gt, arts["vote"].np("voted_labels"), 3)
     # Raw ~0.77; voting in 3D fixes most confusions (~0.86); the prompted masks fix the boundaries (~0.97).
     assert a["miou_2d_raw"] + 0.05 < voted < a["miou_2d_crr"] - 0.05 and a["miou_2d_crr"] > 0.9
+
+
+def test_match_region_lets_each_confident_region_pick_one_mask():
+    gt, arts = _case()
+    # A second mask covering the painting and some wall: under 'mask' both masks of the painting take
+    # label 2; under 'region' the painting's region picks only its best mask (S[2]), the wall region
+    # picks S[0], and the loose mask S[3] is left to the fallback.
+    S = np.concatenate([arts["prompt"].np("masks"), np.zeros((1, H, W), bool)])
+    S[3, 3:17, 3:15] = True  # IoU 0.38 with the painting's P, 0.27 with the wall's
+    prompt = Outputs()
+    prompt.add("masks", S, ("region", "y", "x"))
+    vote = arts["vote"]
+    v = Outputs()
+    for name in ("region_map", "voted_labels"):
+        v.add(name, vote.np(name), ("view", "y", "x"))
+    v.add("region_view", np.zeros(4, np.int32), ("region",))
+    v.add("region_label", np.array([0, 1, 2, 2], np.int16), ("region",))
+    v.add("region_confidence", np.array([0.9, 0.3, 0.8, 0.1], np.float32), ("region",))
+    v.add("region_area", np.append(vote.np("region_area"), 0).astype(np.int32), ("region",))
+    v.add("region_features", np.eye(4, 8, dtype=np.float16) * 0.5, ("region", "feat"))
+    arts["prompt"], arts["vote"] = memory_artifact("prompt", prompt), memory_artifact("vote", v)
+    by_mask = _run(arts, min_iou=0.3, boundary_band=0)
+    by_region = _run(arts, min_iou=0.3, boundary_band=0, match="region")
+    assert by_mask.attrs["num_masks_used"] == 3 and by_region.attrs["num_masks_used"] == 2
+    Ym, Yr = by_mask.arrays["labels"].data[0], by_region.arrays["labels"].data[0]
+    assert (Ym[3, 3:15] == 2).all()  # the loose mask painted its rim with the painting's label
+    assert (Yr[3, 3:15] == 0).all()  # voted wall there
+    np.testing.assert_array_equal(Yr[4:16, 4:14], 2)
+    with pytest.raises(StageError, match="assign.match"):
+        _run(arts, match="both")
