@@ -558,9 +558,17 @@ def validation_markdown(results: dict, seeds: Sequence[int], wall_s: float) -> s
                 if name != "defaults" and d:
                     diffs.setdefault(key, {}).setdefault(cname, {})[alt] = d
             lines.append("")
-    lines += ["## Verdicts (rule: apps/study.py `decide`)", "", "| knob | paper | default | verdict |", "|---|---|---|---|"]
+    names = list(results)
+    lines += ["## Verdicts (rule: apps/study.py `decide`)", "",
+              "Each cell: setting, its paired difference to the default (mean [95 % CI]) on that config's validation scenes.", "",
+              "| knob | paper | default | " + " | ".join(names) + " | verdict |", "|---|---|---|" + "---|" * (len(names) + 1)]
     for key, by_config in diffs.items():
-        lines.append(f"| `{key}` | {PAPER.get(key, '—')} | {_knob_default(key)} | {decide(key, by_config)} |")
+        cells = []
+        for c in names:
+            alts = by_config.get(c, {})
+            cells.append("<br>".join(f"{a}: {_fmt_ci(d, signed=True)}" for a, d in alts.items()) or "—")
+        lines.append(f"| `{key}` | {PAPER.get(key, '—')} | {_knob_default(key)} | " + " | ".join(cells)
+                     + f" | {decide(key, by_config)} |")
     return "\n".join(lines) + "\n"
 
 

@@ -91,7 +91,10 @@ def main(argv=None) -> dict:
         lc = "—" if r["loc"] is None else f"{r['loc']:.2f}"
         print(f"{n:<12} {r['raw']:6.3f} {r['a']:6.3f} {r['a_recall']:6.3f} {r['c']:6.3f} {r['e']:6.3f} "
               f"{nkept:>4}/{nreg:<4} {f:>6} {lc:>5}")
-    print(json.dumps({k: ev.get(k) for k in ("miou", "loc_acc", "relevancy_miou", "miou_2d_raw", "miou_2d_crr")}))
+    from stages.evaluate import train_view_miou
+
+    crr = train_view_miou(ingest, o["assign"]["labels"], names, gt_names)
+    print(json.dumps({"train_view_crr_miou": crr, **{k: ev.get(k) for k in ("miou", "loc_acc", "relevancy_miou")}}))
     return out
 
 

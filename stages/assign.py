@@ -2,10 +2,10 @@
 
 {S, F2D_bar, Y_bar} <- MaxIoUScore(SelectConfident(P > tau2), S). Per training view:
 1. keep the regions P whose confidence exceeds tau2;
-2. `match: mask` (default): each mask S takes the label and feature of the kept P of its view with
-   the highest IoU; `match: region` (the paper's wording, "assign the label and feature of the high
+2. `match: region` (default; the paper's wording, "assign the label and feature of the high
    confidence P to the mask S with the highest IoU"): each kept P picks the mask S of its view with
-   the highest IoU, and an S picked by several P takes the one of highest IoU. Either way a pair
+   the highest IoU, and an S picked by several P takes the one of highest IoU; `match: mask`: each
+   mask S takes the label and feature of the kept P of its view with the highest IoU. Either way a pair
    whose IoU is below `min_iou` (the prompter missed the object) is dropped;
 3. overlaps: masks are painted from the largest to the smallest, so a small object's mask wins
    over the large surface (wall, floor) behind it; a mask paints only within `boundary_band`
@@ -36,8 +36,9 @@ INPUTS = ("ingest", "features", "vote", "prompt")
 
 @dataclass(frozen=True)
 class Params:
-    tau2: float = 0.6
-    """Region confidence threshold of step e (paper: tau2 = 0.6)."""
+    tau2: float = 0.45
+    """Region confidence threshold of step e (the paper's 0.6 is calibrated to its CLIP confidences;
+    0.45 was chosen on validation scenes: README, "Defaults and the validation runs behind them")."""
     crr: bool = True
     """False = Table 5's 'w/o CRR': raw VLM labels and features go to training unchanged."""
     min_iou: float = 0.5
@@ -45,12 +46,14 @@ class Params:
     fallback: str = "voted"
     """Label of pixels no kept mask covers: 'voted' (step c's voted label and region feature), 'kept'
     (the same, but only inside regions above tau2; the raw VLM label elsewhere), 'raw', 'none'."""
-    boundary_band: float = 3.0
+    boundary_band: float = 0.0
     """A mask S paints only within this many pixels of its own region P (S moves P's boundary to the
-    image edge, a few pixels at most; it cannot swallow a neighbour of similar colour). <= 0: no limit."""
-    match: str = "mask"
-    """Direction of the max-IoU matching: 'mask' (each mask S takes its best kept region P) or 'region'
-    (each kept region P gives its label to its best mask S, the paper's wording). Validation runs: README."""
+    image edge, a few pixels at most; it cannot swallow a neighbour of similar colour). <= 0: no limit
+    (the default, the paper's: a mask paints all of itself)."""
+    match: str = "region"
+    """Direction of the max-IoU matching: 'region' (each kept region P gives its label to its best mask
+    S, the paper's wording; default) or 'mask' (each mask S takes its best kept region P). Validation
+    runs: README."""
 
 
 def upsample_labels(labels: np.ndarray, scale: int, height: int, width: int) -> np.ndarray:

@@ -69,6 +69,10 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     all_keys = np.concatenate(keys) if keys else np.zeros(0, np.int64)
     uniq, inverse = np.unique(all_keys, return_inverse=True)
     M = int(uniq.size)
+    if M == 0:
+        raise StageError(f"confidence: no confident, depth-valid feature pixel in any training view (confidence.tau1 = "
+                         f"{conf.attrs.get('tau1', '?')}; features.temperature / temperature_rule set how confident "
+                         f"the features are): nothing for step b to lift")
 
     # Pass 2: average-pool the features, one view in memory at a time.
     sums = torch.zeros((M, D), dtype=torch.float32)

@@ -44,10 +44,10 @@ class Params:
     latent_mode: str = "autoencoder"
     """"autoencoder": the d-dim field of econSG; "full": the field at the VLM's D, no autoencoder
     (Feature-3DGS-like baseline)."""
-    refine_geometry: bool = False
+    refine_geometry: bool = True
     """Also optimise geometry and SH with L_color (L1), the paper's joint loss; off: geometry of
     `splat_rgb` frozen."""
-    consensus_labels: bool = True
+    consensus_labels: bool = False
     """CE against multi-view consistent labels: the CRR labels Y of all train views are voted onto
     the Gaussians (by blending weight) and the per-Gaussian majority, rendered back, replaces each
     view's own Y (semantic/field.py `consensus_labels`). Not in the paper, which uses each view's Y;

@@ -100,7 +100,7 @@ def test_boundary_band_stops_a_mask_swallowing_a_confident_neighbour():
     prompt = Outputs()
     prompt.add("masks", S, ("region", "y", "x"))
     arts["prompt"] = memory_artifact("prompt", prompt)
-    Y = _run(arts, min_iou=0.1).arrays["labels"].data[0]
+    Y = _run(arts, min_iou=0.1, boundary_band=3).arrays["labels"].data[0]
     assert (Y[18:20, 4:11] == 0).all()  # > 3 px from any region boundary: stays wall
     Y = _run(arts, min_iou=0.1, boundary_band=0).arrays["labels"].data[0]
     assert (Y[18:20, 4:11] == 2).all()
@@ -165,7 +165,7 @@ def test_match_region_lets_each_confident_region_pick_one_mask():
     v.add("region_area", np.append(vote.np("region_area"), 0).astype(np.int32), ("region",))
     v.add("region_features", np.eye(4, 8, dtype=np.float16) * 0.5, ("region", "feat"))
     arts["prompt"], arts["vote"] = memory_artifact("prompt", prompt), memory_artifact("vote", v)
-    by_mask = _run(arts, min_iou=0.3, boundary_band=0)
+    by_mask = _run(arts, min_iou=0.3, boundary_band=0, match="mask")
     by_region = _run(arts, min_iou=0.3, boundary_band=0, match="region")
     assert by_mask.attrs["num_masks_used"] == 3 and by_region.attrs["num_masks_used"] == 2
     Ym, Yr = by_mask.arrays["labels"].data[0], by_region.arrays["labels"].data[0]

@@ -80,3 +80,11 @@ def test_mismatched_feature_size_is_an_error():
     feats[..., 0] = 1
     with pytest.raises(StageError, match="features"):
         _run(ingest, depth, features_artifact(feats, onehot_text(), 4), _confident(np.ones((1, 10, 16), bool)))
+
+
+def test_no_confident_pixel_is_a_stage_error():
+    ingest, depth = make_scene(num_views=1)
+    feats = np.zeros((1, 12, 16, 8), np.float32)
+    feats[..., 0] = 1
+    with pytest.raises(StageError, match="no confident, depth-valid feature pixel"):
+        _run(ingest, depth, features_artifact(feats, onehot_text(), 4), _confident(np.zeros((1, 12, 16), bool)))

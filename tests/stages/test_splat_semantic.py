@@ -115,7 +115,7 @@ def test_joint_refinement_outputs_geometry(scene):
 
 
 def test_consensus_labels_switch(scene):
-    on = splat_semantic.run(splat_semantic.Params(iterations=2), Inputs(scene), Context())
+    on = splat_semantic.run(splat_semantic.Params(iterations=2, consensus_labels=True), Inputs(scene), Context())
     off = splat_semantic.run(splat_semantic.Params(iterations=2, consensus_labels=False), Inputs(scene), Context())
     assert on.arrays["consensus_class"].data.shape == (221,)
     assert 0.9 < on.attrs["consensus_agreement"] <= 1.0  # the toy's CRR labels are the truth
