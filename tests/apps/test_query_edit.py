@@ -40,7 +40,7 @@ def scene():
     try:
         s["fuse"] = memory_artifact("fuse", fuse.run(fuse.Params(), Inputs(s), Context()))
         s["autoencoder"] = memory_artifact("autoencoder", autoencoder.run(autoencoder.Params(epochs=25), Inputs(s), Context()))
-        s["splat_semantic"] = memory_artifact("splat_semantic", splat_semantic.run(splat_semantic.Params(iterations=40), Inputs(s), Context()))
+        s["splat_semantic"] = memory_artifact("splat_semantic", splat_semantic.run(splat_semantic.Params(iterations=40, refine_geometry=False), Inputs(s), Context()))
         s["render"] = memory_artifact("render", render.run(render.Params(), Inputs(s), Context()))
     finally:
         rendering.RENDER_BACKEND, query.encode_texts = saved_backend, saved_encode
