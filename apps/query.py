@@ -342,7 +342,7 @@ def register(app: typer.Typer) -> None:
         one_folder = out is not None and len(texts) == 1 and not interactive
 
         def answer(text: str) -> float:
-            options = {"views": views, "threshold": threshold, "min_opacity": min_opacity,
+            options = {"views": querier.views, "threshold": threshold, "min_opacity": min_opacity,
                        "negatives": negatives, "set": sorted(set_ or [])}
             folder = base if one_folder else output_folder(base, text, options)
             lines, seconds = querier.answer(text, folder, ply)

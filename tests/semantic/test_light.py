@@ -1,6 +1,8 @@
 """The torch-free query steps (`semantic.light`) against their torch twins, and the one-shot
 `LightQuerier` against `Querier` on the toy scene: the same selection, box and masks."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -85,3 +87,43 @@ def test_light_querier_answers_as_the_torch_querier(scene, monkeypatch, tmp_path
         m1 = cv2.imread(str(tmp_path / "torch" / f"view{v:03d}_mask.png"), cv2.IMREAD_GRAYSCALE)
         m2 = cv2.imread(str(tmp_path / "light" / f"view{v:03d}_mask.png"), cv2.IMREAD_GRAYSCALE)
         assert (m1 != m2).mean() < 0.001  # float16 maps: a pixel at the threshold may flip
+
+
+@pytest.mark.usefixtures("one_thread")
+def test_one_shot_cli_query_takes_the_light_path_and_writes_its_pngs(scene, monkeypatch, tmp_path):  # noqa: F811
+    """`econsg query CONFIG TEXT` (one text, the test views) answers through LightQuerier end to end."""
+    import typer
+    from typer.testing import CliRunner
+
+    s, table = scene
+    monkeypatch.setattr(rendering, "RENDER_BACKEND", "reference")
+    monkeypatch.delenv("ECONSG_QUERY_TORCH", raising=False)
+    import backends.minilm_numpy as mn
+    monkeypatch.setattr(mn, "load_numpy_minilm", lambda: TableEncoder(table))
+
+    class Session:
+        outputs_dir = tmp_path
+        params = {}
+
+        def open_latest(self, stage):
+            return s[stage]
+    from stages.render import scene_arrays
+    views = s["ingest"].np("test").tolist()
+    opened = []
+
+    def light_open(config, overrides, view, negatives, threshold, min_opacity):
+        opened.append(config)
+        return query_app.LightQuerier(Session(), s["ingest"], s["render"], s["features"], s["autoencoder"],
+                                      s["splat_semantic"].np("latents").astype(np.float32),
+                                      scene_arrays(s["splat_rgb"], s["splat_semantic"]), views, negatives,
+                                      threshold, min_opacity)
+    monkeypatch.setattr(query_app.LightQuerier, "open", staticmethod(light_open))
+    monkeypatch.setattr(query_app, "load_scene", lambda *a, **k: pytest.fail("the one-shot query loaded the torch path"))
+    app = typer.Typer()
+    app.callback()(lambda: None)
+    query_app.register(app)
+    res = CliRunner().invoke(app, ["query", "demo.yaml", "couch"])
+    assert res.exit_code == 0, res.output
+    assert opened and "PNGs in" in res.output and "Gaussians" in res.output
+    folder = res.output.split("PNGs in ")[1].split(";")[0].strip()
+    assert all((Path(folder) / f"view{v:03d}_mask.png").is_file() for v in views)
