@@ -6,7 +6,7 @@ torch.profiler records every op; they are grouped by name:
 
   projection     econsg_project::*  (EWA projection, forward and backward)
   sh colour      econsg_sh::*       (view-dependent colour, forward and backward)
-  sort           the depth argsort and the visibility filter before the rasteriser
+  sort           the visibility filter and depth order before the rasteriser (econsg_raster::depth_order)
   raster fwd     econsg_raster::forward  (tile binning and compositing)
   raster bwd     econsg_raster::backward
   loss           econsg_losses::* for RGB; the field's cosine-CE and L2 for semantics
@@ -73,7 +73,7 @@ def _category(name: str) -> str | None:
         return "raster bwd"
     if name.startswith("econsg_losses::") or name == "field_loss":
         return "loss"
-    if name in ("aten::argsort", "aten::sort", "aten::nonzero"):
+    if name in ("aten::argsort", "aten::sort", "aten::nonzero", "econsg_raster::depth_order"):
         return "sort"
     return None
 

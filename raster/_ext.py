@@ -132,10 +132,100 @@ def rasterize_tiles(
     """-> (features [H, W, D], T_final [H, W]) via the C++ extension, else the torch tiles."""
     if module() is None or means2d.is_cuda:
         return rasterize_torch_tiles(means2d, conics, opacities, features, depths, radii, tile_rect, width, height)
-    visible = torch.nonzero(radii > 0).squeeze(1)
-    order = visible[torch.argsort(depths.detach()[visible], stable=True)]
+    order = depth_order(radii, depths)
     dtype = torch.promote_types(means2d.dtype, features.dtype)
     return _RasterizeTiles.apply(
         means2d.to(dtype), conics.to(dtype), opacities.to(dtype), features.to(dtype),
+        tile_rect.to(torch.int32).contiguous(), order.contiguous(), width, height,
+    )
+
+
+def depth_order(radii: Tensor, depths: Tensor) -> Tensor:
+    """Indices [M] int64 of the Gaussians with radii > 0, stably sorted by depth (front to back):
+    the C++ radix sort (`econsg_raster::depth_order`) on CPU tensors, else torch's stable argsort;
+    the same order either way."""
+    ext = module()
+    if (ext is not None and not depths.is_cuda and radii.dtype == torch.int32
+            and depths.dtype in (torch.float32, torch.float64)):
+        return ext.depth_order(radii.contiguous(), depths.detach().contiguous())
+    visible = torch.nonzero(radii > 0).squeeze(1)
+    return visible[torch.argsort(depths.detach()[visible], stable=True)]
+
+
+class _CompositeTiles(torch.autograd.Function):
+    """`render`'s compositing head in one autograd node: the depth channel rides along with the
+    colours, then background, alpha and expected depth. The same arithmetic as the composed torch
+    ops of `raster.render` on the other backends, with the backward written out, so a training step
+    pays for one node instead of a dozen small ones (cat, slices, background, clamp, division)."""
+
+    @staticmethod
+    def forward(ctx, means2d, conics, opacities, colors, depths, background, tile_rect, order, width, height):
+        ext = module()
+        C = colors.shape[1]
+        features = torch.cat([colors.detach(), depths.detach()[:, None]], dim=1)
+        means2d, conics, opacities = (t.detach().contiguous() for t in (means2d, conics, opacities))
+        out, t_final, n_contrib, tile_offsets, tile_ids, boxes = ext.forward(
+            means2d, conics, opacities, features, tile_rect, order, width, height
+        )
+        alpha = 1 - t_final
+        image = out[..., :C]
+        if background is not None:
+            image = image + t_final[..., None] * background.detach()
+        alpha_safe = alpha.clamp(min=1e-10)
+        depth = out[..., C] / alpha_safe
+        ctx.save_for_backward(means2d, conics, opacities, features, tile_offsets, tile_ids, boxes, t_final, n_contrib,
+                              alpha_safe, depth, background)
+        ctx.size = (width, height, C)
+        return image, alpha, depth
+
+    @staticmethod
+    def backward(ctx, g_image, g_alpha, g_depth):
+        ext = module()
+        (means2d, conics, opacities, features, tile_offsets, tile_ids, boxes, t_final, n_contrib,
+         alpha_safe, depth, background) = ctx.saved_tensors
+        width, height, C = ctx.size
+        g_out = features.new_zeros(height, width, C + 1)
+        g_t = t_final.new_zeros(height, width)
+        g_bg = None
+        if g_image is not None:
+            g_out[..., :C] = g_image
+            if background is not None:
+                g_t += (g_image * background).sum(-1)
+                if ctx.needs_input_grad[5]:
+                    g_bg = (g_image * t_final[..., None]).sum((0, 1))
+        if g_alpha is not None:
+            g_t -= g_alpha
+        if g_depth is not None:
+            g_num = g_depth / alpha_safe  # depth = out[..., C] / max(alpha, 1e-10)
+            g_out[..., C] = g_num
+            # d depth / d t_final = depth / alpha where the clamp is not active
+            g_t += torch.where(1 - t_final >= 1e-10, g_num * depth, 0.0)  # clamp_min's mask
+        g_means2d, g_conics, g_opacities, g_features = ext.backward(
+            means2d, conics, opacities, features, tile_offsets, tile_ids, boxes, t_final, n_contrib,
+            g_out, g_t.contiguous(), width, height,
+        )
+        return (g_means2d, g_conics, g_opacities, g_features[:, :C], g_features[:, C], g_bg,
+                None, None, None, None)
+
+
+def composite_tiles(
+    means2d: Tensor,  # [N, 2]
+    conics: Tensor,  # [N, 3]
+    opacities: Tensor,  # [N]
+    colors: Tensor,  # [N, C]
+    depths: Tensor,  # [N]
+    radii: Tensor,  # [N]
+    tile_rect: Tensor,  # [N, 4] int32
+    width: int,
+    height: int,
+    background: Tensor | None,  # [C]
+) -> tuple[Tensor, Tensor, Tensor]:
+    """-> (image [H, W, C] over the background, alpha [H, W], expected depth [H, W]) through the C++
+    extension (the caller checks `module()`), in one autograd node (`_CompositeTiles`)."""
+    order = depth_order(radii, depths)
+    dtype = torch.promote_types(means2d.dtype, colors.dtype)
+    bg = None if background is None else background.to(dtype)
+    return _CompositeTiles.apply(
+        means2d.to(dtype), conics.to(dtype), opacities.to(dtype), colors.to(dtype), depths.to(dtype), bg,
         tile_rect.to(torch.int32).contiguous(), order.contiguous(), width, height,
     )

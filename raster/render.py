@@ -81,6 +81,13 @@ def render(
     proj = project(means, quats, scales, viewmat, K, width, height, near=near)
     if proj.means2d.requires_grad:
         proj.means2d.retain_grad()
+    if backend == "cpu" and not means.is_cuda:
+        from raster import _ext
+
+        if _ext.module() is not None:  # the whole head in one autograd node, same arithmetic
+            image, alpha, depth = _ext.composite_tiles(proj.means2d, proj.conics, opacities, colors, proj.depths,
+                                                       proj.radii, proj.tile_rect, width, height, background)
+            return RenderResult(image=image, alpha=alpha, depth=depth, means2d=proj.means2d, radii=proj.radii)
     features = torch.cat([colors, proj.depths[:, None]], dim=1)  # depth rides along as channel C
     args = (proj.means2d, proj.conics, opacities, features, proj.depths, proj.radii, proj.tile_rect, width, height)
     if backend == "reference":

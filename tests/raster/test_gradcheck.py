@@ -60,3 +60,18 @@ def test_gradcheck_render_end_to_end():
         return _projections(res.image, res.alpha, res.depth)
 
     assert torch.autograd.gradcheck(fn, params, eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+def test_gradcheck_composite_head_with_background_and_depth():
+    """`_ext.composite_tiles` (render's one-node head): every input, the background included."""
+    W, H = 18, 17
+    viewmat, K = camera(W, H)
+    means, quats, scales, opacities, colors = _tiny_scene(n=5, channels=2, seed=2)
+    proj = project(means, quats, scales, viewmat, K, W, H)
+    inputs = [t.detach().clone().requires_grad_(True)
+              for t in (proj.means2d, proj.conics, opacities, colors, proj.depths, torch.tensor([0.3, 0.8], dtype=torch.float64))]
+
+    def fn(m2d, conics, opac, col, depths, bg):
+        return _projections(*_ext.composite_tiles(m2d, conics, opac, col, depths, proj.radii, proj.tile_rect, W, H, bg))
+
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-5)
