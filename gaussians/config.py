@@ -68,6 +68,12 @@ class TrainConfig:
     i.e. ingest's `background` is null): it penalises see-through regions."""
     seed: int = 0
     """Seed of the view order, the split samples and the random backgrounds."""
+    coarse_frac: float = 0.0
+    """Coarse-to-fine: the first this fraction of the run renders and compares at 1/`coarse_factor`
+    of the image size (training images area-averaged, intrinsics scaled); 0 = off, every iteration
+    at full size (3DGS). A departure from the paper's fit, measured both ways in the README."""
+    coarse_factor: int = 2
+    """Downsampling factor of the coarse iterations (see `coarse_frac`)."""
 
     # checked when a config loads (pipeline/config.py)
     RANGES: ClassVar[dict] = {
@@ -78,5 +84,5 @@ class TrainConfig:
         "densify_until_frac": unit(), "densify_interval_frac": unit(), "densify_min_interval": between(1),
         "opacity_reset_frac": unit(), "densify_grad_threshold": non_negative(), "percent_dense": positive(),
         "min_opacity": unit(), "max_world_size": positive(), "max_screen_size": non_negative(),
-        "max_gaussians": non_negative(),
+        "max_gaussians": non_negative(), "coarse_frac": unit(), "coarse_factor": between(1),
     }

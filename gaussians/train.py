@@ -63,6 +63,22 @@ def camera_centers(viewmats: Tensor) -> Tensor:
     return -(R.transpose(1, 2) @ t[..., None])[..., 0]
 
 
+def coarse_views(images: Tensor, Ks: Tensor, factor: int) -> tuple[Tensor, Tensor]:
+    """Training views at 1/factor of the size: images [V, H, W, C] area-averaged over factor x factor
+    blocks (a remainder row or column is dropped) and intrinsics [V, 3, 3] scaled to match. Pixel
+    (row v, col u) has its centre at (u, v), so a coarse pixel j covers fine pixels f j .. f j + f - 1
+    and sits at fine position f j + (f - 1) / 2: c' = (c - (f - 1) / 2) / f."""
+    f = int(factor)
+    h, w = images.shape[1] // f, images.shape[2] // f
+    crop = images[:, :h * f, :w * f].permute(0, 3, 1, 2)
+    small = torch.nn.functional.avg_pool2d(crop, f).permute(0, 2, 3, 1).contiguous()
+    Ks_small = Ks.clone()
+    Ks_small[:, :2, :] = Ks[:, :2, :] / f
+    Ks_small[:, 0, 2] = (Ks[:, 0, 2] - 0.5 * (f - 1)) / f
+    Ks_small[:, 1, 2] = (Ks[:, 1, 2] - 0.5 * (f - 1)) / f
+    return small, Ks_small
+
+
 def _default_render():
     import raster  # noqa: PLC0415 — the rasteriser is heavy (it may build a C++ extension)
 
@@ -75,7 +91,9 @@ def render_view(model: GaussianModel, viewmat: Tensor, K: Tensor, width: int, he
     render = render or _default_render()
     campos = camera_centers(viewmat[None])[0]
     feats = model.colors(campos) if colors is None else colors
-    return render(model.means, model.unit_quats(), model.scales(), model.opacities(), feats, viewmat, K,
+    # the raw quaternions: every renderer normalises them (raster.render), so a separate normalisation
+    # here would only add autograd nodes
+    return render(model.means, model.quats, model.scales(), model.opacities(), feats, viewmat, K,
                   width, height, background=background)
 
 
@@ -96,6 +114,11 @@ def fit(model: GaussianModel, images: Tensor, viewmats: Tensor, Ks: Tensor, cfg:
     split_gen = torch.Generator().manual_seed(cfg.seed + 1)
     bg_gen = torch.Generator().manual_seed(cfg.seed + 2)
     n_views, height, width = images.shape[0], images.shape[1], images.shape[2]
+    coarse_until = int(round(cfg.coarse_frac * cfg.iterations))
+    if cfg.coarse_factor > 1 and coarse_until > 0 and height >= cfg.coarse_factor and width >= cfg.coarse_factor:
+        coarse_images, coarse_Ks = coarse_views(images, Ks, cfg.coarse_factor)
+    else:
+        coarse_until = 0
     extent = dc.camera_extent(camera_centers(viewmats))
     schedule = dc.DensifySchedule.scaled(cfg.iterations, cfg.densify_from_frac, cfg.densify_until_frac,
                                          cfg.densify_interval_frac, cfg.opacity_reset_frac, cfg.densify_min_interval)
@@ -119,15 +142,22 @@ def fit(model: GaussianModel, images: Tensor, viewmats: Tensor, Ks: Tensor, cfg:
         if it > 0 and it % sh_every == 0 and model.active_sh_degree < min(cfg.sh_degree, model.max_sh_degree):
             model.active_sh_degree += 1
         bg = torch.rand(3, generator=bg_gen).to(device) if cfg.random_background else fixed_bg
-        res = render_view(model, viewmats[v], Ks[v], width, height, bg, render)
-        loss = photometric_loss(res.image, images[v], cfg.lambda_dssim)
+        if it < coarse_until:  # coarse-to-fine: an early iteration at 1/coarse_factor of the size
+            target, K_v = coarse_images[v], coarse_Ks[v]
+        else:
+            target, K_v = images[v], Ks[v]
+        w_v, h_v = target.shape[1], target.shape[0]
+        res = render_view(model, viewmats[v], K_v, w_v, h_v, bg, render)
+        loss = photometric_loss(res.image, target, cfg.lambda_dssim)
         if not bool(torch.isfinite(loss)):
             raise NonFiniteError(it, "loss")
         loss.backward()
         step = it + 1
         means2d_grad = getattr(res.means2d, "grad", None)  # retained by raster.render
         if step <= schedule.stop and means2d_grad is not None:
-            stats.update(means2d_grad, res.radii, width, height)
+            # the gradient in NDC units at either size; radii in full-size pixels
+            radii = res.radii if it >= coarse_until else res.radii * cfg.coarse_factor
+            stats.update(means2d_grad, radii, w_v, h_v)
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
         bad = model.first_nonfinite()

@@ -147,3 +147,43 @@ def test_nonfinite_parameter_is_caught_after_the_step(scene):
     with pytest.raises(NonFiniteError, match="parameter 'opacity_logits' at iteration 0"):
         fit(start_model(points), images, vms, Ks, dataclasses.replace(FAST, iterations=5, lr_opacity=float("inf")),
             render=render)
+
+
+def test_coarse_views_match_the_area_average_of_a_full_render(scene):
+    """The scaled intrinsics put a coarse pixel where its fine block's centre is: a render at half
+    size is near the 2x2 average of the full render, and nearer than with a half-pixel error in c."""
+    from gaussians.train import coarse_views
+
+    points, images, vms, Ks = scene
+    _, _, gt = ground_truth()
+    small, Ks_small = coarse_views(images, Ks, 2)
+    assert small.shape == (3, HEIGHT // 2, WIDTH // 2, 3)
+    assert torch.allclose(small[0, 0, 0], images[0, :2, :2].mean(dim=(0, 1)))
+    shifted = Ks_small.clone()
+    shifted[:, 0, 2] += 0.5
+    with torch.no_grad():
+        errs = []
+        for K_use in (Ks_small, shifted):
+            r = torch.stack([render_view(gt, vms[i], K_use[i], WIDTH // 2, HEIGHT // 2, None, render).image
+                             for i in range(len(vms))])
+            errs.append(float((r - small).abs().mean()))
+    assert errs[0] < 0.02
+    assert errs[0] < 0.7 * errs[1]
+
+
+def test_coarse_to_fine_fits_and_ends_at_full_size(scene):
+    points, images, vms, Ks = scene
+    sizes = []
+
+    def spy(*args, **kw):
+        sizes.append((args[7], args[8]))
+        return render(*args, **kw)
+
+    cfg = dataclasses.replace(FAST, coarse_frac=0.5, coarse_factor=2)
+    model = start_model(points)
+    _, psnr_before, _ = evaluate(model, images, vms, Ks, render=render)
+    result = fit(model, images, vms, Ks, cfg, render=spy)
+    _, psnr_after, _ = evaluate(model, images, vms, Ks, render=render)
+    assert sizes[:30] == [(WIDTH // 2, HEIGHT // 2)] * 30 and sizes[30:] == [(WIDTH, HEIGHT)] * 30
+    assert psnr_after > psnr_before + 3.0
+    assert np.all(np.isfinite(result.loss))
