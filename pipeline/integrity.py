@@ -22,6 +22,8 @@ import os
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
+
+from .atomic import write_atomic
 from typing import Any, Iterable, Protocol
 
 MANIFEST = "manifest.json"
@@ -83,10 +85,7 @@ class LocalFiles:
             return None
 
     def write(self, key: str, data: bytes) -> None:
-        path = self.root / key
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
+        write_atomic(self.root / key, data)
 
 
 class StoreFiles:

@@ -50,11 +50,12 @@ import ast
 import hashlib
 import json
 import math
-import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping
+
+from .atomic import write_atomic
 
 KEY_SCHEME = 2
 
@@ -359,9 +360,7 @@ def _save_memo(path: Path | None, memo: dict) -> bool:
         return False
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(memo))
-        os.replace(tmp, path)
+        write_atomic(path, json.dumps(memo))
     except OSError:
         return False
     return True

@@ -29,6 +29,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from .atomic import write_atomic
 from .config import Config, load_config, resolve_params
 from .graph import Graph
 from .keys import KEY_SCHEME, CanonicalError, CodeIndex, FileFingerprints, canonical_json, code_changes, stage_key
@@ -463,13 +464,9 @@ class Session:
         for fname, data in files.items():
             target = self.outputs_dir / fname
             target.parent.mkdir(parents=True, exist_ok=True)
-            tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
-            tmp.write_bytes(data)
-            os.replace(tmp, target)
+            write_atomic(target, data)
             index[fname] = f"{stage}/{key}"
-        tmp = self.outputs_dir / f".{self.PUBLISHED_INDEX}.{os.getpid()}.tmp"
-        tmp.write_text(json.dumps(index, indent=1, sort_keys=True))
-        os.replace(tmp, self.outputs_dir / self.PUBLISHED_INDEX)
+        write_atomic(self.outputs_dir / self.PUBLISHED_INDEX, json.dumps(index, indent=1, sort_keys=True))
 
     def _republish(self, name: str, key: str) -> None:
         """Bring back the stage's published files that are missing, or were written by another

@@ -20,7 +20,8 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from . import integrity
+from . import atomic, integrity
+from .atomic import write_atomic
 from .stage import GROUND_TRUTH_ATTR, Array, ArtifactView, Outputs, Stream
 
 LATEST = "latest"
@@ -110,9 +111,7 @@ class Store:
         d = self.stage_dir(stage)
         d.mkdir(parents=True, exist_ok=True)
         p = d / (LATEST + (f".{variant}" if variant else ""))
-        tmp = d / f".{p.name}.{os.getpid()}.tmp"
-        tmp.write_text(key + "\n")
-        os.replace(tmp, p)
+        write_atomic(p, key + "\n")
 
     def pointers(self) -> dict[str, set[str]]:
         """Every key any pointer names, per stage."""
@@ -161,9 +160,7 @@ class Store:
 
         final = self.artifact_path(stage, key)
         final.parent.mkdir(parents=True, exist_ok=True)
-        tmp = final.parent / f".tmp-{key}-{os.getpid()}.zarr"
-        if tmp.exists():
-            shutil.rmtree(tmp)
+        tmp = final.parent / f".tmp-{key}-{atomic.token()}.zarr"  # unique: threads of one process too
         try:
             group = zarr.open_group(str(tmp), mode="w")
             for name, spec in outputs.arrays.items():
@@ -173,7 +170,7 @@ class Store:
             integrity.write_manifest(tmp)
             if final.exists():
                 if replace:
-                    trash = final.parent / f".tmp-old-{key}-{os.getpid()}.zarr"
+                    trash = final.parent / f".tmp-old-{key}-{atomic.token()}.zarr"
                     os.rename(final, trash)
                     os.rename(tmp, final)
                     shutil.rmtree(trash, ignore_errors=True)
@@ -254,8 +251,8 @@ class Store:
             return removed
         for tmp in self.scene_dir.glob("*/.tmp-*.zarr"):
             try:
-                pid = int(tmp.name[:-5].rsplit("-", 1)[1])
-            except (IndexError, ValueError):
+                pid = atomic.pid_of(tmp.name[:-5].rsplit("-", 1)[1])
+            except IndexError:
                 pid = -1
             if pid != os.getpid() and not _pid_alive(pid):
                 shutil.rmtree(tmp, ignore_errors=True)

@@ -134,10 +134,6 @@ def png_bytes(img: np.ndarray) -> bytes:
 
 def save_png(img: np.ndarray, path) -> None:
     """Write an RGB u8 image as a PNG file, atomically (a temporary sibling renamed into place)."""
-    import os
-    from pathlib import Path
+    from .atomic import write_atomic
 
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(png_bytes(img))
-    os.replace(tmp, path)
+    write_atomic(path, png_bytes(img))
