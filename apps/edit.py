@@ -66,7 +66,8 @@ class EditResult:
                  f" ({c.get('strays_dropped', 0)} strays dropped)")
         fill = ""
         if "seeded" in c:
-            fill = (f"; {c['hidden_dropped']} never-seen Gaussians behind it dropped, {c['hole_pixels']} hole pixels "
+            fill = (f"; {c['hidden_dropped']} never-seen Gaussians behind it and {c.get('residue_dropped', 0)} left in "
+                    f"its cells off the surfaces dropped, {c['hole_pixels']} hole pixels "
                     f"inpainted, {c['seeded']} Gaussians seeded, {c['refitted']} refitted")
         how = "cached" if self.cached else f"{self.seconds:.1f} s"
         return f"{self.op} {self.text!r}: {int(self.selected.sum())} of {len(self.selected)} Gaussians ({rules}){fill} [{how}]"
@@ -190,6 +191,7 @@ def edit_scene(scene: LoadedScene, text: str, op: str, options=None, color: tupl
         with torch.no_grad():
             for cam in small:
                 masks.append((cam, relevancy_map(render_channels(geom, latents, cam), q, negs) > options.threshold))
+    log(f"selecting: footprint vote over {len(train)} training views")
     selection = select_object(geom, latent_sel, masks, options)
     n, count = len(latents), int(selection.selected.sum())
     if count == 0:
@@ -205,10 +207,15 @@ def edit_scene(scene: LoadedScene, text: str, op: str, options=None, color: tupl
     elif not options.fill:
         edited = {k: v[~selection.selected] for k, v in arrays.items()}
     else:
+        log(f"selected {count} Gaussians; filling the hole ({options.iterations}-step fine-tune)")
         bg = ingest.attrs.get("background")
         images = np.stack([np.asarray(ingest["images"][v]) for v in train])
+        from semantic.relevancy import argmax_labels
+
+        labels = argmax_labels(latents, scene.vocabulary_field).numpy()
         filled = fill_removed(arrays, selection, cameras, images,
-                              torch.tensor(bg, dtype=torch.float32) if bg is not None else None, options, log)
+                              torch.tensor(bg, dtype=torch.float32) if bg is not None else None, options, log,
+                              labels=labels, object_class=_nearest_class(scene, text))
         edited = filled.arrays
         counts.update(filled.counts)
     result = EditResult(op, text, edited, selection.selected, counts, key or "", seconds=time.perf_counter() - t0)
@@ -293,6 +300,61 @@ def write_pictures(folder: Path, views: list[int], renders: dict[str, dict[int, 
     return paths
 
 
+KIND_TITLES = {"scene": "before", "removed": "removed (no fill)", "filled": "filled", "edited": "edited",
+               "truth": "truth (room without it)"}
+
+
+def view_scores(renders: dict[str, dict[int, np.ndarray]], regions: dict[int, np.ndarray],
+                kinds=("scene", "removed", "filled")) -> dict[int, dict[str, tuple[float, float]]]:
+    """view -> kind -> (PSNR inside the region, outside it) against renders['truth']: the page's table."""
+    from semantic.edit import psnr
+
+    truth = renders["truth"]
+    return {v: {k: (psnr(renders[k][v], truth[v], regions[v]), psnr(renders[k][v], truth[v], ~regions[v]))
+                for k in kinds if k in renders} for v in regions}
+
+
+def write_index(folder: Path, title: str, views: list[int], kinds: list[str], lines: list[str] = (),
+                scores: dict[int, dict[str, tuple[float, float]]] | None = None) -> Path:
+    """`folder/index.html`: one self-contained page (no script, no outside file but the PNGs beside
+    it, `view###_<kind>.png` as `write_pictures` writes them) with a row of pictures per view and,
+    given `scores` (view -> kind -> (inside, outside) PSNR), the PSNR table. Written atomically."""
+    import html
+    import os
+
+    e = html.escape
+    head = "".join(f"<th>{e(KIND_TITLES.get(k, k))}</th>" for k in kinds)
+    rows = []
+    for v in views:
+        cells = "".join(f'<td><img src="view{v:03d}_{k}.png" alt="view {v} {e(k)}"></td>' for k in kinds)
+        rows.append(f"<tr><th>view {v}</th>{cells}</tr>")
+    table = ""
+    if scores:
+        skinds = [k for k in kinds if any(k in scores[v] for v in scores)]
+        sh = "".join(f"<th>{e(KIND_TITLES.get(k, k))}<br>inside</th><th>outside</th>" for k in skinds)
+        srows = []
+        for v in views:
+            if v not in scores:
+                continue
+            c = "".join(f"<td>{scores[v][k][0]:.2f}</td><td>{scores[v][k][1]:.2f}</td>" if k in scores[v]
+                        else "<td></td><td></td>" for k in skinds)
+            srows.append(f"<tr><th>view {v}</th>{c}</tr>")
+        table = ("<h2>PSNR against the truth (dB), inside the object's region and outside it</h2>"
+                 f"<table class=n><tr><th></th>{sh}</tr>{''.join(srows)}</table>")
+    notes = "".join(f"<p>{e(line)}</p>" for line in lines)
+    page = (f"<!doctype html><html><head><meta charset=utf-8><title>{e(title)}</title><style>"
+            "body{font-family:sans-serif;margin:16px}td,th{padding:2px 6px;text-align:center}"
+            "img{max-width:320px;image-rendering:pixelated}table.n td{font-variant-numeric:tabular-nums}"
+            f"</style></head><body><h1>{e(title)}</h1>{notes}{table}<h2>Views</h2>"
+            f"<table><tr><th></th>{head}</tr>{''.join(rows)}</table></body></html>\n")
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "index.html"
+    tmp = path.with_name(f".index.html.{os.getpid()}.tmp")
+    tmp.write_text(page, encoding="utf-8")
+    os.replace(tmp, path)
+    return path
+
+
 def register(app: typer.Typer) -> None:
     @app.command("edit")
     def edit_command(
@@ -364,13 +426,25 @@ def register(app: typer.Typer) -> None:
         folder.mkdir(parents=True, exist_ok=True)
         ply = export_ply(result.arrays, folder / "edited.ply")
         bg = scene.ingest.attrs.get("background")
-        renders = {"edited": render_scene_rgb(result.arrays, scene.ingest, views, bg)}
-        if op == "remove":
-            renders = {"scene": render_scene_rgb(scene.arrays, scene.ingest, views, bg), **renders}
-            truth = truth_without(scene, [str(c) for c in scene.ingest.strings("class_names")][_nearest_class(scene, text)], views) \
-                if scene.ingest.attrs.get("format") == "synthetic" else None
-            if truth is not None:
+        renders = {"scene": render_scene_rgb(scene.arrays, scene.ingest, views, bg)}
+        scores = None
+        if op == "remove" and not result.noop:
+            if options.fill:  # the same selection dropped without the fill, to show what the fill adds
+                removed = {k: np.asarray(v)[~result.selected] for k, v in
+                           {**scene.arrays, "latents": scene.latents}.items()}
+                renders["removed"] = render_scene_rgb(removed, scene.ingest, views, bg)
+            renders["filled" if options.fill else "removed"] = render_scene_rgb(result.arrays, scene.ingest, views, bg)
+            names = [str(c) for c in scene.ingest.strings("class_names")]
+            cls = _nearest_class(scene, text)
+            truth = truth_without(scene, names[cls], views) if scene.ingest.attrs.get("format") == "synthetic" else None
+            if truth is not None:  # ground truth for the pictures and the PSNR table only
                 renders["truth"] = truth
+                if "labels" in scene.ingest:
+                    scores = view_scores(renders, {v: np.asarray(scene.ingest["labels"][v]) == cls for v in views})
+        else:
+            renders["edited"] = render_scene_rgb(result.arrays, scene.ingest, views, bg)
         write_pictures(folder, views, renders)
+        page = write_index(folder, f"{op} {text!r}", views, list(renders), [result.summary()], scores)
         typer.echo(result.summary())
         typer.echo(f"wrote {ply} and {len(views)} views' PNGs ({', '.join(renders)}) in {folder}")
+        typer.echo(f"pictures: {page}")

@@ -89,6 +89,8 @@ class Viewer:
         self.config, self.overrides = Path(config), list(overrides)
         self.threshold, self.min_opacity = threshold, min_opacity
         self.max_fraction = 0.5  # an edit of more than this share of the Gaussians is refused (as econsg edit)
+        self.editing = False  # an edit runs (its own thread): the edit buttons wait for it
+        self.last_edit = None
         self.ready = threading.Event()
         self.load_error: str | None = None
         self.scene = None  # apps.query.LoadedScene, once loaded
@@ -282,7 +284,7 @@ class Viewer:
         self.summary.content = (f"**{text}**: {n} of {len(self.state.selected)} Gaussians above {self.threshold:g}; "
                                 f"{ms:.0f} ms")
         for b in (self.export_button, self.remove_button, self.recolour_button):
-            b.disabled = n == 0
+            b.disabled = n == 0 or (self.editing and b is not self.export_button)  # one edit at a time
         self._render_request.set()
         return ms
 
@@ -352,44 +354,77 @@ class Viewer:
         self.edit_note.content = f"wrote {path}"
         return path
 
-    def edit_selection(self, op: str) -> None:
+    def edit_selection(self, op: str) -> threading.Thread | None:
         """Remove or recolour what the current query describes with `apps.edit.edit_scene`, the code
-        `econsg edit` runs (complete selection, hole filled, the edit cached): not a copy of it."""
-        from apps.edit import EditError, edit_scene
-        from apps.query import GEOMETRY
+        `econsg edit` runs (complete selection, hole filled, the edit cached): not a copy of it.
+        The edit (a removal with fill takes tens of seconds) runs on its own thread, not viser's
+        callback thread and without the viewer's lock, so queries and the pane keep answering;
+        the note shows its progress, the edit buttons are disabled until it ends. Returns that
+        thread (None when there is nothing to edit or an edit is already running)."""
         from semantic.edit import EditOptions
 
         with self._lock:
             st = self.state
-            if st.selected is None or not st.selected.any() or self.scene is None:
-                return
+            if st.selected is None or not st.selected.any() or self.scene is None or self.editing:
+                return None
+            self.editing = True
             color = tuple(int(c) for c in self.colour_picker.value) if op == "recolor" else None
             options = EditOptions(threshold=self.threshold, min_opacity=self.min_opacity,
                                   fill=bool(self.fill_checkbox.value), max_fraction=self.max_fraction)
-            self.edit_note.content = f"{op} {st.query!r}: working ..."
+            scene, text = self.scene, st.query
+        for b in (self.export_button, self.remove_button, self.recolour_button):
+            b.disabled = True
+        self.edit_note.content = f"{op} {text!r}: working ..."
+        worker = threading.Thread(target=self._run_edit, args=(scene, text, op, options, color), daemon=True,
+                                  name="econsg-view-edit")
+        worker.start()
+        return worker
+
+    def _run_edit(self, scene, text: str, op: str, options, color) -> None:
+        from apps.edit import EditError, edit_scene
+        from apps.query import GEOMETRY
+
+        import torch
+
+        torch.set_num_threads(1)  # as a query: the pane and the queries share the cores
+        t0 = time.perf_counter()
+
+        def progress(msg: str) -> None:
+            self.edit_note.content = f"{op} {text!r}: {msg} ({time.perf_counter() - t0:.0f} s)"
+
+        try:
             try:
-                result = edit_scene(self.scene, st.query, op, options, color, score=self.score)
+                result = edit_scene(scene, text, op, options, color, score=self.score, log=progress)
             except EditError as exc:
                 self.edit_note.content = f"not edited: {exc}"
                 return
-            self.scene = result.apply(self.scene)
-            st.arrays = {n: np.asarray(result.arrays[n]) for n in GEOMETRY}
-            st.latents = np.asarray(result.arrays["latents"])
-            st.labels = self._labels_of(st.latents)
-            st.relevancy = st.selected = st.cluster = None
-            st.mode = "rgb"
-            self.splats.remove()
-            a = st.arrays
-            self.splats = self.server.scene.add_gaussian_splats(
-                "/scene", centers=a["means"], covariances=covariances(a["log_scales"], a["quats"]),
-                rgbs=dc_rgb(a["sh"]).astype(np.float32) / 255.0, opacities=sigmoid(a["opacity_logits"])[:, None])
-            self._show_box(False)
-            self.last_edit = result
-        self.mode.value = "rgb"  # state.mode is already rgb: no second recolour
-        for b in (self.export_button, self.remove_button, self.recolour_button):
-            b.disabled = True
-        self.edit_note.content = result.summary()
-        self._render_request.set()
+            except Exception as exc:  # the viewer stays up; the message says what failed
+                self.edit_note.content = f"not edited: {type(exc).__name__}: {exc}"
+                return
+            with self._lock:
+                st = self.state
+                self.scene = result.apply(self.scene)
+                st.arrays = {n: np.asarray(result.arrays[n]) for n in GEOMETRY}
+                st.latents = np.asarray(result.arrays["latents"])
+                st.labels = self._labels_of(st.latents)
+                st.relevancy = st.selected = st.cluster = None
+                st.mode = "rgb"
+                self.splats.remove()
+                a = st.arrays
+                self.splats = self.server.scene.add_gaussian_splats(
+                    "/scene", centers=a["means"], covariances=covariances(a["log_scales"], a["quats"]),
+                    rgbs=dc_rgb(a["sh"]).astype(np.float32) / 255.0, opacities=sigmoid(a["opacity_logits"])[:, None])
+                self._show_box(False)
+                self.last_edit = result
+            self.mode.value = "rgb"  # state.mode is already rgb: no second recolour
+            self.edit_note.content = result.summary()
+            self._render_request.set()
+        finally:
+            with self._lock:
+                self.editing = False
+                enable = self.state.selected is not None and bool(self.state.selected.any())
+            for b in (self.export_button, self.remove_button, self.recolour_button):
+                b.disabled = not enable
 
     def _labels_of(self, latents: np.ndarray) -> np.ndarray | None:
         import torch

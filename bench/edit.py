@@ -15,7 +15,8 @@ inpaint, fine-tune). Edits are computed into a temporary cache, so every figure 
 - `edit_hole_oracle_blur4_db`: mean revealed-region PSNR of the truth blurred by 4 px (a ceiling
   for smooth fills: no inpainting knows the hidden texture).
 Per object, the same figures with the object's name, and the pictures (scene | today's removal |
-filled | truth per test view) in outputs/demo/edits/remove_<object>-<hash>/ (`apps.edit.edit_folder`).
+filled | truth per test view) and their page (index.html, with the per-view PSNR table) in
+outputs/demo/edits/remove_<object>-<hash>/ (`apps.edit.edit_folder`).
 """
 
 from __future__ import annotations
@@ -53,7 +54,10 @@ def oracle_smooth_psnr(scene, obj: str, views: list[int], truth: dict, sigma: fl
 
 def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=print) -> dict[str, dict]:
     """object -> figures (before / after / unedited, inside / outside, seconds, counts)."""
-    from apps.edit import edit_folder, edit_scene, removal_scores, render_scene_rgb, truth_without, write_pictures
+    import numpy as np
+
+    from apps.edit import (edit_folder, edit_scene, removal_scores, render_scene_rgb, truth_without, view_scores,
+                           write_index, write_pictures)
     from apps.query import load_scene
     from pipeline.store import Store
     from semantic.edit import EditOptions
@@ -85,10 +89,18 @@ def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=p
                 f"{after.summary()}")
             if pictures:
                 bg = scene.ingest.attrs.get("background")
-                write_pictures(edit_folder(scene.session, "remove", obj), views, {
-                    "scene": render_scene_rgb(unedited, scene.ingest, views, bg),
-                    "removed": render_scene_rgb(before.arrays, scene.ingest, views, bg),
-                    "filled": render_scene_rgb(after.arrays, scene.ingest, views, bg), "truth": truth})
+                folder = edit_folder(scene.session, "remove", obj)
+                renders = {"scene": render_scene_rgb(unedited, scene.ingest, views, bg),
+                           "removed": render_scene_rgb(before.arrays, scene.ingest, views, bg),
+                           "filled": render_scene_rgb(after.arrays, scene.ingest, views, bg), "truth": truth}
+                write_pictures(folder, views, renders)
+                cls = [str(c) for c in scene.ingest.strings("class_names")].index(obj)
+                regions = {v: np.asarray(scene.ingest["labels"][v]) == cls for v in views}
+                page = write_index(folder, f"remove {obj!r} (python -m bench edit)", views, list(renders),
+                                   [after.summary(), "removed: today's removal (the Gaussians whose own latent is "
+                                    "relevant, dropped); filled: edit_scene's default removal"],
+                                   view_scores(renders, regions))
+                log(f"  pictures: {page}")
     return out
 
 

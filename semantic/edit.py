@@ -11,8 +11,11 @@ Only the largest 26-connected cluster of rules 1-2 is kept (strays elsewhere are
 
 Filling (`fill_removed`): the training views are rendered without the object; the pixels of the
 object's footprint that the remaining Gaussians do not cover (or cover only with Gaussians no
-training view ever saw, which are dropped) are inpainted in 2D (colour and depth, OpenCV's
-Telea); new Gaussians are seeded on the inpainted depth with the inpainted colour; then the new
+training view ever saw, which are dropped, or with what is left in the object's cells off the
+surface planes and labelled the object or a surface: its residue, dropped too) are inpainted in
+2D (colour and depth, OpenCV's Telea, each surface from its own pixels outside the footprint; or,
+with `plane_texture`, from one texture per plane in the plane's coordinates); new Gaussians are
+seeded on the surface planes with the inpainted colour; then the new
 Gaussians and the remaining ones that lie mostly inside the hole are fine-tuned on those views
 with the 3DGS loop of `gaussians.train.fit` (colour and geometry, no density control), every
 other Gaussian frozen (its gradient zeroed, so Adam never moves it).
@@ -75,6 +78,18 @@ class EditOptions:
     """A selection of more than this fraction of the Gaussians is refused."""
     vote_downsample: int = 2
     """The blending-weight votes (footprint rule, refitted Gaussians) are taken at 1/this resolution."""
+    plane_texture: bool = False
+    """Colour a hole pixel on a surface plane from that plane's one texture (its seen Gaussians in
+    the plane's 2D coordinates, the hole inpainted there), the same in every view; False: inpaint
+    each view in 2D (Telea, per surface)."""
+    texture_cell: float = 0.004
+    """Texel of the plane textures, as a fraction of the scene's extent."""
+    footprint_sources_off: bool = True
+    """The per-view inpainting takes no colour from the object's footprint (False: from every known
+    pixel of the surface, as before)."""
+    residue: bool = True
+    """The fill also drops what is left in the object's cells off every surface plane (a part of it
+    its masks missed); needs `cluster`."""
     seed: int = 0
     """Seed of the sampled hole pixels, the plane fits and the view order."""
 
@@ -228,15 +243,79 @@ def plane_depths(cam: Camera, planes, lo: np.ndarray, hi: np.ndarray) -> np.ndar
     return out
 
 
+@dataclass
+class PlaneTexture:
+    """The colour of one surface plane in its own 2D coordinates: the seen Gaussians on it splatted
+    into a grid, the cells none covers (the hole the object left) inpainted in 2D."""
+
+    origin: np.ndarray  # [3] a point of the plane
+    axes: np.ndarray  # [2, 3] orthonormal in-plane directions
+    cell: float  # metres per texel
+    image: np.ndarray  # [h, w, 3] u8
+
+    def lookup(self, pts: np.ndarray) -> np.ndarray:  # [M, 3] world points on the plane -> [M, 3] u8
+        uv = (pts - self.origin) @ self.axes.T / self.cell
+        i = np.clip(np.round(uv[:, 1]).astype(np.int64), 0, self.image.shape[0] - 1)
+        j = np.clip(np.round(uv[:, 0]).astype(np.int64), 0, self.image.shape[1] - 1)
+        return self.image[i, j]
+
+
+def plane_texture(cv2, plane, planes, means: np.ndarray, rgb: np.ndarray, opac: np.ndarray, scales: np.ndarray,
+                  member: np.ndarray,
+                  tol: float, lo: np.ndarray, hi: np.ndarray, cell: float, radius: float) -> PlaneTexture | None:
+    """The texture of `plane` over the box lo..hi from the `member` Gaussians lying on it (nearest
+    to it of all `planes`, within 2 tol): their DC colours, opacity-weighted, spread over the texels
+    around each centre (`scales` [N]: log of a Gaussian's mean scale), Telea-inpainted where none
+    reaches (None when none lies on it)."""
+    n, off = plane
+    dist = np.stack([np.abs(means @ pn + pd) for pn, pd in planes])
+    k = next(i for i, (pn, pd) in enumerate(planes) if pn is n)
+    on = member & (dist[k] < 2 * tol) & (dist.argmin(0) == k)
+    if on.sum() < 3:
+        return None
+    a = np.eye(3)[int(np.argmin(np.abs(n)))]
+    e1 = np.cross(n, a)
+    e1 /= np.linalg.norm(e1)
+    axes = np.stack([e1, np.cross(n, e1)])
+    corners = np.array([[x, y, zz] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for zz in (lo[2], hi[2])])
+    uv_c = corners @ axes.T
+    origin = -off * n + axes.T @ uv_c.min(0)  # the plane point at the box's lowest (u, v)
+    size = np.ceil((uv_c.max(0) - uv_c.min(0)) / cell).astype(np.int64) + 1
+    w, h = int(min(size[0], 2048)), int(min(size[1], 2048))
+    uv = (means[on] - origin) @ axes.T / cell
+    j, i = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
+    ok = (i >= 0) & (i < h) & (j >= 0) & (j < w)
+    acc = np.zeros((h * w, 3))
+    wsum = np.zeros(h * w)
+    flat = i[ok] * w + j[ok]
+    np.add.at(acc, flat, rgb[on][ok] * opac[on][ok, None])
+    np.add.at(wsum, flat, opac[on][ok])
+    # normalised convolution: each centre spread over the texels around it (the Gaussians are
+    # sparser than the texels), the texels no Gaussian reaches left to the inpainting
+    sigma = max(1.0, 0.5 * float(np.median(np.exp(scales[on]))) / cell)
+    acc = cv2.GaussianBlur(acc.reshape(h, w, 3), (0, 0), sigma)
+    wsum = cv2.GaussianBlur(wsum.reshape(h, w), (0, 0), sigma)
+    img = acc / np.maximum(wsum, 1e-9)[..., None]
+    img8 = (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
+    empty = (wsum < 0.05 * float(np.median(wsum[wsum > 0]))).astype(np.uint8)
+    if empty.all():
+        return None
+    if empty.any():
+        img8 = cv2.inpaint(img8, empty, radius, cv2.INPAINT_TELEA)
+    return PlaneTexture(origin, axes, cell, img8)
+
+
 def _inpaint_by_surface(cv2, target: np.ndarray, hole: np.ndarray, surface: np.ndarray,  # [H, W] i64, -1 none
-                        known_surface: np.ndarray, radius: float) -> np.ndarray:
+                        known_surface: np.ndarray, radius: float, footprint: np.ndarray | None = None) -> np.ndarray:
     """Inpaint the hole of each surface from the known pixels of the same surface only (the floor
-    from the floor, the wall from the wall: no smear across the edge between them); hole pixels of
-    no surface from everything known."""
+    from the floor, the wall from the wall: no smear across the edge between them), never from the
+    object's `footprint` (what is drawn there may be left of it); hole pixels of no surface from
+    everything known."""
     out = target.copy()
+    source = ~hole if footprint is None else ~(hole | footprint)
     for k in np.unique(surface[hole]):
         mine = hole & (surface == k)
-        known = (known_surface == k) & ~hole if k >= 0 else ~hole
+        known = (known_surface == k) & source if k >= 0 else ~hole
         if not known.any():
             known = ~hole
         filled = cv2.inpaint(np.ascontiguousarray(target), (~known).astype(np.uint8), radius, cv2.INPAINT_TELEA)
@@ -248,8 +327,11 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                  selection: Selection,
                  cameras: Sequence[Camera], images: np.ndarray,  # [V, H, W, 3] u8 training views
                  background: Tensor | None, options: EditOptions,
-                 log: Callable[[str], None] = lambda msg: None) -> FillResult:
-    """The scene without the object, its revealed hole inpainted and fine-tuned (module docstring)."""
+                 log: Callable[[str], None] = lambda msg: None,
+                 labels: np.ndarray | None = None, object_class: int | None = None) -> FillResult:
+    """The scene without the object, its revealed hole inpainted and fine-tuned (module docstring).
+    `labels` [N] (the field's class of every Gaussian) and `object_class` (the text's class) guard
+    the residue rule: only what the field labels the object or a surface it stood on goes."""
     import cv2
     from scipy.spatial import cKDTree
 
@@ -271,15 +353,42 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
     seen = selection.seen_weight >= options.min_seen_weight
     hidden = near & ~sel & ~seen
     drop = sel | hidden
-    keep = ~drop
-    rest = {n: a[keep] for n, a in t.items()}
-    rest_geom = full.subset(torch.as_tensor(keep))
     counts = {"hidden_dropped": int(hidden.sum())}
     rng = np.random.default_rng(options.seed)
     # the surfaces the object stood on and against: planes through the seen Gaussians around it
-    ring = np.all((means >= lo - 2 * pad) & (means <= hi + 2 * pad), axis=1) & keep & seen
-    planes = fit_planes(means[ring], tol=0.01 * extent, min_inliers=max(20, int(0.15 * ring.sum())), rng=rng)
+    tol = 0.01 * extent
+    ring = np.all((means >= lo - 2 * pad) & (means <= hi + 2 * pad), axis=1) & ~drop & seen
+    planes = fit_planes(means[ring], tol=tol, min_inliers=max(20, int(0.15 * ring.sum())), rng=rng)
     counts["planes"] = len(planes)
+    residue = np.zeros_like(drop)
+    cells = _cells(means, sel, options.cell_fraction)
+    in_cells = np.isin(_flat(cells), _flat(np.unique(cells[sel], axis=0)))
+    if options.residue and options.cluster and planes and labels is not None:
+        # what is left in the object's own cells off every surface plane, labelled the object or one
+        # of those surfaces, is the object's (a part its masks missed, floaters of the wall it hid):
+        # it goes with it; another object standing beside it (a chair at the table) stays
+        dist = np.abs(np.stack([means @ n + d for n, d in planes]))
+        off_planes = dist.min(0) > 2 * tol
+        on = ring & (dist.min(0) < tol)
+        surface_classes = {int(np.bincount(labels[on & (dist.argmin(0) == k)]).argmax())
+                           for k in range(len(planes)) if (on & (dist.argmin(0) == k)).any()}
+        ok_label = np.isin(labels, sorted(surface_classes | ({int(object_class)} if object_class is not None else set())))
+        residue = in_cells & off_planes & ~drop & ok_label
+        drop = drop | residue
+    counts["residue_dropped"] = int(residue.sum())
+    keep = ~drop
+    rest = {n: a[keep] for n, a in t.items()}
+    rest_geom = full.subset(torch.as_tensor(keep))
+    textures = []
+    if options.plane_texture and planes:
+        # the surfaces' texture from around the object only (in its cells on a plane may lie what is
+        # left of it, pressed against the wall or the floor)
+        member = np.all((means >= lo - 2 * pad) & (means <= hi + 2 * pad), axis=1) & keep & seen & ~in_cells
+        log_scale = t["log_scales"].double().numpy().mean(1)
+        rgb = np.clip(sh_colors(0, t["sh"][:, :1], t["means"], torch.zeros(3)).double().numpy(), 0, 1)
+        opac = 1.0 / (1.0 + np.exp(-t["opacity_logits"].double().numpy()))
+        textures = [plane_texture(cv2, plane, planes, means, rgb, opac, log_scale, member, tol, lo - pad, hi + pad,
+                                  options.texture_cell * extent, options.inpaint_radius) for plane in planes]
     H, W = images.shape[1:3]
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * options.dilate_px + 1,) * 2)
     targets, holes, new_pts, new_rgb = [], [], [], []
@@ -321,7 +430,15 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                     # rendered depth sits a few per cent in front of the surface (blending): a loose match
                     rel = np.abs(unbounded - depth[None]) / np.maximum(depth[None], 1e-3)
                     known_surface = np.where((rel.min(0) < 0.12) & (alpha > 0.5), rel.argmin(0), -1)
-                target = _inpaint_by_surface(cv2, target, hole, surface, known_surface, options.inpaint_radius)
+                target = _inpaint_by_surface(cv2, target, hole, surface, known_surface, options.inpaint_radius,
+                                             footprint if options.footprint_sources_off else None)
+                if textures:  # a hole pixel on a surface: that surface's one texture, the same in every view
+                    o, d = _rays(cam)
+                    for k, tex in enumerate(textures):
+                        mine = hole & (surface == k)
+                        if tex is not None and mine.any():
+                            pts = o + z[mine][:, None] * d[mine]
+                            target[mine] = tex.lookup(pts)
                 # seeds only on a surface found around the object (a depth inpainted across the hole
                 # puts them in mid-air, where other views see them outside it)
                 seedable = hole & (d_fill > 0) & ((surface >= 0) if planes else True)
@@ -384,7 +501,14 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         viewmats = torch.stack([c.viewmat for c in cameras])
         Ks = torch.stack([c.K for c in cameras])
         imgs = torch.as_tensor(np.stack(targets).astype(np.float32) / 255.0)
-        loss = fit(model, imgs, viewmats, Ks, cfg, background=background, render=render).loss
+        def steps(it):  # the fine-tune's progress, every tenth of it
+            every = max(1, options.iterations // 10)
+            for i in it:
+                if i % every == 0:
+                    log(f"fine-tune step {i}/{options.iterations}")
+                yield i
+
+        loss = fit(model, imgs, viewmats, Ks, cfg, background=background, render=render, progress=steps).loss
         model.active_sh_degree = model.max_sh_degree
         train = {n: torch.as_tensor(a) for n, a in model.to_arrays().items()}
     # the remaining Gaussians in their order (the refitted ones updated), then the seeded ones

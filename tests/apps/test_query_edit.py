@@ -175,10 +175,35 @@ def test_edit_removes_the_lamp(cli):
     assert kept["latents"].shape[1] == 6
     import cv2
     v = int(s["ingest"].np("test")[0])
-    img = cv2.imread(str(tmp / "e" / f"view{v:03d}_edited.png"))[..., ::-1]
+    img = cv2.imread(str(tmp / "e" / f"view{v:03d}_removed.png"))[..., ::-1]
     gt = s["ingest"].np("labels")[v]
     assert img[gt == 1].mean() < 30  # lamp gone: black background there
     assert img[gt == 0][:, 0].mean() > 150  # the red sofa stays
+    # the page of pictures: its path printed, every test view's before / removed pictures listed and present
+    page = tmp / "e" / "index.html"
+    assert f"pictures: {page}" in res.output
+    text = page.read_text()
+    for t in s["ingest"].np("test").tolist():
+        for kind in ("scene", "removed"):
+            assert f'src="view{t:03d}_{kind}.png"' in text and (tmp / "e" / f"view{t:03d}_{kind}.png").is_file()
+    assert "<script" not in text and "http" not in text  # self-contained: nothing fetched from elsewhere
+
+
+def test_index_page_lists_views_and_the_psnr_table(tmp_path):
+    regions = {3: np.zeros((4, 5), bool), 7: np.zeros((4, 5), bool)}
+    for r in regions.values():
+        r[1:3, 1:3] = True
+    truth = {v: np.full((4, 5, 3), 100, np.uint8) for v in regions}
+    filled = {v: t.copy() for v, t in truth.items()}
+    filled[3][1, 1] = 110  # one wrong pixel inside the region of view 3: finite PSNR there, inf elsewhere
+    renders = {"scene": {v: np.zeros((4, 5, 3), np.uint8) for v in regions}, "filled": filled, "truth": truth}
+    scores = edit_app.view_scores(renders, regions)
+    assert scores[3]["filled"][0] == pytest.approx(-10 * np.log10(((10 / 255) ** 2) / 4))
+    assert scores[7]["filled"][0] == float("inf") and scores[3]["scene"][0] < 10
+    page = edit_app.write_index(tmp_path / "x", "remove 'sofa'", [3, 7], list(renders), ["a note <b>"], scores)
+    text = page.read_text()
+    assert text.count("<img ") == 6 and 'src="view007_truth.png"' in text and "a note &lt;b&gt;" in text
+    assert f"{scores[3]['filled'][0]:.2f}" in text and f"{scores[3]['scene'][1]:.2f}" in text
 
 
 def test_edit_recolors_the_sofa(cli):
@@ -309,7 +334,7 @@ def test_fill_inpaints_the_hole_and_freezes_the_rest(cli):
     plain = edit_app.edit_scene(scene, "lamp", "remove", EditOptions(max_fraction=0.9, fill=False))
     res = edit_app.edit_scene(scene, "lamp", "remove", EditOptions(max_fraction=0.9, iterations=30, max_new=300))
     assert res.counts["seeded"] > 50 and res.counts["hole_pixels"] > 0
-    n_rest = int((~res.selected).sum()) - res.counts["hidden_dropped"]
+    n_rest = int((~res.selected).sum()) - res.counts["hidden_dropped"] - res.counts["residue_dropped"]
     assert len(res.arrays["means"]) == n_rest + res.counts["seeded"]
     assert res.arrays["latents"].shape == (len(res.arrays["means"]), scene.latents.shape[1])
     # frozen Gaussians exactly as they were; seeded ones moved by the fine-tune

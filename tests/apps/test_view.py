@@ -87,7 +87,7 @@ def test_labels_view_export_and_edits_use_the_shared_code(viewer):
     assert len(read_ply(path)["means"]) == n_lamp > 0
     n = len(v.state.latents)
     v.fill_checkbox.value = False  # the fill's fine-tune is issue 16's test; here: the shared code path
-    v.edit_selection("remove")
+    v.edit_selection("remove").join(120)
     removed = int(v.last_edit.selected.sum())
     assert removed >= n_lamp  # edit_scene's complete selection holds at least the query's
     assert len(v.state.latents) == len(v.state.arrays["means"]) == n - removed
@@ -96,15 +96,48 @@ def test_labels_view_export_and_edits_use_the_shared_code(viewer):
     assert int(v.state.selected.sum()) < 0.1 * n_lamp  # the lamp is gone
     v.run_query("sofa")
     v.colour_picker.value = (0, 255, 0)
-    v.edit_selection("recolor")  # the lamp gone, the toy scene is all sofa: refused, as econsg edit does
+    v.edit_selection("recolor").join(60)  # the lamp gone, the toy scene is all sofa: refused, as econsg edit does
     assert v.edit_note.content.startswith("not edited:") and "more than 50%" in v.edit_note.content
     v.max_fraction = 1.0
     v.run_query("sofa")
-    v.edit_selection("recolor")
+    v.edit_selection("recolor").join(60)
     assert not v.edit_note.content.startswith("not edited"), v.edit_note.content
     from apps.view import dc_rgb
     sofa = dc_rgb(v.state.arrays["sh"])[(v.state.arrays["means"][:, 0] <= 0)]
     assert (sofa[:, 1] > 200).mean() > 0.9
+
+
+def test_an_edit_runs_off_the_gui_thread_and_the_viewer_keeps_answering(viewer, monkeypatch):
+    """While an edit is running (held here until released), a query is answered at once, the
+    note shows the edit's progress, and the edit buttons wait for it."""
+    import threading
+
+    import apps.edit
+    v, _, _ = viewer
+    release, started = threading.Event(), threading.Event()
+    real = apps.edit.edit_scene
+
+    def slow_edit(*args, log=lambda m: None, **kw):
+        log("selecting")
+        started.set()
+        assert release.wait(60)
+        return real(*args, log=log, **kw)
+
+    monkeypatch.setattr(apps.edit, "edit_scene", slow_edit)
+    v.run_query("lamp")
+    v.fill_checkbox.value = False
+    worker = v.edit_selection("remove")
+    assert started.wait(30) and worker.is_alive()
+    assert "remove 'lamp': selecting" in v.edit_note.content
+    assert v.remove_button.disabled and v.recolour_button.disabled
+    assert v.edit_selection("remove") is None  # one edit at a time
+    t0 = time.perf_counter()
+    assert v.run_query("sofa") is not None and time.perf_counter() - t0 < 10  # not blocked by the edit
+    assert v.remove_button.disabled  # the query does not re-enable an edit while one runs
+    release.set()
+    worker.join(120)
+    assert not worker.is_alive() and v.scene.edits[-1][:2] == ("remove", "lamp")
+    assert v.edit_note.content.startswith("remove 'lamp': ")
 
 
 def test_the_pane_renders_the_current_camera_with_our_rasteriser(viewer):
