@@ -87,6 +87,11 @@ class EditOptions:
     footprint_sources_off: bool = True
     """The per-view inpainting takes no colour from the object's footprint (False: from every known
     pixel of the surface, as before)."""
+    flat_seeds: bool = True
+    """Seed Gaussians as discs in their plane (scale along the normal `flat_ratio` of the others);
+    False: round, as before."""
+    flat_ratio: float = 0.1
+    """Thickness of a flat seed relative to its width."""
     residue: bool = True
     """The fill also drops what is left in the object's cells off every surface plane (a part of it
     its masks missed); needs `cluster`."""
@@ -391,7 +396,7 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                                   options.texture_cell * extent, options.inpaint_radius) for plane in planes]
     H, W = images.shape[1:3]
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * options.dilate_px + 1,) * 2)
-    targets, holes, new_pts, new_rgb = [], [], [], []
+    targets, holes, new_pts, new_rgb, new_plane = [], [], [], [], []
     per_view = max(1, options.max_new // max(len(cameras), 1))
     obj = torch.as_tensor(drop, dtype=torch.float32)[:, None]
     with torch.no_grad():
@@ -448,11 +453,13 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                     new_pts.append(_lift(cam, ys[pick].astype(np.float64), xs[pick].astype(np.float64),
                                          d_fill[ys[pick], xs[pick]].astype(np.float64)))
                     new_rgb.append(target[ys[pick], xs[pick]])
+                    new_plane.append(surface[ys[pick], xs[pick]])
             targets.append(target)
             holes.append(hole)
     counts["hole_pixels"] = int(sum(h.sum() for h in holes))
     new_pts_a = np.concatenate(new_pts) if new_pts else np.zeros((0, 3))
     new_rgb_a = np.concatenate(new_rgb) if new_rgb else np.zeros((0, 3), np.uint8)
+    new_plane_a = np.concatenate(new_plane) if new_plane else np.zeros(0, np.int64)
     n_new = len(new_pts_a)
     counts["seeded"] = n_new
     # the remaining Gaussians mostly inside the hole are refitted with the new ones
@@ -474,8 +481,15 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         new_sh[:, 0] = rgb_to_sh(torch.as_tensor(new_rgb_a, dtype=torch.float32) / 255.0)
         quats = torch.zeros(n_new, 4)
         quats[:, 0] = 1.0
+        log_scales = torch.log(torch.as_tensor(scales, dtype=torch.float32))[:, None].repeat(1, 3)
+        if options.flat_seeds:  # a seed on a plane is a disc in it (its local z along the normal), so it
+            for k, (n, _) in enumerate(planes):  # draws on the surface, not in front of the one beside it
+                on = torch.as_tensor(new_plane_a == k)
+                if on.any():
+                    quats[on] = torch.as_tensor(_quat_z_to(n), dtype=torch.float32)
+                    log_scales[on, 2] = log_scales[on, 2] + math.log(options.flat_ratio)
         grown = {"means": torch.as_tensor(new_pts_a, dtype=torch.float32),
-                 "log_scales": torch.log(torch.as_tensor(scales, dtype=torch.float32))[:, None].repeat(1, 3),
+                 "log_scales": log_scales,
                  "quats": quats, "opacity_logits": torch.full((n_new,), inverse_sigmoid(options.new_opacity)),
                  "sh": new_sh}
         train = {n: torch.cat([train[n], grown[n]]) for n in train}
@@ -521,6 +535,16 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
     log(f"filled: {counts['hole_pixels']} hole pixels on {len(planes)} planes, {n_new} Gaussians seeded, "
         f"{counts['refitted']} refitted, {options.iterations} steps")
     return FillResult({n: a.detach().numpy().astype(np.float32) for n, a in out.items()}, counts, loss)
+
+
+def _quat_z_to(n: np.ndarray) -> np.ndarray:  # [4] wxyz: the rotation taking the z axis to unit n
+    n = np.asarray(n, np.float64) / np.linalg.norm(n)
+    axis = np.cross([0.0, 0.0, 1.0], n)
+    s = np.linalg.norm(axis)
+    if s < 1e-9:
+        return np.array([1.0, 0.0, 0.0, 0.0])  # along z already (a disc is the same flipped)
+    angle = math.atan2(s, n[2])
+    return np.concatenate([[math.cos(angle / 2)], axis / s * math.sin(angle / 2)])
 
 
 def _lift(cam: Camera, ys: np.ndarray, xs: np.ndarray, z: np.ndarray) -> np.ndarray:  # [M, 3] world
