@@ -336,7 +336,8 @@ def write_index(folder: Path, title: str, views: list[int], kinds: list[str], li
         for v in views:
             if v not in scores:
                 continue
-            c = "".join(f"<td>{scores[v][k][0]:.2f}</td><td>{scores[v][k][1]:.2f}</td>" if k in scores[v]
+            f = lambda x: "&ndash;" if x != x else f"{x:.2f}"  # noqa: E731 - nan: the object is not in the view
+            c = "".join(f"<td>{f(scores[v][k][0])}</td><td>{f(scores[v][k][1])}</td>" if k in scores[v]
                         else "<td></td><td></td>" for k in skinds)
             srows.append(f"<tr><th>view {v}</th>{c}</tr>")
         table = ("<h2>PSNR against the truth (dB), inside the object's region and outside it</h2>"

@@ -12,6 +12,8 @@ inpaint, fine-tune). Edits are computed into a temporary cache, so every figure 
 - `edit_hole_psnr_gain_db`: mean of after minus today's removal. Target >= 6 dB.
 - `edit_outside_psnr_drop_db`: mean of (unedited scene's outside PSNR) minus (after's). Target <= 0.1 dB.
 - `edit_remove_s`: the slowest of the three removals with fine-tune, seconds. Target < 60 s.
+- `edit_remove_cpu_s`: the CPU time (all threads) of the slowest removal: on a shared host the
+  wall time measures the others' load as much as the edit.
 - `edit_hole_oracle_blur4_db`: mean revealed-region PSNR of the truth blurred by 4 px (a ceiling
   for smooth fills: no inpainting knows the hidden texture).
 Per object, the same figures with the object's name, and the pictures (scene | today's removal |
@@ -24,6 +26,7 @@ from __future__ import annotations
 import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 CONFIG = Path(os.environ.get("ECONSG_BENCH_EDIT_CONFIG", "configs/demo.yaml"))
@@ -73,19 +76,21 @@ def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=p
         for obj in objects:
             truth = truth_without(scene, obj, views)
             before = edit_scene(scene, obj, "remove", today, score=score)
+            cpu0 = time.process_time()
             after = edit_scene(scene, obj, "remove", EditOptions(), score=score)
+            cpu = time.process_time() - cpu0
             b = removal_scores(scene, before.arrays, obj, views, truth, unedited)
             oracle = oracle_smooth_psnr(scene, obj, views, truth)
             a = removal_scores(scene, after.arrays, obj, views, truth)
             row = {"before_hole_db": b["hole_psnr_db"], "after_hole_db": a["hole_psnr_db"],
                    "before_outside_db": b["outside_psnr_db"], "after_outside_db": a["outside_psnr_db"],
-                   "unedited_outside_db": b["unedited_outside_psnr_db"], "seconds": after.seconds,
+                   "unedited_outside_db": b["unedited_outside_psnr_db"], "seconds": after.seconds, "cpu_s": cpu,
                    "region_pixels": a["region_pixels"], "before_count": int(before.selected.sum()),
                    "counts": after.counts, "oracle_db": oracle}
             out[obj] = row
             log(f"  {obj}: hole {row['before_hole_db']:.2f} -> {row['after_hole_db']:.2f} dB, outside "
                 f"{row['unedited_outside_db']:.3f} (unedited) / {row['before_outside_db']:.3f} / "
-                f"{row['after_outside_db']:.3f} dB, {row['seconds']:.1f} s; truth blurred (4 px) {oracle:.2f} dB; "
+                f"{row['after_outside_db']:.3f} dB, {row['seconds']:.1f} s ({cpu:.1f} s CPU); truth blurred (4 px) {oracle:.2f} dB; "
                 f"{after.summary()}")
             if pictures:
                 bg = scene.ingest.attrs.get("background")
@@ -116,6 +121,7 @@ def run() -> list[tuple[str, float, str]]:
         ("edit_hole_psnr_gain_db", mean(lambda r: r["after_hole_db"] - r["before_hole_db"]), "dB"),
         ("edit_outside_psnr_drop_db", mean(lambda r: r["unedited_outside_db"] - r["after_outside_db"]), "dB"),
         ("edit_remove_s", max(r["seconds"] for r in rows.values()), "s"),
+        ("edit_remove_cpu_s", max(r["cpu_s"] for r in rows.values()), "s"),
         ("edit_hole_oracle_blur4_db", mean(lambda r: r["oracle_db"]), "dB"),
     ]
     for obj, r in rows.items():
