@@ -12,7 +12,8 @@ Only the largest 26-connected cluster of rules 1-2 is kept (strays elsewhere are
 Filling (`fill_removed`): the training views are rendered without the object; the pixels of the
 object's footprint that the remaining Gaussians do not cover (or cover only with Gaussians no
 training view ever saw, which are dropped, or with what is left in the object's cells off the
-surface planes and labelled the object or a surface: its residue, dropped too) are inpainted in
+surface planes and labelled the object or a surface: its residue, dropped too; or mostly with
+what else is left in the object's cells, pressed against a surface) are inpainted in
 2D (colour and depth, OpenCV's Telea, each surface from its own pixels outside the footprint; or,
 with `plane_texture`, from one texture per plane in the plane's coordinates); new Gaussians are
 seeded on the surface planes with the inpainted colour; then the new
@@ -92,6 +93,9 @@ class EditOptions:
     False: round, as before."""
     flat_ratio: float = 0.1
     """Thickness of a flat seed relative to its width."""
+    repaint_cells: bool = True
+    """Footprint pixels drawn mostly by the remaining Gaussians in the object's cells are inpainted
+    too (what is pressed against the wall there may be left of it); False: kept as rendered."""
     residue: bool = True
     """The fill also drops what is left in the object's cells off every surface plane (a part of it
     its masks missed); needs `cluster`."""
@@ -399,6 +403,7 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
     targets, holes, new_pts, new_rgb, new_plane = [], [], [], [], []
     per_view = max(1, options.max_new // max(len(cameras), 1))
     obj = torch.as_tensor(drop, dtype=torch.float32)[:, None]
+    in_cells_rest = torch.as_tensor(in_cells[keep], dtype=torch.float32)[:, None]
     with torch.no_grad():
         for cam, img in zip(cameras, images):
             footprint = render_channels(full, obj, cam, torch.zeros(1))[..., 0].numpy() > options.hole_alpha
@@ -409,6 +414,8 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
             alpha, depth = res.alpha.numpy(), res.depth.numpy()
             rgb8 = (res.image.clamp(0, 1).numpy() * 255.0 + 0.5).astype(np.uint8)
             hole = footprint & (alpha < options.cover_alpha)
+            if options.repaint_cells:  # drawn there mostly by what is left in the object's cells: repainted
+                hole = hole | (footprint & (render_channels(rest_geom, in_cells_rest, cam, torch.zeros(1))[..., 0].numpy() > 0.5))
             target = np.where(footprint[..., None], rgb8, img)
             if hole.any():
                 hole8 = hole.astype(np.uint8)
