@@ -18,7 +18,12 @@ inpaint, fine-tune). Edits are computed into a temporary cache, so every figure 
   for smooth fills: no inpainting knows the hidden texture).
 Per object, the same figures with the object's name, and the pictures (scene | today's removal |
 filled | truth per test view) and their page (index.html, with the per-view PSNR table) in
-outputs/demo/edits/remove_<object>-<hash>/ (`apps.edit.edit_folder`).
+outputs/<scene>/edits/remove_<object>-<hash>/ (`apps.edit.edit_folder`).
+
+Environment: `ECONSG_BENCH_EDIT_CONFIG` (default configs/demo.yaml) picks the scene (its outputs go
+under outputs/<its name>/); `ECONSG_BENCH_EDIT_OPTIONS="name=value,..."` overrides fields of the
+removal's `EditOptions` (e.g. `residue=false,flat_seeds=false`: how the defaults are measured both
+ways); an overridden run's pictures go to their own folder (the options are in its hash).
 """
 
 from __future__ import annotations
@@ -31,6 +36,34 @@ from pathlib import Path
 
 CONFIG = Path(os.environ.get("ECONSG_BENCH_EDIT_CONFIG", "configs/demo.yaml"))
 OBJECTS = ("sofa", "bed", "table")
+
+
+def option_overrides(text: str | None = None) -> dict:
+    """`ECONSG_BENCH_EDIT_OPTIONS` ("name=value,...") as EditOptions fields of their types; a clear
+    error for an unknown name or a value of the wrong type."""
+    import dataclasses
+
+    from semantic.edit import EditOptions
+
+    text = os.environ.get("ECONSG_BENCH_EDIT_OPTIONS", "") if text is None else text
+    fields = {f.name: f for f in dataclasses.fields(EditOptions)}
+    out: dict = {}
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        name, sep, value = item.partition("=")
+        name, value = name.strip(), value.strip()
+        if not sep or name not in fields:
+            raise ValueError(f"ECONSG_BENCH_EDIT_OPTIONS: expected name=value with an EditOptions field, got {item!r}")
+        kind = type(getattr(EditOptions(), name))
+        if kind is bool:
+            if value.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(f"ECONSG_BENCH_EDIT_OPTIONS: {name} expects true or false, got {value!r}")
+            out[name] = value.lower() in ("true", "1")
+        else:
+            try:
+                out[name] = kind(value)
+            except ValueError:
+                raise ValueError(f"ECONSG_BENCH_EDIT_OPTIONS: {name} expects a {kind.__name__}, got {value!r}") from None
+    return out
 
 
 def skip_reason(config: Path = CONFIG) -> str | None:
@@ -55,8 +88,10 @@ def oracle_smooth_psnr(scene, obj: str, views: list[int], truth: dict, sigma: fl
     return psnr(B, T, R)
 
 
-def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=print) -> dict[str, dict]:
-    """object -> figures (before / after / unedited, inside / outside, seconds, counts)."""
+def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=print,
+            overrides: dict | None = None) -> dict[str, dict]:
+    """object -> figures (before / after / unedited, inside / outside, seconds, counts); `overrides`:
+    EditOptions fields of the removal with fill (default: none, the defaults)."""
     import numpy as np
 
     from apps.edit import (edit_folder, edit_scene, removal_scores, render_scene_rgb, truth_without, view_scores,
@@ -70,6 +105,9 @@ def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=p
     views = scene.ingest.np("test").tolist()
     unedited = {**scene.arrays, "latents": scene.latents}
     today = EditOptions(footprint=False, cluster=False, fill=False)
+    overrides = dict(overrides or {})
+    if overrides:
+        log(f"  EditOptions overrides: {overrides}")
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         scene.session.store = Store(Path(tmp), scene.session.scene)  # this run's edits, not the cache's
@@ -77,7 +115,7 @@ def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=p
             truth = truth_without(scene, obj, views)
             before = edit_scene(scene, obj, "remove", today, score=score)
             cpu0 = time.process_time()
-            after = edit_scene(scene, obj, "remove", EditOptions(), score=score)
+            after = edit_scene(scene, obj, "remove", EditOptions(**overrides), score=score)
             cpu = time.process_time() - cpu0
             b = removal_scores(scene, before.arrays, obj, views, truth, unedited)
             oracle = oracle_smooth_psnr(scene, obj, views, truth)
@@ -94,7 +132,7 @@ def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=p
                 f"{after.summary()}")
             if pictures:
                 bg = scene.ingest.attrs.get("background")
-                folder = edit_folder(scene.session, "remove", obj)
+                folder = edit_folder(scene.session, "remove", obj, options=overrides or None)
                 renders = {"scene": render_scene_rgb(unedited, scene.ingest, views, bg),
                            "removed": render_scene_rgb(before.arrays, scene.ingest, views, bg),
                            "filled": render_scene_rgb(after.arrays, scene.ingest, views, bg), "truth": truth}
@@ -114,7 +152,8 @@ def run() -> list[tuple[str, float, str]]:
     if why:
         print(f"  bench.edit: skipped: {why}", file=sys.stderr)
         return []
-    rows = measure(log=lambda m: print(m, file=sys.stderr))
+    print(f"  bench.edit: {CONFIG}", file=sys.stderr)
+    rows = measure(log=lambda m: print(m, file=sys.stderr), overrides=option_overrides())
     mean = lambda f: sum(f(r) for r in rows.values()) / len(rows)  # noqa: E731
     figures = [
         ("edit_hole_psnr_db", mean(lambda r: r["after_hole_db"]), "dB"),

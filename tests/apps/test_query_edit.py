@@ -396,3 +396,15 @@ def test_edit_selecting_nothing_or_most_of_the_scene_is_a_clear_error(cli, args,
     if "selects" in text:
         assert res.exit_code == 1
         assert not (tmp / "bad" / "edited.ply").exists()
+
+
+def test_bench_edit_option_overrides_are_typed_and_bad_ones_are_clear_errors():
+    from bench.edit import option_overrides
+
+    assert option_overrides("") == {}
+    assert option_overrides("residue=false, flat_seeds=1,max_new=12,threshold=0.25") == {
+        "residue": False, "flat_seeds": True, "max_new": 12, "threshold": 0.25}
+    for bad, word in (("nope=1", "nope"), ("residue", "residue"), ("residue=maybe", "true or false"),
+                      ("max_new=lots", "int")):
+        with pytest.raises(ValueError, match=word):
+            option_overrides(bad)
