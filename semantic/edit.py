@@ -88,14 +88,15 @@ class EditOptions:
     footprint_sources_off: bool = True
     """The per-view inpainting takes no colour from the object's footprint (False: from every known
     pixel of the surface, as before)."""
-    flat_seeds: bool = False
+    flat_seeds: bool = True
     """Seed Gaussians as discs in their plane (scale along the normal `flat_ratio` of the others);
-    False: round, as before (chosen on configs/val.yaml: README "Object removal")."""
+    False: round, as before."""
     flat_ratio: float = 0.1
     """Thickness of a flat seed relative to its width."""
-    repaint_cells: bool = True
+    repaint_cells: bool = False
     """Footprint pixels drawn mostly by the remaining Gaussians in the object's cells are inpainted
-    too (what is pressed against the wall there may be left of it); False: kept as rendered."""
+    too (what is pressed against the wall there may be left of it); False: kept as rendered. The
+    four fill switches are chosen on configs/val.yaml (README "Object removal")."""
     residue: bool = True
     """The fill also drops what is left in the object's cells off every surface plane (a part of it
     its masks missed); needs `cluster`."""
