@@ -12,10 +12,18 @@ inpaint, fine-tune). Edits are computed into a temporary cache, so every figure 
 - `edit_hole_psnr_gain_db`: mean of after minus today's removal. Target >= 6 dB.
 - `edit_outside_psnr_drop_db`: mean of (unedited scene's outside PSNR) minus (after's). Target <= 0.1 dB.
 - `edit_remove_s`: the slowest of the three removals with fine-tune, seconds. Target < 60 s.
+- `edit_remove_cpu_s`: the CPU time (all threads) of the slowest removal: on a shared host the
+  wall time measures the others' load as much as the edit.
 - `edit_hole_oracle_blur4_db`: mean revealed-region PSNR of the truth blurred by 4 px (a ceiling
   for smooth fills: no inpainting knows the hidden texture).
 Per object, the same figures with the object's name, and the pictures (scene | today's removal |
-filled | truth per test view) in outputs/demo/edits/remove_<object>-<hash>/ (`apps.edit.edit_folder`).
+filled | truth per test view) and their page (index.html, with the per-view PSNR table) in
+outputs/<scene>/edits/remove_<object>-<hash>/ (`apps.edit.edit_folder`).
+
+Environment: `ECONSG_BENCH_EDIT_CONFIG` (default configs/demo.yaml) picks the scene (its outputs go
+under outputs/<its name>/); `ECONSG_BENCH_EDIT_OPTIONS="name=value,..."` overrides fields of the
+removal's `EditOptions` (e.g. `residue=false,flat_seeds=false`: how the defaults are measured both
+ways); an overridden run's pictures go to their own folder (the options are in its hash).
 """
 
 from __future__ import annotations
@@ -23,10 +31,39 @@ from __future__ import annotations
 import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 CONFIG = Path(os.environ.get("ECONSG_BENCH_EDIT_CONFIG", "configs/demo.yaml"))
 OBJECTS = ("sofa", "bed", "table")
+
+
+def option_overrides(text: str | None = None) -> dict:
+    """`ECONSG_BENCH_EDIT_OPTIONS` ("name=value,...") as EditOptions fields of their types; a clear
+    error for an unknown name or a value of the wrong type."""
+    import dataclasses
+
+    from semantic.edit import EditOptions
+
+    text = os.environ.get("ECONSG_BENCH_EDIT_OPTIONS", "") if text is None else text
+    fields = {f.name: f for f in dataclasses.fields(EditOptions)}
+    out: dict = {}
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        name, sep, value = item.partition("=")
+        name, value = name.strip(), value.strip()
+        if not sep or name not in fields:
+            raise ValueError(f"ECONSG_BENCH_EDIT_OPTIONS: expected name=value with an EditOptions field, got {item!r}")
+        kind = type(getattr(EditOptions(), name))
+        if kind is bool:
+            if value.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(f"ECONSG_BENCH_EDIT_OPTIONS: {name} expects true or false, got {value!r}")
+            out[name] = value.lower() in ("true", "1")
+        else:
+            try:
+                out[name] = kind(value)
+            except ValueError:
+                raise ValueError(f"ECONSG_BENCH_EDIT_OPTIONS: {name} expects a {kind.__name__}, got {value!r}") from None
+    return out
 
 
 def skip_reason(config: Path = CONFIG) -> str | None:
@@ -51,9 +88,14 @@ def oracle_smooth_psnr(scene, obj: str, views: list[int], truth: dict, sigma: fl
     return psnr(B, T, R)
 
 
-def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=print) -> dict[str, dict]:
-    """object -> figures (before / after / unedited, inside / outside, seconds, counts)."""
-    from apps.edit import edit_folder, edit_scene, removal_scores, render_scene_rgb, truth_without, write_pictures
+def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=print,
+            overrides: dict | None = None) -> dict[str, dict]:
+    """object -> figures (before / after / unedited, inside / outside, seconds, counts); `overrides`:
+    EditOptions fields of the removal with fill (default: none, the defaults)."""
+    import numpy as np
+
+    from apps.edit import (edit_folder, edit_scene, removal_scores, render_scene_rgb, truth_without, view_scores,
+                           write_index, write_pictures)
     from apps.query import load_scene
     from pipeline.store import Store
     from semantic.edit import EditOptions
@@ -63,32 +105,45 @@ def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=p
     views = scene.ingest.np("test").tolist()
     unedited = {**scene.arrays, "latents": scene.latents}
     today = EditOptions(footprint=False, cluster=False, fill=False)
+    overrides = dict(overrides or {})
+    if overrides:
+        log(f"  EditOptions overrides: {overrides}")
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         scene.session.store = Store(Path(tmp), scene.session.scene)  # this run's edits, not the cache's
         for obj in objects:
             truth = truth_without(scene, obj, views)
             before = edit_scene(scene, obj, "remove", today, score=score)
-            after = edit_scene(scene, obj, "remove", EditOptions(), score=score)
+            cpu0 = time.process_time()
+            after = edit_scene(scene, obj, "remove", EditOptions(**overrides), score=score)
+            cpu = time.process_time() - cpu0
             b = removal_scores(scene, before.arrays, obj, views, truth, unedited)
             oracle = oracle_smooth_psnr(scene, obj, views, truth)
             a = removal_scores(scene, after.arrays, obj, views, truth)
             row = {"before_hole_db": b["hole_psnr_db"], "after_hole_db": a["hole_psnr_db"],
                    "before_outside_db": b["outside_psnr_db"], "after_outside_db": a["outside_psnr_db"],
-                   "unedited_outside_db": b["unedited_outside_psnr_db"], "seconds": after.seconds,
+                   "unedited_outside_db": b["unedited_outside_psnr_db"], "seconds": after.seconds, "cpu_s": cpu,
                    "region_pixels": a["region_pixels"], "before_count": int(before.selected.sum()),
                    "counts": after.counts, "oracle_db": oracle}
             out[obj] = row
             log(f"  {obj}: hole {row['before_hole_db']:.2f} -> {row['after_hole_db']:.2f} dB, outside "
                 f"{row['unedited_outside_db']:.3f} (unedited) / {row['before_outside_db']:.3f} / "
-                f"{row['after_outside_db']:.3f} dB, {row['seconds']:.1f} s; truth blurred (4 px) {oracle:.2f} dB; "
+                f"{row['after_outside_db']:.3f} dB, {row['seconds']:.1f} s ({cpu:.1f} s CPU); truth blurred (4 px) {oracle:.2f} dB; "
                 f"{after.summary()}")
             if pictures:
                 bg = scene.ingest.attrs.get("background")
-                write_pictures(edit_folder(scene.session, "remove", obj), views, {
-                    "scene": render_scene_rgb(unedited, scene.ingest, views, bg),
-                    "removed": render_scene_rgb(before.arrays, scene.ingest, views, bg),
-                    "filled": render_scene_rgb(after.arrays, scene.ingest, views, bg), "truth": truth})
+                folder = edit_folder(scene.session, "remove", obj, options=overrides or None)
+                renders = {"scene": render_scene_rgb(unedited, scene.ingest, views, bg),
+                           "removed": render_scene_rgb(before.arrays, scene.ingest, views, bg),
+                           "filled": render_scene_rgb(after.arrays, scene.ingest, views, bg), "truth": truth}
+                write_pictures(folder, views, renders)
+                cls = [str(c) for c in scene.ingest.strings("class_names")].index(obj)
+                regions = {v: np.asarray(scene.ingest["labels"][v]) == cls for v in views}
+                page = write_index(folder, f"remove {obj!r} (python -m bench edit)", views, list(renders),
+                                   [after.summary(), "removed: today's removal (the Gaussians whose own latent is "
+                                    "relevant, dropped); filled: edit_scene's default removal"],
+                                   view_scores(renders, regions))
+                log(f"  pictures: {page}")
     return out
 
 
@@ -97,13 +152,15 @@ def run() -> list[tuple[str, float, str]]:
     if why:
         print(f"  bench.edit: skipped: {why}", file=sys.stderr)
         return []
-    rows = measure(log=lambda m: print(m, file=sys.stderr))
+    print(f"  bench.edit: {CONFIG}", file=sys.stderr)
+    rows = measure(log=lambda m: print(m, file=sys.stderr), overrides=option_overrides())
     mean = lambda f: sum(f(r) for r in rows.values()) / len(rows)  # noqa: E731
     figures = [
         ("edit_hole_psnr_db", mean(lambda r: r["after_hole_db"]), "dB"),
         ("edit_hole_psnr_gain_db", mean(lambda r: r["after_hole_db"] - r["before_hole_db"]), "dB"),
         ("edit_outside_psnr_drop_db", mean(lambda r: r["unedited_outside_db"] - r["after_outside_db"]), "dB"),
         ("edit_remove_s", max(r["seconds"] for r in rows.values()), "s"),
+        ("edit_remove_cpu_s", max(r["cpu_s"] for r in rows.values()), "s"),
         ("edit_hole_oracle_blur4_db", mean(lambda r: r["oracle_db"]), "dB"),
     ]
     for obj, r in rows.items():
