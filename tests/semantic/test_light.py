@@ -56,12 +56,11 @@ class TableEncoder:
         return np.stack([self.table[t] for t in texts])
 
 
-@pytest.mark.usefixtures("one_thread")
-@pytest.mark.parametrize("text", ["couch", "lamp"])
-def test_light_querier_answers_as_the_torch_querier(scene, monkeypatch, tmp_path, text):  # noqa: F811
+
+def toy_session(scene, monkeypatch, tmp_path):
+    """The toy scene behind a session-like class (reference renderer, the table text encoder)."""
     s, table = scene
     monkeypatch.setattr(rendering, "RENDER_BACKEND", "reference")
-    monkeypatch.setattr(query, "encode_texts", lambda texts, name="minilm", checkpoint="": np.stack([table[t] for t in texts]))
     import backends.minilm_numpy as mn
     monkeypatch.setattr(mn, "load_numpy_minilm", lambda: TableEncoder(table))
 
@@ -71,6 +70,15 @@ def test_light_querier_answers_as_the_torch_querier(scene, monkeypatch, tmp_path
 
         def open_latest(self, stage):
             return s[stage]
+    return Session
+
+
+@pytest.mark.usefixtures("one_thread")
+@pytest.mark.parametrize("text", ["couch", "lamp"])
+def test_light_querier_answers_as_the_torch_querier(scene, monkeypatch, tmp_path, text):  # noqa: F811
+    s, table = scene
+    monkeypatch.setattr(query, "encode_texts", lambda texts, name="minilm", checkpoint="": np.stack([table[t] for t in texts]))
+    Session = toy_session(scene, monkeypatch, tmp_path)
     monkeypatch.setattr("pipeline.api.session", lambda config, overrides=(): Session())
     loaded = query_app.load_scene("demo.yaml", [])
     views = s["ingest"].np("test").tolist()
@@ -96,17 +104,8 @@ def test_one_shot_cli_query_takes_the_light_path_and_writes_its_pngs(scene, monk
     from typer.testing import CliRunner
 
     s, table = scene
-    monkeypatch.setattr(rendering, "RENDER_BACKEND", "reference")
     monkeypatch.delenv("ECONSG_QUERY_TORCH", raising=False)
-    import backends.minilm_numpy as mn
-    monkeypatch.setattr(mn, "load_numpy_minilm", lambda: TableEncoder(table))
-
-    class Session:
-        outputs_dir = tmp_path
-        params = {}
-
-        def open_latest(self, stage):
-            return s[stage]
+    Session = toy_session(scene, monkeypatch, tmp_path)
     from stages.render import scene_arrays
     views = s["ingest"].np("test").tolist()
     opened = []
