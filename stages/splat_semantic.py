@@ -44,9 +44,12 @@ class Params:
     latent_mode: str = "autoencoder"
     """"autoencoder": the d-dim field of econSG; "full": the field at the VLM's D, no autoencoder
     (Feature-3DGS-like baseline)."""
-    refine_geometry: bool = True
-    """Also optimise geometry and SH with L_color (L1), the paper's joint loss; off: geometry of
-    `splat_rgb` frozen."""
+    refine_geometry: bool = False
+    """Also optimise geometry and SH with L_color (L1), the paper's joint loss; off (the default, a
+    departure): geometry of `splat_rgb` frozen. The joint refinement after the RGB fit lowered the
+    novel-view PSNR of the demo-sized validation room (configs/val.yaml) by several dB for no
+    mIoU gain beyond the validation intervals; both settings measured: README, "Where this departs
+    from the paper"."""
     consensus_labels: bool = False
     """CE against multi-view consistent labels: the CRR labels Y of all train views are voted onto
     the Gaussians (by blending weight) and the per-Gaussian majority, rendered back, replaces each
