@@ -88,7 +88,7 @@ class EditOptions:
     footprint_sources_off: bool = True
     """The per-view inpainting takes no colour from the object's footprint (False: from every known
     pixel of the surface, as before)."""
-    flat_seeds: bool = True
+    flat_seeds: bool = False
     """Seed Gaussians as discs in their plane (scale along the normal `flat_ratio` of the others);
     False: round, as before."""
     flat_ratio: float = 0.1
