@@ -21,7 +21,6 @@ from typing import Any, Iterator
 import numpy as np
 
 from . import atomic, integrity
-from .atomic import write_atomic
 from .stage import GROUND_TRUTH_ATTR, Array, ArtifactView, Outputs, Stream
 
 LATEST = "latest"
@@ -111,7 +110,7 @@ class Store:
         d = self.stage_dir(stage)
         d.mkdir(parents=True, exist_ok=True)
         p = d / (LATEST + (f".{variant}" if variant else ""))
-        write_atomic(p, key + "\n")
+        atomic.write_atomic(p, key + "\n")
 
     def pointers(self) -> dict[str, set[str]]:
         """Every key any pointer names, per stage."""
