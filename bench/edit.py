@@ -16,6 +16,10 @@ inpaint, fine-tune). Edits are computed into a temporary cache, so every figure 
   wall time measures the others' load as much as the edit.
 - `edit_hole_oracle_blur4_db`: mean revealed-region PSNR of the truth blurred by 4 px (a ceiling
   for smooth fills: no inpainting knows the hidden texture).
+- `edit_<object>_hole_vs_shadowed_truth_db`: the fill against the room rendered without the object
+  but with its shadow kept (`truth_with_shadow`): above the hole figure where the fill carries the
+  object's shadow; `edit_<object>_shadowed_truth_db`: that shadowed truth against the truth (what a
+  fill that copied every surface exactly, its shadow included, would score).
 Per object, the same figures with the object's name, and the pictures (scene | today's removal |
 filled | truth per test view) and their page (index.html, with the per-view PSNR table) in
 outputs/<scene>/edits/remove_<object>-<hash>/ (`apps.edit.edit_folder`).
@@ -88,6 +92,33 @@ def oracle_smooth_psnr(scene, obj: str, views: list[int], truth: dict, sigma: fl
     return psnr(B, T, R)
 
 
+def truth_with_shadow(scene, obj: str, views: list[int]) -> dict:
+    """The room rendered without `obj` but with its shadow kept (the object invisible, still blocking
+    the light): every training view shows that shadow, the truth without the object does not. Its
+    PSNR against the truth in the revealed region is how much the shadow alone costs a fill that
+    copied the seen surfaces exactly (an oracle of the bench: the reader is not changed, so no
+    stage's key moves)."""
+    from unittest import mock
+
+    import readers.synthetic as synthetic
+    from apps.edit import truth_without
+
+    full = synthetic._scene(synthetic.build_room(scene.session.params["ingest"].synthetic.seed,
+                                                 scene.session.params["ingest"].synthetic.ceiling,
+                                                 scene.session.params["ingest"].synthetic.layout))
+    shade = synthetic._shade
+
+    class Occluder:  # the camera rays hit the room without the object; the shadow rays the full room
+        def __init__(self, visible):
+            self.visible = visible
+
+        def __getattr__(self, name):
+            return full.test_occlusions if name == "test_occlusions" else getattr(self.visible, name)
+
+    with mock.patch.object(synthetic, "_shade", lambda sc, parts, hit: shade(Occluder(sc), parts, hit)):
+        return truth_without(scene, obj, views)
+
+
 def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=print,
             overrides: dict | None = None) -> dict[str, dict]:
     """object -> figures (before / after / unedited, inside / outside, seconds, counts); `overrides`:
@@ -120,15 +151,24 @@ def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=p
             b = removal_scores(scene, before.arrays, obj, views, truth, unedited)
             oracle = oracle_smooth_psnr(scene, obj, views, truth)
             a = removal_scores(scene, after.arrays, obj, views, truth)
+            shadowed = truth_with_shadow(scene, obj, views)
+            a_sh = removal_scores(scene, after.arrays, obj, views, shadowed)
+            cls_ = [str(c) for c in scene.ingest.strings("class_names")].index(obj)
+            from semantic.edit import psnr as _psnr
+
+            region = np.stack([np.asarray(scene.ingest["labels"][v]) == cls_ for v in views])
+            shadow_cost = _psnr(np.stack([shadowed[v] for v in views]), np.stack([truth[v] for v in views]), region)
             row = {"before_hole_db": b["hole_psnr_db"], "after_hole_db": a["hole_psnr_db"],
                    "before_outside_db": b["outside_psnr_db"], "after_outside_db": a["outside_psnr_db"],
                    "unedited_outside_db": b["unedited_outside_psnr_db"], "seconds": after.seconds, "cpu_s": cpu,
                    "region_pixels": a["region_pixels"], "before_count": int(before.selected.sum()),
-                   "counts": after.counts, "oracle_db": oracle}
+                   "counts": after.counts, "oracle_db": oracle, "after_vs_shadowed_db": a_sh["hole_psnr_db"],
+                   "shadowed_truth_db": shadow_cost}
             out[obj] = row
             log(f"  {obj}: hole {row['before_hole_db']:.2f} -> {row['after_hole_db']:.2f} dB, outside "
                 f"{row['unedited_outside_db']:.3f} (unedited) / {row['before_outside_db']:.3f} / "
-                f"{row['after_outside_db']:.3f} dB, {row['seconds']:.1f} s ({cpu:.1f} s CPU); truth blurred (4 px) {oracle:.2f} dB; "
+                f"{row['after_outside_db']:.3f} dB, {row['seconds']:.1f} s ({cpu:.1f} s CPU); truth blurred (4 px) {oracle:.2f} dB; against the truth with the object's shadow "
+                f"kept {row['after_vs_shadowed_db']:.2f} dB (that truth itself {shadow_cost:.2f} dB); "
                 f"{after.summary()}")
             if pictures:
                 bg = scene.ingest.attrs.get("background")
@@ -166,7 +206,9 @@ def run() -> list[tuple[str, float, str]]:
     for obj, r in rows.items():
         figures += [(f"edit_{obj}_hole_before_db", r["before_hole_db"], "dB"),
                     (f"edit_{obj}_hole_after_db", r["after_hole_db"], "dB"),
-                    (f"edit_{obj}_outside_drop_db", r["unedited_outside_db"] - r["after_outside_db"], "dB")]
+                    (f"edit_{obj}_outside_drop_db", r["unedited_outside_db"] - r["after_outside_db"], "dB"),
+                    (f"edit_{obj}_hole_vs_shadowed_truth_db", r["after_vs_shadowed_db"], "dB"),
+                    (f"edit_{obj}_shadowed_truth_db", r["shadowed_truth_db"], "dB")]
     return figures
 
 

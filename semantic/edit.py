@@ -85,6 +85,32 @@ class EditOptions:
     each view in 2D (Telea, per surface)."""
     texture_cell: float = 0.004
     """Texel of the plane textures, as a fraction of the scene's extent."""
+    keep_others: bool = False
+    """A footprint pixel drawn off the surface planes mostly (blending weight > 0.5) by kept
+    Gaussians that the field labels another object (neither the text's class nor a surface's) is
+    kept as rendered: something else stood there (a chair under the table); False: every
+    off-surface footprint pixel is inpainted as the surface behind it."""
+    deshadow: bool = False
+    """Lift the object's shadow off the surfaces it stood on and against: on each plane, the region
+    the object covers along the plane's normal (its shadow under a light in front of the plane, an
+    assumption: no light is known) is brightened by the ratio of the plane's median brightness
+    around it to inside it (measured on the seen Gaussians on the plane), in the kept Gaussians'
+    colour and in the training views the fill is fitted to; only where the inside is darker."""
+    deshadow_margin: float = 0.03
+    """The shadow region is the object's cover grown by this fraction of the scene's extent."""
+    plane_offsets: bool = False
+    """Colour a hole pixel on a surface plane from that plane's texture assembled from the training
+    views (each seen pixel back-projected into the plane's 2D coordinates), its unseen texels filled
+    by copying along the texture's dominant offsets (the peaks of its masked autocorrelation: a
+    wallpaper's period, a plank's direction), the same colour in every view; False: the per-view
+    inpainting alone."""
+    offset_detail: float = 0.0
+    """> 0: only the texture's detail finer than this many texels (its difference from a blur of
+    this sigma) is copied along the offsets and added to the per-view inpainting (which keeps the
+    shading across the hole); 0: the copies replace the per-view colour."""
+    offset_count: int = 8
+    """How many dominant offsets a plane texture is filled along (their copies averaged); 0: only
+    the texels some training view saw recolour the hole."""
     footprint_sources_off: bool = True
     """The per-view inpainting takes no colour from the object's footprint (False: from every known
     pixel of the surface, as before)."""
@@ -315,6 +341,86 @@ def plane_texture(cv2, plane, planes, means: np.ndarray, rgb: np.ndarray, opac: 
     return PlaneTexture(origin, axes, cell, img8)
 
 
+def _correlate(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """c[o] = sum_p a[p] b[p + o] for every offset o of two [h, w] arrays, zero outside; centred:
+    offset (dy, dx) at index (h - 1 + dy, w - 1 + dx)."""
+    h, w = a.shape
+    fa = np.fft.rfft2(a, (2 * h, 2 * w))
+    fb = np.fft.rfft2(b, (2 * h, 2 * w))
+    c = np.fft.irfft2(np.conj(fa) * fb, (2 * h, 2 * w))
+    return np.roll(c, (h - 1, w - 1), (0, 1))[:2 * h - 1, :2 * w - 1]
+
+
+def dominant_offsets(image: np.ndarray, known: np.ndarray, count: int = 8, min_shift: int = 3,
+                     min_overlap: float = 0.25) -> list[tuple[int, int, float]]:
+    """The `count` offsets (dy, dx, score) along which `image` [h, w, C] best repeats itself over
+    its `known` [h, w] texels: local maxima of the masked normalised autocorrelation of its
+    luminance (He & Sun's statistics of patch offsets, at the texel level), at least `min_shift`
+    texels from zero and with at least `min_overlap` of the known texels overlapping."""
+    from scipy import ndimage
+
+    m = known.astype(np.float64)
+    if m.sum() < 16:
+        return []
+    lum = np.asarray(image, np.float64).mean(-1)
+    x = (lum - lum[known].mean()) * m
+    num = _correlate(x, x)
+    e1, e2 = _correlate(x * x, m), _correlate(m, x * x)
+    overlap = _correlate(m, m)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ncc = np.where((overlap > min_overlap * m.sum()) & (e1 > 0) & (e2 > 0), num / np.sqrt(e1 * e2), -1.0)
+    h, w = known.shape
+    dy, dx = np.mgrid[-(h - 1):h, -(w - 1):w]
+    # true local maxima only (not the slope of the central lobe cut off at min_shift)
+    peak = (ncc == ndimage.maximum_filter(ncc, size=5)) & (ncc > 0.1)
+    peak &= np.maximum(np.abs(dy), np.abs(dx)) >= min_shift
+    order = np.argsort(-ncc[peak])[:count]
+    return [(int(a), int(b), float(c)) for a, b, c in zip(dy[peak][order], dx[peak][order], ncc[peak][order])]
+
+
+def offset_fill(image: np.ndarray, known: np.ndarray, need: np.ndarray, offsets, passes: int = 64) -> tuple[np.ndarray, np.ndarray]:
+    """Fill the `need` texels of `image` [h, w, C] (float) that are not `known` by the weighted mean
+    of the texels one dominant offset away (weight: the offset's score squared), pass after pass so
+    that a texel far inside takes what its neighbours were given. Returns (image, filled [h, w] bool)."""
+    out = np.asarray(image, np.float64).copy()
+    avail = known.copy()
+    todo = need & ~known
+    h, w = known.shape
+    for _ in range(passes):
+        if not todo.any():
+            break
+        acc = np.zeros_like(out)
+        wsum = np.zeros((h, w))
+        for dy, dx, score in offsets:
+            # the texel p takes the texel p + (dy, dx)
+            ys, yd = (slice(dy, h), slice(0, h - dy)) if dy >= 0 else (slice(0, h + dy), slice(-dy, h))
+            xs, xd = (slice(dx, w), slice(0, w - dx)) if dx >= 0 else (slice(0, w + dx), slice(-dx, w))
+            src = avail[ys, xs] & todo[yd, xd]
+            wt = score * score * src
+            acc[yd, xd] += wt[..., None] * out[ys, xs]
+            wsum[yd, xd] += wt
+        got = todo & (wsum > 0)
+        if not got.any():
+            break
+        out[got] = acc[got] / wsum[got][:, None]
+        avail |= got
+        todo &= ~got
+    return out, avail
+
+
+def _plane_frame(n: np.ndarray, off: float, lo: np.ndarray, hi: np.ndarray, cell: float):
+    """(origin [3], axes [2, 3], (h, w)) of a texel grid on the plane n.x + off = 0 over the box lo..hi."""
+    a = np.eye(3)[int(np.argmin(np.abs(n)))]
+    e1 = np.cross(n, a)
+    e1 /= np.linalg.norm(e1)
+    axes = np.stack([e1, np.cross(n, e1)])
+    corners = np.array([[x, y, zz] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for zz in (lo[2], hi[2])])
+    uv_c = corners @ axes.T
+    origin = -off * n + axes.T @ uv_c.min(0)
+    size = np.ceil((uv_c.max(0) - uv_c.min(0)) / cell).astype(np.int64) + 1
+    return origin, axes, (int(min(size[1], 1024)), int(min(size[0], 1024)))
+
+
 def _inpaint_by_surface(cv2, target: np.ndarray, hole: np.ndarray, surface: np.ndarray,  # [H, W] i64, -1 none
                         known_surface: np.ndarray, radius: float, footprint: np.ndarray | None = None) -> np.ndarray:
     """Inpaint the hole of each surface from the known pixels of the same surface only (the floor
@@ -331,6 +437,166 @@ def _inpaint_by_surface(cv2, target: np.ndarray, hole: np.ndarray, surface: np.n
         filled = cv2.inpaint(np.ascontiguousarray(target), (~known).astype(np.uint8), radius, cv2.INPAINT_TELEA)
         out[mine] = filled[mine]
     return out
+
+
+def _plane_pixels(depths: np.ndarray, depth: np.ndarray, alpha: np.ndarray, tol: float, min_alpha: float,
+                  allowed: np.ndarray) -> np.ndarray:  # [H, W] i64: the plane each pixel lies on, -1 none
+    """The plane (of `depths` [P, H, W], each plane's depth along the pixel's ray) that each
+    `allowed` pixel's rendered surface lies on: the rendered depth (`depth`, blended: divided by
+    `alpha` to be a distance) within `tol` of it, relative, where `alpha` >= `min_alpha`."""
+    z = depth / np.maximum(alpha, 1e-6)
+    rel = np.abs(depths - z[None]) / np.maximum(z[None], 1e-3)
+    return np.where((rel.min(0) < tol) & (alpha >= min_alpha) & allowed, rel.argmin(0), -1)
+
+
+@dataclass
+class ShadowZone:
+    """Where on a plane the removed object's shadow lies (assumed: what it covers along the
+    plane's normal, grown) and how much to brighten it."""
+
+    plane: int
+    origin: np.ndarray
+    axes: np.ndarray
+    cell: float
+    zone: np.ndarray  # [h, w] bool texels
+    gain: float
+
+    def inside(self, pts: np.ndarray) -> np.ndarray:  # [M, 3] points on the plane -> [M] bool
+        uv = (pts - self.origin) @ self.axes.T / self.cell
+        i, j = np.round(uv[:, 1]).astype(np.int64), np.round(uv[:, 0]).astype(np.int64)
+        h, w = self.zone.shape
+        ok = (i >= 0) & (i < h) & (j >= 0) & (j < w)
+        out = np.zeros(len(pts), bool)
+        out[ok] = self.zone[i[ok], j[ok]]
+        return out
+
+
+def shadow_zones(cv2, planes, means: np.ndarray, obj: np.ndarray, kept_on: list[np.ndarray], lum: np.ndarray,
+                 lo: np.ndarray, hi: np.ndarray, cell: float, margin_cells: int) -> list[ShadowZone]:
+    """Per plane, the object's shadow region (the `obj` Gaussians' centres projected along the
+    plane's normal, grown by `margin_cells`) and its gain: the median `lum` of the kept Gaussians
+    on the plane (`kept_on[k]` [N] bool) in a ring around it over the median inside; planes whose
+    region is not darker than its ring (gain < 1.05) or has too few Gaussians to tell are left out."""
+    zones = []
+    for k, (n, off) in enumerate(planes):
+        origin, axes, (h, w) = _plane_frame(n, off, lo, hi, cell)
+        pts = means[obj]
+        pts = pts - (pts @ n + off)[:, None] * n[None]
+        uv = (pts - origin) @ axes.T / cell
+        i, j = np.round(uv[:, 1]).astype(np.int64), np.round(uv[:, 0]).astype(np.int64)
+        ok = (i >= 0) & (i < h) & (j >= 0) & (j < w)
+        cover = np.zeros((h, w), np.uint8)
+        cover[i[ok], j[ok]] = 1
+        cover = cv2.morphologyEx(cover, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+        grow = lambda m, r: cv2.dilate(m, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2))  # noqa: E731
+        zone = grow(cover, margin_cells) > 0
+        ring = (grow(cover, 4 * margin_cells + 2) > 0) & ~(grow(cover, 2 * margin_cells + 1) > 0)
+        sz = ShadowZone(k, origin, axes, cell, zone, 1.0)
+        on = kept_on[k]
+        pin = sz.inside(means[on])
+        sz.zone = ring
+        pring = sz.inside(means[on])
+        sz.zone = zone
+        if pin.sum() < 10 or pring.sum() < 10:
+            continue
+        gain = float(np.median(lum[on][pring]) / max(np.median(lum[on][pin]), 1e-6))
+        if gain >= 1.05:
+            sz.gain = min(gain, 3.0)
+            zones.append(sz)
+    return zones
+
+
+def _deshadow_view(cam: Camera, img: np.ndarray, depth: np.ndarray, alpha: np.ndarray, planes,
+                   zones: list[ShadowZone]) -> np.ndarray:
+    """`img` with its pixels on a plane inside that plane's shadow zone brightened by its gain."""
+    unbounded = plane_depths(cam, planes, np.full(3, -np.inf), np.full(3, np.inf))
+    on = _plane_pixels(unbounded, depth, alpha, 0.04, 0.5, np.ones(depth.shape, bool))
+    out = img.astype(np.float64)
+    o, d = _rays(cam)
+    for z in zones:
+        mine = on == z.plane
+        if not mine.any():
+            continue
+        pts = o + unbounded[z.plane][mine][:, None] * d[mine]
+        hit = z.inside(pts)
+        ys, xs = np.nonzero(mine)
+        out[ys[hit], xs[hit]] *= z.gain
+    return (np.clip(out, 0, 255) + 0.5).astype(np.uint8)
+
+
+def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_views, lo, hi,
+                                  options: EditOptions) -> int:
+    """Recolour, in place, the hole pixels of `targets` on each surface plane from one texture of
+    that plane: the training views' seen pixels of the plane (outside the object's footprint)
+    back-projected into its 2D coordinates and averaged, the texels no view saw filled along the
+    texture's dominant offsets (`dominant_offsets`, `offset_fill`); a pixel whose texel neither a
+    view saw nor an offset reached keeps its per-view inpainting.
+    Returns how many texels were filled by offsets."""
+    fx = float(np.median([float(c.K[0, 0]) for c in cameras]))
+    filled_by_offsets = 0
+    for k, (n, off) in enumerate(planes):
+        zs = np.concatenate([pv["z"][pv["hole"] & (pv["surface"] == k)] for pv in plane_views])
+        if len(zs) == 0:
+            continue
+        cell = 0.75 * float(np.median(zs)) / fx  # under a training pixel where the hole is
+        origin, axes, (h, w) = _plane_frame(n, off, lo, hi, cell)
+        acc, wsum, need = np.zeros((h * w, 3)), np.zeros(h * w), np.zeros(h * w, bool)
+
+        def texels(cam, mask, depth):
+            o, d = _rays(cam)
+            uv = (o + depth[mask][:, None] * d[mask] - origin) @ axes.T / cell
+            i, j = np.round(uv[:, 1]).astype(np.int64), np.round(uv[:, 0]).astype(np.int64)
+            ok = (i >= 0) & (i < h) & (j >= 0) & (j < w)
+            return i * w + j, ok, uv
+
+        for pv in plane_views:
+            cam = cameras[pv["view"]]
+            seen = pv["known"] == k
+            if seen.any():
+                flat, ok, _ = texels(cam, seen, pv["unbounded"][k])
+                np.add.at(acc, flat[ok], targets[pv["view"]][seen][ok].astype(np.float64))
+                np.add.at(wsum, flat[ok], 1.0)
+            mine = pv["hole"] & (pv["surface"] == k)
+            if mine.any():
+                flat, ok, _ = texels(cam, mine, pv["z"])
+                need[flat[ok]] = True
+        need = cv2.dilate(need.reshape(h, w).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        if not (wsum > 0).any() or not need.any():
+            continue
+        # normalised convolution over a texel: the samples of the views are points, a texel none
+        # hit between hit ones is seen all the same
+        acc = cv2.GaussianBlur(acc.reshape(h, w, 3), (0, 0), 0.8)
+        wsum = cv2.GaussianBlur(wsum.reshape(h, w), (0, 0), 0.8)
+        known = wsum > 0.25 * float(np.median(wsum[wsum > 0]))
+        tex = acc / np.maximum(wsum, 1e-9)[..., None]
+        if options.offset_detail > 0:  # only what is finer than offset_detail texels is copied
+            m = known.astype(np.float64)
+            low = cv2.GaussianBlur(tex * m[..., None], (0, 0), options.offset_detail) / np.maximum(
+                cv2.GaussianBlur(m, (0, 0), options.offset_detail), 1e-6)[..., None]
+            tex = np.where(known[..., None], tex - low, 0.0)
+        offsets = dominant_offsets(tex, known, options.offset_count)
+        tex, avail = offset_fill(tex, known, need, offsets)
+        filled_by_offsets += int((avail & need & ~known).sum())
+        if options.offset_detail > 0:  # a detail to add to the per-view fill, none where no offset reached
+            tex = np.where(avail[..., None], tex, 0.0).astype(np.float32)
+        else:  # texels neither seen nor reached by an offset keep the per-view inpainting
+            tex = (np.clip(tex, 0, 255) + 0.5).astype(np.uint8)
+        for pv in plane_views:
+            mine = pv["hole"] & (pv["surface"] == k)
+            if not mine.any():
+                continue
+            _, ok, uv = texels(cameras[pv["view"]], mine, pv["z"])
+            look = cv2.remap(tex, uv[:, 0].astype(np.float32)[:, None], uv[:, 1].astype(np.float32)[:, None],
+                             cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[:, 0]
+            ys, xs = np.nonzero(mine)
+            i, j = np.round(uv[:, 1]).astype(np.int64), np.round(uv[:, 0]).astype(np.int64)
+            ok &= avail[np.clip(i, 0, h - 1), np.clip(j, 0, w - 1)]
+            look = look[ok]
+            if options.offset_detail > 0:
+                base = targets[pv["view"]][ys[ok], xs[ok]].astype(np.float32)
+                look = (np.clip(base + look, 0, 255) + 0.5).astype(np.uint8)
+            targets[pv["view"]][ys[ok], xs[ok]] = look
+    return filled_by_offsets
 
 
 def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the full scene
@@ -387,6 +653,25 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         drop = drop | residue
     counts["residue_dropped"] = int(residue.sum())
     keep = ~drop
+    zones: list[ShadowZone] = []
+    if options.deshadow and planes:
+        from gaussians.sh import C0
+
+        dist = np.abs(np.stack([means @ n + d for n, d in planes]))
+        kept_on = [keep & seen & (dist[k] < tol) & (dist.argmin(0) == k) for k in range(len(planes))]
+        dc = t["sh"][:, 0].double().numpy() * C0 + 0.5
+        zones = shadow_zones(cv2, planes, means, drop, kept_on, dc.mean(1), lo - 2 * pad, hi + 2 * pad,
+                             0.01 * extent, max(1, int(round(options.deshadow_margin / 0.01))))
+        sh_all = t["sh"].clone()
+        for z in zones:
+            mine = np.flatnonzero(kept_on[z.plane])[z.inside(means[kept_on[z.plane]])]
+            if len(mine):
+                m = torch.as_tensor(mine)
+                rgb = sh_all[m, 0] * C0 + 0.5
+                sh_all[m, 0] = (z.gain * rgb - 0.5) / C0
+                sh_all[m, 1:] = sh_all[m, 1:] * z.gain
+        t["sh"] = sh_all
+        counts["deshadowed_planes"] = len(zones)
     rest = {n: a[keep] for n, a in t.items()}
     rest_geom = full.subset(torch.as_tensor(keep))
     textures = []
@@ -405,8 +690,21 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
     per_view = max(1, options.max_new // max(len(cameras), 1))
     obj = torch.as_tensor(drop, dtype=torch.float32)[:, None]
     in_cells_rest = torch.as_tensor(in_cells[keep], dtype=torch.float32)[:, None]
+    other_rest = None
+    if options.keep_others and planes and labels is not None:
+        # kept Gaussians the field labels neither the object nor a surface it stood on: another
+        # object (a chair pushed under the table), drawn as it is, not painted over as the floor
+        dist_k = np.abs(np.stack([means @ n + d for n, d in planes]))
+        on_k = ring & (dist_k.min(0) < tol)
+        surf = {int(np.bincount(labels[on_k & (dist_k.argmin(0) == k)]).argmax())
+                for k in range(len(planes)) if (on_k & (dist_k.argmin(0) == k)).any()}
+        other = ~np.isin(labels, sorted(surf | ({int(object_class)} if object_class is not None else set())))
+        other_rest = torch.as_tensor(other[keep], dtype=torch.float32)[:, None]
+        counts["others_kept"] = int((other & keep & in_cells).sum())
+    picks: list[tuple[int, np.ndarray, np.ndarray]] = []  # (view, ys, xs) of the seeds
+    plane_views: list[dict] = []  # per view, what the plane textures need (plane_offsets)
     with torch.no_grad():
-        for cam, img in zip(cameras, images):
+        for vi, (cam, img) in enumerate(zip(cameras, images)):
             footprint = render_channels(full, obj, cam, torch.zeros(1))[..., 0].numpy() > options.hole_alpha
             footprint = cv2.dilate(footprint.astype(np.uint8), kernel) > 0
             res = raster.render(rest_geom.means, rest_geom.quats, rest_geom.scales, rest_geom.opacities,
@@ -417,6 +715,8 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
             hole = footprint & (alpha < options.cover_alpha)
             if options.repaint_cells:  # drawn there mostly by what is left in the object's cells: repainted
                 hole = hole | (footprint & (render_channels(rest_geom, in_cells_rest, cam, torch.zeros(1))[..., 0].numpy() > 0.5))
+            if zones:  # the training view with the object's shadow lifted as well
+                img = _deshadow_view(cam, img, depth, alpha, planes, zones)
             target = np.where(footprint[..., None], rgb8, img)
             if hole.any():
                 hole8 = hole.astype(np.uint8)
@@ -433,6 +733,8 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                     # a footprint pixel the remaining Gaussians draw off the surface that should be
                     # there (a wall Gaussian hanging in front of the floor it hid) is part of the hole
                     off = footprint & on & (np.abs(depth - z) > 0.12 * z)
+                    if other_rest is not None and off.any():
+                        off &= render_channels(rest_geom, other_rest, cam, torch.zeros(1))[..., 0].numpy() < 0.5
                     if off.any():
                         hole = hole | off
                         hole8 = hole.astype(np.uint8)
@@ -443,6 +745,10 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                     # rendered depth sits a few per cent in front of the surface (blending): a loose match
                     rel = np.abs(unbounded - depth[None]) / np.maximum(depth[None], 1e-3)
                     known_surface = np.where((rel.min(0) < 0.12) & (alpha > 0.5), rel.argmin(0), -1)
+                    if options.plane_offsets:
+                        plane_views.append({"view": vi, "hole": hole, "surface": surface, "z": z, "footprint": footprint,
+                                            "unbounded": unbounded,
+                                            "known": _plane_pixels(unbounded, depth, alpha, 0.04, 0.9, ~hole & ~footprint)})
                 target = _inpaint_by_surface(cv2, target, hole, surface, known_surface, options.inpaint_radius,
                                              footprint if options.footprint_sources_off else None)
                 if textures:  # a hole pixel on a surface: that surface's one texture, the same in every view
@@ -460,10 +766,14 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                     pick = rng.choice(len(ys), size=min(per_view, len(ys)), replace=False)
                     new_pts.append(_lift(cam, ys[pick].astype(np.float64), xs[pick].astype(np.float64),
                                          d_fill[ys[pick], xs[pick]].astype(np.float64)))
-                    new_rgb.append(target[ys[pick], xs[pick]])
+                    picks.append((vi, ys[pick], xs[pick]))
                     new_plane.append(surface[ys[pick], xs[pick]])
             targets.append(target)
             holes.append(hole)
+    if options.plane_offsets and plane_views:
+        counts["offset_texels"] = _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_views,
+                                                                 lo - 2 * pad, hi + 2 * pad, options)
+    new_rgb = [targets[vi][ys, xs] for vi, ys, xs in picks]
     counts["hole_pixels"] = int(sum(h.sum() for h in holes))
     new_pts_a = np.concatenate(new_pts) if new_pts else np.zeros((0, 3))
     new_rgb_a = np.concatenate(new_rgb) if new_rgb else np.zeros((0, 3), np.uint8)

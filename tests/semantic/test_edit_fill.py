@@ -1,0 +1,86 @@
+"""The fill's texture and shadow helpers (`semantic.edit`): dominant offsets, the offset fill, the
+shadow zone's gain. Pure numpy / OpenCV, no scene."""
+
+import numpy as np
+
+from semantic.edit import dominant_offsets, offset_fill, shadow_zones
+
+
+def _wallpaper(h=60, w=80, period=9, seed=0):
+    """A dotted lattice of `period` texels with a little noise, as an [h, w, 3] float image."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:h, 0:w]
+    dots = ((y % period) < 3) & ((x % period) < 3)
+    lum = 200.0 - 120.0 * dots + rng.normal(0, 4, (h, w))
+    return np.repeat(lum[..., None], 3, -1)
+
+
+def test_dominant_offsets_find_the_period_of_a_lattice():
+    img = _wallpaper()
+    known = np.ones(img.shape[:2], bool)
+    known[20:40, 30:50] = False
+    offsets = dominant_offsets(img, known, count=4)
+    assert len(offsets) == 4
+    for dy, dx, score in offsets:  # every one a lattice vector, none the central lobe
+        assert dy % 9 == 0 and dx % 9 == 0 and (dy, dx) != (0, 0), offsets
+        assert score > 0.5
+
+
+def test_offset_fill_continues_a_lattice_in_phase_where_a_mean_would_not():
+    img = _wallpaper()
+    known = np.ones(img.shape[:2], bool)
+    known[20:40, 30:50] = False
+    hidden = np.where(known[..., None], img, 0.0)
+    offsets = dominant_offsets(hidden, known, count=4)
+    out, filled = offset_fill(hidden, known, ~known, offsets)
+    assert filled[~known].all()
+    err = np.abs(out[~known] - img[~known]).mean()
+    flat = np.abs(img[known].mean(0) - img[~known]).mean()  # the best single colour
+    assert err < 10 and err < 0.3 * flat, (err, flat)
+
+
+def test_offset_fill_without_offsets_fills_nothing():
+    img = _wallpaper()
+    known = np.ones(img.shape[:2], bool)
+    known[20:40, 30:50] = False
+    out, filled = offset_fill(img, known, ~known, [])
+    assert not filled[~known].any()
+    assert np.array_equal(out, img)
+
+
+def _floor(dark: float, seed=1):
+    """Gaussians on the floor z = 0 of a 4 m room, those under the object (a 1 m box at the
+    centre, 0.4-0.8 m high) `dark` times as bright, plus the object's own Gaussians."""
+    rng = np.random.default_rng(seed)
+    floor = np.c_[rng.uniform(-2, 2, (4000, 2)), np.zeros(4000)]
+    under = np.all(np.abs(floor[:, :2]) < 0.5, axis=1)
+    lum = rng.uniform(0.5, 0.7, 4000) * np.where(under, dark, 1.0)
+    obj = np.c_[rng.uniform(-0.5, 0.5, (800, 2)), rng.uniform(0.4, 0.8, 800)]
+    means = np.concatenate([floor, obj])
+    is_obj = np.r_[np.zeros(4000, bool), np.ones(800, bool)]
+    return means, is_obj, np.r_[lum, np.zeros(800)]
+
+
+def test_shadow_zone_gain_is_the_darkening_under_the_object():
+    import cv2
+
+    plane = [(np.array([0.0, 0.0, 1.0]), 0.0)]
+    for dark in (0.5, 0.7):
+        means, is_obj, lum = _floor(dark)
+        zones = shadow_zones(cv2, plane, means, is_obj, [~is_obj], lum, np.array([-2.0, -2, -0.1]),
+                             np.array([2.0, 2, 1.0]), 0.04, 1)
+        assert len(zones) == 1
+        assert abs(zones[0].gain - 1 / dark) < 0.1 * (1 / dark), (dark, zones[0].gain)
+        inside = zones[0].inside(means[~is_obj])
+        under = np.all(np.abs(means[~is_obj, :2]) < 0.45, axis=1)
+        assert inside[under].all() and not inside[np.any(np.abs(means[~is_obj, :2]) > 0.8, axis=1)].any()
+
+
+def test_no_shadow_zone_where_the_floor_under_the_object_is_not_darker():
+    import cv2
+
+    plane = [(np.array([0.0, 0.0, 1.0]), 0.0)]
+    means, is_obj, lum = _floor(1.0)
+    zones = shadow_zones(cv2, plane, means, is_obj, [~is_obj], lum, np.array([-2.0, -2, -0.1]),
+                         np.array([2.0, 2, 1.0]), 0.04, 1)
+    assert zones == []
