@@ -15,7 +15,11 @@ training view ever saw, which are dropped, or with what is left in the object's 
 surface planes and labelled the object or a surface: its residue, dropped too; or mostly with
 what else is left in the object's cells, pressed against a surface) are inpainted in
 2D (colour and depth, OpenCV's Telea, each surface from its own pixels outside the footprint; or,
-with `plane_texture`, from one texture per plane in the plane's coordinates); new Gaussians are
+with `plane_texture`, from one texture per plane in the plane's coordinates); with `plane_offsets`
+(default) a hole pixel on a surface plane whose spot some training view saw takes that colour (the
+views' pixels of the plane back-projected into its 2D coordinates and averaged), one no view saw
+keeps the per-view inpainting plus the texture's fine detail copied along its dominant offsets
+(the peaks of its masked autocorrelation: a wallpaper's period, the planks' direction); new Gaussians are
 seeded on the surface planes with the inpainted colour; then the new
 Gaussians and the remaining ones that lie mostly inside the hole are fine-tuned on those views
 with the 3DGS loop of `gaussians.train.fit` (colour and geometry, no density control), every
@@ -98,16 +102,17 @@ class EditOptions:
     colour and in the training views the fill is fitted to; only where the inside is darker."""
     deshadow_margin: float = 0.03
     """The shadow region is the object's cover grown by this fraction of the scene's extent."""
-    plane_offsets: bool = False
+    plane_offsets: bool = True
     """Colour a hole pixel on a surface plane from that plane's texture assembled from the training
     views (each seen pixel back-projected into the plane's 2D coordinates), its unseen texels filled
     by copying along the texture's dominant offsets (the peaks of its masked autocorrelation: a
     wallpaper's period, a plank's direction), the same colour in every view; False: the per-view
     inpainting alone."""
-    offset_detail: float = 0.0
-    """> 0: only the texture's detail finer than this many texels (its difference from a blur of
-    this sigma) is copied along the offsets and added to the per-view inpainting (which keeps the
-    shading across the hole); 0: the copies replace the per-view colour."""
+    offset_detail: float = 3.0
+    """> 0: a texel no view saw gets only the texture's detail finer than this many texels (its
+    difference from a blur of this sigma) copied along the offsets, added to the per-view
+    inpainting (which keeps the shading across the hole); a texel some view saw gets that colour;
+    0: the copies replace the per-view colour."""
     offset_count: int = 8
     """How many dominant offsets a plane texture is filled along (their copies averaged); 0: only
     the texels some training view saw recolour the hole."""
@@ -569,6 +574,7 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
         wsum = cv2.GaussianBlur(wsum.reshape(h, w), (0, 0), 0.8)
         known = wsum > 0.25 * float(np.median(wsum[wsum > 0]))
         tex = acc / np.maximum(wsum, 1e-9)[..., None]
+        seen8 = (np.clip(tex, 0, 255) + 0.5).astype(np.uint8)  # what the views saw of the plane
         if options.offset_detail > 0:  # only what is finer than offset_detail texels is copied
             m = known.astype(np.float64)
             low = cv2.GaussianBlur(tex * m[..., None], (0, 0), options.offset_detail) / np.maximum(
@@ -590,12 +596,16 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
                              cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[:, 0]
             ys, xs = np.nonzero(mine)
             i, j = np.round(uv[:, 1]).astype(np.int64), np.round(uv[:, 0]).astype(np.int64)
-            ok &= avail[np.clip(i, 0, h - 1), np.clip(j, 0, w - 1)]
-            look = look[ok]
-            if options.offset_detail > 0:
-                base = targets[pv["view"]][ys[ok], xs[ok]].astype(np.float32)
+            i, j = np.clip(i, 0, h - 1), np.clip(j, 0, w - 1)
+            was_seen = ok & known[i, j]
+            ok &= avail[i, j]
+            if options.offset_detail > 0:  # unseen: the per-view inpainting plus the copied detail
+                base = targets[pv["view"]][ys, xs].astype(np.float32)
                 look = (np.clip(base + look, 0, 255) + 0.5).astype(np.uint8)
-            targets[pv["view"]][ys[ok], xs[ok]] = look
+                seen_look = cv2.remap(seen8, uv[:, 0].astype(np.float32)[:, None], uv[:, 1].astype(np.float32)[:, None],
+                                      cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[:, 0]
+                look = np.where(was_seen[:, None], seen_look, look)  # seen by some view: that colour
+            targets[pv["view"]][ys[ok], xs[ok]] = look[ok]
     return filled_by_offsets
 
 
