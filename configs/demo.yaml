@@ -6,6 +6,7 @@ scene:
   format: synthetic
   synthetic: {width: 160, height: 120, num_views: 48}   # the room (readers/synthetic.py RoomOptions)
   test_every: 8
+depth: {source: dataset}  # the capture's own depth: the CRR chain need not wait for splat_rgb
 splat_rgb:
   train:                 # the 3DGS fit (gaussians/config.py); `--set splat_rgb.train.iterations=...`
     iterations: 1500     # raise for sharper colour; every schedule scales with it

@@ -10,3 +10,4 @@ scene:
   test_every: 5
 features:
   backend: clip          # needs --set features.checkpoint=PATH (a local CLIP checkpoint)
+depth: {source: dataset}  # the capture's own depth: the CRR chain need not wait for splat_rgb

@@ -7,6 +7,7 @@ scene:
   synthetic: {layout: family, width: 128, height: 96, num_views: 32, novel_views: 4}
 features:
   model: v2
+depth: {source: dataset}  # the capture's own depth: the CRR chain need not wait for splat_rgb
 splat_rgb:
   train: {iterations: 300, max_gaussians: 12000}
   init_depth_points: 12000

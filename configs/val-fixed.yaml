@@ -8,6 +8,7 @@ scene:
   format: synthetic
   synthetic: {layout: fixed, seed: 100, width: 128, height: 96, num_views: 32}
   test_every: 8
+depth: {source: dataset}  # the capture's own depth: the CRR chain need not wait for splat_rgb
 splat_rgb:
   train: {iterations: 500, max_gaussians: 15000}
   init_depth_points: 15000

@@ -40,6 +40,8 @@ out = Console(soft_wrap=True)
 
 ConfigArg = typer.Argument(..., help="A scene config, e.g. configs/demo.yaml.", exists=False)
 SetOpt = typer.Option(None, "--set", help="Override a param: stage.param=value (repeatable).")
+# Stages at once in a local run: two, so the CRR chain and the autoencoder run beside splat_rgb.
+JOBS_DEFAULT = 2
 
 
 def fail(msg: str, code: int = 1) -> None:
@@ -102,6 +104,7 @@ def run(configs: Optional[List[Path]] = typer.Argument(None, help="Scene config(
         scheduler: Optional[str] = typer.Option(None, "--scheduler", help="A running Dask scheduler, e.g. tcp://host:8786 (implies --executor dask)."),
         workers: Optional[int] = typer.Option(None, "--workers", help="LocalCluster workers (default: sized to this machine)."),
         threads_per_worker: Optional[int] = typer.Option(None, "--threads-per-worker", help="LocalCluster threads per worker."),
+        jobs: int = typer.Option(JOBS_DEFAULT, "--jobs", "-j", min=1, help="Local executor: run up to this many stages at once, each when its inputs are done (the arrays do not depend on it)."),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress display.")) -> None:
     """Run the stale stages of one or many scene configs (or a suite) and print what ran."""
     if until and only:
@@ -113,13 +116,13 @@ def run(configs: Optional[List[Path]] = typer.Argument(None, help="Scene config(
         fail(f"--executor {executor!r}: expected local or dask", 2)
     _check_cache()
     if len(configs) == 1 and not suite and executor == "local" and not scheduler:
-        _run_one(configs[0], until, only, force, set_, no_wait, device, variant, quiet)
+        _run_one(configs[0], until, only, force, set_, no_wait, device, variant, quiet, jobs)
         return
     _run_many(configs, suite, until, only, force, set_, no_wait, device, variant, executor, scheduler,
               workers, threads_per_worker, quiet)
 
 
-def _run_one(config, until, only, force, set_, no_wait, device, variant, quiet) -> None:
+def _run_one(config, until, only, force, set_, no_wait, device, variant, quiet, jobs: int = 1) -> None:
     s = _session(config, set_)
     for opt, name in [("--until", until), ("--only", only)] + [("--force", f) for f in force or []]:
         if name is not None:
@@ -130,7 +133,7 @@ def _run_one(config, until, only, force, set_, no_wait, device, variant, quiet) 
     ui = ProgressUI(console=err, enabled=not quiet)
     try:
         result = s.run(until=until, only=only, force=force or [], variant=variant, wait=not no_wait,
-                       ui=ui, device=device)
+                       ui=ui, device=device, jobs=jobs)
     except (RunError, GraphError) as exc:
         fail(str(exc), 1)
     except OSError as exc:

@@ -89,11 +89,11 @@ class SuiteResult:
         return format_table(rows, header)
 
 
-def _forced(graph: Graph, force: Iterable[str]) -> set[str]:
+def _forced(session: Session, force: Iterable[str]) -> set[str]:
     out: set[str] = set()
     for f in force:
-        out.add(graph[f].name)
-        out.update(graph.descendants(f))
+        out.add(session.graph[f].name)
+        out.update(session.descendants(f))
     return out
 
 
@@ -204,7 +204,7 @@ class _WorkerUI:
 
     warn = log
 
-    def factory(self, iterable, total=None, desc: str = "", unit: str = "it"):
+    def factory(self, iterable, total=None, desc: str = "", unit: str = "it", stage: str | None = None):
         start, count = time.perf_counter(), 0
         marks = {max(1, round(total * q)) for q in (0.25, 0.5, 0.75)} if total else set()
         for item in iterable:
@@ -213,7 +213,7 @@ class _WorkerUI:
             if count in marks or count == total:
                 el = time.perf_counter() - start
                 rate = count / el if el > 0 else float("inf")
-                self.log(f"  {self.stage}: {desc or 'progress'} {count}/{total or '?'} ({rate:.1f} {unit}/s)")
+                self.log(f"  {stage or self.stage}: {desc or 'progress'} {count}/{total or '?'} ({rate:.1f} {unit}/s)")
 
 
 def run_stage_task(spec: TaskSpec, *deps: dict) -> dict:
@@ -345,7 +345,7 @@ class DaskExecutor:
         for job in jobs:
             s = job.session
             selected = s.select(job.until, job.only)
-            forced = _forced(s.graph, job.force)
+            forced = _forced(s, job.force)
             if not is_remote_store(s) and not self.scheduler:
                 s.store.clean_stale_temporaries()
             nonce = uuid.uuid4().hex[:8]
@@ -360,7 +360,7 @@ class DaskExecutor:
                     continue
                 dkey = f"econsg-{s.scene}-{name}-{p.key}" + (f"-forced-{nonce}" if name in forced else "")
                 keys[name] = dkey
-                deps = {keys[a] for a in s.graph.ancestors(name) if a in keys}
+                deps = {keys[a] for a in s.ancestors(name) if a in keys}
                 tasks.setdefault(dkey, (job, name, deps, dict(actions)))
                 entries.append((name, dkey))
             planned.append((job, entries))

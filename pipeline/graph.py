@@ -32,6 +32,19 @@ class StageSpec:
     def run(self) -> Callable:
         return self.module.run
 
+    def inputs_for(self, params) -> tuple[str, ...]:
+        """The INPUTS this params set reads: the module's `inputs_for(params)` (a subset of INPUTS,
+        in INPUTS order), or all of INPUTS."""
+        fn = getattr(self.module, "inputs_for", None)
+        if fn is None:
+            return self.inputs
+        chosen = tuple(fn(params))
+        extra = [i for i in chosen if i not in self.inputs]
+        if extra:
+            raise GraphError(f"stage module {self.source_path}: inputs_for() returned {extra}, "
+                             f"which are not in its INPUTS {list(self.inputs)}")
+        return tuple(i for i in self.inputs if i in chosen)
+
     def raw_inputs(self, params) -> list[Path]:
         fn = getattr(self.module, "raw_inputs", None)
         return [Path(p) for p in fn(params)] if fn else []

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import threading
 import time
 from typing import Any, Iterable, Iterator
 
@@ -23,6 +24,11 @@ class RateColumn(ProgressColumn):
                     style="progress.data.speed")
 
 
+class Cancelled(KeyboardInterrupt):
+    """Raised inside a running stage at its next progress step after the run was interrupted
+    (Ctrl-C while stages run on worker threads): the stage writes no artifact."""
+
+
 class ProgressUI:
     """Owns the live display of one run; `factory` is what stages get through Context.progress."""
 
@@ -35,6 +41,15 @@ class ProgressUI:
             TaskProgressColumn(), RateColumn(), TimeElapsedColumn(), TextColumn("eta"),
             TimeRemainingColumn(), console=self.console, transient=False, disable=not self.live)
         self.stage = ""
+        self._cancelled = threading.Event()
+
+    def cancel(self) -> None:
+        """Make every stage iterating a progress bar of this display stop at its next step."""
+        self._cancelled.set()
+
+    def _check(self) -> None:
+        if self._cancelled.is_set():
+            raise Cancelled("the run was interrupted")
 
     def __enter__(self) -> "ProgressUI":
         if self.live:
@@ -53,12 +68,15 @@ class ProgressUI:
         """A line shown even with --quiet (damage found, an artifact recomputed)."""
         self.console.print(msg, highlight=False)
 
-    def factory(self, iterable: Iterable, total: int | None = None, desc: str = "", unit: str = "it") -> Iterator:
-        label = f"{self.stage}: {desc}" if desc else self.stage
+    def factory(self, iterable: Iterable, total: int | None = None, desc: str = "", unit: str = "it",
+                stage: str | None = None) -> Iterator:
+        stage = self.stage if stage is None else stage
+        label = f"{stage}: {desc}" if desc else stage
         if self.live:
             task = self.progress.add_task(label, total=total, unit=unit)
             try:
                 for item in iterable:
+                    self._check()
                     yield item
                     self.progress.advance(task)
             finally:
@@ -69,6 +87,7 @@ class ProgressUI:
         marks = {max(1, round(total * q)) for q in (0.25, 0.5, 0.75)} if total else set()
         count = 0
         for item in iterable:
+            self._check()
             yield item
             count += 1
             if self.enabled and (count in marks or count == total):

@@ -17,6 +17,7 @@ import contextlib
 import dataclasses
 import datetime as _dt
 import fcntl
+import functools
 import json
 import importlib.metadata
 import os
@@ -31,7 +32,7 @@ import numpy as np
 
 from .atomic import write_atomic
 from .config import Config, load_config, resolve_params
-from .graph import Graph
+from .graph import Graph, GraphError
 from .keys import KEY_SCHEME, CanonicalError, CodeIndex, FileFingerprints, canonical_json, code_changes, stage_key
 from .integrity import Damage, summary
 from .progress import ProgressUI, format_table
@@ -61,6 +62,11 @@ class Planned:
     files: list[str]
     code: dict[str, str] = field(default_factory=dict)
     libraries: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def inputs(self) -> tuple[str, ...]:
+        """The stages this one reads with these params (its key covers exactly their keys)."""
+        return tuple(self.input_keys)
 
 
 @dataclass
@@ -186,7 +192,11 @@ class Session:
         for name, spec in self.graph.stages.items():
             params = self.params[name]
             kp = key_params(params)
-            inputs = {i: self.plan[i].key for i in spec.inputs}
+            try:
+                reads = spec.inputs_for(params)
+            except GraphError as exc:
+                raise RunError(str(exc)) from None
+            inputs = {i: self.plan[i].key for i in reads}
             try:
                 code = self.graph.closure(name).code
             except (OSError, SyntaxError, ValueError) as exc:
@@ -308,13 +318,37 @@ class Session:
             reasons.append("raw input files changed")
         return reasons or ["key changed"]
 
+    # the graph as these params draw it ---------------------------------------------------------
+    def ancestors(self, name: str) -> list[str]:
+        """Every stage `name` reads, directly or not, with this config's params (a stage's
+        `inputs_for` may drop edges of its INPUTS), in graph order."""
+        self.graph[name]
+        seen: set[str] = set()
+        todo = list(self.plan[name].inputs)
+        while todo:
+            n = todo.pop()
+            if n not in seen:
+                seen.add(n)
+                todo.extend(self.plan[n].inputs)
+        return [n for n in self.plan if n in seen]
+
+    def descendants(self, name: str) -> list[str]:
+        """Every stage that reads `name`, directly or not, with this config's params."""
+        self.graph[name]
+        marked, out = {name}, []
+        for n, planned in self.plan.items():
+            if n != name and any(i in marked for i in planned.inputs):
+                marked.add(n)
+                out.append(n)
+        return out
+
     # running ---------------------------------------------------------------------------------
     def select(self, until: str | None = None, only: str | None = None) -> list[str]:
         if only:
             self.graph[only]
             return [only]
         if until:
-            return self.graph.ancestors(until) + [until]
+            return self.ancestors(until) + [until]
         return self.graph.names
 
     def lock(self, wait: bool, log) -> Any:
@@ -322,32 +356,93 @@ class Session:
 
     def run(self, until: str | None = None, only: str | None = None, force: Iterable[str] = (),
             variant: str = "", wait: bool = True, ui: ProgressUI | None = None,
-            device: str = "auto", threads: int | None = None) -> RunResult:
+            device: str = "auto", threads: int | None = None, jobs: int = 1) -> RunResult:
+        """Run the stale stages of the selection; `jobs` > 1 runs up to that many at once, each as
+        soon as the stages it reads are done (threads of this process: every stage sees the same
+        torch thread count as alone, so the arrays are the same bytes as a one-at-a-time run)."""
         ui = ui or ProgressUI(enabled=False)
         selected = self.select(until, only)
         forced: set[str] = set()
         for f in force:
             forced.add(self.graph[f].name)
-            forced.update(self.graph.descendants(f))
-        results: list[StageResult] = []
+            forced.update(self.descendants(f))
         with self.lock(wait, ui.log):
             self.store.clean_stale_temporaries()
             with ui:
-                for name in selected:
-                    planned = self.plan[name]
-                    t0 = time.perf_counter()
-                    if name not in forced and self._usable(name, planned.key, ui.warn):
-                        if self._cached(name, planned.key, variant, ui.warn):
-                            results.append(StageResult(name, "cached", time.perf_counter() - t0, planned.key))
-                            continue
-                    self._active = dict(ui=ui, variant=variant, device=device, threads=threads)
-                    try:
-                        self._run_stage(name, planned, ui, variant, device, threads)
-                    except RunError as exc:  # the stages done so far, for a many-scene table
-                        exc.results = results + [StageResult(name, "failed", time.perf_counter() - t0, planned.key)]
-                        raise
-                    results.append(StageResult(name, "ran", time.perf_counter() - t0, planned.key))
+                self._active = dict(ui=ui, variant=variant, device=device, threads=threads)
+                results = self._schedule(selected, forced, ui, variant, device, threads, max(1, int(jobs)))
         return RunResult(self.scene, results)
+
+    def _schedule(self, selected: list[str], forced: set[str], ui: ProgressUI, variant: str, device: str,
+                  threads: int | None, jobs: int) -> list[StageResult]:
+        """Settle cached stages here and run stale ones on up to `jobs` threads, in graph order
+        among the ready; the first failure stops new starts, lets the running finish, and raises."""
+        from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait as wait_any
+
+        done: dict[str, StageResult] = {}
+        pending = list(selected)
+        running: dict[Any, tuple[str, float]] = {}
+        failure: tuple[str, float, BaseException] | None = None
+
+        def ordered(extra: list[StageResult] = ()) -> list[StageResult]:
+            return [done[n] for n in selected if n in done] + list(extra)
+
+        def ready(name: str) -> bool:
+            return all(i in done or i not in selected for i in self.plan[name].inputs)
+
+        pool = ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="econsg-stage") if jobs > 1 else None
+        try:
+            while pending or running:
+                progressed = True
+                while failure is None and progressed and len(running) < jobs:
+                    progressed = False
+                    for name in pending:
+                        if not ready(name):
+                            continue
+                        pending.remove(name)
+                        progressed = True
+                        planned, t0 = self.plan[name], time.perf_counter()
+                        if name not in forced and self._usable(name, planned.key, ui.warn):
+                            if self._cached(name, planned.key, variant, ui.warn):
+                                done[name] = StageResult(name, "cached", time.perf_counter() - t0, planned.key)
+                                break
+                        if pool is None:  # one at a time, in this thread
+                            try:
+                                self._run_stage(name, planned, ui, variant, device, threads)
+                            except RunError as exc:  # the stages done so far, for a many-scene table
+                                exc.results = ordered([StageResult(name, "failed", time.perf_counter() - t0, planned.key)])
+                                raise
+                            done[name] = StageResult(name, "ran", time.perf_counter() - t0, planned.key)
+                        else:
+                            running[pool.submit(self._run_stage, name, planned, ui, variant, device, threads)] = (name, t0)
+                        break
+                if not running:
+                    if failure is None and pending:  # cannot happen: the selection is closed under inputs
+                        raise RunError(f"stages {pending} wait on inputs that are not selected")
+                    break
+                finished, _ = wait_any(list(running), timeout=0.5, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    name, t0 = running.pop(fut)
+                    exc = fut.exception()
+                    if exc is None:
+                        done[name] = StageResult(name, "ran", time.perf_counter() - t0, self.plan[name].key)
+                    elif failure is None:
+                        failure = (name, time.perf_counter() - t0, exc)
+                if failure is not None:
+                    pending.clear()
+        except BaseException:
+            ui.cancel()  # Ctrl-C (or a bug here): the running stages stop at their next progress step
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=True)
+            raise
+        if pool is not None:
+            pool.shutdown(wait=True)
+        if failure is not None:
+            name, seconds, exc = failure
+            if isinstance(exc, RunError):
+                exc.results = ordered([StageResult(name, "failed", seconds, self.plan[name].key)])
+            raise exc
+        return ordered()
 
     def _cached(self, name: str, key: str, variant: str, log) -> bool:
         """Point `latest` at a cached artifact and bring back its files; False when reading it
@@ -367,14 +462,15 @@ class Session:
         spec = self.graph[name]
         artifacts, provenance = {}, {}
         log = self._active.get("ui", ProgressUI(enabled=False)).warn
-        for a in self.graph.ancestors(name):
+        declared = self.plan[name].inputs
+        for a in self.ancestors(name):
             key = self.plan[a].key
             if not self._usable(a, key, log):
                 if not self._active or (a, key) not in self._damaged:
                     raise RunError(f"{name}: its input {a} is missing for this config "
                                    f"(run `econsg run {self.config.path} --until {a}` first)")
                 self._recompute(a)
-            if a in spec.inputs:
+            if a in declared:
                 try:
                     artifacts[a] = self.store.open(a, key)
                 except Exception as exc:  # noqa: BLE001 - metadata that parses but zarr refuses
@@ -383,7 +479,7 @@ class Session:
                     artifacts[a] = self.store.open(a, key)
             provenance[a] = self.store.read_attrs(a, key)
         return Inputs(artifacts, reader=name, provenance=provenance, ground_truth=spec.reads_ground_truth,
-                      declared=spec.inputs)
+                      declared=declared)
 
     def _recompute(self, name: str) -> None:
         """Run an input stage again (its artifact was damaged) within this run."""
@@ -403,7 +499,7 @@ class Session:
         except (StageError, RunError):
             raise
         except Exception as exc:  # noqa: BLE001 - a failed read of a damaged input heals; others raise
-            if not (retry and self._heal_inputs(name, exc, self.graph[name].inputs, ui.warn)):
+            if not (retry and self._heal_inputs(name, exc, self.plan[name].inputs, ui.warn)):
                 raise
             self._run_stage(name, planned, ui, variant, device, threads, retry=False)
 
@@ -411,9 +507,10 @@ class Session:
                         threads: int | None) -> None:
         spec = self.graph[name]
         inputs = self._open_inputs(name)
-        ui.stage = name
+        ui.stage = name  # the default label (one stage at a time); bars get their stage explicitly
         ui.log(f"[bold cyan]>[/] {name} running (key {planned.key[:12]})")
-        ctx = Context(device=self._resolve_device(device), threads=threads, progress_factory=ui.factory,
+        factory = functools.partial(ui.factory, stage=name)
+        ctx = Context(device=self._resolve_device(device), threads=threads, progress_factory=factory,
                       log=lambda msg: ui.log(f"  {name}: {msg}"), scene=self.scene)
         started = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
         t0 = time.perf_counter()
@@ -437,7 +534,7 @@ class Session:
             # the stage's own figures first, provenance on top so a stage cannot overwrite it
             self.store.write(name, planned.key, outputs, attrs={**attrs, "duration_s": 0.0,
                                                                 "peak_rss_gb": 0.0},
-                             progress=ui.factory, replace=True, finalize=lambda: {
+                             progress=factory, replace=True, finalize=lambda: {
                                  "duration_s": round(time.perf_counter() - t0, 3),
                                  "peak_rss_gb": round(rss.peak / 2 ** 30, 3)})
         self._intact.add((name, planned.key))
@@ -456,9 +553,15 @@ class Session:
         except (OSError, ValueError):
             return {}
 
+    _publish_lock = threading.Lock()  # stages running at once update one index
+
     def _publish(self, files: dict[str, bytes], stage: str = "", key: str = "") -> None:
         if not files:
             return
+        with self._publish_lock:
+            self._publish_locked(files, stage, key)
+
+    def _publish_locked(self, files: dict[str, bytes], stage: str, key: str) -> None:
         self.outputs_dir.mkdir(parents=True, exist_ok=True)
         index = self._published_index()
         for fname, data in files.items():

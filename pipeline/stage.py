@@ -10,6 +10,9 @@ A stage module in `stages/` declares
 
 and optionally
 
+    def inputs_for(params) -> tuple[str, ...]      # the INPUTS these params read (a subset; the
+                                                   # key covers only theirs, and the runner may
+                                                   # run the stage beside the others)
     def raw_inputs(params) -> list[pathlib.Path]   # files whose content is part of the key
     def check_params(params) -> None               # cross-field rules; raise ValueError
     READS_GROUND_TRUTH = True                      # may open arrays marked ground truth
@@ -199,6 +202,9 @@ class Inputs(Mapping[str, ArtifactView]):
 
     def __len__(self) -> int:
         return len(self._artifacts)
+
+    def __contains__(self, stage: object) -> bool:
+        return stage in self._artifacts
 
     def provenance(self, stage: str | None = None) -> Any:
         """Root attributes (stage, key, duration_s, peak_rss_gb, ...) of an ancestor, or of all of

@@ -52,6 +52,14 @@ class Params:
     """patchmatch: a depth survives filtering when this many source views agree (COLMAP default)."""
 
 
+def inputs_for(params: Params) -> tuple[str, ...]:
+    """The artifacts this source reads: the dataset's depth needs only ingest, patch-match the SfM
+    points too, rendering the fitted Gaussians; 'auto' (resolved on the data) may need any. So a
+    config that says `source: dataset` neither waits for nor is invalidated by `splat_rgb`."""
+    return {"dataset": ("ingest",), "patchmatch": ("ingest", "sfm"),
+            "render": ("ingest", "splat_rgb")}.get(params.source, INPUTS)
+
+
 def _cuda_patchmatch_available() -> bool:
     try:
         import pycolmap

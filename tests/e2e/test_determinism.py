@@ -1,6 +1,6 @@
 """Bit-for-bit reproducibility (issue 15): the whole graph run twice, into two empty caches, with
-the same config, seed, thread count and library versions, gives the same bytes in every array of
-every stage's artifact. Small sizes so the two runs take well under a minute and a half."""
+the same config, seed, thread count and library versions — once a stage at a time, once with two
+stages side by side (`jobs=2`) — gives the same bytes in every array of every stage's artifact. Small sizes so the two runs take well under a minute and a half."""
 
 import json
 import re
@@ -14,15 +14,16 @@ from pipeline.store import Store
 SMALL = """
 name: twice
 scene: {format: synthetic, synthetic: {width: 128, height: 96, num_views: 20}, test_every: 5}
+depth: {source: dataset}
 splat_rgb: {train: {iterations: 60, max_gaussians: 6000}, init_depth_points: 5000}
 splat_semantic: {iterations: 40}
 autoencoder: {epochs: 5, min_steps: 0}
 """
 
 
-def _run(root, cfg, name):
+def _run(root, cfg, name, jobs=1):
     session = Session(cfg, cache=root / f"cache-{name}", outputs=root / f"outputs-{name}")
-    result = session.run()
+    result = session.run(jobs=jobs)
     return session, result
 
 
@@ -32,7 +33,7 @@ def two_runs(tmp_path_factory):
     cfg = root / "twice.yaml"
     cfg.write_text(SMALL)
     a, ra = _run(root, cfg, "a")
-    b, rb = _run(root, cfg, "b")
+    b, rb = _run(root, cfg, "b", jobs=2)  # stages side by side: the same bytes as one at a time
     return a, b, ra
 
 

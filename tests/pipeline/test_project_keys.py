@@ -42,10 +42,14 @@ def keys(project: Path) -> dict[str, str]:
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
-def descendants(name: str) -> set[str]:
-    from pipeline.graph import Graph
+def descendants(names: str | tuple[str, ...]) -> set[str]:
+    """The stages and those that read them with the demo's params (depth reads the dataset's
+    depth there, so the CRR chain does not descend from splat_rgb)."""
+    from pipeline.runner import Session
 
-    return {name, *Graph.load("econsg").descendants(name)}
+    session = Session(ROOT / "configs/demo.yaml", cache=ROOT / "cache")
+    names = (names,) if isinstance(names, str) else names
+    return {x for n in names for x in (n, *session.descendants(n))}
 
 
 def stale_after(project: Path, rel: str, old: str, new: str) -> set[str]:
@@ -66,7 +70,8 @@ CASES = [
     ("gaussians/train.py", "eps=1e-15", "eps=1e-14", "splat_rgb"),
     ("gaussians/config.py", "lr_means_init: float = 1.6e-4", "lr_means_init: float = 1.7e-4", "splat_rgb"),
     ("backends/vlm_simulated.py", "confusion_top_k: int = 3", "confusion_top_k: int = 4", "features"),
-    ("raster/csrc/rasterize.cpp", "constexpr int TILE = 16;", "constexpr int TILE = 16 + 0;", "splat_rgb"),
+    # depth's code holds the rasteriser too (its 'render' source), so it goes stale as well
+    ("raster/csrc/rasterize.cpp", "constexpr int TILE = 16;", "constexpr int TILE = 16 + 0;", ("splat_rgb", "depth")),
 ]
 
 
@@ -75,6 +80,8 @@ def test_a_code_edit_makes_exactly_its_users_and_their_descendants_stale(project
     stale = stale_after(project, rel, old, new)
     assert stale == descendants(first), sorted(stale ^ descendants(first))
     assert not stale & {"ingest", "sfm"}
+    if first == "splat_rgb":  # the CRR chain and the autoencoder read the capture's depth, not the fit
+        assert not stale & {"depth", "features", "backproject", "vote", "prompt", "assign", "fuse", "autoencoder"}
 
 
 @pytest.mark.parametrize("rel", [c[0] for c in CASES])
