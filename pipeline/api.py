@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Iterable
 
 from .progress import ProgressUI
-from .runner import RunError, RunResult, Session
+from .runner import DEFAULT_JOBS, RunError, RunResult, Session
 from .stage import ArtifactView
 
 
@@ -20,10 +20,11 @@ def open_latest(config_path: str | Path, stage: str, overrides: Iterable[str] = 
 
 
 def run(config_path: str | Path, overrides: Iterable[str] = (), until: str | None = None,
-        variant: str = "", force: Iterable[str] = (), progress: bool = True) -> RunResult:
-    """Run the config (with `--set`-style overrides) through `until`; pointers go to `latest.<variant>`."""
+        variant: str = "", force: Iterable[str] = (), progress: bool = True, jobs: int = DEFAULT_JOBS) -> RunResult:
+    """Run the config (with `--set`-style overrides) through `until`, up to `jobs` stages at once;
+    pointers go to `latest.<variant>`."""
     s = Session(config_path, overrides)
-    return s.run(until=until, force=force, variant=variant, ui=ProgressUI(enabled=progress))
+    return s.run(until=until, force=force, variant=variant, ui=ProgressUI(enabled=progress), jobs=jobs)
 
 
 __all__ = ["session", "open_latest", "run", "RunError", "RunResult", "Session"]

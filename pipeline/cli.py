@@ -27,7 +27,7 @@ from .config import ConfigError, param_docs
 from .graph import Graph, GraphError
 from .progress import ProgressUI, format_table
 from .integrity import check as check_artifact, summary
-from .runner import DataError, RunError, Session, check_folder, scene_lock
+from .runner import DEFAULT_JOBS, DataError, RunError, Session, check_folder, scene_lock
 from .project import ProjectError, load_project
 from .store import Store, cache_root, dir_size
 
@@ -40,8 +40,6 @@ out = Console(soft_wrap=True)
 
 ConfigArg = typer.Argument(..., help="A scene config, e.g. configs/demo.yaml.", exists=False)
 SetOpt = typer.Option(None, "--set", help="Override a param: stage.param=value (repeatable).")
-# Stages at once in a local run: two, so the CRR chain and the autoencoder run beside splat_rgb.
-JOBS_DEFAULT = 2
 
 
 def fail(msg: str, code: int = 1) -> None:
@@ -104,7 +102,7 @@ def run(configs: Optional[List[Path]] = typer.Argument(None, help="Scene config(
         scheduler: Optional[str] = typer.Option(None, "--scheduler", help="A running Dask scheduler, e.g. tcp://host:8786 (implies --executor dask)."),
         workers: Optional[int] = typer.Option(None, "--workers", help="LocalCluster workers (default: sized to this machine)."),
         threads_per_worker: Optional[int] = typer.Option(None, "--threads-per-worker", help="LocalCluster threads per worker."),
-        jobs: int = typer.Option(JOBS_DEFAULT, "--jobs", "-j", min=1, help="Local executor: run up to this many stages at once, each when its inputs are done (the arrays do not depend on it)."),
+        jobs: int = typer.Option(DEFAULT_JOBS, "--jobs", "-j", min=1, help="Local executor: run up to this many stages at once, each when its inputs are done (the arrays do not depend on it)."),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress display.")) -> None:
     """Run the stale stages of one or many scene configs (or a suite) and print what ran."""
     if until and only:
@@ -119,7 +117,7 @@ def run(configs: Optional[List[Path]] = typer.Argument(None, help="Scene config(
         _run_one(configs[0], until, only, force, set_, no_wait, device, variant, quiet, jobs)
         return
     _run_many(configs, suite, until, only, force, set_, no_wait, device, variant, executor, scheduler,
-              workers, threads_per_worker, quiet)
+              workers, threads_per_worker, quiet, jobs)
 
 
 def _run_one(config, until, only, force, set_, no_wait, device, variant, quiet, jobs: int = 1) -> None:
@@ -139,7 +137,7 @@ def _run_one(config, until, only, force, set_, no_wait, device, variant, quiet, 
     except OSError as exc:
         fail(_os_error(exc), 1)
     except KeyboardInterrupt:
-        fail("interrupted; finished stages are cached, the interrupted one left no artifact", 130)
+        fail("interrupted; finished stages are cached, the interrupted ones left no artifact", 130)
     if not result.ran:
         err.print(f"all {len(result.results)} stages are cached for scene {s.scene!r}; nothing to run")
     out.print(result.table(), highlight=False)
@@ -149,7 +147,7 @@ def _run_one(config, until, only, force, set_, no_wait, device, variant, quiet, 
 
 
 def _run_many(configs, suite, until, only, force, set_, no_wait, device, variant, executor, scheduler,
-              workers, threads_per_worker, quiet) -> None:
+              workers, threads_per_worker, quiet, jobs: int = DEFAULT_JOBS) -> None:
     from .executors import ExecutorError, make_executor
     from .suite import SuiteError, inline_suite, jobs, load_suite
 
@@ -169,7 +167,7 @@ def _run_many(configs, suite, until, only, force, set_, no_wait, device, variant
     except (ConfigError, GraphError, RunError) as exc:
         fail(str(exc), 2)
     ui = ProgressUI(console=err, enabled=not quiet)
-    ex = make_executor(executor, scheduler, workers, threads_per_worker)
+    ex = make_executor(executor, scheduler, workers, threads_per_worker, jobs)
     if hasattr(ex, "log"):
         ex.log = ui.log
     try:

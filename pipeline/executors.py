@@ -33,7 +33,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 from .graph import Graph
 from .progress import ProgressUI, format_table
-from .runner import RunError, Session
+from .runner import DEFAULT_JOBS, RunError, Session
 
 LOG_TOPIC = "econsg-log"
 # Resources a stage asks of a worker when CUDA is configured; a stage module may declare its own
@@ -98,9 +98,13 @@ def _forced(session: Session, force: Iterable[str]) -> set[str]:
 
 
 class LocalExecutor:
-    """Each job through `Session.run`, one after another, in this process."""
+    """Each job through `Session.run`, one after another, in this process (up to `jobs` of a
+    job's stages at once)."""
 
     name = "local"
+
+    def __init__(self, jobs: int = DEFAULT_JOBS):
+        self.jobs = jobs
 
     def run(self, jobs: Sequence[Job], ui: ProgressUI, device: str = "auto", wait: bool = True) -> SuiteResult:
         result = SuiteResult()
@@ -108,7 +112,7 @@ class LocalExecutor:
             s = job.session
             try:
                 rr = s.run(until=job.until, only=job.only, force=job.force, variant=job.variant, wait=wait,
-                           ui=ui, device=device)
+                           ui=ui, device=device, jobs=self.jobs)
                 done, error = rr.results, ""
             except RunError as exc:
                 done, error = getattr(exc, "results", []), str(exc)
@@ -516,11 +520,11 @@ class _scene_locks:
 
 
 def make_executor(name: str, scheduler: str | None = None, workers: int | None = None,
-                  threads_per_worker: int | None = None) -> LocalExecutor | DaskExecutor:
+                  threads_per_worker: int | None = None, jobs: int = DEFAULT_JOBS) -> LocalExecutor | DaskExecutor:
     if scheduler and name == "local":
         name = "dask"
     if name == "local":
-        return LocalExecutor()
+        return LocalExecutor(jobs)
     if name == "dask":
         return DaskExecutor(scheduler=scheduler, workers=workers, threads_per_worker=threads_per_worker)
     raise ExecutorError(f"--executor {name!r}: expected local or dask")

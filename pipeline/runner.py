@@ -52,6 +52,11 @@ class DataError(RunError):
     command line or config (exit 2)."""
 
 
+# Stages at once in a local run (`econsg run -j`): two, so a scene's independent branches (on the
+# demo: the CRR chain and the autoencoder beside splat_rgb) share the machine.
+DEFAULT_JOBS = 2
+
+
 @dataclass
 class Planned:
     name: str
@@ -428,6 +433,8 @@ class Session:
                         done[name] = StageResult(name, "ran", time.perf_counter() - t0, self.plan[name].key)
                     elif failure is None:
                         failure = (name, time.perf_counter() - t0, exc)
+                        if not isinstance(exc, Exception):  # interrupted inside: stop the others too
+                            ui.cancel()
                 if failure is not None:
                     pending.clear()
         except BaseException:
