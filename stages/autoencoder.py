@@ -56,6 +56,11 @@ class Params:
     """Mode "2d": at most this many feature pixels (seeded random subset)."""
     seed: int = 0
     """Seed of the initial weights, the shuffles and the "2d" subset."""
+    threads: int = 1
+    """Torch threads the training runs on (this stage's own, whatever the machine or the stages
+    beside it). The sums of a matrix product depend on how many threads split them, so a fixed
+    count gives the same weights on every machine; one, because a 512-row batch of these small
+    layers gains little from a second (README, "Stages side by side")."""
 
 
 def epochs_for(rows: int, epochs: int, batch_size: int, min_steps: int) -> int:
@@ -102,7 +107,7 @@ def per_view_2d_samples(inputs: Inputs, train: np.ndarray, max_samples: int, see
 def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     import torch
 
-    from semantic.autoencoder import LATENT_DIMS, encode_numpy, train_autoencoder
+    from semantic.autoencoder import LATENT_DIMS
 
     if params.latent_dim not in LATENT_DIMS:
         raise StageError(f"autoencoder.latent_dim: expected one of {LATENT_DIMS}, got {params.latent_dim}")
@@ -126,7 +131,22 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     else:
         X, Y = per_view_2d_samples(inputs, train, params.max_samples, params.seed)
     epochs = epochs_for(len(X), params.epochs, params.batch_size, params.min_steps)
-    ctx.log(f"autoencoder: mode {params.mode}, {len(X)} rows of dim {X.shape[1]}, d = {params.latent_dim}, {epochs} epochs")
+    ctx.log(f"autoencoder: mode {params.mode}, {len(X)} rows of dim {X.shape[1]}, d = {params.latent_dim}, "
+            f"{epochs} epochs on {params.threads} thread(s)")
+    previous = torch.get_num_threads()
+    torch.set_num_threads(params.threads)  # this thread's own count (the runner's other threads keep theirs)
+    try:
+        return _train_and_encode(params, ctx, X, Y, T, M, table, epochs)
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _train_and_encode(params: Params, ctx: Context, X: np.ndarray, Y: np.ndarray, T: np.ndarray, M: np.ndarray,
+                      table: np.ndarray, epochs: int) -> Outputs:
+    import torch
+
+    from semantic.autoencoder import encode_numpy, train_autoencoder
+
     model, history = train_autoencoder(X, Y, T, params.latent_dim, epochs, params.batch_size, params.lr,
                                        params.temperature, params.seed,
                                        progress=lambda it: ctx.progress(it, total=epochs, desc="autoencoder"))
@@ -160,4 +180,5 @@ RANGES = {
     "latent_dim": one_of(3, 6, 16, 32),  # semantic/autoencoder.py LATENT_DIMS (tested equal)
     "mode": one_of("3d", "2d"), "epochs": between(1), "min_steps": between(0),
     "batch_size": between(1), "lr": positive(), "temperature": positive(), "max_samples": between(1),
+    "threads": between(1),
 }

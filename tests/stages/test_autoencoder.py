@@ -73,3 +73,26 @@ def test_stage_trains_for_at_least_min_steps(scene):
     per_epoch = -(-rows // 64)
     assert out.attrs["epochs"] == -(-30 // per_epoch) and out.attrs["adam_steps"] >= 30
     assert len(memory_artifact("autoencoder", out).np("loss")) == out.attrs["epochs"]
+
+
+def test_the_stage_trains_on_its_own_thread_count_whatever_the_caller_has(scene):
+    """The weights come from `threads` alone: a caller on 2 threads and one on 1 thread (a worker
+    thread of the runner) get the same bytes, and each caller's count is restored."""
+    import threading
+
+    params = autoencoder.Params(epochs=3, min_steps=0, batch_size=64, threads=1)
+    got = {}
+
+    def train(name, caller_threads):
+        torch.set_num_threads(caller_threads)
+        out = autoencoder.run(params, Inputs(scene), Context())
+        got[name] = ({k: np.asarray(a.data) for k, a in out.arrays.items()}, torch.get_num_threads())
+
+    train("main", 2)
+    t = threading.Thread(target=train, args=("worker", 1))
+    t.start()
+    t.join()
+    torch.set_num_threads(1)
+    assert got["main"][1] == 2 and got["worker"][1] == 1
+    for name, a in got["main"][0].items():
+        assert np.array_equal(a, got["worker"][0][name]), name
