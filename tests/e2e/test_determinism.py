@@ -1,6 +1,8 @@
 """Bit-for-bit reproducibility (issue 15): the whole graph run twice, into two empty caches, with
-the same config, seed, thread count and library versions — once a stage at a time, once with two
-stages side by side (`jobs=2`) — gives the same bytes in every array of every stage's artifact. Small sizes so the two runs take well under a minute and a half."""
+the same config, seed and library versions — once a stage at a time on two torch threads, once
+with two stages side by side (`jobs=2`) on one — gives the same bytes in every array of every
+stage's artifact: the rasteriser sums in a fixed order and the autoencoder trains on its own
+thread count, so no array depends on how many threads the machine has. Small sizes so the two runs take well under a minute and a half."""
 
 import json
 import re
@@ -21,9 +23,17 @@ autoencoder: {epochs: 5, min_steps: 0}
 """
 
 
-def _run(root, cfg, name, jobs=1):
-    session = Session(cfg, cache=root / f"cache-{name}", outputs=root / f"outputs-{name}")
-    result = session.run(jobs=jobs)
+def _run(root, cfg, name, jobs=1, threads=None):
+    import torch
+
+    before = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(threads)
+    try:
+        session = Session(cfg, cache=root / f"cache-{name}", outputs=root / f"outputs-{name}")
+        result = session.run(jobs=jobs)
+    finally:
+        torch.set_num_threads(before)
     return session, result
 
 
@@ -32,8 +42,9 @@ def two_runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("twice")
     cfg = root / "twice.yaml"
     cfg.write_text(SMALL)
-    a, ra = _run(root, cfg, "a")
-    b, rb = _run(root, cfg, "b", jobs=2)  # stages side by side: the same bytes as one at a time
+    a, ra = _run(root, cfg, "a", threads=2)
+    # stages side by side, on one torch thread: the same bytes as one at a time on two
+    b, rb = _run(root, cfg, "b", jobs=2, threads=1)
     return a, b, ra
 
 
