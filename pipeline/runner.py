@@ -374,7 +374,8 @@ class Session:
         with self.lock(wait, ui.log):
             self.store.clean_stale_temporaries()
             with ui:
-                self._active = dict(ui=ui, variant=variant, device=device, threads=threads)
+                self._active = dict(ui=ui, variant=variant, device=device, threads=threads,
+                                    run_id=f"{os.getpid()}-{time.time_ns():x}")
                 results = self._schedule(selected, forced, ui, variant, device, threads, max(1, int(jobs)))
         return RunResult(self.scene, results)
 
@@ -519,7 +520,8 @@ class Session:
         factory = functools.partial(ui.factory, stage=name)
         ctx = Context(device=self._resolve_device(device), threads=threads, progress_factory=factory,
                       log=lambda msg: ui.log(f"  {name}: {msg}"), scene=self.scene)
-        started = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+        started_unix = time.time()
+        started = _dt.datetime.fromtimestamp(started_unix, _dt.timezone.utc).isoformat(timespec="seconds")
         t0 = time.perf_counter()
         with _PeakRSS() as rss:
             try:
@@ -537,6 +539,8 @@ class Session:
                 "code": planned.code, "source_hash": _code_hash(planned.code), "code_version": _code_version(),
                 "key_libraries": planned.libraries, "libraries": planned.libraries,
                 "device": ctx.device, "started": started, "published": sorted(outputs.files),
+                # when, and in which run: the report draws the stages of one run on a time line
+                "started_unix": round(started_unix, 3), "run_id": self._active.get("run_id", ""),
             }
             # the stage's own figures first, provenance on top so a stage cannot overwrite it
             self.store.write(name, planned.key, outputs, attrs={**attrs, "duration_s": 0.0,

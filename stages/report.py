@@ -412,7 +412,43 @@ def timings_section(inputs: Mapping[str, ArtifactView]) -> str:
     rows.append(["total", f"{total:.2f}", ""])
     return (table(["stage", "seconds (when its artifact was made)", "peak memory GB"], rows)
             + "<p>Seconds are the recorded duration of the run that produced each artifact; a cached stage "
-              "cost nothing on a later run.</p>")
+              "cost nothing on a later run.</p>" + timeline_svg(provenance))
+
+
+def timeline_svg(provenance: Mapping[str, Mapping[str, Any]], width: int = 760) -> str:
+    """The stages of the run that made the latest of them, as bars on one time axis (stages that ran
+    side by side overlap); '' when fewer than two stages of that run are recorded."""
+    runs = [(float(a["started_unix"]), a.get("run_id") or "") for a in provenance.values()
+            if a.get("started_unix") is not None and a.get("duration_s") is not None]
+    if not runs:
+        return ""
+    last = max(runs)[1]
+    bars = [(n, float(a["started_unix"]), float(a["duration_s"])) for n, a in provenance.items()
+            if a.get("started_unix") is not None and a.get("duration_s") is not None and (a.get("run_id") or "") == last]
+    if len(bars) < 2 or not last:
+        return ""
+    t0 = min(b[1] for b in bars)
+    span = max(b[1] + b[2] for b in bars) - t0 or 1.0
+    left, row = 110, 16
+    scale = (width - left - 10) / span
+    height = row * len(bars) + 30
+    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" role="img" '
+             f'aria-label="stage time line">']
+    for i, (name, start, dur) in enumerate(bars):
+        y, x = 4 + i * row, left + (start - t0) * scale
+        r, g, b = class_colour(i)
+        parts.append(f'<text x="{left - 6}" y="{y + 11}" font-size="11" text-anchor="end">{esc(name)}</text>'
+                     f'<rect x="{x:.1f}" y="{y}" width="{max(dur * scale, 1.0):.1f}" height="{row - 4}" '
+                     f'fill="rgb({r},{g},{b})"><title>{esc(name)}: {start - t0:.1f} s + {dur:.1f} s</title></rect>')
+    step = next(s for s in (1, 2, 5, 10, 20, 30, 60, 120, 300, 600, 1800, 3600, 1e9) if span / s <= 8)
+    for k in range(int(span // step) + 1):
+        x = left + k * step * scale
+        parts.append(f'<line x1="{x:.1f}" y1="{height - 24}" x2="{x:.1f}" y2="{height - 20}" stroke="#555"/>'
+                     f'<text x="{x:.1f}" y="{height - 8}" font-size="10" text-anchor="middle">{k * step:g} s</text>')
+    parts.append(f'<line x1="{left}" y1="{height - 24}" x2="{width - 10}" y2="{height - 24}" stroke="#555"/></svg>')
+    return ("<h3>Time line of the run that made them</h3>" + "".join(parts)
+            + f"<p>{len(bars)} stages of one run, {span:.1f} s from the first start to the last end; "
+              "overlapping bars ran side by side (<code>econsg run -j</code>).</p>")
 
 
 CSS = """

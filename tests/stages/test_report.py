@@ -141,3 +141,20 @@ def test_the_3d_view_draws_offline_in_headless_chromium_without_console_errors(t
     assert total == 50 and drawn > 25  # the cameras look at the cloud
     console = [line for line in res.stderr.splitlines() if "CONSOLE" in line or "Uncaught" in line]
     assert not console, console
+
+
+def test_time_line_draws_the_stages_of_the_latest_run_side_by_side():
+    from stages.report import timeline_svg
+
+    prov = {
+        "ingest": {"started_unix": 1000.0, "duration_s": 2.0, "run_id": "old"},  # cached from an older run
+        "splat_rgb": {"started_unix": 5000.0, "duration_s": 60.0, "run_id": "new"},
+        "features": {"started_unix": 5000.5, "duration_s": 4.0, "run_id": "new"},
+        "autoencoder": {"started_unix": 5010.0, "duration_s": 20.0, "run_id": "new"},
+        "evaluate": {"duration_s": 1.0},  # made before start times were recorded
+    }
+    svg = timeline_svg(prov)
+    assert svg.count("<rect") == 3 and ">ingest<" not in svg and ">evaluate<" not in svg
+    assert "3 stages of one run, 60.0 s" in svg
+    assert "features: 0.5 s + 4.0 s" in svg and "autoencoder: 10.0 s + 20.0 s" in svg
+    assert timeline_svg({"ingest": prov["ingest"]}) == ""  # one stage: nothing to draw
