@@ -47,6 +47,10 @@ class ProgressUI:
         """Make every stage iterating a progress bar of this display stop at its next step."""
         self._cancelled.set()
 
+    def resume(self) -> None:
+        """Let stages iterate again (a new run on this display)."""
+        self._cancelled.clear()
+
     def _check(self) -> None:
         if self._cancelled.is_set():
             raise Cancelled("the run was interrupted")

@@ -396,6 +396,7 @@ class Session:
         def ready(name: str) -> bool:
             return all(i in done or i not in selected for i in self.plan[name].inputs)
 
+        getattr(ui, "resume", lambda: None)()  # a display reused after an interrupted run
         pool = ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="econsg-stage") if jobs > 1 else None
         try:
             while pending or running:
@@ -435,11 +436,12 @@ class Session:
                     elif failure is None:
                         failure = (name, time.perf_counter() - t0, exc)
                         if not isinstance(exc, Exception):  # interrupted inside: stop the others too
-                            ui.cancel()
+                            _cancel(ui)
                 if failure is not None:
                     pending.clear()
         except BaseException:
-            ui.cancel()  # Ctrl-C (or a bug here): the running stages stop at their next progress step
+            if running:  # Ctrl-C (or a bug here): the running stages stop at their next progress step
+                _cancel(ui)
             if pool is not None:
                 pool.shutdown(wait=True, cancel_futures=True)
             raise
@@ -623,6 +625,12 @@ class Session:
             if self.store.present(name, key):
                 out.append((name, key, self.store.check(name, key, deep=True)))
         return out
+
+
+def _cancel(ui: Any) -> None:
+    cancel = getattr(ui, "cancel", None)
+    if cancel is not None:
+        cancel()
 
 
 @contextlib.contextmanager

@@ -107,3 +107,14 @@ def test_inputs_for_must_name_declared_inputs(diamond, tmp_path):
     src.write_text(src.read_text().replace('("left",)', '("left", "ingest")'))
     with pytest.raises(RunError, match=r"inputs_for\(\) returned \['ingest'\], which are not in its INPUTS"):
         Session(diamond("join: {use_right: false}\n"))
+
+
+def test_a_failed_scene_does_not_cancel_the_next_one_on_the_same_display(diamond):
+    from pipeline.progress import ProgressUI
+
+    ui = ProgressUI(enabled=False)
+    bad = diamond("left: {fail: true}\nright: {steps: 2}\n")
+    with pytest.raises(RunError, match="left.fail"):
+        Session(bad).run(jobs=1, ui=ui)
+    good = diamond("right: {steps: 2}\n")
+    assert Session(good).run(jobs=2, ui=ui).ran == ["left", "right", "join"]
