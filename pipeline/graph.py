@@ -156,6 +156,8 @@ class Graph:
         width = max(len(n) for n in self.stages) if self.stages else 0
         for n, spec in self.stages.items():
             src = ", ".join(spec.inputs) if spec.inputs else "-"
+            if hasattr(spec.module, "inputs_for"):
+                src += "  (fewer by params: inputs_for)"
             gt = "  [reads ground truth]" if spec.reads_ground_truth else ""
             lines.append(f"{n:<{width}}  <- {src}{gt}\n{'':<{width}}     {spec.summary}")
         for n, why in self.skipped.items():
@@ -176,6 +178,8 @@ class Graph:
         rows = ["| stage | reads (INPUTS: every edge) | ground truth | what it is |", "|---|---|---|---|"]
         for n, spec in self.stages.items():
             reads = ", ".join(f"`{i}`" for i in spec.inputs) or "—"
+            if hasattr(spec.module, "inputs_for"):
+                reads += " (fewer by params: `inputs_for`)"
             rows.append(f"| `{n}` | {reads} | {'reads' if spec.reads_ground_truth else '—'} | "
                         f"{spec.summary.replace('|', '/')} |")
         return "\n".join(rows)
