@@ -33,7 +33,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 from .graph import Graph
 from .progress import ProgressUI, format_table
-from .runner import RunError, Session
+from .runner import DEFAULT_JOBS, RunError, Session
 
 LOG_TOPIC = "econsg-log"
 # Resources a stage asks of a worker when CUDA is configured; a stage module may declare its own
@@ -89,18 +89,22 @@ class SuiteResult:
         return format_table(rows, header)
 
 
-def _forced(graph: Graph, force: Iterable[str]) -> set[str]:
+def _forced(session: Session, force: Iterable[str]) -> set[str]:
     out: set[str] = set()
     for f in force:
-        out.add(graph[f].name)
-        out.update(graph.descendants(f))
+        out.add(session.graph[f].name)
+        out.update(session.descendants(f))
     return out
 
 
 class LocalExecutor:
-    """Each job through `Session.run`, one after another, in this process."""
+    """Each job through `Session.run`, one after another, in this process (up to `jobs` of a
+    job's stages at once)."""
 
     name = "local"
+
+    def __init__(self, jobs: int = DEFAULT_JOBS):
+        self.jobs = jobs
 
     def run(self, jobs: Sequence[Job], ui: ProgressUI, device: str = "auto", wait: bool = True) -> SuiteResult:
         result = SuiteResult()
@@ -108,7 +112,7 @@ class LocalExecutor:
             s = job.session
             try:
                 rr = s.run(until=job.until, only=job.only, force=job.force, variant=job.variant, wait=wait,
-                           ui=ui, device=device)
+                           ui=ui, device=device, jobs=self.jobs)
                 done, error = rr.results, ""
             except RunError as exc:
                 done, error = getattr(exc, "results", []), str(exc)
@@ -204,7 +208,7 @@ class _WorkerUI:
 
     warn = log
 
-    def factory(self, iterable, total=None, desc: str = "", unit: str = "it"):
+    def factory(self, iterable, total=None, desc: str = "", unit: str = "it", stage: str | None = None):
         start, count = time.perf_counter(), 0
         marks = {max(1, round(total * q)) for q in (0.25, 0.5, 0.75)} if total else set()
         for item in iterable:
@@ -213,7 +217,7 @@ class _WorkerUI:
             if count in marks or count == total:
                 el = time.perf_counter() - start
                 rate = count / el if el > 0 else float("inf")
-                self.log(f"  {self.stage}: {desc or 'progress'} {count}/{total or '?'} ({rate:.1f} {unit}/s)")
+                self.log(f"  {stage or self.stage}: {desc or 'progress'} {count}/{total or '?'} ({rate:.1f} {unit}/s)")
 
 
 def run_stage_task(spec: TaskSpec, *deps: dict) -> dict:
@@ -345,7 +349,7 @@ class DaskExecutor:
         for job in jobs:
             s = job.session
             selected = s.select(job.until, job.only)
-            forced = _forced(s.graph, job.force)
+            forced = _forced(s, job.force)
             if not is_remote_store(s) and not self.scheduler:
                 s.store.clean_stale_temporaries()
             nonce = uuid.uuid4().hex[:8]
@@ -360,7 +364,7 @@ class DaskExecutor:
                     continue
                 dkey = f"econsg-{s.scene}-{name}-{p.key}" + (f"-forced-{nonce}" if name in forced else "")
                 keys[name] = dkey
-                deps = {keys[a] for a in s.graph.ancestors(name) if a in keys}
+                deps = {keys[a] for a in s.ancestors(name) if a in keys}
                 tasks.setdefault(dkey, (job, name, deps, dict(actions)))
                 entries.append((name, dkey))
             planned.append((job, entries))
@@ -516,11 +520,11 @@ class _scene_locks:
 
 
 def make_executor(name: str, scheduler: str | None = None, workers: int | None = None,
-                  threads_per_worker: int | None = None) -> LocalExecutor | DaskExecutor:
+                  threads_per_worker: int | None = None, jobs: int = DEFAULT_JOBS) -> LocalExecutor | DaskExecutor:
     if scheduler and name == "local":
         name = "dask"
     if name == "local":
-        return LocalExecutor()
+        return LocalExecutor(jobs)
     if name == "dask":
         return DaskExecutor(scheduler=scheduler, workers=workers, threads_per_worker=threads_per_worker)
     raise ExecutorError(f"--executor {name!r}: expected local or dask")

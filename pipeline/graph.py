@@ -32,6 +32,19 @@ class StageSpec:
     def run(self) -> Callable:
         return self.module.run
 
+    def inputs_for(self, params) -> tuple[str, ...]:
+        """The INPUTS this params set reads: the module's `inputs_for(params)` (a subset of INPUTS,
+        in INPUTS order), or all of INPUTS."""
+        fn = getattr(self.module, "inputs_for", None)
+        if fn is None:
+            return self.inputs
+        chosen = tuple(fn(params))
+        extra = [i for i in chosen if i not in self.inputs]
+        if extra:
+            raise GraphError(f"stage module {self.source_path}: inputs_for() returned {extra}, "
+                             f"which are not in its INPUTS {list(self.inputs)}")
+        return tuple(i for i in self.inputs if i in chosen)
+
     def raw_inputs(self, params) -> list[Path]:
         fn = getattr(self.module, "raw_inputs", None)
         return [Path(p) for p in fn(params)] if fn else []
@@ -143,6 +156,8 @@ class Graph:
         width = max(len(n) for n in self.stages) if self.stages else 0
         for n, spec in self.stages.items():
             src = ", ".join(spec.inputs) if spec.inputs else "-"
+            if hasattr(spec.module, "inputs_for"):
+                src += "  (fewer by params: inputs_for)"
             gt = "  [reads ground truth]" if spec.reads_ground_truth else ""
             lines.append(f"{n:<{width}}  <- {src}{gt}\n{'':<{width}}     {spec.summary}")
         for n, why in self.skipped.items():
@@ -163,6 +178,8 @@ class Graph:
         rows = ["| stage | reads (INPUTS: every edge) | ground truth | what it is |", "|---|---|---|---|"]
         for n, spec in self.stages.items():
             reads = ", ".join(f"`{i}`" for i in spec.inputs) or "—"
+            if hasattr(spec.module, "inputs_for"):
+                reads += " (fewer by params: `inputs_for`)"
             rows.append(f"| `{n}` | {reads} | {'reads' if spec.reads_ground_truth else '—'} | "
                         f"{spec.summary.replace('|', '/')} |")
         return "\n".join(rows)
