@@ -19,7 +19,10 @@ with `plane_texture`, from one texture per plane in the plane's coordinates); wi
 (default) a hole pixel on a surface plane whose spot some training view saw takes that colour (the
 views' pixels of the plane back-projected into its 2D coordinates and averaged), one no view saw
 keeps the per-view inpainting plus the texture's fine detail copied along its dominant offsets
-(the peaks of its masked autocorrelation: a wallpaper's period, the planks' direction); new Gaussians are
+(the peaks of its masked autocorrelation: a wallpaper's period, the planks' direction); with
+`deshadow` (default) the object's shadow is first lifted off the planes (what is darker than around
+it in the region the object covers along each plane's normal: an assumed light, none is read), in
+the kept Gaussians and in the training views the fill is fitted to; new Gaussians are
 seeded on the surface planes with the inpainted colour; then the new
 Gaussians and the remaining ones that lie mostly inside the hole are fine-tuned on those views
 with the 3DGS loop of `gaussians.train.fit` (colour and geometry, no density control), every
@@ -94,12 +97,15 @@ class EditOptions:
     Gaussians that the field labels another object (neither the text's class nor a surface's) is
     kept as rendered: something else stood there (a chair under the table); False: every
     off-surface footprint pixel is inpainted as the surface behind it."""
-    deshadow: bool = False
+    deshadow: bool = True
     """Lift the object's shadow off the surfaces it stood on and against: on each plane, the region
     the object covers along the plane's normal (its shadow under a light in front of the plane, an
     assumption: no light is known) is brightened by the ratio of the plane's median brightness
     around it to inside it (measured on the seen Gaussians on the plane), in the kept Gaussians'
     colour and in the training views the fill is fitted to; only where the inside is darker."""
+    deshadow_split: bool = True
+    """With `deshadow`: only what in the region is darker than the ring's 10th percentile is taken
+    as shadow and brightened (False: the whole region)."""
     deshadow_margin: float = 0.03
     """The shadow region is the object's cover grown by this fraction of the scene's extent."""
     plane_offsets: bool = True
@@ -465,6 +471,7 @@ class ShadowZone:
     cell: float
     zone: np.ndarray  # [h, w] bool texels
     gain: float
+    below: float = np.inf  # only what is darker than this (DC colour, 0..1) is in the shadow
 
     def inside(self, pts: np.ndarray) -> np.ndarray:  # [M, 3] points on the plane -> [M] bool
         uv = (pts - self.origin) @ self.axes.T / self.cell
@@ -477,11 +484,13 @@ class ShadowZone:
 
 
 def shadow_zones(cv2, planes, means: np.ndarray, obj: np.ndarray, kept_on: list[np.ndarray], lum: np.ndarray,
-                 lo: np.ndarray, hi: np.ndarray, cell: float, margin_cells: int) -> list[ShadowZone]:
+                 lo: np.ndarray, hi: np.ndarray, cell: float, margin_cells: int, split: bool = False) -> list[ShadowZone]:
     """Per plane, the object's shadow region (the `obj` Gaussians' centres projected along the
     plane's normal, grown by `margin_cells`) and its gain: the median `lum` of the kept Gaussians
     on the plane (`kept_on[k]` [N] bool) in a ring around it over the median inside; planes whose
-    region is not darker than its ring (gain < 1.05) or has too few Gaussians to tell are left out."""
+    region is not darker than its ring (gain < 1.05) or has too few Gaussians to tell are left out.
+    `split`: only what inside is darker than the ring's 10th percentile is the shadow (the rest of
+    the region is lit), its gain the ring's median over that part's."""
     zones = []
     for k, (n, off) in enumerate(planes):
         origin, axes, (h, w) = _plane_frame(n, off, lo, hi, cell)
@@ -504,7 +513,13 @@ def shadow_zones(cv2, planes, means: np.ndarray, obj: np.ndarray, kept_on: list[
         sz.zone = zone
         if pin.sum() < 10 or pring.sum() < 10:
             continue
-        gain = float(np.median(lum[on][pring]) / max(np.median(lum[on][pin]), 1e-6))
+        inside = lum[on][pin]
+        if split:
+            sz.below = float(np.quantile(lum[on][pring], 0.1))
+            inside = inside[inside < sz.below]
+            if len(inside) < 10:
+                continue
+        gain = float(np.median(lum[on][pring]) / max(np.median(inside), 1e-6))
         if gain >= 1.05:
             sz.gain = min(gain, 3.0)
             zones.append(sz)
@@ -523,8 +538,8 @@ def _deshadow_view(cam: Camera, img: np.ndarray, depth: np.ndarray, alpha: np.nd
         if not mine.any():
             continue
         pts = o + unbounded[z.plane][mine][:, None] * d[mine]
-        hit = z.inside(pts)
         ys, xs = np.nonzero(mine)
+        hit = z.inside(pts) & (img[ys, xs].mean(-1) < 255.0 * z.below)
         out[ys[hit], xs[hit]] *= z.gain
     return (np.clip(out, 0, 255) + 0.5).astype(np.uint8)
 
@@ -671,10 +686,11 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         kept_on = [keep & seen & (dist[k] < tol) & (dist.argmin(0) == k) for k in range(len(planes))]
         dc = t["sh"][:, 0].double().numpy() * C0 + 0.5
         zones = shadow_zones(cv2, planes, means, drop, kept_on, dc.mean(1), lo - 2 * pad, hi + 2 * pad,
-                             0.01 * extent, max(1, int(round(options.deshadow_margin / 0.01))))
+                             0.01 * extent, max(1, int(round(options.deshadow_margin / 0.01))), options.deshadow_split)
         sh_all = t["sh"].clone()
         for z in zones:
             mine = np.flatnonzero(kept_on[z.plane])[z.inside(means[kept_on[z.plane]])]
+            mine = mine[dc.mean(1)[mine] < z.below]
             if len(mine):
                 m = torch.as_tensor(mine)
                 rgb = sh_all[m, 0] * C0 + 0.5

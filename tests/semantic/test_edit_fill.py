@@ -84,3 +84,19 @@ def test_no_shadow_zone_where_the_floor_under_the_object_is_not_darker():
     zones = shadow_zones(cv2, plane, means, is_obj, [~is_obj], lum, np.array([-2.0, -2, -0.1]),
                          np.array([2.0, 2, 1.0]), 0.04, 1)
     assert zones == []
+
+
+def test_split_shadow_zone_brightens_only_the_shadowed_part_by_its_own_ratio():
+    import cv2
+
+    plane = [(np.array([0.0, 0.0, 1.0]), 0.0)]
+    means, is_obj, lum = _floor(0.5, seed=2)
+    lit_half = (means[:, 0] > 0) & (means[:, 2] == 0)  # half the floor under the object is lit
+    base = np.where(lit_half & np.all(np.abs(means[:, :2]) < 0.5, axis=1), lum / 0.5, lum)
+    lo, hi = np.array([-2.0, -2, -0.1]), np.array([2.0, 2, 1.0])
+    whole = shadow_zones(cv2, plane, means, is_obj, [~is_obj], base, lo, hi, 0.04, 1)
+    split = shadow_zones(cv2, plane, means, is_obj, [~is_obj], base, lo, hi, 0.04, 1, split=True)
+    assert len(whole) == 1 and len(split) == 1
+    assert whole[0].gain < 1.6  # diluted by the lit half
+    assert abs(split[0].gain - 2.0) < 0.35, split[0].gain
+    assert 0.4 < split[0].below < 0.6  # the ring's 10th percentile: lit floor is 0.5-0.7
