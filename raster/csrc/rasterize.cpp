@@ -8,7 +8,10 @@
 // each pixel's list back to front, recovering T by division, as the 3DGS CUDA backward does.
 //
 // Within a tile only rows inside the box where o * exp(power) >= 1/255 is possible are visited;
-// the box is the bounding box of that ellipse plus one pixel, so this changes no result.
+// the box is the bounding box of that ellipse plus one pixel, so this changes no result. A row
+// whose powers all lie below that ellipse's bound (less a margin) is skipped before the exp, and
+// a Gaussian narrower than 8 columns in a tile runs on an 8-lane window of the rows: neither
+// changes a bit of the results (every lane runs the same expressions; the lane sums keep their order).
 
 // Registered as torch.ops.econsg_raster.{forward,backward} rather than a pybind11 module:
 // torch/extension.h alone costs three times the compile time of the rest of the file.
@@ -29,6 +32,7 @@
 #if defined(__AVX2__) || defined(__AVX512F__)
 #include <immintrin.h>
 #endif
+#include <limits>
 #include <type_traits>
 #include <vector>
 
@@ -38,9 +42,9 @@ int num_threads_() { return std::max(1, at::get_num_threads()); }
 
 using econsg::run_threads;  // threads.h: plain threads, not OpenMP
 
-// Work counters for the roofline benchmark (bench/roofline.py): tile rows (16 lanes each) that
-// forward and backward evaluate, and the calls. Each thread counts locally and adds once a call.
-std::atomic<int64_t> g_rows_fwd{0}, g_rows_bwd{0}, g_calls_fwd{0}, g_calls_bwd{0};
+// Work counters for the roofline benchmark (bench/roofline.py): pixel lanes (a 16- or 8-lane row
+// window against one Gaussian counts 16 or 8) that forward and backward evaluate, and the calls. Each thread counts locally and adds once a call.
+std::atomic<int64_t> g_lanes_fwd{0}, g_lanes_bwd{0}, g_calls_fwd{0}, g_calls_bwd{0};
 
 }  // namespace
 
@@ -51,46 +55,78 @@ constexpr int TILE_PIX = TILE * TILE;
 
 // One tile row of 16 pixels is one GCC vector (AVX-512 register for float where available, split
 // into narrower registers elsewhere); every pixel of a row is composited independently, so the
-// row update is branch-free vector code. The double instantiation (tests, gradcheck) is the same
-// code with std::exp per lane.
-template <typename T>
-struct Lanes;
+// row update is branch-free vector code. A (tile, Gaussian) entry whose pixel box spans fewer than
+// 8 of the tile's columns runs on an 8-lane window of the row instead (half the vector work: on
+// AMD's double-pumped AVX-512 a 256-bit op costs half a 512-bit one): the lanes outside the box
+// never draw, and every lane is computed by the same expressions, so the results are the same bit
+// for bit (the backward's lane sums are arranged to add in the 16-lane order, see sum_window).
+// The double instantiation (tests, gradcheck) is the same code with std::exp per lane.
+template <typename T, int NL>
+struct LanesN;
 template <>
-struct Lanes<float> {
+struct LanesN<float, 16> {
   typedef float V __attribute__((vector_size(16 * sizeof(float))));
   typedef int32_t L;
   typedef int32_t I __attribute__((vector_size(16 * sizeof(int32_t))));
 };
 template <>
-struct Lanes<double> {
+struct LanesN<float, 8> {
+  typedef float V __attribute__((vector_size(8 * sizeof(float))));
+  typedef int32_t L;
+  typedef int32_t I __attribute__((vector_size(8 * sizeof(int32_t))));
+};
+template <>
+struct LanesN<double, 16> {
   typedef double V __attribute__((vector_size(16 * sizeof(double))));
   typedef int64_t L;
   typedef int64_t I __attribute__((vector_size(16 * sizeof(int64_t))));
 };
+template <>
+struct LanesN<double, 8> {
+  typedef double V __attribute__((vector_size(8 * sizeof(double))));
+  typedef int64_t L;
+  typedef int64_t I __attribute__((vector_size(8 * sizeof(int64_t))));
+};
+template <typename T>
+using Lanes = LanesN<T, 16>;
+
+// unaligned vector load / store from the tile state arrays
+template <typename V, typename P>
+inline V load_v(const P* p) {
+  V v;
+  std::memcpy(&v, p, sizeof(V));
+  return v;
+}
+template <typename V, typename P>
+inline void store_v(P* p, const V& v) {
+  std::memcpy(p, &v, sizeof(V));
+}
 
 // exp for power <= 0 (Cody-Waite range reduction and the Cephes expf polynomial, about 1 ulp).
 // Forward and backward both use it, so the recovered transmittances match the forward pass.
-inline Lanes<float>::V exp_nonpos(Lanes<float>::V x) {
-  typedef Lanes<float>::V V;
-  typedef Lanes<float>::I I;
-  const V lo = V{} - 87.0f;
-  x = x < lo ? lo : x;
-  const V n = (x * 1.44269504088896341f + 12582912.0f) - 12582912.0f;  // round to nearest
-  V r = x - n * 0.693359375f;
-  r = r + n * 2.12194440e-4f;
-  V p = V{} + 1.9875691500e-4f;
-  p = p * r + 1.3981999507e-3f;
-  p = p * r + 8.3334519073e-3f;
-  p = p * r + 4.1665795894e-2f;
-  p = p * r + 1.6666665459e-1f;
-  p = p * r + 5.0000001201e-1f;
-  const V y = p * r * r + r + 1.0f;
-  const I bits = (__builtin_convertvector(n, I) + 127) << 23;
-  return y * reinterpret_cast<const V&>(bits);
-}
-inline Lanes<double>::V exp_nonpos(Lanes<double>::V x) {
-  for (int i = 0; i < TILE; ++i) x[i] = std::exp(x[i]);
-  return x;
+template <typename T, int NL>
+inline typename LanesN<T, NL>::V exp_nonpos(typename LanesN<T, NL>::V x) {
+  typedef typename LanesN<T, NL>::V V;
+  typedef typename LanesN<T, NL>::I I;
+  if constexpr (std::is_same<T, double>::value) {
+    for (int i = 0; i < NL; ++i) x[i] = std::exp(x[i]);
+    return x;
+  } else {
+    const V lo = V{} - 87.0f;
+    x = x < lo ? lo : x;
+    const V n = (x * 1.44269504088896341f + 12582912.0f) - 12582912.0f;  // round to nearest
+    V r = x - n * 0.693359375f;
+    r = r + n * 2.12194440e-4f;
+    V p = V{} + 1.9875691500e-4f;
+    p = p * r + 1.3981999507e-3f;
+    p = p * r + 8.3334519073e-3f;
+    p = p * r + 4.1665795894e-2f;
+    p = p * r + 1.6666665459e-1f;
+    p = p * r + 5.0000001201e-1f;
+    const V y = p * r * r + r + 1.0f;
+    const I bits = (__builtin_convertvector(n, I) + 127) << 23;
+    return y * reinterpret_cast<const V&>(bits);
+  }
 }
 
 // float lanes: one mask test (AVX-512) or two (AVX2) instead of the shuffle tree below, which
@@ -110,6 +146,19 @@ inline bool any_lane(Lanes<float>::I m) {
   return !_mm256_testz_si256(v, v);
 }
 #endif
+
+#if defined(__AVX2__) || defined(__AVX512F__)
+inline bool any_lane(LanesN<float, 8>::I m) {
+  __m256i v;
+  std::memcpy(&v, &m, sizeof(v));
+  return !_mm256_testz_si256(v, v);
+}
+#endif
+inline bool any_lane(LanesN<double, 8>::I m) {
+  bool any = false;
+  for (int i = 0; i < 8; ++i) any |= m[i] != 0;
+  return any;
+}
 
 template <typename I>
 inline bool any_lane(I m) {
@@ -131,15 +180,50 @@ inline T sum_lanes(V v) {
   return v[0];
 }
 
+// The sum of an NL-lane window starting at lane s of a 16-lane row, in the order sum_lanes adds
+// the row with zeros outside the window: its first halving step pairs lane i with i + 8, exactly
+// one of which lies in an 8-lane window, so that step is a rotation of the window by s; the
+// remaining steps are the 8-lane tree. (Zero signs may differ; the per-Gaussian sums, which
+// start from +0, do not.)
+template <typename T, int NL>
+inline T sum_window(typename LanesN<T, NL>::V v, int s) {
+  typedef typename LanesN<T, NL>::V V;
+  typedef typename LanesN<T, NL>::I I;
+  if constexpr (NL == 16) {
+    return sum_lanes<T, V, I>(v);
+  } else {
+    static_assert(NL == 8, "8 or 16 lanes");
+    I rot;
+    for (int i = 0; i < 8; ++i) rot[i] = (i - s) & 7;
+    v = __builtin_shuffle(v, rot);
+    v += __builtin_shuffle(v, I{4, 5, 6, 7, 0, 1, 2, 3});
+    v += __builtin_shuffle(v, I{2, 3, 0, 1, 6, 7, 4, 5});
+    v += __builtin_shuffle(v, I{1, 0, 3, 2, 5, 4, 7, 6});
+    return v[0];
+  }
+}
+
 // Per Gaussian, the pixel box outside which o * exp(power) < 1/255 for sure: the bounding box
 // of that ellipse plus one pixel. Pixels outside it would be skipped by the 1/255 rule anyway.
+// Column 4 holds (as float bits) a power below which the same is sure: log(1 / (255 o)) less a
+// margin far above exp_nonpos's error. The kernels test a row's powers against it before the
+// exp and skip the row when no lane reaches it; the exact alpha test decides as before, so this
+// changes no result either (it only answers the common "nothing here" early).
+constexpr int BOX = 5;
+inline float box_power_min(const int32_t* b) {
+  float v;
+  std::memcpy(&v, b + 4, sizeof(v));
+  return v;
+}
 template <typename T>
 void reach_boxes(const T* conics, const T* means2d, const T* opac, const int64_t* order, int64_t M,
-                 int32_t* boxes /* [N, 4] x0, x1, y0, y1 */) {
+                 int32_t* boxes /* [N, BOX] x0, x1, y0, y1, power bound */) {
   for (int64_t k = 0; k < M; ++k) {
     const int64_t g = order[k];
-    int32_t* b = boxes + 4 * g;
+    int32_t* b = boxes + BOX * g;
     const double thr = std::log(255.0 * double(opac[g]));
+    const float pmin = -std::numeric_limits<float>::infinity();
+    std::memcpy(b + 4, &pmin, sizeof(pmin));
     const double ca = conics[3 * g], cb = conics[3 * g + 1], cc = conics[3 * g + 2];
     const double det = ca * cc - cb * cb;
     if (!(thr >= 0)) {  // opacity below 1/255: never drawn, an empty box
@@ -158,6 +242,8 @@ void reach_boxes(const T* conics, const T* means2d, const T* opac, const int64_t
     b[1] = to_int(std::floor(mx + hx));
     b[2] = to_int(std::ceil(my - hy));
     b[3] = to_int(std::floor(my + hy));
+    const float bound = float(-thr - 1e-3);  // alpha >= 1/255 needs power >= -thr
+    std::memcpy(b + 4, &bound, sizeof(bound));
   }
 }
 
@@ -182,23 +268,85 @@ void build_lists(const int32_t* rect, const int64_t* order, int64_t M, int n_tx,
   }
 }
 
-// Tile state: one vector per tile row (16 rows), features as [D][row].
+// Tile state: [row][lane] arrays (16 x 16; features [D][row][lane]), read and written a row window
+// at a time as 16- or 8-lane vectors.
+template <typename T>
+struct FwdTile {
+  T* trans;
+  typename Lanes<T>::L* last;
+  typename Lanes<T>::L* done;
+  T* acc;
+  int D;
+};
+
+// One list entry (Gaussian g at position pos1 - 1 of the tile's list) over rows ry0..ry1 of the
+// NL-lane window starting at tile column s.
+template <typename T, int NL>
+inline void fwd_entry(const FwdTile<T>& st, int s, int ry0, int ry1, int x0, int y0, T mx, T my, T ca, T cb,
+                      T cc, T o, T pmin, const T* f, typename Lanes<T>::L pos1, int& alive) {
+  typedef typename LanesN<T, NL>::V V;
+  typedef typename LanesN<T, NL>::I I;
+  const T alpha_min = T(1.0 / 255.0);
+  V px;
+  for (int i = 0; i < NL; ++i) px[i] = T(i) + T(x0 + s);
+  const V dx = mx - px;
+  const V qx = ca * dx * dx;
+  for (int r = ry0; r <= ry1; ++r) {
+    const int at = r * TILE + s;
+    const T dy = my - T(y0 + r);
+    const V power = T(-0.5) * (qx + cc * dy * dy) - cb * dx * dy;
+    const I dn = load_v<I>(st.done + at);
+    const I maybe = (dn == 0) & (power >= pmin);
+    if (!any_lane(maybe)) continue;
+    V alpha = o * exp_nonpos<T, NL>(power < T(0) ? power : V{});
+    alpha = alpha < T(0.99) ? alpha : V{} + T(0.99);
+    const I hit = maybe & (power <= T(0)) & (alpha >= alpha_min);
+    if (!any_lane(hit)) continue;
+    const V tr = load_v<V>(st.trans + at);
+    const V next_t = tr * (T(1) - alpha);
+    const I stop = hit & (next_t < T(1e-4));
+    const I ok = hit & ~stop;
+    if (any_lane(stop)) {
+      store_v(st.done + at, dn | stop);
+      for (int i = 0; i < NL; ++i) alive -= stop[i] != 0;
+    }
+    const V w = ok ? alpha * tr : V{};
+    store_v(st.trans + at, ok ? next_t : tr);
+    store_v(st.last + at, ok ? I{} + pos1 : load_v<I>(st.last + at));
+    T* a = st.acc + at;
+    for (int d = 0; d < st.D; ++d) store_v(a + d * TILE_PIX, load_v<V>(a + d * TILE_PIX) + w * f[d]);
+  }
+}
+
+// The window an entry runs on: 8 lanes starting at column s when its box covers fewer than 8 of
+// the tile's columns, else the whole row (s = 0). Returns the lane count.
+inline int entry_window(const int32_t* b, int x0, int x1, int& s) {
+  const int lo = std::max(b[0], x0) - x0, hi = std::min(b[1], x1) - x0;
+  if (hi - lo < 8) {
+    s = std::min(lo, 8);
+    return 8;
+  }
+  s = 0;
+  return 16;
+}
+
 template <typename T>
 void forward_impl(const T* means2d, const T* conics, const T* opac, const T* feat, int D,
                   const int64_t* offsets, const int32_t* ids, const int32_t* boxes, int W, int H,
                   int n_tx, int n_ty, T* out, T* t_final, int32_t* n_contrib) {
   typedef typename Lanes<T>::V V;
   typedef typename Lanes<T>::I I;
+  typedef typename Lanes<T>::L L;
   const int n_tiles = n_tx * n_ty;
-  const T alpha_min = T(1.0 / 255.0);
   V iota;
   for (int i = 0; i < TILE; ++i) iota[i] = T(i);
   std::atomic<int> next_tile{0};
   run_threads(num_threads_(), [&](int) {
-    int64_t rows_done = 0;
-    std::vector<V> acc(size_t(TILE) * D);
-    V trans[TILE];
-    I last[TILE], done[TILE];
+    int64_t lanes_done = 0;
+    std::vector<V> acc(size_t(TILE) * D), trans(TILE);  // V-typed storage: aligned rows
+    std::vector<I> last(TILE), done(TILE);
+    const FwdTile<T> st{reinterpret_cast<T*>(trans.data()), reinterpret_cast<L*>(last.data()),
+                        reinterpret_cast<L*>(done.data()), reinterpret_cast<T*>(acc.data()), D};
     for (int tile; (tile = next_tile.fetch_add(1)) < n_tiles;) {
       const int tx = tile % n_tx, ty = tile / n_tx;
       const int x0 = tx * TILE, y0 = ty * TILE;
@@ -211,54 +359,115 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* fea
         done[r] = (y0 + r > y1) ? I{} - 1 : outside_cols;  // pixels outside the image never draw
       }
       int alive = (x1 - x0 + 1) * (y1 - y0 + 1);
-      const V px = iota + T(x0);
       const int64_t beg = offsets[tile], end = offsets[tile + 1];
       for (int64_t k = beg; k < end && alive > 0; ++k) {
         const int32_t g = ids[k];
-        const int32_t* b = boxes + 4 * g;
+        const int32_t* b = boxes + BOX * g;
         if (b[1] < x0 || b[0] > x1) continue;
         const int ry0 = std::max(y0, b[2]) - y0, ry1 = std::min(y1, b[3]) - y0;
         const T mx = means2d[2 * g], my = means2d[2 * g + 1];
         const T ca = conics[3 * g], cb = conics[3 * g + 1], cc = conics[3 * g + 2];
         const T o = opac[g];
+        const T pmin = T(box_power_min(b));
         const T* f = feat + int64_t(g) * D;
-        const V dx = mx - px;
-        const V qx = ca * dx * dx;
-        rows_done += ry1 - ry0 + 1;
-        for (int r = ry0; r <= ry1; ++r) {
-          const T dy = my - T(y0 + r);
-          const V power = T(-0.5) * (qx + cc * dy * dy) - cb * dx * dy;
-          V alpha = o * exp_nonpos(power < T(0) ? power : V{});
-          alpha = alpha < T(0.99) ? alpha : V{} + T(0.99);
-          const V tr = trans[r];
-          const V next_t = tr * (T(1) - alpha);
-          const I hit = (done[r] == 0) & (power <= T(0)) & (alpha >= alpha_min);
-          if (!any_lane(hit)) continue;
-          const I stop = hit & (next_t < T(1e-4));
-          const I ok = hit & ~stop;
-          if (any_lane(stop)) {
-            done[r] |= stop;
-            for (int i = 0; i < TILE; ++i) alive -= stop[i] != 0;
-          }
-          const V w = ok ? alpha * tr : V{};
-          trans[r] = ok ? next_t : tr;
-          last[r] = ok ? I{} + typename Lanes<T>::L(k - beg + 1) : last[r];
-          V* a = acc.data() + r;
-          for (int d = 0; d < D; ++d) a[size_t(d) * TILE] += w * f[d];
-        }
+        const L pos1 = L(k - beg + 1);
+        int s;
+        const int nl = entry_window(b, x0, x1, s);
+        lanes_done += int64_t(nl) * std::max(0, ry1 - ry0 + 1);
+        if (nl == 8)
+          fwd_entry<T, 8>(st, s, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
+        else
+          fwd_entry<T, 16>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
       }
       for (int py = y0; py <= y1; ++py)
         for (int px_ = x0; px_ <= x1; ++px_) {
           const int r = py - y0, i = px_ - x0;
           const int64_t q = int64_t(py) * W + px_;
-          for (int d = 0; d < D; ++d) out[q * D + d] = acc[size_t(d) * TILE + r][i];
-          t_final[q] = trans[r][i];
-          n_contrib[q] = int32_t(last[r][i]);
+          for (int d = 0; d < D; ++d) out[q * D + d] = st.acc[size_t(d) * TILE_PIX + r * TILE + i];
+          t_final[q] = st.trans[r * TILE + i];
+          n_contrib[q] = int32_t(st.last[r * TILE + i]);
         }
     }
-    g_rows_fwd += rows_done;
+    g_lanes_fwd += lanes_done;
   });
   g_calls_fwd += 1;
+}
+
+template <typename T>
+struct BwdTile {
+  T* trans;
+  T* gt_tfin;  // dL/dT_final * T_final
+  typename Lanes<T>::L* last;
+  T* behind;
+  T* gout;
+  T* gf;  // [D][NL] this entry's feature gradients
+  int D;
+};
+
+// One list entry over rows ry0..ry1 of the NL-lane window at column s, back to front: writes the
+// entry's 6 + D gradient slots and returns true, or returns false when no pixel took it.
+template <typename T, int NL>
+inline bool bwd_entry(const BwdTile<T>& st, int s, int ry0, int ry1, int x0, int y0, T mx, T my, T ca, T cb,
+                      T cc, T o, T pmin, const T* f, typename Lanes<T>::L pos, T* slot) {
+  typedef typename LanesN<T, NL>::V V;
+  typedef typename LanesN<T, NL>::I I;
+  const T alpha_min = T(1.0 / 255.0);
+  const int D = st.D;
+  V px;
+  for (int i = 0; i < NL; ++i) px[i] = T(i) + T(x0 + s);
+  const V dx = mx - px;
+  const V qx = ca * dx * dx;
+  V gmx{}, gmy{}, ga{}, gb{}, gc{}, go{};
+  bool touched = false;
+  for (int r = ry0; r <= ry1; ++r) {
+    const int at = r * TILE + s;
+    const T dy = my - T(y0 + r);
+    const V power = T(-0.5) * (qx + cc * dy * dy) - cb * dx * dy;
+    const I maybe = (load_v<I>(st.last + at) > pos) & (power >= pmin);
+    if (!any_lane(maybe)) continue;
+    const V gauss = exp_nonpos<T, NL>(power < T(0) ? power : V{});
+    const V raw = o * gauss;
+    const V alpha = raw < T(0.99) ? raw : V{} + T(0.99);
+    const I ok = maybe & (power <= T(0)) & (alpha >= alpha_min);
+    if (!any_lane(ok)) continue;
+    if (!touched) {
+      touched = true;
+      std::fill(st.gf, st.gf + size_t(D) * NL, T(0));
+    }
+    const V inv = ok ? T(1) / (T(1) - alpha) : V{};
+    const V tr = load_v<V>(st.trans + at);
+    const V t_before = tr * inv;
+    store_v(st.trans + at, ok ? t_before : tr);
+    const V w = alpha * t_before;  // 0 where not ok
+    V g_alpha = -load_v<V>(st.gt_tfin + at) * inv;
+    T* bh = st.behind + at;
+    const T* gd = st.gout + at;
+    for (int d = 0; d < D; ++d) {
+      const V gdd = load_v<V>(gd + d * TILE_PIX);
+      const V bhd = load_v<V>(bh + d * TILE_PIX);
+      store_v(st.gf + d * NL, load_v<V>(st.gf + d * NL) + w * gdd);
+      g_alpha += gdd * (f[d] * t_before - bhd * inv);
+      store_v(bh + d * TILE_PIX, bhd + w * f[d]);
+    }
+    // where alpha was clamped to 0.99 it does not depend on o or the shape
+    const V ga_i = (ok & (raw <= T(0.99))) ? g_alpha : V{};
+    const V g_power = raw * ga_i;
+    go += gauss * ga_i;
+    gmx -= g_power * (ca * dx + cb * dy);
+    gmy -= g_power * (cc * dy + cb * dx);
+    ga -= T(0.5) * g_power * dx * dx;
+    gb -= g_power * dx * dy;
+    gc -= T(0.5) * g_power * dy * dy;
+  }
+  if (!touched) return false;
+  slot[0] = sum_window<T, NL>(gmx, s);
+  slot[1] = sum_window<T, NL>(gmy, s);
+  slot[2] = sum_window<T, NL>(ga, s);
+  slot[3] = sum_window<T, NL>(gb, s);
+  slot[4] = sum_window<T, NL>(gc, s);
+  slot[5] = sum_window<T, NL>(go, s);
+  for (int d = 0; d < D; ++d) slot[6 + d] = sum_window<T, NL>(load_v<V>(st.gf + d * NL), s);
+  return true;
 }
 
 // The backward writes each (tile, list entry)'s gradient to its own slot and then sums every
@@ -272,20 +481,20 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
                    T* g_means2d, T* g_conics, T* g_opac, T* g_feat) {
   typedef typename Lanes<T>::V V;
   typedef typename Lanes<T>::I I;
+  typedef typename Lanes<T>::L L;
   const int n_tiles = n_tx * n_ty;
   const int S = 6 + D;  // per-entry gradient slots: mx, my, a, b, c, o, features
   const int nt = num_threads_();
   const int64_t n_entries = offsets[n_tiles];
   std::unique_ptr<T[]> slots(new T[size_t(std::max<int64_t>(n_entries, 1)) * S]);  // every slot is written
-  const T alpha_min = T(1.0 / 255.0);
-  V iota;
-  for (int i = 0; i < TILE; ++i) iota[i] = T(i);
   std::atomic<int> next_tile{0};
   run_threads(nt, [&](int) {
-    int64_t rows_done = 0;
-    std::vector<V> behind(size_t(TILE) * D), gout(size_t(TILE) * D), gf(D);
-    V trans[TILE], gt_tfin[TILE];  // gt_tfin = dL/dT_final * T_final
-    I last[TILE];
+    int64_t lanes_done = 0;
+    std::vector<V> behind(size_t(TILE) * D), gout(size_t(TILE) * D), gf(D), trans(TILE), gt_tfin(TILE);
+    std::vector<I> last(TILE);
+    const BwdTile<T> st{reinterpret_cast<T*>(trans.data()), reinterpret_cast<T*>(gt_tfin.data()),
+                        reinterpret_cast<L*>(last.data()), reinterpret_cast<T*>(behind.data()),
+                        reinterpret_cast<T*>(gout.data()), reinterpret_cast<T*>(gf.data()), D};
     for (int tile; (tile = next_tile.fetch_add(1)) < n_tiles;) {
       const int tx = tile % n_tx, ty = tile / n_tx;
       const int x0 = tx * TILE, y0 = ty * TILE;
@@ -302,85 +511,40 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
         for (int px_ = x0; px_ <= x1; ++px_) {
           const int r = py - y0, i = px_ - x0;
           const int64_t q = int64_t(py) * W + px_;
-          trans[r][i] = t_final[q];
-          gt_tfin[r][i] = g_t[q] * t_final[q];
-          last[r][i] = n_contrib[q];
+          st.trans[r * TILE + i] = t_final[q];
+          st.gt_tfin[r * TILE + i] = g_t[q] * t_final[q];
+          st.last[r * TILE + i] = n_contrib[q];
           max_last = std::max(max_last, int(n_contrib[q]));
-          for (int d = 0; d < D; ++d) gout[size_t(d) * TILE + r][i] = g_out[q * D + d];
+          for (int d = 0; d < D; ++d) st.gout[size_t(d) * TILE_PIX + r * TILE + i] = g_out[q * D + d];
         }
-      const V px = iota + T(x0);
       const int64_t beg = offsets[tile], end = offsets[tile + 1];
       // entries behind every pixel's last contributor get no gradient
       std::fill(slots.get() + (beg + max_last) * S, slots.get() + end * S, T(0));
       for (int64_t k = beg + max_last - 1; k >= beg; --k) {
         T* s = slots.get() + k * S;
         const int32_t g = ids[k];
-        const int32_t* b = boxes + 4 * g;
+        const int32_t* b = boxes + BOX * g;
         if (b[1] < x0 || b[0] > x1) {
           std::fill(s, s + S, T(0));
           continue;
         }
         const int ry0 = std::max(y0, b[2]) - y0, ry1 = std::min(y1, b[3]) - y0;
-        rows_done += std::max(0, ry1 - ry0 + 1);
-        const typename Lanes<T>::L pos = typename Lanes<T>::L(k - beg);
+        const L pos = L(k - beg);
         const T mx = means2d[2 * g], my = means2d[2 * g + 1];
         const T ca = conics[3 * g], cb = conics[3 * g + 1], cc = conics[3 * g + 2];
         const T o = opac[g];
+        const T pmin = T(box_power_min(b));
         const T* f = feat + int64_t(g) * D;
-        const V dx = mx - px;
-        const V qx = ca * dx * dx;
-        V gmx{}, gmy{}, ga{}, gb{}, gc{}, go{};
-        bool touched = false;
-        for (int r = ry0; r <= ry1; ++r) {
-          const T dy = my - T(y0 + r);
-          const V power = T(-0.5) * (qx + cc * dy * dy) - cb * dx * dy;
-          const V gauss = exp_nonpos(power < T(0) ? power : V{});
-          const V raw = o * gauss;
-          const V alpha = raw < T(0.99) ? raw : V{} + T(0.99);
-          const I ok = (last[r] > pos) & (power <= T(0)) & (alpha >= alpha_min);
-          if (!any_lane(ok)) continue;
-          if (!touched) {
-            touched = true;
-            std::fill(gf.begin(), gf.end(), V{});
-          }
-          const V inv = ok ? T(1) / (T(1) - alpha) : V{};
-          const V t_before = trans[r] * inv;
-          trans[r] = ok ? t_before : trans[r];
-          const V w = alpha * t_before;  // 0 where not ok
-          V g_alpha = -gt_tfin[r] * inv;
-          V* bh = behind.data() + r;
-          const V* gd = gout.data() + r;
-          for (int d = 0; d < D; ++d) {
-            const V gdd = gd[size_t(d) * TILE];
-            const V bhd = bh[size_t(d) * TILE];
-            gf[d] += w * gdd;
-            g_alpha += gdd * (f[d] * t_before - bhd * inv);
-            bh[size_t(d) * TILE] = bhd + w * f[d];
-          }
-          // where alpha was clamped to 0.99 it does not depend on o or the shape
-          const V ga_i = (ok & (raw <= T(0.99))) ? g_alpha : V{};
-          const V g_power = raw * ga_i;
-          go += gauss * ga_i;
-          gmx -= g_power * (ca * dx + cb * dy);
-          gmy -= g_power * (cc * dy + cb * dx);
-          ga -= T(0.5) * g_power * dx * dx;
-          gb -= g_power * dx * dy;
-          gc -= T(0.5) * g_power * dy * dy;
-        }
-        if (!touched) {
-          std::fill(s, s + S, T(0));
-          continue;
-        }
-        s[0] = sum_lanes<T, V, I>(gmx);
-        s[1] = sum_lanes<T, V, I>(gmy);
-        s[2] = sum_lanes<T, V, I>(ga);
-        s[3] = sum_lanes<T, V, I>(gb);
-        s[4] = sum_lanes<T, V, I>(gc);
-        s[5] = sum_lanes<T, V, I>(go);
-        for (int d = 0; d < D; ++d) s[6 + d] = sum_lanes<T, V, I>(gf[d]);
+        int w0;
+        const int nl = entry_window(b, x0, x1, w0);
+        lanes_done += int64_t(nl) * std::max(0, ry1 - ry0 + 1);
+        const bool touched =
+            nl == 8 ? bwd_entry<T, 8>(st, w0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s)
+                    : bwd_entry<T, 16>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s);
+        if (!touched) std::fill(s, s + S, T(0));
       }
     }
-    g_rows_bwd += rows_done;
+    g_lanes_bwd += lanes_done;
   });
   // Each Gaussian's entries in tile order (tiles are numbered row-major; a Gaussian appears once
   // per tile), then a fixed-order sum per Gaussian.
@@ -434,7 +598,7 @@ std::vector<at::Tensor> forward(at::Tensor means2d, at::Tensor conics, at::Tenso
   auto n_contrib = at::empty({H, W}, opts.dtype(at::kInt));
   auto off_t = at::from_blob(offsets.data(), {int64_t(offsets.size())}, at::kLong).clone();
   auto ids_t = at::from_blob(ids.data(), {int64_t(ids.size())}, at::kInt).clone();
-  auto boxes = at::zeros({means2d.size(0), 4}, opts.dtype(at::kInt));
+  auto boxes = at::zeros({means2d.size(0), BOX}, opts.dtype(at::kInt));
   AT_DISPATCH_FLOATING_TYPES(feat.scalar_type(), "raster_forward", [&] {
     reach_boxes<scalar_t>(conics.data_ptr<scalar_t>(), means2d.data_ptr<scalar_t>(), opac.data_ptr<scalar_t>(),
                           order.data_ptr<int64_t>(), order.numel(), boxes.data_ptr<int32_t>());
@@ -469,13 +633,13 @@ std::vector<at::Tensor> backward(at::Tensor means2d, at::Tensor conics, at::Tens
   return {g_means2d, g_conics, g_opac, g_feat};
 }
 
-// [rows evaluated by forward, by backward, forward calls, backward calls] since the last call
-// (each row is 16 pixel lanes against one Gaussian); resets the counters.
+// [lanes evaluated by forward, by backward, forward calls, backward calls] since the last call
+// (a lane is one pixel against one Gaussian); resets the counters.
 at::Tensor stats() {
   auto out = at::empty({4}, at::kLong);
   auto* p = out.data_ptr<int64_t>();
-  p[0] = g_rows_fwd.exchange(0);
-  p[1] = g_rows_bwd.exchange(0);
+  p[0] = g_lanes_fwd.exchange(0);
+  p[1] = g_lanes_bwd.exchange(0);
   p[2] = g_calls_fwd.exchange(0);
   p[3] = g_calls_bwd.exchange(0);
   return out;
