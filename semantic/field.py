@@ -47,7 +47,66 @@ def field_loss(rendered: Tensor,  # [H, W, k] F
                text: Tensor,  # [C, k] T_z
                temperature: float, lambda_2d: float, lambda_sem: float,
                ) -> tuple[Tensor, Tensor, Tensor]:
-    """(total, ce, l2); L2 is the squared distance per pixel, averaged over pixels with a target."""
+    """(total, ce, l2); L2 is the squared distance per pixel, averaged over pixels with a target.
+
+    On CPU tensors where only `rendered` needs a gradient this is one C++ pass
+    (torch.ops.econsg_losses.field_forward, which also computes the gradient); elsewhere, and as
+    its reference, `field_loss_torch`."""
+    ops = _fused_field_ops(rendered, labels, target, target_valid, text, temperature)
+    if ops is None:
+        return field_loss_torch(rendered, labels, target, target_valid, text, temperature, lambda_2d, lambda_sem)
+    k = rendered.shape[-1]
+    args = (labels.reshape(-1).contiguous(), target.detach().reshape(-1, k).contiguous(),
+            target_valid.reshape(-1).contiguous(), text.detach().contiguous(), float(temperature))
+    if rendered.requires_grad and torch.is_grad_enabled():
+        ce, l2 = _FusedFieldLoss.apply(rendered, *args)
+    else:
+        losses = ops.field_forward(rendered.detach().reshape(-1, k).contiguous(), *args, False)[0]
+        ce, l2 = losses[0], losses[1]
+    return lambda_2d * ce + lambda_sem * l2, ce, l2
+
+
+def _fused_field_ops(rendered, labels, target, target_valid, text, temperature):
+    """torch.ops.econsg_losses where the fused field loss applies, else None."""
+    if not (isinstance(temperature, (int, float)) and temperature > 0
+            and all(isinstance(t, Tensor) and t.device.type == "cpu" for t in (rendered, labels, target, target_valid, text))
+            and rendered.dtype in (torch.float32, torch.float64)
+            and target.dtype == rendered.dtype and text.dtype == rendered.dtype
+            and labels.dtype == torch.int64 and target_valid.dtype == torch.bool
+            and rendered.dim() >= 1 and rendered.shape[-1] >= 1 and text.dim() == 2 and text.shape[1] == rendered.shape[-1]
+            and target.shape == rendered.shape and labels.shape == rendered.shape[:-1]
+            and target_valid.shape == labels.shape
+            and not (torch.is_grad_enabled() and (target.requires_grad or text.requires_grad))):
+        return None
+    from gaussians.losses import _fused_ops
+
+    ops = _fused_ops()
+    return ops if ops is not None and hasattr(ops, "field_forward") else None
+
+
+class _FusedFieldLoss(torch.autograd.Function):
+    """(ce, l2) of `field_loss` in one node; the forward pass also writes d ce / dF and d l2 / dF."""
+
+    @staticmethod
+    def forward(ctx, rendered, labels, target, valid, text, temperature):
+        k = rendered.shape[-1]
+        losses, d_ce, d_l2 = torch.ops.econsg_losses.field_forward(
+            rendered.detach().reshape(-1, k).contiguous(), labels, target, valid, text, temperature, True)
+        ctx.save_for_backward(d_ce, d_l2)
+        ctx.shape = rendered.shape
+        return losses[0], losses[1]
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g_ce, g_l2):
+        d_ce, d_l2 = ctx.saved_tensors
+        grad = d_ce * g_ce + d_l2 * g_l2
+        return grad.reshape(ctx.shape), None, None, None, None, None
+
+
+def field_loss_torch(rendered: Tensor, labels: Tensor, target: Tensor, target_valid: Tensor, text: Tensor,
+                     temperature: float, lambda_2d: float, lambda_sem: float) -> tuple[Tensor, Tensor, Tensor]:
+    """`field_loss` in composed torch ops (any device; the fused op's reference)."""
     k = rendered.shape[-1]
     flat = rendered.reshape(-1, k)
     ce = masked_cross_entropy(cosine_logits(flat, text, temperature), labels.reshape(-1))

@@ -11,7 +11,8 @@
 //   d loss / d x = blur(g_mu) + 2 x blur(g_xx) + y blur(g_xy) + (1 - lambda) / N sign(x - y).
 // Sums are accumulated per row in double and added in row order, so the result does not depend on
 // the number of threads. Registered as torch.ops.econsg_losses.{photometric_forward,
-// photometric_backward} (the shared library also holds econsg_raster from rasterize.cpp).
+// photometric_backward, field_forward} (the shared library also holds econsg_raster from
+// rasterize.cpp); field_forward is the semantic field's loss, below.
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 #include <torch/library.h>
@@ -19,8 +20,10 @@
 #include "threads.h"
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstdint>
+#include <limits>
 #include <thread>
 #include <tuple>
 #include <vector>
@@ -297,9 +300,144 @@ at::Tensor photometric_backward(at::Tensor grad_out, at::Tensor pred, at::Tensor
   return dx;
 }
 
+// The semantic field's loss (semantic/field.py `field_loss`), fused: per pixel p with rendered
+// latent x_p [k], CRR label y_p (-1 none) and target t_p [k] where valid_p,
+//   ce = mean over the pixels with y_p >= 0 of -log softmax(normalize(x_p) . normalize(T)^T / tau)[y_p]
+//   l2 = mean over the valid pixels of |x_p - t_p|^2
+// (normalize(v) = v / max(|v|, 1e-12), as F.normalize), and, when asked, d ce / d x and
+// d l2 / d x per pixel. Sums are accumulated in double per fixed 1024-pixel chunk and the chunks
+// added in order: the same result on any number of threads.
+constexpr int64_t FIELD_CHUNK = 1024;
+
+template <typename T>
+void field_impl(const T* x, const int64_t* labels, const T* target, const bool* valid, const T* text, int64_t P,
+                int k, int C, double tau, bool grad, T* d_ce, T* d_l2, double& ce_out, double& l2_out) {
+  const T eps = T(1e-12);
+  std::vector<T> tn(size_t(C) * k);
+  for (int c = 0; c < C; ++c) {
+    T ss = 0;
+    for (int j = 0; j < k; ++j) ss += text[c * k + j] * text[c * k + j];
+    const T n = std::max(std::sqrt(ss), eps);
+    for (int j = 0; j < k; ++j) tn[c * k + j] = text[c * k + j] / n;
+  }
+  int64_t n_keep = 0, n_valid = 0;
+  for (int64_t p = 0; p < P; ++p) {
+    n_keep += labels[p] >= 0;
+    n_valid += valid[p];
+  }
+  const T inv_keep = n_keep ? T(1) / T(n_keep) : T(0), inv_valid = n_valid ? T(1) / T(n_valid) : T(0);
+  const T inv_tau = T(1.0 / tau);
+  const int64_t n_chunks = (P + FIELD_CHUNK - 1) / FIELD_CHUNK;
+  std::vector<double> ce_part(size_t(std::max<int64_t>(n_chunks, 1)), 0.0), l2_part(ce_part.size(), 0.0);
+  std::atomic<int64_t> next{0};
+  const int nt = int(std::min<int64_t>(std::max(1, at::get_num_threads()), std::max<int64_t>(1, P / 8192)));
+  run_threads(nt, [&](int) {
+    std::vector<T> xh(k), gxh(k), logit(C);
+    for (int64_t ch; (ch = next.fetch_add(1)) < n_chunks;) {
+      double ce_s = 0, l2_s = 0;
+      for (int64_t p = ch * FIELD_CHUNK, pe = std::min(P, p + FIELD_CHUNK); p < pe; ++p) {
+        const T* xp = x + p * k;
+        if (valid[p]) {
+          const T* tp = target + p * k;
+          double s = 0;
+          for (int j = 0; j < k; ++j) {
+            const T diff = xp[j] - tp[j];
+            s += double(diff) * double(diff);
+            if (grad) d_l2[p * k + j] = T(2) * diff * inv_valid;
+          }
+          l2_s += s;
+        } else if (grad) {
+          for (int j = 0; j < k; ++j) d_l2[p * k + j] = T(0);
+        }
+        const int64_t y = labels[p];
+        if (y < 0 || y >= C) {
+          if (grad)
+            for (int j = 0; j < k; ++j) d_ce[p * k + j] = T(0);
+          continue;
+        }
+        T ss = 0;
+        for (int j = 0; j < k; ++j) ss += xp[j] * xp[j];
+        const T norm = std::sqrt(ss), n = std::max(norm, eps), inv_n = T(1) / n;
+        for (int j = 0; j < k; ++j) xh[j] = xp[j] * inv_n;
+        T m = -std::numeric_limits<T>::infinity();
+        for (int c = 0; c < C; ++c) {
+          T l = 0;
+          for (int j = 0; j < k; ++j) l += xh[j] * tn[c * k + j];
+          logit[c] = l * inv_tau;
+          m = std::max(m, logit[c]);
+        }
+        const T ly = logit[y];
+        T sum = 0;
+        for (int c = 0; c < C; ++c) {
+          logit[c] = std::exp(logit[c] - m);  // now the unnormalised softmax
+          sum += logit[c];
+        }
+        ce_s += double(m - ly) + std::log(double(sum));  // log-sum-exp minus the label's logit
+        if (!grad) continue;
+        for (int j = 0; j < k; ++j) gxh[j] = 0;
+        const T inv_sum = T(1) / sum, scale = inv_keep * inv_tau;
+        for (int c = 0; c < C; ++c) {
+          const T dl = (logit[c] * inv_sum - T(c == y)) * scale;
+          for (int j = 0; j < k; ++j) gxh[j] += dl * tn[c * k + j];
+        }
+        if (norm > eps) {  // through x / |x|; below eps the norm is the constant eps
+          T dot = 0;
+          for (int j = 0; j < k; ++j) dot += xh[j] * gxh[j];
+          for (int j = 0; j < k; ++j) d_ce[p * k + j] = (gxh[j] - xh[j] * dot) * inv_n;
+        } else {
+          for (int j = 0; j < k; ++j) d_ce[p * k + j] = gxh[j] * inv_n;
+        }
+      }
+      ce_part[ch] = ce_s;
+      l2_part[ch] = l2_s;
+    }
+  });
+  double ce = 0, l2 = 0;
+  for (int64_t c = 0; c < n_chunks; ++c) {
+    ce += ce_part[c];
+    l2 += l2_part[c];
+  }
+  ce_out = n_keep ? ce / double(n_keep) : 0.0;
+  l2_out = n_valid ? l2 / double(n_valid) : 0.0;
+}
+
+// rendered [P, k], labels [P] int64 (-1 none), target [P, k], valid [P] bool, text [C, k] ->
+// (losses [2] = (ce, l2), d ce / d rendered [P, k], d l2 / d rendered [P, k]; empty when !need_grad)
+std::tuple<at::Tensor, at::Tensor, at::Tensor> field_forward(at::Tensor rendered, at::Tensor labels, at::Tensor target,
+                                                             at::Tensor valid, at::Tensor text, double temperature,
+                                                             bool need_grad) {
+  for (auto* t : {&rendered, &labels, &target, &valid, &text})
+    TORCH_CHECK(!t->is_cuda() && t->is_contiguous(), "field_forward: inputs must be contiguous CPU tensors");
+  TORCH_CHECK(rendered.dim() == 2 && target.sizes() == rendered.sizes() && text.dim() == 2 &&
+                  text.size(1) == rendered.size(1) && labels.dim() == 1 && labels.size(0) == rendered.size(0) &&
+                  valid.sizes() == labels.sizes(),
+              "field_forward: expected rendered/target [P, k], labels/valid [P], text [C, k]");
+  TORCH_CHECK(labels.scalar_type() == at::kLong && valid.scalar_type() == at::kBool &&
+                  target.scalar_type() == rendered.scalar_type() && text.scalar_type() == rendered.scalar_type(),
+              "field_forward: labels int64, valid bool, target and text of rendered's dtype");
+  TORCH_CHECK(temperature > 0, "field_forward: temperature must be positive");
+  const int64_t P = rendered.size(0);
+  const int k = int(rendered.size(1)), C = int(text.size(0));
+  auto opts = rendered.options();
+  auto d_ce = need_grad ? at::empty({P, k}, opts) : at::empty({0}, opts);
+  auto d_l2 = need_grad ? at::empty({P, k}, opts) : at::empty({0}, opts);
+  double ce = 0, l2 = 0;
+  AT_DISPATCH_FLOATING_TYPES(rendered.scalar_type(), "field_forward", [&] {
+    field_impl<scalar_t>(rendered.data_ptr<scalar_t>(), labels.data_ptr<int64_t>(), target.data_ptr<scalar_t>(),
+                         valid.data_ptr<bool>(), text.data_ptr<scalar_t>(), P, k, C, temperature, need_grad,
+                         need_grad ? d_ce.data_ptr<scalar_t>() : nullptr,
+                         need_grad ? d_l2.data_ptr<scalar_t>() : nullptr, ce, l2);
+  });
+  auto losses = at::empty({2}, opts);
+  losses[0] = ce;
+  losses[1] = l2;
+  return {losses, d_ce, d_l2};
+}
+
 }  // namespace
 
 TORCH_LIBRARY(econsg_losses, m) {
   m.def("photometric_forward", &photometric_forward);
   m.def("photometric_backward", &photometric_backward);
+  m.def("field_forward", &field_forward);
 }
