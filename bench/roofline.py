@@ -1,10 +1,14 @@
 """Roofline of the C++ tile rasteriser: its work per (pixel, Gaussian) pair against this machine's
 measured peak.
 
-Work is counted from raster/csrc/rasterize.cpp: the kernels process one tile row (16 pixel lanes,
-or an 8-lane window of it for a Gaussian narrower than 8 columns there) against one Gaussian at a
-time, and count the lanes they evaluate (`torch.ops.econsg_raster.stats`; rows whose powers all
-fall below the Gaussian's 1/255 bound are skipped before the exp but still counted). Per lane,
+Work is counted from raster/csrc/rasterize.cpp: the kernels process one tile row against one
+Gaussian at a time and count (`torch.ops.econsg_raster.stats`) the rows inside the Gaussian's
+1/255 box, each 16 pixel lanes: the nominal work, the same whatever the kernel does with a row.
+`raster_roofline_fraction` divides that work by the time, as in sessions 3 and 4. Since session 5
+a row of a Gaussian narrower than 8 columns in the tile runs on an 8-lane window, and a row whose
+powers all fall below the Gaussian's 1/255 bound skips its exp; the kernels also count the lanes
+they evaluate, and `raster_roofline_fraction_evaluated` is the fraction on those (evaluated
+lanes at the full per-lane flop count; skipped rows still counted). Per lane,
 floating-point operations of one row step, read off the source (an FMA counts 2, a compare 1;
 selects, shuffles and integer ops are not counted), with D the channels incl. depth:
 
@@ -90,12 +94,13 @@ def measure(reps: int = 15) -> list[tuple[str, float, str]]:
 
     ext.stats()
     fwd_wall, fwd_cpu = _time(lambda: ext.forward(means2d, conics, opac, feats, rect, order, W, H), reps)
-    lanes_f, _, calls_f, _ = ext.stats().tolist()
+    rows_f, _, calls_f, _, lanes_f, _ = ext.stats().tolist()
     bwd_wall, bwd_cpu = _time(lambda: ext.backward(means2d, conics, opac, feats, offsets, ids, boxes, t_final,
                                                    n_contrib, g_out, g_t, W, H), reps)
-    _, lanes_b, _, calls_b = ext.stats().tolist()
-    lanes_f, lanes_b = lanes_f / calls_f, lanes_b / calls_b
-    flops_f, flops_b = lanes_f * FWD_OPS(D), lanes_b * BWD_OPS(D)
+    _, rows_b, _, calls_b, _, lanes_b = ext.stats().tolist()
+    rows_f, rows_b, lanes_f, lanes_b = rows_f / calls_f, rows_b / calls_b, lanes_f / calls_f, lanes_b / calls_b
+    flops_f, flops_b = 16 * rows_f * FWD_OPS(D), 16 * rows_b * BWD_OPS(D)
+    eval_flops = lanes_f * FWD_OPS(D) + lanes_b * BWD_OPS(D)
     S = 6 + D
     bytes_f = entries * (44 + 4 * D) + P * (4 * D + 8)
     bytes_b = entries * (44 + 4 * D + 2 * 4 * S + 8) + P * (4 * D + 12) + N * 4 * S
@@ -109,8 +114,10 @@ def measure(reps: int = 15) -> list[tuple[str, float, str]]:
         ("cpu_read_bandwidth_gbps", bandwidth, "GB/s"),
         ("raster_pair_flops_fwd", FWD_OPS(D), "flop"),
         ("raster_pair_flops_bwd", BWD_OPS(D), "flop"),
-        ("raster_lane_pairs_fwd_m", lanes_f / 1e6, "M"),
-        ("raster_lane_pairs_bwd_m", lanes_b / 1e6, "M"),
+        ("raster_lane_pairs_fwd_m", 16 * rows_f / 1e6, "M"),
+        ("raster_lane_pairs_bwd_m", 16 * rows_b / 1e6, "M"),
+        ("raster_lanes_evaluated_fwd_m", lanes_f / 1e6, "M"),
+        ("raster_lanes_evaluated_bwd_m", lanes_b / 1e6, "M"),
         ("raster_intensity_flop_per_byte", flops / nbytes, "F/B"),
         ("raster_fwd_ms_direct", fwd_wall, "ms"),
         ("raster_bwd_ms_direct", bwd_wall, "ms"),
@@ -118,6 +125,8 @@ def measure(reps: int = 15) -> list[tuple[str, float, str]]:
         ("raster_fwd_gflops_per_core", flops_f / (fwd_cpu / 1000) / 1e9, "GF/s"),
         ("raster_bwd_gflops_per_core", flops_b / (bwd_cpu / 1000) / 1e9, "GF/s"),
         ("raster_roofline_fraction", achieved / bound, ""),
+        ("raster_roofline_fraction_evaluated",
+         THREADS * eval_flops / cpu_s / 1e9 / min(THREADS * peak, eval_flops / nbytes * bandwidth), ""),
     ]
 
 

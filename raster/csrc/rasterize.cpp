@@ -42,9 +42,10 @@ int num_threads_() { return std::max(1, at::get_num_threads()); }
 
 using econsg::run_threads;  // threads.h: plain threads, not OpenMP
 
-// Work counters for the roofline benchmark (bench/roofline.py): pixel lanes (a 16- or 8-lane row
-// window against one Gaussian counts 16 or 8) that forward and backward evaluate, and the calls. Each thread counts locally and adds once a call.
-std::atomic<int64_t> g_lanes_fwd{0}, g_lanes_bwd{0}, g_calls_fwd{0}, g_calls_bwd{0};
+// Work counters for the roofline benchmark (bench/roofline.py): tile rows inside a Gaussian's box
+// (the nominal work: 16 lanes each, whichever window runs them), the pixel lanes forward and
+// backward actually evaluate (a 16- or 8-lane window per row), and the calls. Each thread counts locally and adds once a call.
+std::atomic<int64_t> g_rows_fwd{0}, g_rows_bwd{0}, g_lanes_fwd{0}, g_lanes_bwd{0}, g_calls_fwd{0}, g_calls_bwd{0};
 
 }  // namespace
 
@@ -342,7 +343,7 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* fea
   for (int i = 0; i < TILE; ++i) iota[i] = T(i);
   std::atomic<int> next_tile{0};
   run_threads(num_threads_(), [&](int) {
-    int64_t lanes_done = 0;
+    int64_t lanes_done = 0, rows_done = 0;
     std::vector<V> acc(size_t(TILE) * D), trans(TILE);  // V-typed storage: aligned rows
     std::vector<I> last(TILE), done(TILE);
     const FwdTile<T> st{reinterpret_cast<T*>(trans.data()), reinterpret_cast<L*>(last.data()),
@@ -373,6 +374,7 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* fea
         const L pos1 = L(k - beg + 1);
         int s;
         const int nl = entry_window(b, x0, x1, s);
+        rows_done += std::max(0, ry1 - ry0 + 1);
         lanes_done += int64_t(nl) * std::max(0, ry1 - ry0 + 1);
         if (nl == 8)
           fwd_entry<T, 8>(st, s, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
@@ -389,6 +391,7 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* fea
         }
     }
     g_lanes_fwd += lanes_done;
+    g_rows_fwd += rows_done;
   });
   g_calls_fwd += 1;
 }
@@ -489,7 +492,7 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
   std::unique_ptr<T[]> slots(new T[size_t(std::max<int64_t>(n_entries, 1)) * S]);  // every slot is written
   std::atomic<int> next_tile{0};
   run_threads(nt, [&](int) {
-    int64_t lanes_done = 0;
+    int64_t lanes_done = 0, rows_done = 0;
     std::vector<V> behind(size_t(TILE) * D), gout(size_t(TILE) * D), gf(D), trans(TILE), gt_tfin(TILE);
     std::vector<I> last(TILE);
     const BwdTile<T> st{reinterpret_cast<T*>(trans.data()), reinterpret_cast<T*>(gt_tfin.data()),
@@ -537,6 +540,7 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
         const T* f = feat + int64_t(g) * D;
         int w0;
         const int nl = entry_window(b, x0, x1, w0);
+        rows_done += std::max(0, ry1 - ry0 + 1);
         lanes_done += int64_t(nl) * std::max(0, ry1 - ry0 + 1);
         const bool touched =
             nl == 8 ? bwd_entry<T, 8>(st, w0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s)
@@ -545,6 +549,7 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
       }
     }
     g_lanes_bwd += lanes_done;
+    g_rows_bwd += rows_done;
   });
   // Each Gaussian's entries in tile order (tiles are numbered row-major; a Gaussian appears once
   // per tile), then a fixed-order sum per Gaussian.
@@ -633,15 +638,18 @@ std::vector<at::Tensor> backward(at::Tensor means2d, at::Tensor conics, at::Tens
   return {g_means2d, g_conics, g_opac, g_feat};
 }
 
-// [lanes evaluated by forward, by backward, forward calls, backward calls] since the last call
-// (a lane is one pixel against one Gaussian); resets the counters.
+// [box rows of forward, of backward, forward calls, backward calls, lanes evaluated by forward, by
+// backward] since the last call (a row is 16 pixel lanes against one Gaussian, a lane one pixel
+// against one Gaussian); resets the counters.
 at::Tensor stats() {
-  auto out = at::empty({4}, at::kLong);
+  auto out = at::empty({6}, at::kLong);
   auto* p = out.data_ptr<int64_t>();
-  p[0] = g_lanes_fwd.exchange(0);
-  p[1] = g_lanes_bwd.exchange(0);
+  p[0] = g_rows_fwd.exchange(0);
+  p[1] = g_rows_bwd.exchange(0);
   p[2] = g_calls_fwd.exchange(0);
   p[3] = g_calls_bwd.exchange(0);
+  p[4] = g_lanes_fwd.exchange(0);
+  p[5] = g_lanes_bwd.exchange(0);
   return out;
 }
 

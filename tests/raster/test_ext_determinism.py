@@ -31,16 +31,18 @@ def test_backward_is_bit_identical_across_runs_and_thread_counts():
             assert torch.equal(a, b)
 
 
-def test_work_counters_count_lanes_and_calls_then_reset():
+def test_work_counters_count_rows_lanes_and_calls_then_reset():
     ext = _ext.module()
     scene = {k: (v.float() if torch.is_tensor(v) else v) for k, v in mixed_scene(500, 3, 64, 48, seed=1).items()}
     ext.stats()
     _grads(scene, 1)
-    lanes_f, lanes_b, calls_f, calls_b = ext.stats().tolist()
+    rows_f, rows_b, calls_f, calls_b, lanes_f, lanes_b = ext.stats().tolist()
     assert calls_f == 1 and calls_b == 1
-    assert lanes_f > 0 and lanes_b > 0
-    assert lanes_f % 8 == 0 and lanes_b % 8 == 0  # 16- or 8-lane row windows
-    assert ext.stats().tolist() == [0, 0, 0, 0]
+    assert rows_f > 0 and rows_b > 0
+    # each row runs on a 16- or an 8-lane window
+    assert 8 * rows_f <= lanes_f <= 16 * rows_f and 8 * rows_b <= lanes_b <= 16 * rows_b
+    assert lanes_f % 8 == 0 and lanes_b % 8 == 0
+    assert ext.stats().tolist() == [0] * 6
 
 
 def test_peak_probes_measure_positive_rates():
