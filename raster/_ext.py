@@ -95,13 +95,22 @@ def module():
 
 
 class _RasterizeTiles(torch.autograd.Function):
+    """`binning`: None, or `ext.bin`'s (offsets, ids, boxes) for these same projected Gaussians and
+    this size (a caller rendering fixed geometry many times bins once: semantic/rendering.py)."""
+
     @staticmethod
-    def forward(ctx, means2d, conics, opacities, features, tile_rect, order, width, height):
+    def forward(ctx, means2d, conics, opacities, features, tile_rect, order, width, height, binning=None):
         ext = module()
         means2d, conics, opacities, features = (t.detach().contiguous() for t in (means2d, conics, opacities, features))
-        out, t_final, n_contrib, tile_offsets, tile_ids, boxes = ext.forward(
-            means2d, conics, opacities, features, tile_rect, order, width, height
-        )
+        if binning is None:
+            out, t_final, n_contrib, tile_offsets, tile_ids, boxes = ext.forward(
+                means2d, conics, opacities, features, tile_rect, order, width, height
+            )
+        else:
+            tile_offsets, tile_ids, boxes = binning
+            out, t_final, n_contrib = ext.forward_binned(
+                means2d, conics, opacities, features, tile_offsets, tile_ids, boxes, width, height
+            )
         ctx.save_for_backward(means2d, conics, opacities, features, tile_offsets, tile_ids, boxes, t_final, n_contrib)
         ctx.size = (width, height)
         return out, t_final
@@ -115,7 +124,7 @@ class _RasterizeTiles(torch.autograd.Function):
             means2d, conics, opacities, features, tile_offsets, tile_ids, boxes, t_final, n_contrib,
             grad_out.contiguous(), grad_t_final.contiguous(), width, height,
         )
-        return g_means2d, g_conics, g_opacities, g_features, None, None, None, None
+        return g_means2d, g_conics, g_opacities, g_features, None, None, None, None, None
 
 
 def rasterize_tiles(

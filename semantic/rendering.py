@@ -93,8 +93,8 @@ def render_rgb(geom: Geometry, sh: Tensor,  # [N, coeff, 3]
 
 class FrozenRenderer:
     """`render_channels` for fixed geometry and background zero, many times over the same cameras:
-    each camera's projection, depth order and visibility are computed once and kept, and only the
-    channels are rasterised (no depth channel), through the C++ rasteriser. Same pixels and same
+    each camera's projection, depth order, visibility and tile binning are computed once and kept,
+    and only the channels are rasterised (no depth channel), through the C++ rasteriser. Same pixels and same
     channel gradients as `render_channels` (the rasteriser treats every channel independently).
     Falls back to `render_channels` where that C++ path is not what `render_channels` would use
     (another RENDER_BACKEND, CUDA tensors, no extension)."""
@@ -125,7 +125,10 @@ class FrozenRenderer:
                 order = visible[torch.argsort(proj.depths[visible], stable=True)].contiguous()
                 hit = (cam, proj.means2d.float().contiguous(), proj.conics.float().contiguous(),
                        g.opacities.detach().float().contiguous(), proj.tile_rect.to(torch.int32).contiguous(), order)
+                # the tile lists and reach boxes too: they depend only on the geometry and the camera
+                hit = hit + (tuple(_ext.module().bin(*hit[1:], cam.width, cam.height)),)
             self._cache[id(cam)] = hit
-        _, means2d, conics, opac, rect, order = hit
-        out, _ = _ext._RasterizeTiles.apply(means2d, conics, opac, colors.float(), rect, order, cam.width, cam.height)
+        _, means2d, conics, opac, rect, order, binning = hit
+        out, _ = _ext._RasterizeTiles.apply(means2d, conics, opac, colors.float(), rect, order, cam.width, cam.height,
+                                            binning)
         return out

@@ -586,33 +586,61 @@ void check_cpu(const at::Tensor& t, const char* name) {
 
 }  // namespace
 
-std::vector<at::Tensor> forward(at::Tensor means2d, at::Tensor conics, at::Tensor opac,
-                                   at::Tensor feat, at::Tensor rect, at::Tensor order,
-                                   int64_t W, int64_t H) {
-  for (auto* t : {&means2d, &conics, &opac, &feat, &rect, &order}) check_cpu(*t, "input");
+// The tile binning alone -> (offsets, ids, boxes): per-tile lists in depth order and each
+// Gaussian's reach box. `forward` is bin + forward_binned; a caller that composites the same
+// projected Gaussians many times (fixed geometry: semantic/rendering.py FrozenRenderer) bins once.
+std::vector<at::Tensor> bin(at::Tensor means2d, at::Tensor conics, at::Tensor opac, at::Tensor rect,
+                            at::Tensor order, int64_t W, int64_t H) {
+  for (auto* t : {&means2d, &conics, &opac, &rect, &order}) check_cpu(*t, "input");
   TORCH_CHECK(rect.scalar_type() == at::kInt && order.scalar_type() == at::kLong,
               "raster ext: rect must be int32 and order int64");
+  TORCH_CHECK(conics.scalar_type() == means2d.scalar_type() && opac.scalar_type() == means2d.scalar_type(),
+              "raster ext: means2d, conics and opacities must share a dtype");
   const int n_tx = int((W + TILE - 1) / TILE), n_ty = int((H + TILE - 1) / TILE);
-  const int D = int(feat.size(1));
   std::vector<int64_t> offsets;
   std::vector<int32_t> ids;
   build_lists(rect.data_ptr<int32_t>(), order.data_ptr<int64_t>(), order.numel(), n_tx, n_ty, offsets, ids);
+  auto off_t = at::from_blob(offsets.data(), {int64_t(offsets.size())}, at::kLong).clone();
+  auto ids_t = at::from_blob(ids.data(), {int64_t(ids.size())}, at::kInt).clone();
+  auto boxes = at::zeros({means2d.size(0), BOX}, means2d.options().dtype(at::kInt));
+  AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "raster_bin", [&] {
+    reach_boxes<scalar_t>(conics.data_ptr<scalar_t>(), means2d.data_ptr<scalar_t>(), opac.data_ptr<scalar_t>(),
+                          order.data_ptr<int64_t>(), order.numel(), boxes.data_ptr<int32_t>());
+  });
+  return {off_t, ids_t, boxes};
+}
+
+// Compositing over a binning from `bin` (the same Gaussians) -> (out, t_final, n_contrib).
+std::vector<at::Tensor> forward_binned(at::Tensor means2d, at::Tensor conics, at::Tensor opac, at::Tensor feat,
+                                       at::Tensor offsets, at::Tensor ids, at::Tensor boxes, int64_t W, int64_t H) {
+  for (auto* t : {&means2d, &conics, &opac, &feat, &offsets, &ids, &boxes}) check_cpu(*t, "input");
+  const int n_tx = int((W + TILE - 1) / TILE), n_ty = int((H + TILE - 1) / TILE);
+  TORCH_CHECK(offsets.scalar_type() == at::kLong && offsets.numel() == int64_t(n_tx) * n_ty + 1 &&
+                  ids.scalar_type() == at::kInt && boxes.scalar_type() == at::kInt &&
+                  boxes.numel() == means2d.size(0) * BOX,
+              "raster ext: the binning does not fit these Gaussians and this image size");
+  TORCH_CHECK(feat.scalar_type() == means2d.scalar_type(), "raster ext: features must share means2d's dtype");
+  const int D = int(feat.size(1));
   auto opts = feat.options();
   auto out = at::empty({H, W, D}, opts);
   auto t_final = at::empty({H, W}, opts);
   auto n_contrib = at::empty({H, W}, opts.dtype(at::kInt));
-  auto off_t = at::from_blob(offsets.data(), {int64_t(offsets.size())}, at::kLong).clone();
-  auto ids_t = at::from_blob(ids.data(), {int64_t(ids.size())}, at::kInt).clone();
-  auto boxes = at::zeros({means2d.size(0), BOX}, opts.dtype(at::kInt));
   AT_DISPATCH_FLOATING_TYPES(feat.scalar_type(), "raster_forward", [&] {
-    reach_boxes<scalar_t>(conics.data_ptr<scalar_t>(), means2d.data_ptr<scalar_t>(), opac.data_ptr<scalar_t>(),
-                          order.data_ptr<int64_t>(), order.numel(), boxes.data_ptr<int32_t>());
     forward_impl<scalar_t>(means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(), opac.data_ptr<scalar_t>(),
-                           feat.data_ptr<scalar_t>(), D, off_t.data_ptr<int64_t>(), ids_t.data_ptr<int32_t>(),
+                           feat.data_ptr<scalar_t>(), D, offsets.data_ptr<int64_t>(), ids.data_ptr<int32_t>(),
                            boxes.data_ptr<int32_t>(), int(W), int(H), n_tx, n_ty, out.data_ptr<scalar_t>(),
                            t_final.data_ptr<scalar_t>(), n_contrib.data_ptr<int32_t>());
   });
-  return {out, t_final, n_contrib, off_t, ids_t, boxes};
+  return {out, t_final, n_contrib};
+}
+
+std::vector<at::Tensor> forward(at::Tensor means2d, at::Tensor conics, at::Tensor opac,
+                                   at::Tensor feat, at::Tensor rect, at::Tensor order,
+                                   int64_t W, int64_t H) {
+  for (auto* t : {&means2d, &conics, &opac, &feat, &rect, &order}) check_cpu(*t, "input");
+  auto binning = bin(means2d, conics, opac, rect, order, W, H);
+  auto res = forward_binned(means2d, conics, opac, feat, binning[0], binning[1], binning[2], W, H);
+  return {res[0], res[1], res[2], binning[0], binning[1], binning[2]};
 }
 
 std::vector<at::Tensor> backward(at::Tensor means2d, at::Tensor conics, at::Tensor opac,
@@ -779,6 +807,8 @@ at::Tensor depth_order(at::Tensor radii, at::Tensor depths) {
 
 TORCH_LIBRARY(econsg_raster, m) {
   m.def("forward", &forward);
+  m.def("bin", &bin);
+  m.def("forward_binned", &forward_binned);
   m.def("backward", &backward);
   m.def("stats", &stats);
   m.def("depth_order", &depth_order);
