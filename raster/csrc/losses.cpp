@@ -322,6 +322,8 @@ void field_impl(const T* x, const int64_t* labels, const T* target, const bool* 
   }
   int64_t n_keep = 0, n_valid = 0;
   for (int64_t p = 0; p < P; ++p) {
+    TORCH_CHECK(labels[p] < C, "field_forward: label ", labels[p], " at pixel ", p, " is not below the ", C,
+                " classes");
     n_keep += labels[p] >= 0;
     n_valid += valid[p];
   }
@@ -350,7 +352,7 @@ void field_impl(const T* x, const int64_t* labels, const T* target, const bool* 
           for (int j = 0; j < k; ++j) d_l2[p * k + j] = T(0);
         }
         const int64_t y = labels[p];
-        if (y < 0 || y >= C) {
+        if (y < 0) {
           if (grad)
             for (int j = 0; j < k; ++j) d_ce[p * k + j] = T(0);
           continue;

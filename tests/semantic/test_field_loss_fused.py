@@ -77,3 +77,11 @@ def test_reference_path_where_the_fused_op_does_not_apply():
     total, _, _ = field_loss(rendered, labels, target, valid, text, 0.1, 1.0, 1.0)
     total.backward()
     assert text.grad is not None and torch.isfinite(text.grad).all()
+
+
+def test_fused_field_loss_rejects_a_label_beyond_the_classes_as_torch_does():
+    rendered, labels, target, valid, text = _case(5, torch.float32)
+    labels[2, 3] = text.shape[0]
+    for fn in (field_loss, field_loss_torch):
+        with pytest.raises((RuntimeError, IndexError)):
+            fn(rendered, labels, target, valid, text, 0.1, 1.0, 1.0)
