@@ -97,7 +97,7 @@ class EditOptions:
     Gaussians that the field labels another object (neither the text's class nor a surface's) is
     kept as rendered: something else stood there (a chair under the table); False: every
     off-surface footprint pixel is inpainted as the surface behind it."""
-    deshadow: bool = True
+    deshadow: bool = False
     """Lift the object's shadow off the surfaces it stood on and against: on each plane, the region
     the object covers along the plane's normal (its shadow under a light in front of the plane, an
     assumption: no light is known) is brightened by the ratio of the plane's median brightness
