@@ -44,12 +44,14 @@ def _toy(tmp: Path) -> tuple[str, Path, list[Path]]:
 
 
 def _speedup(tmp: Path, pkg: str, pkg_root: Path, cfgs: list[Path]) -> float:
+    import dask
     from distributed import LocalCluster
 
-    from pipeline.executors import DaskExecutor, Job
+    from pipeline.executors import DaskExecutor, Job, worker_config
     from pipeline.progress import ProgressUI
     from pipeline.runner import Session
 
+    dask.config.set(worker_config())  # as DaskExecutor's own clusters
     os.environ["ECONSG_STAGES"] = pkg
     os.environ["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(pkg_root)])
     walls = {}

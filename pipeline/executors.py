@@ -257,6 +257,19 @@ def run_stage_task(spec: TaskSpec, *deps: dict) -> dict:
     return {**base, "action": "ran", "seconds": time.perf_counter() - t0, "actions": actions}
 
 
+def worker_config() -> dict[str, Any]:
+    """Dask settings every worker we start gets. CPython 3.11 before 3.11.9 can deadlock when one
+    thread calls sys._current_frames() while another runs the garbage collector (python/cpython
+    #116969, dask/distributed#8616), and Dask's statistical profiler does that every 10 ms in every
+    worker: seen here as a whole test process hung, every thread waiting for the GIL. A task is a
+    whole stage, so the profile is of little use; it is off where the interpreter is affected."""
+    import sys
+
+    if (3, 11) <= sys.version_info[:3] < (3, 11, 9):
+        return {"distributed.worker.profile.enabled": False}
+    return {}
+
+
 def _cuda_count() -> int:
     try:
         import torch
@@ -311,7 +324,7 @@ class DaskExecutor:
         gpus = _cuda_count()
         if gpus:
             kwargs["resources"] = {"GPU": 1}
-        with dask.config.set({"distributed.scheduler.allowed-failures": self.allowed_failures}):
+        with dask.config.set({"distributed.scheduler.allowed-failures": self.allowed_failures, **worker_config()}):
             self._cluster = LocalCluster(**kwargs)
         self._client = Client(self._cluster, set_as_default=False)
         return self._client
@@ -531,4 +544,4 @@ def make_executor(name: str, scheduler: str | None = None, workers: int | None =
 
 
 __all__ = ["Job", "Row", "SuiteResult", "LocalExecutor", "DaskExecutor", "ExecutorError", "make_executor",
-           "run_stage_task", "GPU_STAGES"]
+           "run_stage_task", "worker_config", "GPU_STAGES"]

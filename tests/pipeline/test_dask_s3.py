@@ -18,15 +18,19 @@ pytest.importorskip("distributed")
 pytest.importorskip("obstore")
 pytest.importorskip("moto")
 
+import dask
 from typer.testing import CliRunner
 
-from pipeline.executors import DaskExecutor, ExecutorError, Job, LocalExecutor
+from pipeline.executors import DaskExecutor, ExecutorError, Job, LocalExecutor, worker_config
 from pipeline.progress import ProgressUI
 from pipeline.runner import Session
 
 from dask_toy import make_package
 
 ROOT = Path(__file__).resolve().parents[2]
+# the clusters these tests start themselves get what DaskExecutor gives its own (no profiler where
+# CPython 3.11 < 3.11.9 can deadlock on it)
+dask.config.set(worker_config())
 SECRET = "s3cr3t-" + uuid.uuid4().hex
 KEY_ID = "AKID" + uuid.uuid4().hex[:12].upper()
 
@@ -403,3 +407,20 @@ def test_damaged_artifact_in_the_bucket_is_detected_set_aside_and_recomputed(env
     s = Session(cfg)
     assert s.store._upload_of("right", key) != upload
     np.testing.assert_array_equal(s.open_latest("right").np("plus"), np.arange(4) + 1)
+
+
+def test_workers_we_start_have_no_profiler_where_the_interpreter_can_deadlock_on_it(monkeypatch):
+    from pipeline import executors
+
+    for version, off in (((3, 11, 7, "final", 0), True), ((3, 11, 9, "final", 0), False), ((3, 12, 1, "final", 0), False)):
+        monkeypatch.setattr(sys, "version_info", version)
+        assert (executors.worker_config() == {"distributed.worker.profile.enabled": False}) is off
+    monkeypatch.undo()
+    ex = DaskExecutor(workers=1, threads_per_worker=1, processes=False)
+    try:
+        with dask.config.set({"distributed.worker.profile.enabled": True}):  # what a user's config may say
+            ex.connect()
+        (worker,) = ex._cluster.workers.values()
+        assert ("profile" in worker.periodic_callbacks) is (not executors.worker_config())
+    finally:
+        ex.close()
