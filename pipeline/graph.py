@@ -8,7 +8,7 @@ import importlib.util
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
-from typing import Callable
+from typing import Callable, Iterable
 
 from .keys import Closure, CodeIndex
 from .project import Project, load_project
@@ -131,22 +131,28 @@ class Graph:
     def names(self) -> list[str]:
         return list(self.stages)
 
-    def ancestors(self, name: str) -> list[str]:
+    def ancestors(self, name: str, inputs: Callable[[str], Iterable[str]] | None = None) -> list[str]:
+        """Every stage `name` reads, directly or not, in graph order; `inputs(stage)` gives a
+        stage's edges (default: its INPUTS; a session passes the ones its params keep)."""
+        inputs = inputs or (lambda n: self.stages[n].inputs)
+        self[name]
         seen: set[str] = set()
-        todo = list(self[name].inputs)
+        todo = list(inputs(name))
         while todo:
             n = todo.pop()
             if n not in seen:
                 seen.add(n)
-                todo.extend(self.stages[n].inputs)
+                todo.extend(inputs(n))
         return [n for n in self.stages if n in seen]
 
-    def descendants(self, name: str) -> list[str]:
+    def descendants(self, name: str, inputs: Callable[[str], Iterable[str]] | None = None) -> list[str]:
+        """Every stage that reads `name`, directly or not, in graph order (`inputs` as above)."""
+        inputs = inputs or (lambda n: self.stages[n].inputs)
         self[name]
         out: list[str] = []
         marked = {name}
-        for n, spec in self.stages.items():
-            if n != name and any(i in marked for i in spec.inputs):
+        for n in self.stages:
+            if n != name and any(i in marked for i in inputs(n)):
                 marked.add(n)
                 out.append(n)
         return out

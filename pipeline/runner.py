@@ -327,25 +327,11 @@ class Session:
     def ancestors(self, name: str) -> list[str]:
         """Every stage `name` reads, directly or not, with this config's params (a stage's
         `inputs_for` may drop edges of its INPUTS), in graph order."""
-        self.graph[name]
-        seen: set[str] = set()
-        todo = list(self.plan[name].inputs)
-        while todo:
-            n = todo.pop()
-            if n not in seen:
-                seen.add(n)
-                todo.extend(self.plan[n].inputs)
-        return [n for n in self.plan if n in seen]
+        return self.graph.ancestors(name, lambda n: self.plan[n].inputs)
 
     def descendants(self, name: str) -> list[str]:
         """Every stage that reads `name`, directly or not, with this config's params."""
-        self.graph[name]
-        marked, out = {name}, []
-        for n, planned in self.plan.items():
-            if n != name and any(i in marked for i in planned.inputs):
-                marked.add(n)
-                out.append(n)
-        return out
+        return self.graph.descendants(name, lambda n: self.plan[n].inputs)
 
     # running ---------------------------------------------------------------------------------
     def select(self, until: str | None = None, only: str | None = None) -> list[str]:

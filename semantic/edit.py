@@ -320,15 +320,7 @@ def plane_texture(cv2, plane, planes, means: np.ndarray, rgb: np.ndarray, opac: 
     on = member & (dist[k] < 2 * tol) & (dist.argmin(0) == k)
     if on.sum() < 3:
         return None
-    a = np.eye(3)[int(np.argmin(np.abs(n)))]
-    e1 = np.cross(n, a)
-    e1 /= np.linalg.norm(e1)
-    axes = np.stack([e1, np.cross(n, e1)])
-    corners = np.array([[x, y, zz] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for zz in (lo[2], hi[2])])
-    uv_c = corners @ axes.T
-    origin = -off * n + axes.T @ uv_c.min(0)  # the plane point at the box's lowest (u, v)
-    size = np.ceil((uv_c.max(0) - uv_c.min(0)) / cell).astype(np.int64) + 1
-    w, h = int(min(size[0], 2048)), int(min(size[1], 2048))
+    origin, axes, (h, w) = _plane_frame(n, off, lo, hi, cell, cap=2048)
     uv = (means[on] - origin) @ axes.T / cell
     j, i = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
     ok = (i >= 0) & (i < h) & (j >= 0) & (j < w)
@@ -419,8 +411,9 @@ def offset_fill(image: np.ndarray, known: np.ndarray, need: np.ndarray, offsets,
     return out, avail
 
 
-def _plane_frame(n: np.ndarray, off: float, lo: np.ndarray, hi: np.ndarray, cell: float):
-    """(origin [3], axes [2, 3], (h, w)) of a texel grid on the plane n.x + off = 0 over the box lo..hi."""
+def _plane_frame(n: np.ndarray, off: float, lo: np.ndarray, hi: np.ndarray, cell: float, cap: int = 1024):
+    """(origin [3], axes [2, 3], (h, w)) of a texel grid on the plane n.x + off = 0 over the box
+    lo..hi (origin: the plane point at the box's lowest (u, v)), at most `cap` texels a side."""
     a = np.eye(3)[int(np.argmin(np.abs(n)))]
     e1 = np.cross(n, a)
     e1 /= np.linalg.norm(e1)
@@ -429,7 +422,7 @@ def _plane_frame(n: np.ndarray, off: float, lo: np.ndarray, hi: np.ndarray, cell
     uv_c = corners @ axes.T
     origin = -off * n + axes.T @ uv_c.min(0)
     size = np.ceil((uv_c.max(0) - uv_c.min(0)) / cell).astype(np.int64) + 1
-    return origin, axes, (int(min(size[1], 1024)), int(min(size[0], 1024)))
+    return origin, axes, (int(min(size[1], cap)), int(min(size[0], cap)))
 
 
 def _inpaint_by_surface(cv2, target: np.ndarray, hole: np.ndarray, surface: np.ndarray,  # [H, W] i64, -1 none
