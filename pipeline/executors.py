@@ -29,7 +29,7 @@ import threading
 import time
 import uuid
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Sequence
 
 from .graph import Graph
 from .progress import ProgressUI, format_table
@@ -87,14 +87,6 @@ class SuiteResult:
         rows = [[r.scene] + ([r.label or "-"] if labelled else []) + [r.stage, r.action, f"{r.seconds:.2f}", r.worker]
                 for r in self.rows]
         return format_table(rows, header)
-
-
-def _forced(session: Session, force: Iterable[str]) -> set[str]:
-    out: set[str] = set()
-    for f in force:
-        out.add(session.graph[f].name)
-        out.update(session.descendants(f))
-    return out
 
 
 class LocalExecutor:
@@ -362,7 +354,7 @@ class DaskExecutor:
         for job in jobs:
             s = job.session
             selected = s.select(job.until, job.only)
-            forced = _forced(s, job.force)
+            forced = s.forced(job.force)
             if not is_remote_store(s) and not self.scheduler:
                 s.store.clean_stale_temporaries()
             nonce = uuid.uuid4().hex[:8]

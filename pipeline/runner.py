@@ -333,6 +333,14 @@ class Session:
         """Every stage that reads `name`, directly or not, with this config's params."""
         return self.graph.descendants(name, lambda n: self.plan[n].inputs)
 
+    def forced(self, force: Iterable[str]) -> set[str]:
+        """The stages `--force` reruns: each named one and its descendants."""
+        out: set[str] = set()
+        for f in force:
+            out.add(self.graph[f].name)
+            out.update(self.descendants(f))
+        return out
+
     # running ---------------------------------------------------------------------------------
     def select(self, until: str | None = None, only: str | None = None) -> list[str]:
         if only:
@@ -353,10 +361,7 @@ class Session:
         torch thread count as alone, so the arrays are the same bytes as a one-at-a-time run)."""
         ui = ui or ProgressUI(enabled=False)
         selected = self.select(until, only)
-        forced: set[str] = set()
-        for f in force:
-            forced.add(self.graph[f].name)
-            forced.update(self.descendants(f))
+        forced = self.forced(force)
         with self.lock(wait, ui.log):
             self.store.clean_stale_temporaries()
             with ui:
@@ -382,7 +387,7 @@ class Session:
         def ready(name: str) -> bool:
             return all(i in done or i not in selected for i in self.plan[name].inputs)
 
-        getattr(ui, "resume", lambda: None)()  # a display reused after an interrupted run
+        ui.resume()  # a display reused after an interrupted run
         pool = ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="econsg-stage") if jobs > 1 else None
         try:
             while pending or running:
@@ -422,12 +427,12 @@ class Session:
                     elif failure is None:
                         failure = (name, time.perf_counter() - t0, exc)
                         if not isinstance(exc, Exception):  # interrupted inside: stop the others too
-                            _cancel(ui)
+                            ui.cancel()
                 if failure is not None:
                     pending.clear()
         except BaseException:
             if running:  # Ctrl-C (or a bug here): the running stages stop at their next progress step
-                _cancel(ui)
+                ui.cancel()
             if pool is not None:
                 pool.shutdown(wait=True, cancel_futures=True)
             raise
@@ -611,12 +616,6 @@ class Session:
             if self.store.present(name, key):
                 out.append((name, key, self.store.check(name, key, deep=True)))
         return out
-
-
-def _cancel(ui: Any) -> None:
-    cancel = getattr(ui, "cancel", None)
-    if cancel is not None:
-        cancel()
 
 
 @contextlib.contextmanager

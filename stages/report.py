@@ -418,13 +418,10 @@ def timings_section(inputs: Mapping[str, ArtifactView]) -> str:
 def timeline_svg(provenance: Mapping[str, Mapping[str, Any]], width: int = 760) -> str:
     """The stages of the run that made the latest of them, as bars on one time axis (stages that ran
     side by side overlap); '' when fewer than two stages of that run are recorded."""
-    runs = [(float(a["started_unix"]), a.get("run_id") or "") for a in provenance.values()
-            if a.get("started_unix") is not None and a.get("duration_s") is not None]
-    if not runs:
-        return ""
-    last = max(runs)[1]
-    bars = [(n, float(a["started_unix"]), float(a["duration_s"])) for n, a in provenance.items()
-            if a.get("started_unix") is not None and a.get("duration_s") is not None and (a.get("run_id") or "") == last]
+    timed = [(n, float(a["started_unix"]), float(a["duration_s"]), a.get("run_id") or "")
+             for n, a in provenance.items() if a.get("started_unix") is not None and a.get("duration_s") is not None]
+    last = max(timed, key=lambda b: b[1])[3] if timed else ""
+    bars = [b[:3] for b in timed if b[3] == last]
     if len(bars) < 2 or not last:
         return ""
     t0 = min(b[1] for b in bars)
