@@ -121,3 +121,26 @@ def test_cpp_sh_gradcheck():
     dc = dc.abs() + 1.0  # away from the clamp's kink
     args = tuple(t.clone().requires_grad_(True) for t in (dc, rest, means))
     assert torch.autograd.gradcheck(lambda a, b, c: sh_colors_split(3, a, b, c, campos), args, eps=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("channels", [3, 5])
+def test_cpp_sh_batches_equal_one_gaussian_at_a_time(dtype, channels):
+    """The kernel runs Gaussians in batches of 16 (float) or 8 (double) lanes, padding the last
+    one; each lane must be exactly the one-Gaussian result, for every degree."""
+    from raster import _ext
+
+    if _ext.module() is None:
+        pytest.skip("the C++ extension did not build")
+    means, campos, dc, rest = (t.to(dtype) for t in _sh_inputs(21, channels, seed=7))
+    means[3] = campos  # a direction of zero length (normalised with F.normalize's eps)
+    g_out = torch.randn(21, channels, generator=torch.Generator().manual_seed(2)).to(dtype)
+    ops = torch.ops.econsg_sh
+    for degree in range(4):
+        out = ops.forward(degree, means, campos, dc, rest)
+        grads = ops.backward(degree, means, campos, dc, rest, g_out)
+        for i in range(21):
+            one = slice(i, i + 1)
+            assert torch.equal(out[one], ops.forward(degree, means[one], campos, dc[one], rest[one]))
+            for a, b in zip(grads, ops.backward(degree, means[one], campos, dc[one], rest[one], g_out[one])):
+                assert torch.equal(a[one], b)

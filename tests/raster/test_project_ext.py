@@ -75,3 +75,36 @@ def test_a_camera_that_needs_gradient_takes_the_torch_path():
     p = project(s["means"], s["quats"], s["scales"], viewmat, s["K"], W, H)
     p.means2d.sum().backward()
     assert viewmat.grad is not None and torch.isfinite(viewmat.grad).all()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_a_batch_of_lanes_equals_one_gaussian_at_a_time(dtype):
+    """The kernel runs Gaussians in batches of 16 (float) or 8 (double) lanes, padding the last
+    one; each lane must be exactly the one-Gaussian result, whatever its neighbours and the thread split."""
+    W, H = 64, 48
+    s = {k: (v.to(dtype) if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in
+         mixed_scene(37, 3, W, H, seed=4).items()}  # not a multiple of a batch; culled and clamped ones
+    ops = torch.ops.econsg_project
+    g = torch.Generator().manual_seed(0)
+    grads = [torch.randn(37, 2, generator=g).to(dtype), torch.randn(37, 3, generator=g).to(dtype),
+             torch.randn(37, generator=g).to(dtype)]
+    args = (s["viewmat"], s["K"], W, H, 0.01)
+    fwd = ops.forward(s["means"], s["quats"], s["scales"], *args)
+    bwd = ops.backward(s["means"], s["quats"], s["scales"], *args, *grads)
+    assert 0 < int((fwd[3] > 0).sum()) < 37
+    for i in range(37):
+        one = slice(i, i + 1)
+        f1 = ops.forward(s["means"][one], s["quats"][one], s["scales"][one], *args)
+        b1 = ops.backward(s["means"][one], s["quats"][one], s["scales"][one], *args, *(t[one] for t in grads))
+        for a, b in zip(fwd + bwd, f1 + b1):
+            assert torch.equal(a[one], b)
+    # two threads over more Gaussians than one thread takes: chunk edges fall inside batches
+    big = {k: s[k].repeat(500, 1) for k in ("means", "quats", "scales")}
+    n_threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        two = ops.forward(big["means"], big["quats"], big["scales"], *args)
+    finally:
+        torch.set_num_threads(n_threads)
+    for a, b in zip(two, fwd):
+        assert torch.equal(a, b.repeat(500, *([1] * (b.dim() - 1))))
