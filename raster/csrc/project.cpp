@@ -28,6 +28,11 @@ constexpr int TILE = 16;
 constexpr double EPS2D = 0.3;  // raster/project.py EPS2D
 
 using econsg::parallel_chunks;
+// Gaussians per thread before a call splits: a batch costs 10-40 ns a Gaussian, so below this a
+// second std::thread (started per call) costs more than it saves; measured on 20k Gaussians, two
+// threads were no faster than one even on the best tenth of the calls, and up to 2.5x slower
+// when the cores are shared.
+constexpr int64_t MIN_PER_THREAD = 1 << 16;
 
 struct Camera {
   double R[3][3], t[3], fx, fy, cx, cy, lim_x_pos, lim_x_neg, lim_y_pos, lim_y_neg, near;
@@ -231,7 +236,7 @@ void forward_impl(const Camera& cam, const T* means, const T* quats, const T* sc
         radii[i] = int32_t(radius[l]);
       }
     }
-  });
+  }, MIN_PER_THREAD);
 }
 
 template <typename T>
@@ -322,7 +327,7 @@ void backward_impl(const Camera& cam, const T* means, const T* quats, const T* s
       scatter<4>(g_quats, i0, n, gq);
       scatter<3>(g_scales, i0, n, gs);
     }
-  });
+  }, MIN_PER_THREAD);
 }
 
 void check_input(const at::Tensor& t, const char* name, int64_t N, int64_t cols) {

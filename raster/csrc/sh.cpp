@@ -31,6 +31,11 @@ constexpr double C3[7] = {-0.5900435899266435, 2.890611442640554, -0.45704579946
                           -0.4570457994644658, 1.445305721320277, -0.5900435899266435};
 
 using econsg::parallel_chunks;
+// Gaussians per thread before a call splits: a batch costs 10-40 ns a Gaussian, so below this a
+// second std::thread (started per call) costs more than it saves; measured on 20k Gaussians, two
+// threads were no faster than one even on the best tenth of the calls, and up to 2.5x slower
+// when the cores are shared.
+constexpr int64_t MIN_PER_THREAD = 1 << 16;
 
 // Gaussians go through the direction and the basis (and its derivatives) in batches of one
 // AVX-512 register of lanes (16 float, 8 double), each lane the same operations, in the same
@@ -214,7 +219,7 @@ void forward_impl(const T* means, const T* campos, const T* dc, const T* rest, i
         }
       }
     }
-  });
+  }, MIN_PER_THREAD);
 }
 
 template <int DEGREE, int CC, typename T>
@@ -266,7 +271,7 @@ void backward_impl(const T* means, const T* campos, const T* dc, const T* rest, 
       for (int l = 0; l < n; ++l)
         for (int j = 0; j < 3; ++j) g_means[3 * (i0 + l) + j] = gm[j][l];
     }
-  });
+  }, MIN_PER_THREAD);
 }
 
 // the kernel for (degree, C): compiled for every degree, with C = 3 unrolled and any other C at run time

@@ -144,3 +144,14 @@ def test_cpp_sh_batches_equal_one_gaussian_at_a_time(dtype, channels):
             assert torch.equal(out[one], ops.forward(degree, means[one], campos, dc[one], rest[one]))
             for a, b in zip(grads, ops.backward(degree, means[one], campos, dc[one], rest[one], g_out[one])):
                 assert torch.equal(a[one], b)
+    # two threads (each takes at least 2^16 Gaussians): the chunk edge falls inside a batch
+    big = [t.repeat(6300, *([1] * (t.dim() - 1))) for t in (means, dc, rest, g_out)]
+    n_threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        got = [ops.forward(3, big[0], campos, big[1], big[2]), *ops.backward(3, big[0], campos, *big[1:])]
+    finally:
+        torch.set_num_threads(n_threads)
+    want = [ops.forward(3, means, campos, dc, rest), *ops.backward(3, means, campos, dc, rest, g_out)]
+    for a, b in zip(got, want):
+        assert torch.equal(a, b.repeat(6300, *([1] * (b.dim() - 1))))

@@ -98,8 +98,8 @@ def test_a_batch_of_lanes_equals_one_gaussian_at_a_time(dtype):
         b1 = ops.backward(s["means"][one], s["quats"][one], s["scales"][one], *args, *(t[one] for t in grads))
         for a, b in zip(fwd + bwd, f1 + b1):
             assert torch.equal(a[one], b)
-    # two threads over more Gaussians than one thread takes: chunk edges fall inside batches
-    big = {k: s[k].repeat(500, 1) for k in ("means", "quats", "scales")}
+    # two threads (each takes at least 2^16 Gaussians): the chunk edge falls inside a batch
+    big = {k: s[k].repeat(3600, 1) for k in ("means", "quats", "scales")}
     n_threads = torch.get_num_threads()
     try:
         torch.set_num_threads(2)
@@ -107,4 +107,4 @@ def test_a_batch_of_lanes_equals_one_gaussian_at_a_time(dtype):
     finally:
         torch.set_num_threads(n_threads)
     for a, b in zip(two, fwd):
-        assert torch.equal(a, b.repeat(500, *([1] * (b.dim() - 1))))
+        assert torch.equal(a, b.repeat(3600, *([1] * (b.dim() - 1))))
