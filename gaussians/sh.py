@@ -89,7 +89,7 @@ def eval_sh_split(degree: int, sh_dc: Tensor, sh_rest: Tensor, dirs: Tensor) -> 
 class _SHColorsExt(torch.autograd.Function):
     @staticmethod
     def forward(ctx, degree, means, campos, sh_dc, sh_rest):
-        args = [t.detach().contiguous() for t in (means, campos, sh_dc, sh_rest)]
+        args = [t.contiguous() for t in (means, campos, sh_dc, sh_rest)]  # forward records no graph: no detach
         ctx.save_for_backward(*args)
         ctx.degree = degree
         return torch.ops.econsg_sh.forward(degree, *args)

@@ -118,10 +118,15 @@ inline V vmax(V a, V b) { return a < b ? b : a; }
 template <typename V>
 inline V vmin(V a, V b) { return b < a ? b : a; }
 
-// rows [i0, i0 + n) of the [N, COLS] array p as COLS lane vectors (lanes past n repeat row i0 + n - 1)
+// rows [i0, i0 + n) of the [N, COLS] array p as COLS lane vectors (lanes past n repeat row
+// i0 + n - 1); a null p reads as zeros
 template <int COLS, typename T>
 inline void gather(const T* p, int64_t i0, int n, typename Lanes<T>::V* out) {
   constexpr int NL = Lanes<T>::N;
+  if (!p) {
+    for (int j = 0; j < COLS; ++j) out[j] = typename Lanes<T>::V{};
+    return;
+  }
   T buf[COLS][NL];
   for (int l = 0; l < NL; ++l) {
     const T* row = p + COLS * (i0 + std::min(l, n - 1));
@@ -367,12 +372,19 @@ std::vector<at::Tensor> project_backward(at::Tensor means, at::Tensor quats, at:
   const int64_t N = means.size(0);
   const Camera cam = make_camera(viewmat, K, W, H, near);
   auto dt = means.scalar_type();
-  auto gm2 = g_means2d.to(dt).contiguous(), gc = g_conics.to(dt).contiguous(), gd = g_depths.to(dt).contiguous();
+  // an output that got no gradient comes as an empty tensor and reads as zeros
+  auto grad_in = [&](const at::Tensor& g, int64_t cols, const char* name) {
+    if (g.numel() == 0) return at::Tensor();
+    TORCH_CHECK(g.numel() == N * cols, "project ext: ", name, " must have ", N * cols, " elements or none");
+    return g.to(dt).contiguous();
+  };
+  auto gm2 = grad_in(g_means2d, 2, "g_means2d"), gc = grad_in(g_conics, 3, "g_conics"), gd = grad_in(g_depths, 1, "g_depths");
   auto g_means = at::empty_like(means), g_quats = at::empty_like(quats), g_scales = at::empty_like(scales);
   AT_DISPATCH_FLOATING_TYPES(dt, "project_backward", [&] {
+    auto ptr = [](const at::Tensor& g) { return g.defined() ? g.data_ptr<scalar_t>() : nullptr; };
     backward_impl<scalar_t>(cam, means.data_ptr<scalar_t>(), quats.data_ptr<scalar_t>(), scales.data_ptr<scalar_t>(), N,
-                            gm2.data_ptr<scalar_t>(), gc.data_ptr<scalar_t>(), gd.data_ptr<scalar_t>(),
-                            g_means.data_ptr<scalar_t>(), g_quats.data_ptr<scalar_t>(), g_scales.data_ptr<scalar_t>());
+                            ptr(gm2), ptr(gc), ptr(gd), g_means.data_ptr<scalar_t>(), g_quats.data_ptr<scalar_t>(),
+                            g_scales.data_ptr<scalar_t>());
   });
   return {g_means, g_quats, g_scales};
 }

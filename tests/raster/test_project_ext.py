@@ -108,3 +108,19 @@ def test_a_batch_of_lanes_equals_one_gaussian_at_a_time(dtype):
         torch.set_num_threads(n_threads)
     for a, b in zip(two, fwd):
         assert torch.equal(a, b.repeat(3600, *([1] * (b.dim() - 1))))
+
+
+def test_an_output_without_gradient_counts_as_zero():
+    W, H = 40, 30
+    s = mixed_scene(50, 3, W, H, seed=2)
+    leaves = [s[k].detach().clone().requires_grad_(True) for k in ("means", "quats", "scales")]
+    p = project(*leaves, s["viewmat"], s["K"], W, H)
+    (p.means2d * (p.radii > 0)[:, None]).sum().backward()  # conics and depths get no gradient
+    leaves0 = [s[k].detach().clone().requires_grad_(True) for k in ("means", "quats", "scales")]
+    q = project(*leaves0, s["viewmat"], s["K"], W, H)
+    ((q.means2d * (q.radii > 0)[:, None]).sum() + 0 * q.conics.sum() + 0 * q.depths.sum()).backward()
+    for a, b in zip(leaves, leaves0):
+        assert torch.equal(a.grad, b.grad)
+    with pytest.raises(RuntimeError, match="g_depths must have 50 elements or none"):
+        torch.ops.econsg_project.backward(s["means"], s["quats"], s["scales"], s["viewmat"], s["K"], W, H, 0.01,
+                                          p.means2d.detach(), p.conics.detach(), torch.zeros(7, dtype=torch.float64))
