@@ -137,13 +137,9 @@ def quat_to_rotmat(q: Tensor) -> Tensor:
     ], dim=-1).view(-1, 3, 3)
 
 
-def split(model: torch.nn.Module, optimizer: torch.optim.Optimizer, select: Tensor, n_split: int = 2,
-          generator: torch.Generator | None = None) -> None:
-    """Over-reconstruction: replace each selected large Gaussian by `n_split` samples of itself,
-    each scaled down by 1 / (0.8 * n_split) as in 3DGS."""
-    if not bool(select.any()):
-        return
-    names = _param_names(optimizer)
+def _split_samples(model: torch.nn.Module, names: list[str], select: Tensor, n_split: int = 2,
+                   generator: torch.Generator | None = None) -> dict[str, Tensor]:
+    """The `n_split` samples of each selected Gaussian (split's new rows, sample-major), per name."""
     means = model.means.detach()[select]  # [M, 3]
     scales = torch.exp(model.log_scales.detach()[select])  # [M, 3]
     rot = quat_to_rotmat(model.quats.detach()[select])  # [M, 3, 3]
@@ -153,6 +149,16 @@ def split(model: torch.nn.Module, optimizer: torch.optim.Optimizer, select: Tens
              for n in names}
     extra["means"] = (means[None] + offsets).reshape(-1, 3)
     extra["log_scales"] = torch.log(scales / (0.8 * n_split)).repeat(n_split, 1)
+    return extra
+
+
+def split(model: torch.nn.Module, optimizer: torch.optim.Optimizer, select: Tensor, n_split: int = 2,
+          generator: torch.Generator | None = None) -> None:
+    """Over-reconstruction: replace each selected large Gaussian by `n_split` samples of itself,
+    each scaled down by 1 / (0.8 * n_split) as in 3DGS."""
+    if not bool(select.any()):
+        return
+    extra = _split_samples(model, _param_names(optimizer), select, n_split, generator)
     n_before = model.means.shape[0]
     append(model, optimizer, extra)
     remove = torch.zeros(model.means.shape[0], dtype=torch.bool, device=select.device)
@@ -198,8 +204,60 @@ def densify_and_prune(model: torch.nn.Module, optimizer: torch.optim.Optimizer, 
     `min_opacity` are pruned, and, when `prune_large`, those larger than `max_world_size * extent`
     in the world or `max_screen_size` pixels on screen (0 = no screen test). `max_gaussians` (0 = no
     cap) keeps the highest-gradient candidates when growth would exceed it.
+
+    The result is that of `clone`, `split` and `prune` applied in turn (`densify_and_prune_stepwise`,
+    the reference the tests compare with, bit for bit), built in one pass: each per-Gaussian tensor
+    and Adam moment is gathered once instead of copied four times (the stepwise rounds cost ~47 ms
+    each at 40k Gaussians, ~3 s of the demo's fit).
     """
     grads = stats.mean_grad()
+    n0 = model.means.shape[0]
+    to_clone, to_split = _candidates(model, grads, grad_threshold, extent, percent_dense, max_gaussians)
+    n_clone, n_split = int(to_clone.sum()), int(to_split.sum())
+    names = _param_names(optimizer)
+    # after clone and split the Gaussians are [kept originals, clones, split samples]: the split
+    # originals are gone, each split Gaussian is 2 samples (split's order)
+    src = torch.cat([torch.nonzero(~to_split).squeeze(1), torch.nonzero(to_clone).squeeze(1)])  # rows of the first two blocks
+    samples = _split_samples(model, names, to_split, generator=generator) if n_split else {}
+    n_samples = 2 * n_split
+
+    def column(name: str) -> Tensor:  # one parameter after clone + split, before pruning
+        t = getattr(model, name).detach()[src]
+        return torch.cat([t, samples[name].to(t.dtype)]) if n_samples else t
+
+    remove = torch.sigmoid(column("opacity_logits")) < min_opacity
+    if prune_large:
+        remove |= torch.exp(column("log_scales")).max(dim=-1).values > max_world_size * extent
+        if max_screen_size > 0:
+            # radii are known only for the Gaussians that existed before this round: the unsplit
+            # originals come first; new Gaussians have no radius yet
+            radii = stats.max_radii.new_zeros(src.shape[0] + n_samples)
+            radii[: n0 - n_split] = stats.max_radii[~to_split]
+            remove |= radii > max_screen_size
+    # never prune everything: an empty model cannot render or learn
+    if bool(remove.all()):
+        remove[torch.argmax(column("opacity_logits"))] = False
+    n_pruned = int(remove.sum())
+    keep = ~remove
+    keep_src, keep_samples = keep[: src.shape[0]], keep[src.shape[0]:]
+    rows = src[keep_src]
+    n_old = int(keep_src[: n0 - n_split].sum())  # kept originals: the only rows with Adam moments
+    n_new = rows.shape[0] - n_old + int(keep_samples.sum())
+    old_rows = rows[:n_old]
+    values = {}
+    for name in names:
+        p = getattr(model, name).detach()
+        parts = [p[rows]]
+        if n_samples:
+            parts.append(samples[name].to(p.dtype)[keep_samples])
+        values[name] = torch.cat(parts) if len(parts) > 1 else parts[0]
+    _replace(model, optimizer, values, lambda s: torch.cat([s[old_rows], s.new_zeros((n_new,) + s.shape[1:])]))
+    return DensifyReport(cloned=n_clone, split=n_split, pruned=n_pruned, num_gaussians=int(model.means.shape[0]))
+
+
+def _candidates(model: torch.nn.Module, grads: Tensor, grad_threshold: float, extent: float, percent_dense: float,
+                max_gaussians: int) -> tuple[Tensor, Tensor]:
+    """(to_clone, to_split) [N] bool: the densification candidates, capped by `max_gaussians`."""
     n0 = model.means.shape[0]
     max_scale = torch.exp(model.log_scales.detach()).max(dim=-1).values  # [N]
     candidates = grads >= grad_threshold
@@ -211,8 +269,19 @@ def densify_and_prune(model: torch.nn.Module, optimizer: torch.optim.Optimizer, 
             capped[order[:budget]] = True
             candidates = candidates & capped
     small = max_scale <= percent_dense * extent
-    to_clone = candidates & small
-    to_split = candidates & ~small
+    return candidates & small, candidates & ~small
+
+
+def densify_and_prune_stepwise(model: torch.nn.Module, optimizer: torch.optim.Optimizer, stats: GradStats,
+                               grad_threshold: float, extent: float, percent_dense: float = 0.01,
+                               min_opacity: float = 0.005, prune_large: bool = False, max_world_size: float = 0.1,
+                               max_screen_size: float = 0.0, max_gaussians: int = 0,
+                               generator: torch.Generator | None = None) -> DensifyReport:
+    """`densify_and_prune` as the 3DGS reference writes it: clone, then split, then prune, each
+    rebuilding every tensor (the reference of the one-pass version, tests/gaussians/test_densify.py)."""
+    grads = stats.mean_grad()
+    n0 = model.means.shape[0]
+    to_clone, to_split = _candidates(model, grads, grad_threshold, extent, percent_dense, max_gaussians)
     n_clone, n_split = int(to_clone.sum()), int(to_split.sum())
     clone(model, optimizer, to_clone)
     # cloned Gaussians are appended, so the split mask gets False for them
@@ -222,12 +291,9 @@ def densify_and_prune(model: torch.nn.Module, optimizer: torch.optim.Optimizer, 
     if prune_large:
         remove |= torch.exp(model.log_scales.detach()).max(dim=-1).values > max_world_size * extent
         if max_screen_size > 0:
-            # radii are known only for the Gaussians that existed before this round
-            # the unsplit originals come first after clone+split; new Gaussians have no radius yet
             radii = stats.max_radii.new_zeros(model.means.shape[0])
             radii[: n0 - n_split] = stats.max_radii[~to_split]
             remove |= radii > max_screen_size
-    # never prune everything: an empty model cannot render or learn
     if bool(remove.all()):
         remove[torch.argmax(model.opacity_logits.detach())] = False
     n_pruned = int(remove.sum())

@@ -122,3 +122,45 @@ def test_camera_extent():
     c = torch.tensor([[1.0, 0, 0], [-1.0, 0, 0], [0, 0, 0]])
     assert dc.camera_extent(c) == pytest.approx(1.1)
     assert dc.camera_extent(torch.zeros(1, 3)) == 1.0
+
+
+@pytest.mark.parametrize("prune_large,max_screen,cap", [(False, 0.0, 0), (True, 0.0, 0), (True, 3.0, 0), (False, 0.0, 290)])
+def test_one_pass_equals_clone_split_prune_bit_for_bit(prune_large, max_screen, cap):
+    """densify_and_prune gathers once; the 3DGS sequence (clone, split, prune, each rebuilding every
+    tensor) is its reference: same Gaussians in the same order, same Adam moments, to the bit."""
+    def setup():
+        g = torch.Generator().manual_seed(3)
+        n = 200
+        pts = torch.randn(n, 3, generator=g).numpy()
+        m = GaussianModel.from_points(pts, torch.rand(n, 3, generator=g).numpy(), 2, init_opacity=0.5)
+        with torch.no_grad():
+            m.log_scales[:] = torch.log(torch.rand(n, 3, generator=g) * 0.05 + 1e-3)
+            m.opacity_logits[:] = torch.randn(n, generator=g) * 3
+            m.quats[:] = torch.randn(n, 4, generator=g)
+            m.sh_rest[:] = torch.randn(m.sh_rest.shape, generator=g)
+        opt = make_optimizer(m, TrainConfig(), extent=1.0)
+        loss = (m.means ** 3).sum() + (m.sh() ** 2).sum() + m.opacity_logits.sum() + m.log_scales.sum() + m.quats.sum()
+        loss.backward()
+        opt.step()
+        opt.zero_grad()
+        stats = dc.GradStats(n)
+        stats.grad_accum = torch.rand(n, generator=g) * 1e-3
+        stats.count = torch.ones(n)
+        stats.max_radii = torch.rand(n, generator=g) * 6
+        return m, opt, stats
+
+    out = []
+    for fn in (dc.densify_and_prune, dc.densify_and_prune_stepwise):
+        m, opt, stats = setup()
+        rep = fn(m, opt, stats, 2e-4, extent=1.0, percent_dense=0.02, min_opacity=0.1, prune_large=prune_large,
+                 max_world_size=0.04, max_screen_size=max_screen, max_gaussians=cap,
+                 generator=torch.Generator().manual_seed(7))
+        state = {g["name"]: {k: opt.state[g["params"][0]][k] for k in ("exp_avg", "exp_avg_sq")} for g in opt.param_groups}
+        assert all(g["params"][0] is getattr(m, g["name"]) for g in opt.param_groups)
+        out.append((rep, {k: v.detach() for k, v in m.params_dict().items()}, state))
+    (rep_a, pa, sa), (rep_b, pb, sb) = out
+    assert rep_a == rep_b and rep_a.cloned > 0 and rep_a.split > 0 and rep_a.pruned > 0
+    for name in pa:
+        assert torch.equal(pa[name], pb[name]), name
+        for k in ("exp_avg", "exp_avg_sq"):
+            assert torch.equal(sa[name][k], sb[name][k]), (name, k)
