@@ -15,6 +15,11 @@ torch.profiler records every op; they are grouped by name:
   other torch    every other op (activations, concatenations, autograd glue)
   python         the rest of the step's wall time: the interpreter between ops
 
+`project_fwd_bwd_cpu_ms` and `sh3_fwd_bwd_cpu_ms` are the raw projection and SH-colour kernels
+(forward + backward, one thread, CPU time) on the same 20k Gaussians, the SH at degree 3 with C = 3:
+the RGB window below runs at degree 1 (the schedule raises it every 50 iterations from 0 at each
+`fit` call), while the demo spends 90 % of its iterations at degree 3.
+
 The RGB window is iterations 300-339 of the demo's 1500-iteration schedule (densification every 10
 iterations); the semantic window 40 steps after 5 warm-up steps. Ratios are within this run:
 `splat_rgb_overhead_ratio` = RGB step / (raster fwd + bwd inside it), `splat_semantic_step_ratio`
@@ -155,7 +160,44 @@ def profile_semantic(steps: int = 40, d: int = 6, classes: int = 12) -> tuple[di
     return _categorise(prof, wall, steps), wall
 
 
+def kernel_rows(reps: int = 20) -> list[tuple[str, float, str]]:
+    """CPU ms of one forward + backward of the projection and of degree-3 SH colour, one thread."""
+    model, K, viewmats = _scene()
+    means, quats, scales = model.means.detach(), model.unit_quats().detach(), model.scales().detach()
+    dc, rest, campos = model.sh_dc.detach(), model.sh_rest.detach(), torch.zeros(3)
+    g = torch.Generator().manual_seed(3)
+    g2, gc, gd, gcol = (torch.randn(*s, generator=g) for s in ((N, 2), (N, 3), (N,), (N, 3)))
+    project, sh = torch.ops.econsg_project, torch.ops.econsg_sh
+
+    def proj():
+        project.forward(means, quats, scales, viewmats[0], K, W, H, 0.01)
+        project.backward(means, quats, scales, viewmats[0], K, W, H, 0.01, g2, gc, gd)
+
+    def colour():
+        sh.forward(3, means, campos, dc, rest)
+        sh.backward(3, means, campos, dc, rest, gcol)
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        rows = []
+        for name, f in (("project_fwd_bwd_cpu_ms", proj), ("sh3_fwd_bwd_cpu_ms", colour)):
+            f()
+            best = math.inf
+            for _ in range(3):
+                t0 = time.process_time()
+                for _ in range(reps):
+                    f()
+                best = min(best, 1000 * (time.process_time() - t0) / reps)
+            rows.append((name, best, "ms"))
+        return rows
+    finally:
+        torch.set_num_threads(threads)
+
+
 def measure() -> list[tuple[str, float, str]]:
+    from raster import _ext
+
     torch.set_num_threads(THREADS)
     rgb, rgb_ms = profile_rgb()
     sem, sem_ms = profile_semantic()
@@ -165,6 +207,8 @@ def measure() -> list[tuple[str, float, str]]:
     raster = rgb["raster fwd"] + rgb["raster bwd"]
     rows += [("splat_rgb_overhead_ratio", rgb_ms / raster if raster else float("nan"), "x"),
              ("splat_semantic_step_ratio", sem_ms / rgb_ms, "x")]
+    if _ext.module() is not None:
+        rows += kernel_rows()
     return rows + measure_cuda()
 
 
