@@ -18,7 +18,7 @@
 #include <cstring>
 #include <vector>
 
-#if defined(__AVX512F__)
+#if defined(__AVX__)
 #include <immintrin.h>
 #endif
 
@@ -64,54 +64,90 @@ Camera make_camera(const at::Tensor& viewmat, const at::Tensor& K, int64_t W, in
   return c;
 }
 
-// Gaussians go through in batches of one AVX-512 register of lanes (16 float, 8 double): each
-// lane runs the expressions of the per-Gaussian scalar code this replaced, in the same order, with
-// the branches turned into selects; the batch is gathered from and scattered to the [N, k] layouts.
+// Gaussians go through in batches of one vector register of lanes (AVX-512: 16 float, 8 double;
+// AVX2: 8, 4): each lane runs the expressions of the per-Gaussian scalar code this replaced, in the
+// same order, with the branches turned into selects; the batch is gathered from and scattered to
+// the [N, k] layouts. The results are that kernel's bit for bit (checked on float32 and float64).
+#if defined(__AVX512F__)
+constexpr int LANE_BYTES = 64;
+#else
+constexpr int LANE_BYTES = 32;  // AVX2 registers (on narrower targets GCC splits the vectors)
+#endif
 template <typename T>
 struct Lanes;
 template <>
 struct Lanes<float> {
-  static constexpr int N = 16;
-  typedef float V __attribute__((vector_size(16 * sizeof(float))));
-  typedef int32_t M __attribute__((vector_size(16 * sizeof(int32_t))));
+  static constexpr int N = LANE_BYTES / 4;
+  typedef float V __attribute__((vector_size(LANE_BYTES)));
+  typedef int32_t M __attribute__((vector_size(LANE_BYTES)));
 };
 template <>
 struct Lanes<double> {
-  static constexpr int N = 8;
-  typedef double V __attribute__((vector_size(8 * sizeof(double))));
-  typedef int64_t M __attribute__((vector_size(8 * sizeof(int64_t))));
+  static constexpr int N = LANE_BYTES / 8;
+  typedef double V __attribute__((vector_size(LANE_BYTES)));
+  typedef int64_t M __attribute__((vector_size(LANE_BYTES)));
 };
 
+// sqrt, ceil and floor lane by lane: one AVX-512 instruction, or two AVX ones on 256-bit halves,
+// else per lane (all exact, so every path gives the same bits)
+#if defined(__AVX512F__)
 template <typename V>
 inline V vsqrt(V a) {
-#if defined(__AVX512F__)
   if constexpr (sizeof(a[0]) == 4) return (V)_mm512_sqrt_ps((__m512)a);
   else return (V)_mm512_sqrt_pd((__m512d)a);
-#else
-  for (int l = 0; l < int(sizeof(V) / sizeof(a[0])); ++l) a[l] = std::sqrt(a[l]);
-  return a;
-#endif
 }
 template <typename V>
 inline V vceil(V a) {
-#if defined(__AVX512F__)
   if constexpr (sizeof(a[0]) == 4) return (V)_mm512_roundscale_ps((__m512)a, _MM_FROUND_TO_POS_INF | _MM_FROUND_NO_EXC);
   else return (V)_mm512_roundscale_pd((__m512d)a, _MM_FROUND_TO_POS_INF | _MM_FROUND_NO_EXC);
-#else
-  for (int l = 0; l < int(sizeof(V) / sizeof(a[0])); ++l) a[l] = std::ceil(a[l]);
-  return a;
-#endif
 }
 template <typename V>
 inline V vfloor(V a) {
-#if defined(__AVX512F__)
   if constexpr (sizeof(a[0]) == 4) return (V)_mm512_roundscale_ps((__m512)a, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
   else return (V)_mm512_roundscale_pd((__m512d)a, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+}
+#elif defined(__AVX__)
+template <int OP, typename V>
+inline V halves(V a) {  // OP 0: sqrt, 1: ceil, 2: floor, on each 256-bit half
+  for (size_t h = 0; h < sizeof(V); h += 32) {
+    char* p = reinterpret_cast<char*>(&a) + h;
+    if constexpr (sizeof(a[0]) == 4) {
+      __m256 x = _mm256_loadu_ps(reinterpret_cast<float*>(p));
+      x = OP == 0 ? _mm256_sqrt_ps(x) : OP == 1 ? _mm256_round_ps(x, _MM_FROUND_TO_POS_INF | _MM_FROUND_NO_EXC)
+                                                : _mm256_round_ps(x, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+      _mm256_storeu_ps(reinterpret_cast<float*>(p), x);
+    } else {
+      __m256d x = _mm256_loadu_pd(reinterpret_cast<double*>(p));
+      x = OP == 0 ? _mm256_sqrt_pd(x) : OP == 1 ? _mm256_round_pd(x, _MM_FROUND_TO_POS_INF | _MM_FROUND_NO_EXC)
+                                                : _mm256_round_pd(x, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+      _mm256_storeu_pd(reinterpret_cast<double*>(p), x);
+    }
+  }
+  return a;
+}
+template <typename V>
+inline V vsqrt(V a) { return halves<0>(a); }
+template <typename V>
+inline V vceil(V a) { return halves<1>(a); }
+template <typename V>
+inline V vfloor(V a) { return halves<2>(a); }
 #else
+template <typename V>
+inline V vsqrt(V a) {
+  for (int l = 0; l < int(sizeof(V) / sizeof(a[0])); ++l) a[l] = std::sqrt(a[l]);
+  return a;
+}
+template <typename V>
+inline V vceil(V a) {
+  for (int l = 0; l < int(sizeof(V) / sizeof(a[0])); ++l) a[l] = std::ceil(a[l]);
+  return a;
+}
+template <typename V>
+inline V vfloor(V a) {
   for (int l = 0; l < int(sizeof(V) / sizeof(a[0])); ++l) a[l] = std::floor(a[l]);
   return a;
-#endif
 }
+#endif
 // std::max / std::min lane by lane (the same NaN behaviour: the first argument unless the comparison holds)
 template <typename V>
 inline V vmax(V a, V b) { return a < b ? b : a; }
@@ -378,7 +414,8 @@ std::vector<at::Tensor> project_backward(at::Tensor means, at::Tensor quats, at:
     TORCH_CHECK(g.numel() == N * cols, "project ext: ", name, " must have ", N * cols, " elements or none");
     return g.to(dt).contiguous();
   };
-  auto gm2 = grad_in(g_means2d, 2, "g_means2d"), gc = grad_in(g_conics, 3, "g_conics"), gd = grad_in(g_depths, 1, "g_depths");
+  auto gm2 = grad_in(g_means2d, 2, "g_means2d"), gc = grad_in(g_conics, 3, "g_conics");
+  auto gd = grad_in(g_depths, 1, "g_depths");
   auto g_means = at::empty_like(means), g_quats = at::empty_like(quats), g_scales = at::empty_like(scales);
   AT_DISPATCH_FLOATING_TYPES(dt, "project_backward", [&] {
     auto ptr = [](const at::Tensor& g) { return g.defined() ? g.data_ptr<scalar_t>() : nullptr; };

@@ -17,7 +17,7 @@
 #include <type_traits>
 #include <vector>
 
-#if defined(__AVX512F__)
+#if defined(__AVX__)
 #include <immintrin.h>
 #endif
 
@@ -37,30 +37,47 @@ using econsg::parallel_chunks;
 // when the cores are shared.
 constexpr int64_t MIN_PER_THREAD = 1 << 16;
 
-// Gaussians go through the direction and the basis (and its derivatives) in batches of one
-// AVX-512 register of lanes (16 float, 8 double), each lane the same operations, in the same
-// order and with the same roundings, as the per-Gaussian scalar code this replaced, so the results
-// are the same bit for bit (checked against that kernel on float32 and float64, degrees 0-3).
+// Gaussians go through the direction and the basis (and its derivatives) in batches of one vector
+// register of lanes (AVX-512: 16 float, 8 double; AVX2: 8, 4), each lane the same operations, in
+// the same order and with the same roundings, as the per-Gaussian scalar code this replaced as
+// built here (-march=native, AVX-512), so the results are the same bit for bit (checked against
+// that kernel on float32 and float64, degrees 0-3). Built for another target, that kernel's
+// compiler fused other products, so there the last bits may differ from its results.
 // The coefficient sums then run per Gaussian over a basis read back from the batch, fully
 // unrolled for the degree and (for C = 3, the colour model) the channel count.
+#if defined(__AVX512F__)
+constexpr int LANE_BYTES = 64;
+#else
+constexpr int LANE_BYTES = 32;  // AVX2 registers (on narrower targets GCC splits the vectors)
+#endif
 template <typename T>
 struct Lanes;
 template <>
 struct Lanes<float> {
-  static constexpr int N = 16;
-  typedef float V __attribute__((vector_size(16 * sizeof(float))));
+  static constexpr int N = LANE_BYTES / 4;
+  typedef float V __attribute__((vector_size(LANE_BYTES)));
 };
 template <>
 struct Lanes<double> {
-  static constexpr int N = 8;
-  typedef double V __attribute__((vector_size(8 * sizeof(double))));
+  static constexpr int N = LANE_BYTES / 8;
+  typedef double V __attribute__((vector_size(LANE_BYTES)));
 };
 
+// sqrt lane by lane: one AVX-512 instruction, two AVX ones on 256-bit halves, else per lane
 template <typename V>
 inline V vsqrt(V a) {
 #if defined(__AVX512F__)
   if constexpr (sizeof(a[0]) == 4) return (V)_mm512_sqrt_ps((__m512)a);
   else return (V)_mm512_sqrt_pd((__m512d)a);
+#elif defined(__AVX__)
+  for (size_t h = 0; h < sizeof(V); h += 32) {
+    char* p = reinterpret_cast<char*>(&a) + h;
+    if constexpr (sizeof(a[0]) == 4)
+      _mm256_storeu_ps(reinterpret_cast<float*>(p), _mm256_sqrt_ps(_mm256_loadu_ps(reinterpret_cast<float*>(p))));
+    else
+      _mm256_storeu_pd(reinterpret_cast<double*>(p), _mm256_sqrt_pd(_mm256_loadu_pd(reinterpret_cast<double*>(p))));
+  }
+  return a;
 #else
   for (int l = 0; l < int(sizeof(V) / sizeof(a[0])); ++l) a[l] = std::sqrt(a[l]);
   return a;
@@ -74,10 +91,17 @@ inline V vsqrt(V a) {
 template <typename S>
 inline S rounded(S v) {
 #if defined(__x86_64__)
-  asm("" : "+v"(v));
+#if defined(__AVX512F__)
+  constexpr size_t reg = 64;
+#elif defined(__AVX__)
+  constexpr size_t reg = 32;
 #else
-  volatile S w = v;
-  v = w;
+  constexpr size_t reg = 16;
+#endif
+  if constexpr (sizeof(S) <= reg) asm("" : "+v"(v));
+  else asm("" : "+m"(v));  // a vector wider than a register: through memory
+#else
+  asm("" : "+m"(v));
 #endif
   return v;
 }
@@ -86,14 +110,27 @@ inline S rounded(S v) {
 template <typename S>
 inline S fmadd(S a, S b, S c) {
 #if defined(__AVX512F__)
-  if constexpr (sizeof(S) == 64 && sizeof(a[0]) == 4) return (S)_mm512_fmadd_ps((__m512)a, (__m512)b, (__m512)c);
-  else if constexpr (sizeof(S) == 64) return (S)_mm512_fmadd_pd((__m512d)a, (__m512d)b, (__m512d)c);
-  else
-#endif
-  {
-    for (int l = 0; l < int(sizeof(S) / sizeof(a[0])); ++l) a[l] = std::fma(a[l], b[l], c[l]);
-    return a;
+  if constexpr (sizeof(a[0]) == 4) return (S)_mm512_fmadd_ps((__m512)a, (__m512)b, (__m512)c);
+  else return (S)_mm512_fmadd_pd((__m512d)a, (__m512d)b, (__m512d)c);
+#elif defined(__FMA__)
+  for (size_t h = 0; h < sizeof(S); h += 32) {  // 256-bit halves
+    if constexpr (sizeof(a[0]) == 4) {
+      float *pa = reinterpret_cast<float*>(reinterpret_cast<char*>(&a) + h),
+            *pb = reinterpret_cast<float*>(reinterpret_cast<char*>(&b) + h),
+            *pc = reinterpret_cast<float*>(reinterpret_cast<char*>(&c) + h);
+      _mm256_storeu_ps(pa, _mm256_fmadd_ps(_mm256_loadu_ps(pa), _mm256_loadu_ps(pb), _mm256_loadu_ps(pc)));
+    } else {
+      double *pa = reinterpret_cast<double*>(reinterpret_cast<char*>(&a) + h),
+             *pb = reinterpret_cast<double*>(reinterpret_cast<char*>(&b) + h),
+             *pc = reinterpret_cast<double*>(reinterpret_cast<char*>(&c) + h);
+      _mm256_storeu_pd(pa, _mm256_fmadd_pd(_mm256_loadu_pd(pa), _mm256_loadu_pd(pb), _mm256_loadu_pd(pc)));
+    }
   }
+  return a;
+#else
+  for (int l = 0; l < int(sizeof(S) / sizeof(a[0])); ++l) a[l] = std::fma(a[l], b[l], c[l]);
+  return a;
+#endif
 }
 
 // basis Y[0..K) at the unit direction (x, y, z) and, with dY, its derivatives dY[k][0..3); S is a
@@ -305,8 +342,8 @@ at::Tensor sh_forward(int64_t degree, at::Tensor means, at::Tensor campos, at::T
   AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "sh_forward", [&] {
     dispatch<scalar_t>(int(degree), C, [&](auto deg, auto cc) {
       forward_impl<decltype(deg)::value, decltype(cc)::value, scalar_t>(
-          means.data_ptr<scalar_t>(), campos.data_ptr<scalar_t>(), dc.data_ptr<scalar_t>(), rest.data_ptr<scalar_t>(), N,
-          C, Krest, out.data_ptr<scalar_t>());
+          means.data_ptr<scalar_t>(), campos.data_ptr<scalar_t>(), dc.data_ptr<scalar_t>(),
+          rest.data_ptr<scalar_t>(), N, C, Krest, out.data_ptr<scalar_t>());
     });
   });
   return out;
@@ -321,9 +358,9 @@ std::vector<at::Tensor> sh_backward(int64_t degree, at::Tensor means, at::Tensor
   AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "sh_backward", [&] {
     dispatch<scalar_t>(int(degree), C, [&](auto deg, auto cc) {
       backward_impl<decltype(deg)::value, decltype(cc)::value, scalar_t>(
-          means.data_ptr<scalar_t>(), campos.data_ptr<scalar_t>(), dc.data_ptr<scalar_t>(), rest.data_ptr<scalar_t>(), N,
-          C, Krest, g.data_ptr<scalar_t>(), g_means.data_ptr<scalar_t>(), g_dc.data_ptr<scalar_t>(),
-          g_rest.data_ptr<scalar_t>());
+          means.data_ptr<scalar_t>(), campos.data_ptr<scalar_t>(), dc.data_ptr<scalar_t>(),
+          rest.data_ptr<scalar_t>(), N, C, Krest, g.data_ptr<scalar_t>(), g_means.data_ptr<scalar_t>(),
+          g_dc.data_ptr<scalar_t>(), g_rest.data_ptr<scalar_t>());
     });
   });
   return {g_means, g_dc, g_rest};
