@@ -43,24 +43,53 @@ def make_scene(n: int, width: int, height: int, channels: int = CHANNELS, seed: 
                 viewmat=torch.eye(4), K=K, width=width, height=height)
 
 
-def time_fwd_bwd(scene: dict, reps: int = 7, backend: str = "cpu") -> float:
-    """Median milliseconds of one render plus backward through image, alpha and depth."""
-    leaves = {k: (v.clone().requires_grad_(True) if k in ("means", "quats", "scales", "opacities", "colors") else v)
-              for k, v in scene.items()}
-    times = []
-    for i in range(reps + 1):
-        for k in ("means", "quats", "scales", "opacities", "colors"):
-            leaves[k].grad = None
-        start = time.perf_counter()
-        res = render(**leaves, backend=backend)
-        loss = res.image.abs().mean() + res.depth.mean() + res.alpha.mean()
-        loss.backward()
-        if leaves["means"].is_cuda:
-            torch.cuda.synchronize()
-        elapsed = 1000 * (time.perf_counter() - start)
-        if i > 0:  # the first call builds/loads the extension and warms caches
-            times.append(elapsed)
-    return statistics.median(times)
+WARMUP_S = 1.0  # untimed render + backward calls before the first timed row (see measure)
+
+
+def _step(leaves: dict, backend: str) -> None:
+    for k in ("means", "quats", "scales", "opacities", "colors"):
+        leaves[k].grad = None
+    res = render(**leaves, backend=backend)
+    loss = res.image.abs().mean() + res.depth.mean() + res.alpha.mean()
+    loss.backward()
+    if leaves["means"].is_cuda:
+        torch.cuda.synchronize()
+
+
+def _leaves(scene: dict) -> dict:
+    return {k: (v.clone().requires_grad_(True) if k in ("means", "quats", "scales", "opacities", "colors") else v)
+            for k, v in scene.items()}
+
+
+def time_fwd_bwd_cpu(scene: dict, reps: int = 7, backend: str = "cpu", warmup: int = 3) -> tuple[float, float]:
+    """Median (wall ms, process CPU ms) of one render plus backward through image, alpha and depth,
+    after `warmup` untimed calls (the first builds/loads the extension; the next ones let the
+    allocator and caches settle on this scene's sizes). CPU ms is summed over all threads."""
+    leaves = _leaves(scene)
+    for _ in range(warmup):
+        _step(leaves, backend)
+    wall, cpu = [], []
+    for _ in range(reps):
+        c0, w0 = time.process_time(), time.perf_counter()
+        _step(leaves, backend)
+        wall.append(1000 * (time.perf_counter() - w0))
+        cpu.append(1000 * (time.process_time() - c0))
+    return statistics.median(wall), statistics.median(cpu)
+
+
+def time_fwd_bwd(scene: dict, reps: int = 7, backend: str = "cpu", warmup: int = 3) -> float:
+    """Median wall milliseconds of one render plus backward (`time_fwd_bwd_cpu`)."""
+    return time_fwd_bwd_cpu(scene, reps, backend, warmup)[0]
+
+
+def warm_up(scene: dict, seconds: float = WARMUP_S, backend: str = "cpu") -> None:
+    """Untimed calls for `seconds`: a fresh process runs its first dozen calls slower than later
+    ones (measured: the headline row read 24 ms when it was timed first, and the same scene 17.8 ms
+    a few seconds later), so every row is timed only after this."""
+    leaves = _leaves(scene)
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        _step(leaves, backend)
 
 
 def run() -> list[tuple[str, float, str]]:
@@ -83,7 +112,10 @@ def measure() -> list[tuple[str, float, str]]:
     old_threads = torch.get_num_threads()
     torch.set_num_threads(THREADS)
     try:
-        rows = [("raster_fwd_bwd_ms", time_fwd_bwd(make_scene(20000, 160, 120), reps=15), "ms")]
+        headline = make_scene(20000, 160, 120)
+        warm_up(headline)
+        wall, cpu = time_fwd_bwd_cpu(headline, reps=15)
+        rows = [("raster_fwd_bwd_ms", wall, "ms"), ("raster_render_cpu_ms", cpu, "ms")]
         for n, w, h in [(5000, 160, 120), (20000, 160, 120), (80000, 160, 120), (20000, 320, 240), (20000, 640, 480)]:
             reps = 7 if w * h * n <= 20000 * 320 * 240 else 3
             ms = time_fwd_bwd(make_scene(n, w, h), reps=reps)
@@ -100,6 +132,7 @@ def measure_cuda() -> list[tuple[str, float, str]]:
     if not torch.cuda.is_available() or not _gsplat_available():
         return []
     scene = {k: (v.cuda() if torch.is_tensor(v) else v) for k, v in make_scene(20000, 160, 120).items()}
+    warm_up(scene, backend="gsplat")
     return [("raster_fwd_bwd_ms_cuda", time_fwd_bwd(scene, reps=15, backend="gsplat"), "ms")]
 
 

@@ -21,6 +21,7 @@
 
 #include "threads.h"
 #include <atomic>
+#include <barrier>
 #include <memory>
 #include <thread>
 
@@ -248,25 +249,67 @@ void reach_boxes(const T* conics, const T* means2d, const T* opac, const int64_t
   }
 }
 
-// Per-tile lists: Gaussians visited in depth order, so every list comes out sorted.
-void build_lists(const int32_t* rect, const int64_t* order, int64_t M, int n_tx, int n_ty,
-                 std::vector<int64_t>& offsets, std::vector<int32_t>& ids) {
+// Per-tile lists: Gaussians visited in depth order, so every list comes out sorted. On nt threads,
+// each counting and then filling the tile entries of its own contiguous part of `order`: a tile's
+// list is part 0's entries, then part 1's, ..., the same list as one thread builds. Each thread
+// also computes the reach boxes of its part. Two passes: count, then (ids allocated) fill.
+template <typename T>
+void build_lists(const int32_t* rect, const int64_t* order, int64_t M, int n_tx, int n_ty, const T* conics,
+                 const T* means2d, const T* opac, int32_t* boxes, int64_t* offsets /* [n_tiles + 1] */,
+                 at::Tensor& ids_t) {
   const int n_tiles = n_tx * n_ty;
-  offsets.assign(n_tiles + 1, 0);
-  for (int64_t k = 0; k < M; ++k) {
-    const int32_t* r = rect + 4 * order[k];
-    for (int ty = r[2]; ty <= r[3]; ++ty)
-      for (int tx = r[0]; tx <= r[1]; ++tx) offsets[ty * n_tx + tx + 1]++;
+  const int nt = int(std::max<int64_t>(1, std::min<int64_t>(num_threads_(), M / 4096)));
+  std::vector<int64_t> cursor(size_t(nt) * n_tiles, 0);  // [part][tile]: count, then fill position
+  auto part = [&](int t, int64_t& lo, int64_t& hi) {
+    lo = M * t / nt;
+    hi = M * (t + 1) / nt;
+  };
+  run_threads(nt, [&](int t) {
+    int64_t lo, hi;
+    part(t, lo, hi);
+    int64_t* cnt = cursor.data() + size_t(t) * n_tiles;
+    for (int64_t k = lo; k < hi; ++k) {
+      const int32_t* r = rect + 4 * order[k];
+      for (int ty = r[2]; ty <= r[3]; ++ty)
+        for (int tx = r[0]; tx <= r[1]; ++tx) cnt[ty * n_tx + tx]++;
+    }
+    reach_boxes(conics, means2d, opac, order + lo, hi - lo, boxes);
+  });
+  offsets[0] = 0;
+  for (int tile = 0; tile < n_tiles; ++tile) {
+    int64_t pos = offsets[tile];
+    for (int t = 0; t < nt; ++t) {
+      const int64_t c = cursor[size_t(t) * n_tiles + tile];
+      cursor[size_t(t) * n_tiles + tile] = pos;
+      pos += c;
+    }
+    offsets[tile + 1] = pos;
   }
-  for (int t = 0; t < n_tiles; ++t) offsets[t + 1] += offsets[t];
-  ids.resize(offsets[n_tiles]);
-  std::vector<int64_t> fill(offsets.begin(), offsets.end() - 1);
-  for (int64_t k = 0; k < M; ++k) {
-    const int64_t g = order[k];
-    const int32_t* r = rect + 4 * g;
-    for (int ty = r[2]; ty <= r[3]; ++ty)
-      for (int tx = r[0]; tx <= r[1]; ++tx) ids[fill[ty * n_tx + tx]++] = int32_t(g);
-  }
+  ids_t = at::empty({offsets[n_tiles]}, at::kInt);
+  int32_t* ids = ids_t.data_ptr<int32_t>();
+  run_threads(nt, [&](int t) {
+    int64_t lo, hi;
+    part(t, lo, hi);
+    int64_t* fill = cursor.data() + size_t(t) * n_tiles;
+    for (int64_t k = lo; k < hi; ++k) {
+      const int64_t g = order[k];
+      const int32_t* r = rect + 4 * g;
+      for (int ty = r[2]; ty <= r[3]; ++ty)
+        for (int tx = r[0]; tx <= r[1]; ++tx) ids[fill[ty * n_tx + tx]++] = int32_t(g);
+    }
+  });
+}
+
+// Tiles in the order the threads take them: most list entries first, so the long tiles do not
+// come last and leave one thread working alone (ties by index). Which thread renders a tile does
+// not change any result.
+inline std::vector<int> tile_schedule(const int64_t* offsets, int n_tiles) {
+  std::vector<int> order(n_tiles);
+  for (int t = 0; t < n_tiles; ++t) order[t] = t;
+  std::stable_sort(order.begin(), order.end(), [&](int a, int b) {
+    return offsets[a + 1] - offsets[a] > offsets[b + 1] - offsets[b];
+  });
+  return order;
 }
 
 // Tile state: [row][lane] arrays (16 x 16; features [D][row][lane]), read and written a row window
@@ -341,6 +384,7 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* fea
   const int n_tiles = n_tx * n_ty;
   V iota;
   for (int i = 0; i < TILE; ++i) iota[i] = T(i);
+  const std::vector<int> schedule = tile_schedule(offsets, n_tiles);
   std::atomic<int> next_tile{0};
   run_threads(num_threads_(), [&](int) {
     int64_t lanes_done = 0, rows_done = 0;
@@ -348,7 +392,8 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* fea
     std::vector<I> last(TILE), done(TILE);
     const FwdTile<T> st{reinterpret_cast<T*>(trans.data()), reinterpret_cast<L*>(last.data()),
                         reinterpret_cast<L*>(done.data()), reinterpret_cast<T*>(acc.data()), D};
-    for (int tile; (tile = next_tile.fetch_add(1)) < n_tiles;) {
+    for (int next; (next = next_tile.fetch_add(1)) < n_tiles;) {
+      const int tile = schedule[next];
       const int tx = tile % n_tx, ty = tile / n_tx;
       const int x0 = tx * TILE, y0 = ty * TILE;
       const int x1 = std::min(W, x0 + TILE) - 1, y1 = std::min(H, y0 + TILE) - 1;
@@ -490,15 +535,18 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
   const int nt = num_threads_();
   const int64_t n_entries = offsets[n_tiles];
   std::unique_ptr<T[]> slots(new T[size_t(std::max<int64_t>(n_entries, 1)) * S]);  // every slot is written
+  const std::vector<int> schedule = tile_schedule(offsets, n_tiles);
   std::atomic<int> next_tile{0};
-  run_threads(nt, [&](int) {
+  std::barrier tiles_done(nt);
+  run_threads(nt, [&](int thread) {
     int64_t lanes_done = 0, rows_done = 0;
     std::vector<V> behind(size_t(TILE) * D), gout(size_t(TILE) * D), gf(D), trans(TILE), gt_tfin(TILE);
     std::vector<I> last(TILE);
     const BwdTile<T> st{reinterpret_cast<T*>(trans.data()), reinterpret_cast<T*>(gt_tfin.data()),
                         reinterpret_cast<L*>(last.data()), reinterpret_cast<T*>(behind.data()),
                         reinterpret_cast<T*>(gout.data()), reinterpret_cast<T*>(gf.data()), D};
-    for (int tile; (tile = next_tile.fetch_add(1)) < n_tiles;) {
+    for (int next; (next = next_tile.fetch_add(1)) < n_tiles;) {
+      const int tile = schedule[next];
       const int tx = tile % n_tx, ty = tile / n_tx;
       const int x0 = tx * TILE, y0 = ty * TILE;
       const int x1 = std::min(W, x0 + TILE) - 1, y1 = std::min(H, y0 + TILE) - 1;
@@ -550,32 +598,27 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
     }
     g_lanes_bwd += lanes_done;
     g_rows_bwd += rows_done;
-  });
-  // Each Gaussian's entries in tile order (tiles are numbered row-major; a Gaussian appears once
-  // per tile), then a fixed-order sum per Gaussian.
-  std::vector<int64_t> g_off(size_t(N) + 1, 0);
-  for (int64_t k = 0; k < n_entries; ++k) g_off[size_t(ids[k]) + 1]++;
-  for (int64_t g = 0; g < N; ++g) g_off[g + 1] += g_off[g];
-  std::vector<int64_t> g_entries(size_t(std::max<int64_t>(n_entries, 1)));
-  {
-    std::vector<int64_t> fill(g_off.begin(), g_off.end() - 1);
-    for (int64_t k = 0; k < n_entries; ++k) g_entries[fill[ids[k]]++] = k;
-  }
-  econsg::parallel_chunks(N, [&](int64_t lo, int64_t hi) {
-    std::vector<T> v(S);
-    for (int64_t g = lo; g < hi; ++g) {
-      std::fill(v.begin(), v.end(), T(0));
-      for (int64_t e = g_off[g]; e < g_off[g + 1]; ++e) {
-        const T* s = slots.get() + g_entries[e] * S;
-        for (int j = 0; j < S; ++j) v[j] += s[j];
-      }
-      g_means2d[2 * g] = v[0];
-      g_means2d[2 * g + 1] = v[1];
-      for (int j = 0; j < 3; ++j) g_conics[3 * g + j] = v[2 + j];
-      g_opac[g] = v[5];
-      for (int d = 0; d < D; ++d) g_feat[g * D + d] = v[6 + d];
+    // Then each thread sums the slots of the Gaussians in its id range, in entry order: a
+    // Gaussian's entries in tile order (tiles are numbered row-major, a Gaussian appears once per
+    // tile), added one after the other to +0, whichever thread wrote them.
+    tiles_done.arrive_and_wait();
+    const int64_t lo = N * thread / nt, hi = N * (thread + 1) / nt;
+    std::fill(g_means2d + 2 * lo, g_means2d + 2 * hi, T(0));
+    std::fill(g_conics + 3 * lo, g_conics + 3 * hi, T(0));
+    std::fill(g_opac + lo, g_opac + hi, T(0));
+    std::fill(g_feat + lo * D, g_feat + hi * D, T(0));
+    for (int64_t k = 0; k < n_entries; ++k) {
+      const int64_t g = ids[k];
+      if (g < lo || g >= hi) continue;
+      const T* sl = slots.get() + k * S;
+      g_means2d[2 * g] += sl[0];
+      g_means2d[2 * g + 1] += sl[1];
+      for (int j = 0; j < 3; ++j) g_conics[3 * g + j] += sl[2 + j];
+      g_opac[g] += sl[5];
+      T* gf = g_feat + g * D;
+      for (int d = 0; d < D; ++d) gf[d] += sl[6 + d];
     }
-  }, 4096);
+  });
   g_calls_bwd += 1;
 }
 
@@ -597,15 +640,13 @@ std::vector<at::Tensor> bin(at::Tensor means2d, at::Tensor conics, at::Tensor op
   TORCH_CHECK(conics.scalar_type() == means2d.scalar_type() && opac.scalar_type() == means2d.scalar_type(),
               "raster ext: means2d, conics and opacities must share a dtype");
   const int n_tx = int((W + TILE - 1) / TILE), n_ty = int((H + TILE - 1) / TILE);
-  std::vector<int64_t> offsets;
-  std::vector<int32_t> ids;
-  build_lists(rect.data_ptr<int32_t>(), order.data_ptr<int64_t>(), order.numel(), n_tx, n_ty, offsets, ids);
-  auto off_t = at::from_blob(offsets.data(), {int64_t(offsets.size())}, at::kLong).clone();
-  auto ids_t = at::from_blob(ids.data(), {int64_t(ids.size())}, at::kInt).clone();
+  auto off_t = at::empty({int64_t(n_tx) * n_ty + 1}, at::kLong);
+  at::Tensor ids_t;
   auto boxes = at::zeros({means2d.size(0), BOX}, means2d.options().dtype(at::kInt));
   AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "raster_bin", [&] {
-    reach_boxes<scalar_t>(conics.data_ptr<scalar_t>(), means2d.data_ptr<scalar_t>(), opac.data_ptr<scalar_t>(),
-                          order.data_ptr<int64_t>(), order.numel(), boxes.data_ptr<int32_t>());
+    build_lists<scalar_t>(rect.data_ptr<int32_t>(), order.data_ptr<int64_t>(), order.numel(), n_tx, n_ty,
+                          conics.data_ptr<scalar_t>(), means2d.data_ptr<scalar_t>(), opac.data_ptr<scalar_t>(),
+                          boxes.data_ptr<int32_t>(), off_t.data_ptr<int64_t>(), ids_t);
   });
   return {off_t, ids_t, boxes};
 }
