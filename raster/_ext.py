@@ -164,8 +164,11 @@ def depth_order(radii: Tensor, depths: Tensor) -> Tensor:
 class _CompositeTiles(torch.autograd.Function):
     """`render`'s compositing head in one autograd node: the depth channel rides along with the
     colours, then background, alpha and expected depth. The same arithmetic as the composed torch
-    ops of `raster.render` on the other backends, with the backward written out, so a training step
-    pays for one node instead of a dozen small ones (cat, slices, background, clamp, division)."""
+    ops of `raster.render` on the other backends, with the backward written out, and both fused
+    into the C++ kernels (`econsg_raster::composite_{forward,backward}`: the tile write-out forms
+    image, alpha and depth; the tile load forms dL/dout and dL/dT_final from the three output
+    grads), so a training step pays for one node and no per-pixel torch ops besides the
+    background's two sums."""
 
     @staticmethod
     def forward(ctx, means2d, conics, opacities, colors, depths, background, tile_rect, order, width, height):
@@ -173,17 +176,12 @@ class _CompositeTiles(torch.autograd.Function):
         C = colors.shape[1]
         features = torch.cat([colors.detach(), depths.detach()[:, None]], dim=1)
         means2d, conics, opacities = (t.detach().contiguous() for t in (means2d, conics, opacities))
-        out, t_final, n_contrib, tile_offsets, tile_ids, boxes = ext.forward(
-            means2d, conics, opacities, features, tile_rect, order, width, height
+        bg = None if background is None else background.detach().contiguous()
+        image, alpha, depth, t_final, n_contrib, tile_offsets, tile_ids, boxes = ext.composite_forward(
+            means2d, conics, opacities, features, tile_rect, order, width, height, bg
         )
-        alpha = 1 - t_final
-        image = out[..., :C]
-        if background is not None:
-            image = image + t_final[..., None] * background.detach()
-        alpha_safe = alpha.clamp(min=1e-10)
-        depth = out[..., C] / alpha_safe
         ctx.save_for_backward(means2d, conics, opacities, features, tile_offsets, tile_ids, boxes, t_final, n_contrib,
-                              alpha_safe, depth, background)
+                              depth, background)
         ctx.size = (width, height, C)
         return image, alpha, depth
 
@@ -191,30 +189,23 @@ class _CompositeTiles(torch.autograd.Function):
     def backward(ctx, g_image, g_alpha, g_depth):
         ext = module()
         (means2d, conics, opacities, features, tile_offsets, tile_ids, boxes, t_final, n_contrib,
-         alpha_safe, depth, background) = ctx.saved_tensors
+         depth, background) = ctx.saved_tensors
         width, height, C = ctx.size
-        g_out = features.new_zeros(height, width, C + 1)
-        g_t = t_final.new_zeros(height, width)
-        g_bg = None
-        if g_image is not None:
-            g_out[..., :C] = g_image
-            if background is not None:
-                g_t += (g_image * background).sum(-1)
-                if ctx.needs_input_grad[5]:
-                    g_bg = (g_image * t_final[..., None]).sum((0, 1))
-        if g_alpha is not None:
-            g_t -= g_alpha
-        if g_depth is not None:
-            g_num = g_depth / alpha_safe  # depth = out[..., C] / max(alpha, 1e-10)
-            g_out[..., C] = g_num
-            # d depth / d t_final = depth / alpha where the clamp is not active
-            g_t += torch.where(1 - t_final >= 1e-10, g_num * depth, 0.0)  # clamp_min's mask
-        g_means2d, g_conics, g_opacities, g_features = ext.backward(
-            means2d, conics, opacities, features, tile_offsets, tile_ids, boxes, t_final, n_contrib,
-            g_out, g_t.contiguous(), width, height,
+
+        def grad(g):
+            return None if g is None else g.to(features.dtype).contiguous()
+
+        g_image, g_alpha, g_depth = grad(g_image), grad(g_alpha), grad(g_depth)
+        g_bg = g_t_bg = None
+        if g_image is not None and background is not None:
+            g_t_bg = (g_image * background).sum(-1)  # d image / d t_final, summed as torch sums it
+            if ctx.needs_input_grad[5]:
+                g_bg = (g_image * t_final[..., None]).sum((0, 1))
+        g_means2d, g_conics, g_opacities, g_colors, g_depths = ext.composite_backward(
+            means2d, conics, opacities, features, tile_offsets, tile_ids, boxes, t_final, n_contrib, depth,
+            g_image, g_alpha, g_depth, grad(g_t_bg), width, height,
         )
-        return (g_means2d, g_conics, g_opacities, g_features[:, :C], g_features[:, C], g_bg,
-                None, None, None, None)
+        return (g_means2d, g_conics, g_opacities, g_colors, g_depths, g_bg, None, None, None, None)
 
 
 def composite_tiles(

@@ -23,6 +23,7 @@
 #include <atomic>
 #include <barrier>
 #include <memory>
+#include <optional>
 #include <thread>
 
 #include <algorithm>
@@ -300,20 +301,24 @@ void build_lists(const int32_t* rect, const int64_t* order, int64_t M, int n_tx,
   });
 }
 
-// Tiles in the order the threads take them: most list entries first, so the long tiles do not
-// come last and leave one thread working alone (ties by index). Which thread renders a tile does
-// not change any result.
-inline std::vector<int> tile_schedule(const int64_t* offsets, int n_tiles) {
+// Tiles in the order the threads take them: row-major (neighbouring tiles share Gaussians, so
+// this order keeps their data in cache: longest-list-first measured 7 % slower on one thread),
+// except that the 4 x threads tiles with the shortest lists go last, so no thread is left working
+// alone on a long tile at the end. Which thread renders a tile does not change any result.
+inline std::vector<int> tile_schedule(const int64_t* offsets, int n_tiles, int nt) {
   std::vector<int> order(n_tiles);
   for (int t = 0; t < n_tiles; ++t) order[t] = t;
-  std::stable_sort(order.begin(), order.end(), [&](int a, int b) {
-    return offsets[a + 1] - offsets[a] > offsets[b + 1] - offsets[b];
-  });
+  const int tail = std::min(n_tiles, 4 * nt);
+  if (nt <= 1 || tail == n_tiles) return order;
+  auto len = [&](int t) { return offsets[t + 1] - offsets[t]; };
+  std::vector<int> by_len(order);
+  std::stable_sort(by_len.begin(), by_len.end(), [&](int a, int b) { return len(a) < len(b); });
+  std::vector<char> last(n_tiles, 0);
+  for (int i = 0; i < tail; ++i) last[by_len[i]] = 1;
+  std::stable_partition(order.begin(), order.end(), [&](int t) { return !last[t]; });
   return order;
 }
 
-// Tile state: [row][lane] arrays (16 x 16; features [D][row][lane]), read and written a row window
-// at a time as 16- or 8-lane vectors.
 template <typename T>
 struct FwdTile {
   T* trans;
@@ -374,17 +379,110 @@ inline int entry_window(const int32_t* b, int x0, int x1, int& s) {
   return 16;
 }
 
+// The compositing head of raster.render (raster/_ext.py `_CompositeTiles`), fused into the
+// kernels: the last of the D channels is depth. The forward writes image (over the background),
+// alpha and expected depth instead of the raw channels; the backward builds dL/dout and dL/dT_final
+// from the head's output gradients while it loads a tile. The same expressions, in the same
+// order, as the torch ops they replace (compiled without FMA contraction: torch rounds every
+// product), so the results are the same bit for bit.
+template <typename T>
+struct Head {
+  const T* background = nullptr;  // [D - 1] or null (forward)
+  const T* g_image = nullptr;     // [H, W, D - 1] (backward; any of these four may be null)
+  const T* g_alpha = nullptr;     // [H, W]
+  const T* g_depth = nullptr;     // [H, W]
+  const T* g_t_bg = nullptr;      // [H, W]: dL/dimage . background (torch's sum, passed in)
+  const T* depth = nullptr;       // [H, W]: the forward's expected depth
+  T* g_colors = nullptr;          // [N, D - 1] and [N]: the feature gradient, split
+  T* g_depths = nullptr;
+};
+
+// Writes a finished forward tile: the raw channels, or through the head image / alpha / depth
+// (then `out` is the image [H, W, D - 1]; `alpha`, `depth` [H, W]).
+template <typename T, typename L>
+__attribute__((noinline, optimize("fp-contract=off"))) void store_fwd_tile(
+    const T* acc, const T* trans, const L* last, int D, int x0, int x1, int y0, int y1, int W,
+    const Head<T>* head, T* out, T* t_final, int32_t* n_contrib, T* alpha, T* depth) {
+  for (int py = y0; py <= y1; ++py)
+    for (int px_ = x0; px_ <= x1; ++px_) {
+      const int at = (py - y0) * TILE + px_ - x0;
+      const int64_t q = int64_t(py) * W + px_;
+      const T tf = trans[at];
+      t_final[q] = tf;
+      n_contrib[q] = int32_t(last[at]);
+      if (!head) {
+        for (int d = 0; d < D; ++d) out[q * D + d] = acc[size_t(d) * TILE_PIX + at];
+        continue;
+      }
+      const int C = D - 1;
+      if (head->background) {
+        for (int d = 0; d < C; ++d) {
+          const T shade = tf * head->background[d];  // image + t_final[..., None] * background
+          out[q * C + d] = acc[size_t(d) * TILE_PIX + at] + shade;
+        }
+      } else {
+        for (int d = 0; d < C; ++d) out[q * C + d] = acc[size_t(d) * TILE_PIX + at];
+      }
+      const T a = T(1) - tf;  // alpha = 1 - t_final
+      alpha[q] = a;
+      const T a_safe = a < T(1e-10) ? T(1e-10) : a;  // alpha.clamp(min=1e-10)
+      depth[q] = acc[size_t(C) * TILE_PIX + at] / a_safe;
+    }
+}
+
+// Loads a backward tile's per-pixel state; returns the largest contributor count. Without the
+// head g_out [H, W, D] and g_t [H, W] are given; with it they are assembled here.
+template <typename T, typename L>
+__attribute__((noinline, optimize("fp-contract=off"))) int load_bwd_tile(
+    const T* t_final, const int32_t* n_contrib, const T* g_out, const T* g_t, const Head<T>* head, int D, int x0,
+    int x1, int y0, int y1, int W, T* trans, T* gt_tfin, L* last, T* gout) {
+  int max_last = 0;
+  for (int py = y0; py <= y1; ++py)
+    for (int px_ = x0; px_ <= x1; ++px_) {
+      const int at = (py - y0) * TILE + px_ - x0;
+      const int64_t q = int64_t(py) * W + px_;
+      const T tf = t_final[q];
+      trans[at] = tf;
+      last[at] = n_contrib[q];
+      max_last = std::max(max_last, int(n_contrib[q]));
+      if (!head) {
+        gt_tfin[at] = g_t[q] * tf;
+        for (int d = 0; d < D; ++d) gout[size_t(d) * TILE_PIX + at] = g_out[q * D + d];
+        continue;
+      }
+      // as _CompositeTiles.backward composed it: g_t = 0; += g_image . bg; -= g_alpha;
+      // += where(alpha >= 1e-10, g_num * depth, 0) with g_num = g_depth / alpha_safe
+      const int C = D - 1;
+      T gt = T(0);
+      if (head->g_t_bg) gt = gt + head->g_t_bg[q];
+      if (head->g_image)
+        for (int d = 0; d < C; ++d) gout[size_t(d) * TILE_PIX + at] = head->g_image[q * C + d];
+      if (head->g_alpha) gt = gt - head->g_alpha[q];
+      if (head->g_depth) {
+        const T a = T(1) - tf;
+        const T a_safe = a < T(1e-10) ? T(1e-10) : a;
+        const T g_num = head->g_depth[q] / a_safe;
+        gout[size_t(C) * TILE_PIX + at] = g_num;
+        const T term = a >= T(1e-10) ? g_num * head->depth[q] : T(0);
+        gt = gt + term;
+      }
+      gt_tfin[at] = gt * tf;
+    }
+  return max_last;
+}
+
 template <typename T>
 void forward_impl(const T* means2d, const T* conics, const T* opac, const T* feat, int D,
                   const int64_t* offsets, const int32_t* ids, const int32_t* boxes, int W, int H,
-                  int n_tx, int n_ty, T* out, T* t_final, int32_t* n_contrib) {
+                  int n_tx, int n_ty, T* out, T* t_final, int32_t* n_contrib, const Head<T>* head = nullptr,
+                  T* alpha = nullptr, T* depth = nullptr) {
   typedef typename Lanes<T>::V V;
   typedef typename Lanes<T>::I I;
   typedef typename Lanes<T>::L L;
   const int n_tiles = n_tx * n_ty;
   V iota;
   for (int i = 0; i < TILE; ++i) iota[i] = T(i);
-  const std::vector<int> schedule = tile_schedule(offsets, n_tiles);
+  const std::vector<int> schedule = tile_schedule(offsets, n_tiles, num_threads_());
   std::atomic<int> next_tile{0};
   run_threads(num_threads_(), [&](int) {
     int64_t lanes_done = 0, rows_done = 0;
@@ -426,14 +524,8 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* fea
         else
           fwd_entry<T, 16>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
       }
-      for (int py = y0; py <= y1; ++py)
-        for (int px_ = x0; px_ <= x1; ++px_) {
-          const int r = py - y0, i = px_ - x0;
-          const int64_t q = int64_t(py) * W + px_;
-          for (int d = 0; d < D; ++d) out[q * D + d] = st.acc[size_t(d) * TILE_PIX + r * TILE + i];
-          t_final[q] = st.trans[r * TILE + i];
-          n_contrib[q] = int32_t(st.last[r * TILE + i]);
-        }
+      store_fwd_tile<T, L>(st.acc, st.trans, st.last, D, x0, x1, y0, y1, W, head, out, t_final, n_contrib, alpha,
+                           depth);
     }
     g_lanes_fwd += lanes_done;
     g_rows_fwd += rows_done;
@@ -526,7 +618,7 @@ template <typename T>
 void backward_impl(const T* means2d, const T* conics, const T* opac, const T* feat, int D, int64_t N,
                    const int64_t* offsets, const int32_t* ids, const int32_t* boxes, const T* t_final,
                    const int32_t* n_contrib, const T* g_out, const T* g_t, int W, int H, int n_tx, int n_ty,
-                   T* g_means2d, T* g_conics, T* g_opac, T* g_feat) {
+                   T* g_means2d, T* g_conics, T* g_opac, T* g_feat, const Head<T>* head = nullptr) {
   typedef typename Lanes<T>::V V;
   typedef typename Lanes<T>::I I;
   typedef typename Lanes<T>::L L;
@@ -535,7 +627,7 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
   const int nt = num_threads_();
   const int64_t n_entries = offsets[n_tiles];
   std::unique_ptr<T[]> slots(new T[size_t(std::max<int64_t>(n_entries, 1)) * S]);  // every slot is written
-  const std::vector<int> schedule = tile_schedule(offsets, n_tiles);
+  const std::vector<int> schedule = tile_schedule(offsets, n_tiles, nt);
   std::atomic<int> next_tile{0};
   std::barrier tiles_done(nt);
   run_threads(nt, [&](int thread) {
@@ -550,7 +642,6 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
       const int tx = tile % n_tx, ty = tile / n_tx;
       const int x0 = tx * TILE, y0 = ty * TILE;
       const int x1 = std::min(W, x0 + TILE) - 1, y1 = std::min(H, y0 + TILE) - 1;
-      int max_last = 0;
       std::fill(behind.begin(), behind.end(), V{});
       std::fill(gout.begin(), gout.end(), V{});
       for (int r = 0; r < TILE; ++r) {
@@ -558,16 +649,8 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
         gt_tfin[r] = V{};
         last[r] = I{};  // pixels outside the image have no contributors
       }
-      for (int py = y0; py <= y1; ++py)
-        for (int px_ = x0; px_ <= x1; ++px_) {
-          const int r = py - y0, i = px_ - x0;
-          const int64_t q = int64_t(py) * W + px_;
-          st.trans[r * TILE + i] = t_final[q];
-          st.gt_tfin[r * TILE + i] = g_t[q] * t_final[q];
-          st.last[r * TILE + i] = n_contrib[q];
-          max_last = std::max(max_last, int(n_contrib[q]));
-          for (int d = 0; d < D; ++d) st.gout[size_t(d) * TILE_PIX + r * TILE + i] = g_out[q * D + d];
-        }
+      const int max_last = load_bwd_tile<T, L>(t_final, n_contrib, g_out, g_t, head, D, x0, x1, y0, y1, W, st.trans,
+                                               st.gt_tfin, st.last, st.gout);
       const int64_t beg = offsets[tile], end = offsets[tile + 1];
       // entries behind every pixel's last contributor get no gradient
       std::fill(slots.get() + (beg + max_last) * S, slots.get() + end * S, T(0));
@@ -606,7 +689,11 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
     std::fill(g_means2d + 2 * lo, g_means2d + 2 * hi, T(0));
     std::fill(g_conics + 3 * lo, g_conics + 3 * hi, T(0));
     std::fill(g_opac + lo, g_opac + hi, T(0));
-    std::fill(g_feat + lo * D, g_feat + hi * D, T(0));
+    // without the head features go to g_feat [N, D]; with it to g_colors [N, D - 1], g_depths [N]
+    const int C = head ? D - 1 : D;
+    T* const g_cols = head ? head->g_colors : g_feat;
+    if (head) std::fill(head->g_depths + lo, head->g_depths + hi, T(0));
+    std::fill(g_cols + lo * C, g_cols + hi * C, T(0));
     for (int64_t k = 0; k < n_entries; ++k) {
       const int64_t g = ids[k];
       if (g < lo || g >= hi) continue;
@@ -615,8 +702,9 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
       g_means2d[2 * g + 1] += sl[1];
       for (int j = 0; j < 3; ++j) g_conics[3 * g + j] += sl[2 + j];
       g_opac[g] += sl[5];
-      T* gf = g_feat + g * D;
-      for (int d = 0; d < D; ++d) gf[d] += sl[6 + d];
+      T* gf = g_cols + g * C;
+      for (int d = 0; d < C; ++d) gf[d] += sl[6 + d];
+      if (head) head->g_depths[g] += sl[6 + C];
     }
   });
   g_calls_bwd += 1;
@@ -705,6 +793,93 @@ std::vector<at::Tensor> backward(at::Tensor means2d, at::Tensor conics, at::Tens
                             g_feat.data_ptr<scalar_t>());
   });
   return {g_means2d, g_conics, g_opac, g_feat};
+}
+
+// raster.render's whole compositing head (raster/_ext.py `_CompositeTiles`): features' last channel
+// is depth -> (image [H, W, D - 1] over the optional background [D - 1], alpha [H, W], expected
+// depth [H, W], t_final, n_contrib, offsets, ids, boxes).
+std::vector<at::Tensor> composite_forward(at::Tensor means2d, at::Tensor conics, at::Tensor opac, at::Tensor feat,
+                                          at::Tensor rect, at::Tensor order, int64_t W, int64_t H,
+                                          std::optional<at::Tensor> background) {
+  for (auto* t : {&means2d, &conics, &opac, &feat, &rect, &order}) check_cpu(*t, "input");
+  TORCH_CHECK(feat.scalar_type() == means2d.scalar_type() && feat.dim() == 2 && feat.size(1) >= 2,
+              "raster ext: composite features must be [N, C + 1] (colours and depth) of means2d's dtype");
+  const int D = int(feat.size(1));
+  if (background) {
+    check_cpu(*background, "background");
+    TORCH_CHECK(background->scalar_type() == feat.scalar_type() && background->numel() == D - 1,
+                "raster ext: background must have the colours' channel count and dtype");
+  }
+  auto binning = bin(means2d, conics, opac, rect, order, W, H);
+  const int n_tx = int((W + TILE - 1) / TILE), n_ty = int((H + TILE - 1) / TILE);
+  auto opts = feat.options();
+  auto image = at::empty({H, W, D - 1}, opts);
+  auto alpha = at::empty({H, W}, opts);
+  auto depth = at::empty({H, W}, opts);
+  auto t_final = at::empty({H, W}, opts);
+  auto n_contrib = at::empty({H, W}, opts.dtype(at::kInt));
+  AT_DISPATCH_FLOATING_TYPES(feat.scalar_type(), "raster_composite_forward", [&] {
+    Head<scalar_t> head;
+    if (background) head.background = background->data_ptr<scalar_t>();
+    forward_impl<scalar_t>(means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(), opac.data_ptr<scalar_t>(),
+                           feat.data_ptr<scalar_t>(), D, binning[0].data_ptr<int64_t>(), binning[1].data_ptr<int32_t>(),
+                           binning[2].data_ptr<int32_t>(), int(W), int(H), n_tx, n_ty, image.data_ptr<scalar_t>(),
+                           t_final.data_ptr<scalar_t>(), n_contrib.data_ptr<int32_t>(), &head,
+                           alpha.data_ptr<scalar_t>(), depth.data_ptr<scalar_t>());
+  });
+  return {image, alpha, depth, t_final, n_contrib, binning[0], binning[1], binning[2]};
+}
+
+// The backward of composite_forward from the head's output gradients (each optional; g_t_bg is
+// dL/dimage . background, summed by the caller) -> (g_means2d, g_conics, g_opac, g_colors [N, C],
+// g_depths [N]).
+std::vector<at::Tensor> composite_backward(at::Tensor means2d, at::Tensor conics, at::Tensor opac, at::Tensor feat,
+                                           at::Tensor offsets, at::Tensor ids, at::Tensor boxes, at::Tensor t_final,
+                                           at::Tensor n_contrib, at::Tensor depth, std::optional<at::Tensor> g_image,
+                                           std::optional<at::Tensor> g_alpha, std::optional<at::Tensor> g_depth,
+                                           std::optional<at::Tensor> g_t_bg, int64_t W, int64_t H) {
+  for (auto* t : {&means2d, &conics, &opac, &feat, &offsets, &ids, &boxes, &t_final, &n_contrib, &depth})
+    check_cpu(*t, "input");
+  const int n_tx = int((W + TILE - 1) / TILE), n_ty = int((H + TILE - 1) / TILE);
+  const int64_t N = means2d.size(0);
+  const int D = int(feat.size(1));
+  TORCH_CHECK(D >= 2 && offsets.numel() == int64_t(n_tx) * n_ty + 1 && t_final.numel() == W * H &&
+                  depth.numel() == W * H && n_contrib.numel() == W * H,
+              "raster ext: composite_backward's inputs do not fit this image size");
+  auto check_grad = [&](const std::optional<at::Tensor>& g, int64_t numel, const char* name) {
+    if (!g) return;
+    check_cpu(*g, name);
+    TORCH_CHECK(g->scalar_type() == feat.scalar_type() && g->numel() == numel, "raster ext: ", name,
+                " must match the output's size and dtype");
+  };
+  check_grad(g_image, W * H * (D - 1), "g_image");
+  check_grad(g_alpha, W * H, "g_alpha");
+  check_grad(g_depth, W * H, "g_depth");
+  check_grad(g_t_bg, W * H, "g_t_bg");
+  auto g_means2d = at::empty_like(means2d);
+  auto g_conics = at::empty_like(conics);
+  auto g_opac = at::empty_like(opac);
+  auto g_colors = at::empty({N, D - 1}, feat.options());
+  auto g_depths = at::empty({N}, feat.options());
+  AT_DISPATCH_FLOATING_TYPES(feat.scalar_type(), "raster_composite_backward", [&] {
+    auto ptr = [](const std::optional<at::Tensor>& g) -> const scalar_t* {
+      return g ? g->data_ptr<scalar_t>() : nullptr;
+    };
+    Head<scalar_t> head;
+    head.g_image = ptr(g_image);
+    head.g_alpha = ptr(g_alpha);
+    head.g_depth = ptr(g_depth);
+    head.g_t_bg = ptr(g_t_bg);
+    head.depth = depth.data_ptr<scalar_t>();
+    head.g_colors = g_colors.data_ptr<scalar_t>();
+    head.g_depths = g_depths.data_ptr<scalar_t>();
+    backward_impl<scalar_t>(means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(), opac.data_ptr<scalar_t>(),
+                            feat.data_ptr<scalar_t>(), D, N, offsets.data_ptr<int64_t>(), ids.data_ptr<int32_t>(),
+                            boxes.data_ptr<int32_t>(), t_final.data_ptr<scalar_t>(), n_contrib.data_ptr<int32_t>(),
+                            nullptr, nullptr, int(W), int(H), n_tx, n_ty, g_means2d.data_ptr<scalar_t>(),
+                            g_conics.data_ptr<scalar_t>(), g_opac.data_ptr<scalar_t>(), nullptr, &head);
+  });
+  return {g_means2d, g_conics, g_opac, g_colors, g_depths};
 }
 
 // [box rows of forward, of backward, forward calls, backward calls, lanes evaluated by forward, by
@@ -851,6 +1026,8 @@ TORCH_LIBRARY(econsg_raster, m) {
   m.def("bin", &bin);
   m.def("forward_binned", &forward_binned);
   m.def("backward", &backward);
+  m.def("composite_forward", &composite_forward);
+  m.def("composite_backward", &composite_backward);
   m.def("stats", &stats);
   m.def("depth_order", &depth_order);
   m.def("fma_probe", &fma_probe);
