@@ -63,9 +63,11 @@ def _inputs(n: int = 20000, width: int = 160, height: int = 120):
             proj.tile_rect.to(torch.int32).contiguous(), order, width, height)
 
 
-def _time(fn, reps: int) -> tuple[float, float]:
-    """Median (wall ms, process CPU ms) of fn over reps calls after one warm-up."""
-    fn()
+def _time(fn, reps: int, warmup: int = 3) -> tuple[float, float]:
+    """Median (wall ms, process CPU ms) of fn over reps calls after `warmup` untimed ones (the
+    same warm-up as bench/raster.py's rows: a fresh process's first calls run slower)."""
+    for _ in range(warmup):
+        fn()
     wall, cpu = [], []
     for _ in range(reps):
         c0, w0 = time.process_time(), time.perf_counter()
