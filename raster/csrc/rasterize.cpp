@@ -220,9 +220,11 @@ inline float box_power_min(const int32_t* b) {
 }
 template <typename T>
 void reach_boxes(const T* conics, const T* means2d, const T* opac, const int64_t* order, int64_t M,
-                 int32_t* boxes /* [N, BOX] x0, x1, y0, y1, power bound */) {
+                 int32_t* boxes /* [N, BOX] x0, x1, y0, y1, power bound */, int64_t g_lo = 0,
+                 int64_t g_hi = std::numeric_limits<int64_t>::max()) {
   for (int64_t k = 0; k < M; ++k) {
     const int64_t g = order[k];
+    if (g < g_lo || g >= g_hi) continue;  // another thread's rows (see build_lists)
     int32_t* b = boxes + BOX * g;
     const double thr = std::log(255.0 * double(opac[g]));
     const float pmin = -std::numeric_limits<float>::infinity();
@@ -253,10 +255,11 @@ void reach_boxes(const T* conics, const T* means2d, const T* opac, const int64_t
 // Per-tile lists: Gaussians visited in depth order, so every list comes out sorted. On nt threads,
 // each counting and then filling the tile entries of its own contiguous part of `order`: a tile's
 // list is part 0's entries, then part 1's, ..., the same list as one thread builds. Each thread
-// also computes the reach boxes of its part. Two passes: count, then (ids allocated) fill.
+// also computes the reach boxes of its range of Gaussian indices. One parallel region: count,
+// prefix sums (thread 0), fill.
 template <typename T>
 void build_lists(const int32_t* rect, const int64_t* order, int64_t M, int n_tx, int n_ty, const T* conics,
-                 const T* means2d, const T* opac, int32_t* boxes, int64_t* offsets /* [n_tiles + 1] */,
+                 const T* means2d, const T* opac, int64_t N, int32_t* boxes, int64_t* offsets /* [n_tiles + 1] */,
                  at::Tensor& ids_t) {
   const int n_tiles = n_tx * n_ty;
   const int nt = int(std::max<int64_t>(1, std::min<int64_t>(num_threads_(), M / 4096)));
@@ -265,6 +268,16 @@ void build_lists(const int32_t* rect, const int64_t* order, int64_t M, int n_tx,
     lo = M * t / nt;
     hi = M * (t + 1) / nt;
   };
+  // the list length in total first (one cheap pass), so that ids is allocated before the threads
+  // start and counting, prefix sums and filling run in one parallel region
+  int64_t total = 0;
+  for (int64_t k = 0; k < M; ++k) {
+    const int32_t* r = rect + 4 * order[k];
+    total += int64_t(std::max(0, r[3] - r[2] + 1)) * std::max(0, r[1] - r[0] + 1);
+  }
+  ids_t = at::empty({total}, at::kInt);
+  int32_t* ids = ids_t.data_ptr<int32_t>();
+  std::barrier sync(nt);
   run_threads(nt, [&](int t) {
     int64_t lo, hi;
     part(t, lo, hi);
@@ -274,24 +287,25 @@ void build_lists(const int32_t* rect, const int64_t* order, int64_t M, int n_tx,
       for (int ty = r[2]; ty <= r[3]; ++ty)
         for (int tx = r[0]; tx <= r[1]; ++tx) cnt[ty * n_tx + tx]++;
     }
-    reach_boxes(conics, means2d, opac, order + lo, hi - lo, boxes);
-  });
-  offsets[0] = 0;
-  for (int tile = 0; tile < n_tiles; ++tile) {
-    int64_t pos = offsets[tile];
-    for (int t = 0; t < nt; ++t) {
-      const int64_t c = cursor[size_t(t) * n_tiles + tile];
-      cursor[size_t(t) * n_tiles + tile] = pos;
-      pos += c;
+    // boxes by Gaussian index range, not by depth-order part: rows written in random order by
+    // both threads would share cache lines (20-byte rows), and that ping-pong cost 1-4 CPU-ms
+    // a call when both threads ran at once
+    reach_boxes(conics, means2d, opac, order, M, boxes, N * t / nt, N * (t + 1) / nt);
+    sync.arrive_and_wait();
+    if (t == 0) {  // counts -> each part's first position in each tile's list
+      offsets[0] = 0;
+      for (int tile = 0; tile < n_tiles; ++tile) {
+        int64_t pos = offsets[tile];
+        for (int u = 0; u < nt; ++u) {
+          const int64_t c = cursor[size_t(u) * n_tiles + tile];
+          cursor[size_t(u) * n_tiles + tile] = pos;
+          pos += c;
+        }
+        offsets[tile + 1] = pos;
+      }
     }
-    offsets[tile + 1] = pos;
-  }
-  ids_t = at::empty({offsets[n_tiles]}, at::kInt);
-  int32_t* ids = ids_t.data_ptr<int32_t>();
-  run_threads(nt, [&](int t) {
-    int64_t lo, hi;
-    part(t, lo, hi);
-    int64_t* fill = cursor.data() + size_t(t) * n_tiles;
+    sync.arrive_and_wait();
+    int64_t* fill = cnt;
     for (int64_t k = lo; k < hi; ++k) {
       const int64_t g = order[k];
       const int32_t* r = rect + 4 * g;
@@ -734,7 +748,7 @@ std::vector<at::Tensor> bin(at::Tensor means2d, at::Tensor conics, at::Tensor op
   AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "raster_bin", [&] {
     build_lists<scalar_t>(rect.data_ptr<int32_t>(), order.data_ptr<int64_t>(), order.numel(), n_tx, n_ty,
                           conics.data_ptr<scalar_t>(), means2d.data_ptr<scalar_t>(), opac.data_ptr<scalar_t>(),
-                          boxes.data_ptr<int32_t>(), off_t.data_ptr<int64_t>(), ids_t);
+                          means2d.size(0), boxes.data_ptr<int32_t>(), off_t.data_ptr<int64_t>(), ids_t);
   });
   return {off_t, ids_t, boxes};
 }
