@@ -7,8 +7,8 @@ torch.profiler records every op; they are grouped by name:
   projection     econsg_project::*  (EWA projection, forward and backward)
   sh colour      econsg_sh::*       (view-dependent colour, forward and backward)
   sort           the visibility filter and depth order before the rasteriser (econsg_raster::depth_order)
-  raster fwd     econsg_raster::forward  (tile binning and compositing)
-  raster bwd     econsg_raster::backward
+  raster fwd     econsg_raster::forward / composite_forward / bin  (tile binning and compositing)
+  raster bwd     econsg_raster::backward / composite_backward
   loss           econsg_losses::* for RGB; the field's cosine-CE and L2 for semantics
   optimizer      the Adam step (torch's `Optimizer.step` region)
   densification  densify_and_prune (its `densify` region), amortised over the iterations
@@ -72,9 +72,9 @@ def _category(name: str) -> str | None:
         return "projection"
     if name.startswith("econsg_sh::"):
         return "sh colour"
-    if name.startswith("econsg_raster::forward"):
+    if name.startswith(("econsg_raster::forward", "econsg_raster::composite_forward", "econsg_raster::bin")):
         return "raster fwd"
-    if name.startswith("econsg_raster::backward"):
+    if name.startswith(("econsg_raster::backward", "econsg_raster::composite_backward")):
         return "raster bwd"
     if name.startswith("econsg_losses::") or name == "field_loss":
         return "loss"
