@@ -173,9 +173,8 @@ def kernel_rows(reps: int = 20) -> list[tuple[str, float, str]]:
         project.forward(means, quats, scales, viewmats[0], K, W, H, 0.01)
         project.backward(means, quats, scales, viewmats[0], K, W, H, 0.01, g2, gc, gd)
 
-    def colour():
-        sh.forward(3, means, campos, dc, rest)
-        sh.backward(3, means, campos, dc, rest, gcol)
+    def colour():  # as gaussians/sh.py runs it: the backward reads the clamp off the colours
+        sh.backward(3, means, campos, dc, rest, gcol, sh.forward(3, means, campos, dc, rest))
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)

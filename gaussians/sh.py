@@ -90,13 +90,15 @@ class _SHColorsExt(torch.autograd.Function):
     @staticmethod
     def forward(ctx, degree, means, campos, sh_dc, sh_rest):
         args = [t.contiguous() for t in (means, campos, sh_dc, sh_rest)]  # forward records no graph: no detach
-        ctx.save_for_backward(*args)
+        colours = torch.ops.econsg_sh.forward(degree, *args)
+        ctx.save_for_backward(*args, colours)  # the colours give the backward its clamp (no recomputed sums)
         ctx.degree = degree
-        return torch.ops.econsg_sh.forward(degree, *args)
+        return colours
 
     @staticmethod
     def backward(ctx, g_out):
-        g_means, g_dc, g_rest = torch.ops.econsg_sh.backward(ctx.degree, *ctx.saved_tensors, g_out.contiguous())
+        *args, colours = ctx.saved_tensors
+        g_means, g_dc, g_rest = torch.ops.econsg_sh.backward(ctx.degree, *args, g_out.contiguous(), colours)
         return None, g_means, None, g_dc, g_rest
 
 

@@ -261,7 +261,7 @@ void forward_impl(const T* means, const T* campos, const T* dc, const T* rest, i
 
 template <int DEGREE, int CC, typename T>
 void backward_impl(const T* means, const T* campos, const T* dc, const T* rest, int64_t N, int Cr, int Krest,
-                   const T* g_out, T* g_means, T* g_dc, T* g_rest) {
+                   const T* g_out, const T* colours, T* g_means, T* g_dc, T* g_rest) {
   typedef typename Lanes<T>::V V;
   constexpr int NL = Lanes<T>::N, K = (DEGREE + 1) * (DEGREE + 1);
   const int C = CC ? CC : Cr;
@@ -277,12 +277,19 @@ void backward_impl(const T* means, const T* campos, const T* dc, const T* rest, 
         const int64_t i = i0 + std::min(l, n - 1);  // lanes past n: a copy, never stored
         const T* r = rest + i * Krest * C;
         T* gr = g_rest + i * Krest * C;
-        for (int c = 0; c < C; ++c) {  // the clamp at 0 passes the gradient where the value is positive
-          T v = rounded(T(C0) * dc[i * C + c]);
-          for (int k = 1; k < K; ++k) v += Y[k][l] * r[(k - 1) * C + c];
-          g[c] = rounded(v) + T(0.5) > T(0) ? g_out[i * C + c] : T(0);
-          if (l < n) g_dc[i * C + c] = T(C0) * g[c];
+        // the clamp at 0 passes the gradient where the value is positive: read off the forward's
+        // colours where given (positive exactly where the value was), else recomputed
+        if (colours) {
+          for (int c = 0; c < C; ++c) g[c] = colours[i * C + c] > T(0) ? g_out[i * C + c] : T(0);
+        } else {
+          for (int c = 0; c < C; ++c) {
+            T v = rounded(T(C0) * dc[i * C + c]);
+            for (int k = 1; k < K; ++k) v += Y[k][l] * r[(k - 1) * C + c];
+            g[c] = rounded(v) + T(0.5) > T(0) ? g_out[i * C + c] : T(0);
+          }
         }
+        if (l < n)
+          for (int c = 0; c < C; ++c) g_dc[i * C + c] = T(C0) * g[c];
         if (l < n) {
           for (int k = 1; k < K; ++k)
             for (int c = 0; c < C; ++c) gr[(k - 1) * C + c] = Y[k][l] * g[c];
@@ -350,17 +357,24 @@ at::Tensor sh_forward(int64_t degree, at::Tensor means, at::Tensor campos, at::T
 }
 
 std::vector<at::Tensor> sh_backward(int64_t degree, at::Tensor means, at::Tensor campos, at::Tensor dc,
-                                    at::Tensor rest, at::Tensor g_out) {
+                                    at::Tensor rest, at::Tensor g_out, const c10::optional<at::Tensor>& colours) {
   const int64_t N = means.size(0);
   const int C = int(dc.size(2)), Krest = int(rest.size(1));
   auto g = g_out.to(means.scalar_type()).contiguous();
+  at::Tensor col;
+  if (colours.has_value() && colours->defined()) {
+    col = colours->contiguous();
+    TORCH_CHECK(col.scalar_type() == means.scalar_type() && col.numel() == N * C,
+                "sh ext: colours must be the forward's [N, C] output");
+  }
   auto g_means = at::empty_like(means), g_dc = at::empty_like(dc), g_rest = at::empty_like(rest);
   AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "sh_backward", [&] {
     dispatch<scalar_t>(int(degree), C, [&](auto deg, auto cc) {
       backward_impl<decltype(deg)::value, decltype(cc)::value, scalar_t>(
           means.data_ptr<scalar_t>(), campos.data_ptr<scalar_t>(), dc.data_ptr<scalar_t>(),
-          rest.data_ptr<scalar_t>(), N, C, Krest, g.data_ptr<scalar_t>(), g_means.data_ptr<scalar_t>(),
-          g_dc.data_ptr<scalar_t>(), g_rest.data_ptr<scalar_t>());
+          rest.data_ptr<scalar_t>(), N, C, Krest, g.data_ptr<scalar_t>(),
+          col.defined() ? col.data_ptr<scalar_t>() : nullptr, g_means.data_ptr<scalar_t>(), g_dc.data_ptr<scalar_t>(),
+          g_rest.data_ptr<scalar_t>());
     });
   });
   return {g_means, g_dc, g_rest};
@@ -368,5 +382,8 @@ std::vector<at::Tensor> sh_backward(int64_t degree, at::Tensor means, at::Tensor
 
 TORCH_LIBRARY(econsg_sh, m) {
   m.def("forward", &sh_forward);
-  m.def("backward", &sh_backward);
+  // colours: the forward's output, which gives the clamp without recomputing the sums (None: recompute)
+  m.def("backward(int degree, Tensor means, Tensor campos, Tensor dc, Tensor rest, Tensor g_out, "
+        "Tensor? colours=None) -> Tensor[]",
+        &sh_backward);
 }

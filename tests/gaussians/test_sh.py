@@ -139,6 +139,9 @@ def test_cpp_sh_batches_equal_one_gaussian_at_a_time(dtype, channels):
     for degree in range(4):
         out = ops.forward(degree, means, campos, dc, rest)
         grads = ops.backward(degree, means, campos, dc, rest, g_out)
+        # the clamp read off the forward's colours is the recomputed one
+        for a, b in zip(grads, ops.backward(degree, means, campos, dc, rest, g_out, out)):
+            assert torch.equal(a, b)
         for i in range(21):
             one = slice(i, i + 1)
             assert torch.equal(out[one], ops.forward(degree, means[one], campos, dc[one], rest[one]))
@@ -150,8 +153,10 @@ def test_cpp_sh_batches_equal_one_gaussian_at_a_time(dtype, channels):
     try:
         torch.set_num_threads(2)
         got = [ops.forward(3, big[0], campos, big[1], big[2]), *ops.backward(3, big[0], campos, *big[1:])]
+        got += ops.backward(3, big[0], campos, *big[1:], got[0])
     finally:
         torch.set_num_threads(n_threads)
     want = [ops.forward(3, means, campos, dc, rest), *ops.backward(3, means, campos, dc, rest, g_out)]
+    want += want[1:]
     for a, b in zip(got, want):
         assert torch.equal(a, b.repeat(6300, *([1] * (b.dim() - 1))))
