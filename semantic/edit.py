@@ -106,6 +106,14 @@ class EditOptions:
     deshadow_split: bool = True
     """With `deshadow`: only what in the region is darker than the ring's 10th percentile is taken
     as shadow and brightened (False: the whole region)."""
+    shadow_from_data: bool = False
+    """With `deshadow`: the shadow is what the plane's kept Gaussians show darker than
+    `shadow_ratio` of the ring's median (smoothed over a cell), in the connected dark regions that
+    meet the object's grown cover, within the ring's outer edge (a point light's shadow falls beside
+    the cover too); those Gaussians below the ring's median are brightened by the ring's median over
+    theirs (replaces the grown cover and `deshadow_split`)."""
+    shadow_ratio: float = 0.8
+    """With `shadow_from_data`: a cell is dark below this fraction of the ring's median brightness."""
     deshadow_margin: float = 0.03
     """The shadow region is the object's cover grown by this fraction of the scene's extent."""
     plane_offsets: bool = True
@@ -122,6 +130,13 @@ class EditOptions:
     offset_count: int = 8
     """How many dominant offsets a plane texture is filled along (their copies averaged); 0: only
     the texels some training view saw recolour the hole."""
+    sharp_texture: bool = False
+    """With `plane_offsets`: a texel of the plane texture is the Gaussian-weighted mean (sigma
+    `sharp_sigma` texels) of the views' samples around its centre, each at its exact spot on the
+    plane (a pixel's ray meets the plane there); False: each sample rounded to its nearest texel,
+    the texels averaged and blurred by 0.8 texel (which halves the wallpaper's fine contrast)."""
+    sharp_sigma: float = 0.25
+    """With `sharp_texture`: the weight's sigma in texels (samples within one texel count)."""
     footprint_sources_off: bool = True
     """The per-view inpainting takes no colour from the object's footprint (False: from every known
     pixel of the surface, as before)."""
@@ -411,6 +426,28 @@ def offset_fill(image: np.ndarray, known: np.ndarray, need: np.ndarray, offsets,
     return out, avail
 
 
+def sharp_samples(spots: np.ndarray, colours: np.ndarray, known: np.ndarray, sigma: float,
+                  fallback: np.ndarray) -> np.ndarray:
+    """A texture [h, w, C] from scattered samples (`spots` [M, 2]: (u, v) = (column, row) texel
+    coordinates, `colours` [M, C]): at each `known` texel the mean of the samples within one texel
+    of its centre weighted by a Gaussian of `sigma` texels; `fallback` [h, w, C] where none is near
+    (and at the texels not known)."""
+    from scipy.spatial import cKDTree
+
+    out = np.asarray(fallback, np.float64).copy()
+    ys, xs = np.nonzero(known)
+    if len(spots) == 0 or len(ys) == 0:
+        return out
+    dist, idx = cKDTree(spots).query(np.stack([xs, ys], 1).astype(np.float64), k=8, distance_upper_bound=1.0)
+    near = np.isfinite(dist)
+    wt = np.where(near, np.exp(-0.5 * (np.where(near, dist, 0.0) / max(sigma, 1e-3)) ** 2), 0.0)
+    total = wt.sum(1)
+    got = total > 1e-3
+    mean = (wt[..., None] * colours[np.where(near, idx, 0)]).sum(1) / np.maximum(total, 1e-12)[:, None]
+    out[ys[got], xs[got]] = mean[got]
+    return out
+
+
 def _plane_frame(n: np.ndarray, off: float, lo: np.ndarray, hi: np.ndarray, cell: float, cap: int = 1024):
     """(origin [3], axes [2, 3], (h, w)) of a texel grid on the plane n.x + off = 0 over the box
     lo..hi (origin: the plane point at the box's lowest (u, v)), at most `cap` texels a side."""
@@ -477,13 +514,18 @@ class ShadowZone:
 
 
 def shadow_zones(cv2, planes, means: np.ndarray, obj: np.ndarray, kept_on: list[np.ndarray], lum: np.ndarray,
-                 lo: np.ndarray, hi: np.ndarray, cell: float, margin_cells: int, split: bool = False) -> list[ShadowZone]:
+                 lo: np.ndarray, hi: np.ndarray, cell: float, margin_cells: int, split: bool = False,
+                 dark_ratio: float | None = None) -> list[ShadowZone]:
     """Per plane, the object's shadow region (the `obj` Gaussians' centres projected along the
     plane's normal, grown by `margin_cells`) and its gain: the median `lum` of the kept Gaussians
     on the plane (`kept_on[k]` [N] bool) in a ring around it over the median inside; planes whose
     region is not darker than its ring (gain < 1.05) or has too few Gaussians to tell are left out.
     `split`: only what inside is darker than the ring's 10th percentile is the shadow (the rest of
-    the region is lit), its gain the ring's median over that part's."""
+    the region is lit), its gain the ring's median over that part's. `dark_ratio` (the shadow from
+    the data): the region is instead the connected parts of the plane darker than `dark_ratio` x the
+    ring's median (the kept Gaussians' `lum` splatted into the cells, smoothed by one cell) that meet
+    the grown cover, within the ring's outer edge; what there is below the ring's median is the
+    shadow, its gain the ring's median over that part's."""
     zones = []
     for k, (n, off) in enumerate(planes):
         origin, axes, (h, w) = _plane_frame(n, off, lo, hi, cell)
@@ -504,7 +546,35 @@ def shadow_zones(cv2, planes, means: np.ndarray, obj: np.ndarray, kept_on: list[
         sz.zone = ring
         pring = sz.inside(means[on])
         sz.zone = zone
-        if pin.sum() < 10 or pring.sum() < 10:
+        if pring.sum() < 10:
+            continue
+        if dark_ratio is not None:
+            lit = float(np.median(lum[on][pring]))
+            uv_on = (means[on] - origin) @ axes.T / cell
+            gi, gj = np.round(uv_on[:, 1]).astype(np.int64), np.round(uv_on[:, 0]).astype(np.int64)
+            g_ok = (gi >= 0) & (gi < h) & (gj >= 0) & (gj < w)
+            acc, cnt = np.zeros((h, w)), np.zeros((h, w))
+            np.add.at(acc, (gi[g_ok], gj[g_ok]), lum[on][g_ok])
+            np.add.at(cnt, (gi[g_ok], gj[g_ok]), 1.0)
+            acc, cnt = cv2.GaussianBlur(acc, (0, 0), 1.0), cv2.GaussianBlur(cnt, (0, 0), 1.0)
+            smooth = acc / np.maximum(cnt, 1e-9)
+            bound = grow(cover, 4 * margin_cells + 2) > 0
+            dark = ((cnt > 0.05) & (smooth < dark_ratio * lit) & bound).astype(np.uint8)
+            _, lab = cv2.connectedComponents(dark, connectivity=8)
+            meet = np.unique(lab[zone & (dark > 0)])
+            sz.zone = np.isin(lab, meet[meet > 0])
+            sz.below = lit
+            pin = sz.inside(means[on])
+            inside = lum[on][pin]
+            inside = inside[inside < lit]
+            if len(inside) < 10:
+                continue
+            gain = float(lit / max(np.median(inside), 1e-6))
+            if gain >= 1.05:
+                sz.gain = min(gain, 3.0)
+                zones.append(sz)
+            continue
+        if pin.sum() < 10:
             continue
         inside = lum[on][pin]
         if split:
@@ -554,6 +624,7 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
         cell = 0.75 * float(np.median(zs)) / fx  # under a training pixel where the hole is
         origin, axes, (h, w) = _plane_frame(n, off, lo, hi, cell)
         acc, wsum, need = np.zeros((h * w, 3)), np.zeros(h * w), np.zeros(h * w, bool)
+        spots, colours = [], []  # every sample at its exact texel coordinates (sharp_texture)
 
         def texels(cam, mask, depth):
             o, d = _rays(cam)
@@ -566,9 +637,12 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
             cam = cameras[pv["view"]]
             seen = pv["known"] == k
             if seen.any():
-                flat, ok, _ = texels(cam, seen, pv["unbounded"][k])
+                flat, ok, uv = texels(cam, seen, pv["unbounded"][k])
                 np.add.at(acc, flat[ok], targets[pv["view"]][seen][ok].astype(np.float64))
                 np.add.at(wsum, flat[ok], 1.0)
+                if options.sharp_texture:
+                    spots.append(uv[ok])
+                    colours.append(targets[pv["view"]][seen][ok].astype(np.float64))
             mine = pv["hole"] & (pv["surface"] == k)
             if mine.any():
                 flat, ok, _ = texels(cam, mine, pv["z"])
@@ -582,6 +656,8 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
         wsum = cv2.GaussianBlur(wsum.reshape(h, w), (0, 0), 0.8)
         known = wsum > 0.25 * float(np.median(wsum[wsum > 0]))
         tex = acc / np.maximum(wsum, 1e-9)[..., None]
+        if options.sharp_texture and spots:
+            tex = sharp_samples(np.concatenate(spots), np.concatenate(colours), known, options.sharp_sigma, tex)
         seen8 = (np.clip(tex, 0, 255) + 0.5).astype(np.uint8)  # what the views saw of the plane
         if options.offset_detail > 0:  # only what is finer than offset_detail texels is copied
             m = known.astype(np.float64)
@@ -679,7 +755,8 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         kept_on = [keep & seen & (dist[k] < tol) & (dist.argmin(0) == k) for k in range(len(planes))]
         dc = t["sh"][:, 0].double().numpy() * C0 + 0.5
         zones = shadow_zones(cv2, planes, means, drop, kept_on, dc.mean(1), lo - 2 * pad, hi + 2 * pad,
-                             0.01 * extent, max(1, int(round(options.deshadow_margin / 0.01))), options.deshadow_split)
+                             0.01 * extent, max(1, int(round(options.deshadow_margin / 0.01))), options.deshadow_split,
+                             options.shadow_ratio if options.shadow_from_data else None)
         sh_all = t["sh"].clone()
         for z in zones:
             mine = np.flatnonzero(kept_on[z.plane])[z.inside(means[kept_on[z.plane]])]

@@ -3,7 +3,7 @@ shadow zone's gain. Pure numpy / OpenCV, no scene."""
 
 import numpy as np
 
-from semantic.edit import dominant_offsets, offset_fill, shadow_zones
+from semantic.edit import dominant_offsets, offset_fill, shadow_zones, sharp_samples
 
 
 def _wallpaper(h=60, w=80, period=9, seed=0):
@@ -100,3 +100,51 @@ def test_split_shadow_zone_brightens_only_the_shadowed_part_by_its_own_ratio():
     assert whole[0].gain < 1.6  # diluted by the lit half
     assert abs(split[0].gain - 2.0) < 0.35, split[0].gain
     assert 0.4 < split[0].below < 0.6  # the ring's 10th percentile: lit floor is 0.5-0.7
+
+
+def test_shadow_from_data_follows_the_dark_region_beyond_the_cover_not_a_separate_one():
+    import cv2
+
+    plane = [(np.array([0.0, 0.0, 1.0]), 0.0)]
+    means, is_obj, lum = _floor(1.0, seed=3)
+    x, y, flat = means[:, 0], means[:, 1], ~is_obj
+    shadow = flat & (x > -0.5) & (x < 0.9) & (np.abs(y) < 0.5)  # a point light's: beside the cover too
+    patch = flat & (x > -1.0) & (x < -0.8) & (np.abs(y) < 0.3)  # dark, near, but not connected
+    lum = np.where(shadow | patch, 0.6 * lum, lum)
+    lo, hi = np.array([-2.0, -2, -0.1]), np.array([2.0, 2, 1.0])
+    zones = shadow_zones(cv2, plane, means, is_obj, [flat], lum, lo, hi, 0.04, 3, dark_ratio=0.8)
+    assert len(zones) == 1
+    z = zones[0]
+    assert abs(z.gain - 1 / 0.6) < 0.1 / 0.6, z.gain
+    inside = z.inside(means)
+    beyond = shadow & (x > 0.7) & (x < 0.85) & (np.abs(y) < 0.45)  # outside the grown cover (0.62)
+    assert inside[beyond].mean() > 0.9
+    assert not inside[patch & (x > -0.97) & (x < -0.83)].any()
+    cover_zone = shadow_zones(cv2, plane, means, is_obj, [flat], lum, lo, hi, 0.04, 3)[0]
+    assert not cover_zone.inside(means)[beyond].any()  # the grown cover alone misses it
+
+
+def test_sharp_samples_keep_a_fine_pattern_that_rounding_and_blurring_wash_out():
+    import cv2
+
+    rng = np.random.default_rng(0)
+    h, w = 40, 60
+    f = lambda u, v: 128 + 100 * np.sign(np.sin(2 * np.pi * u / 3.0))  # noqa: E731  stripes of 1.5 texels
+    spots = rng.uniform([0, 0], [w - 1, h - 1], (3 * h * w, 2))
+    colours = f(spots[:, 0], spots[:, 1])[:, None].repeat(3, 1)
+    known = np.ones((h, w), bool)
+    known[:, :5] = False
+    # the old texture: samples rounded to their texel, averaged, blurred by 0.8 texel
+    acc, cnt = np.zeros((h, w, 3)), np.zeros((h, w))
+    i, j = np.round(spots[:, 1]).astype(int), np.round(spots[:, 0]).astype(int)
+    np.add.at(acc, (i, j), colours)
+    np.add.at(cnt, (i, j), 1.0)
+    old = cv2.GaussianBlur(acc, (0, 0), 0.8) / np.maximum(cv2.GaussianBlur(cnt, (0, 0), 0.8), 1e-9)[..., None]
+    new = sharp_samples(spots, colours, known, 0.25, old)
+    vv, uu = np.mgrid[0:h, 0:w]
+    truth = f(uu, vv)
+    sel = known & (np.abs(np.sin(2 * np.pi * uu / 3.0)) > 0.5)  # away from the stripes' edges
+    err_new = np.abs(new[..., 0] - truth)[sel].mean()
+    err_old = np.abs(old[..., 0] - truth)[sel].mean()
+    assert err_new < 0.5 * err_old, (err_new, err_old)
+    assert np.array_equal(new[~known], old[~known])  # not known: the fallback
