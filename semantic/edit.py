@@ -111,7 +111,8 @@ class EditOptions:
     `shadow_ratio` of the ring's median (smoothed over a cell), in the connected dark regions that
     meet the object's grown cover, within the ring's outer edge (a point light's shadow falls beside
     the cover too); those Gaussians below the ring's median are brightened by the ring's median over
-    theirs (replaces the grown cover and `deshadow_split`)."""
+    theirs (replaces the grown cover and `deshadow_split`). Only on the planes the object stands
+    on one side of (the floor under it, the wall behind it)."""
     shadow_ratio: float = 0.8
     """With `shadow_from_data`: a cell is dark below this fraction of the ring's median brightness."""
     deshadow_margin: float = 0.03
@@ -525,7 +526,8 @@ def shadow_zones(cv2, planes, means: np.ndarray, obj: np.ndarray, kept_on: list[
     the data): the region is instead the connected parts of the plane darker than `dark_ratio` x the
     ring's median (the kept Gaussians' `lum` splatted into the cells, smoothed by one cell) that meet
     the grown cover, within the ring's outer edge; what there is below the ring's median is the
-    shadow, its gain the ring's median over that part's."""
+    shadow, its gain the ring's median over that part's; a plane the object is not on one side of
+    (more than a tenth of its Gaussians on either side: a desk top at the height of the bed) gets none."""
     zones = []
     for k, (n, off) in enumerate(planes):
         origin, axes, (h, w) = _plane_frame(n, off, lo, hi, cell)
@@ -549,6 +551,9 @@ def shadow_zones(cv2, planes, means: np.ndarray, obj: np.ndarray, kept_on: list[
         if pring.sum() < 10:
             continue
         if dark_ratio is not None:
+            side = np.sign(means[obj] @ n + off)
+            if min((side > 0).mean(), (side < 0).mean()) > 0.1:
+                continue  # the object is not on one side of this plane: it cannot cast its shadow on it
             lit = float(np.median(lum[on][pring]))
             uv_on = (means[on] - origin) @ axes.T / cell
             gi, gj = np.round(uv_on[:, 1]).astype(np.int64), np.round(uv_on[:, 0]).astype(np.int64)

@@ -148,3 +148,14 @@ def test_sharp_samples_keep_a_fine_pattern_that_rounding_and_blurring_wash_out()
     err_old = np.abs(old[..., 0] - truth)[sel].mean()
     assert err_new < 0.5 * err_old, (err_new, err_old)
     assert np.array_equal(new[~known], old[~known])  # not known: the fallback
+
+
+def test_no_shadow_from_data_on_a_plane_the_object_straddles():
+    import cv2
+
+    plane = [(np.array([0.0, 0.0, 1.0]), 0.0)]
+    means, is_obj, lum = _floor(0.6, seed=4)  # darker under the object, as a shadow would be
+    lo, hi = np.array([-2.0, -2, -1.0]), np.array([2.0, 2, 1.0])
+    assert len(shadow_zones(cv2, plane, means, is_obj, [~is_obj], lum, lo, hi, 0.04, 3, dark_ratio=0.8)) == 1
+    means[is_obj, 2] -= 0.6  # now the object reaches through the plane (a desk top at its height)
+    assert shadow_zones(cv2, plane, means, is_obj, [~is_obj], lum, lo, hi, 0.04, 3, dark_ratio=0.8) == []
