@@ -17,11 +17,14 @@ what else is left in the object's cells, pressed against a surface) are inpainte
 2D (colour and depth, OpenCV's Telea, each surface from its own pixels outside the footprint; or,
 with `plane_texture`, from one texture per plane in the plane's coordinates); with `plane_offsets`
 (default) a hole pixel on a surface plane whose spot some training view saw takes that colour (the
-views' pixels of the plane back-projected into its 2D coordinates and averaged), one no view saw
+views' pixels of the plane back-projected into its 2D coordinates, each at its exact spot, weighted
+by their distance to the texel: `sharp_texture`), one no view saw
 keeps the per-view inpainting plus the texture's fine detail copied along its dominant offsets
 (the peaks of its masked autocorrelation: a wallpaper's period, the planks' direction); with
-`deshadow` (default) the object's shadow is first lifted off the planes (what is darker than around
-it in the region the object covers along each plane's normal: an assumed light, none is read), in
+`deshadow` (default) the object's shadow is first lifted off the planes (with `shadow_from_data`,
+default: on each plane the object lies on one side of, the dark connected parts that meet what the
+object covers along the plane's normal, brightened to the plane's brightness around them; no light
+is read), in
 the kept Gaussians and in the training views the fill is fitted to; new Gaussians are
 seeded on the surface planes with the inpainted colour; then the new
 Gaussians and the remaining ones that lie mostly inside the hole are fine-tuned on those views
@@ -97,7 +100,7 @@ class EditOptions:
     Gaussians that the field labels another object (neither the text's class nor a surface's) is
     kept as rendered: something else stood there (a chair under the table); False: every
     off-surface footprint pixel is inpainted as the surface behind it."""
-    deshadow: bool = False
+    deshadow: bool = True
     """Lift the object's shadow off the surfaces it stood on and against: on each plane, the region
     the object covers along the plane's normal (its shadow under a light in front of the plane, an
     assumption: no light is known) is brightened by the ratio of the plane's median brightness
@@ -106,7 +109,7 @@ class EditOptions:
     deshadow_split: bool = True
     """With `deshadow`: only what in the region is darker than the ring's 10th percentile is taken
     as shadow and brightened (False: the whole region)."""
-    shadow_from_data: bool = False
+    shadow_from_data: bool = True
     """With `deshadow`: the shadow is what the plane's kept Gaussians show darker than
     `shadow_ratio` of the ring's median (smoothed over a cell), in the connected dark regions that
     meet the object's grown cover, within the ring's outer edge (a point light's shadow falls beside
@@ -131,7 +134,7 @@ class EditOptions:
     offset_count: int = 8
     """How many dominant offsets a plane texture is filled along (their copies averaged); 0: only
     the texels some training view saw recolour the hole."""
-    sharp_texture: bool = False
+    sharp_texture: bool = True
     """With `plane_offsets`: a texel of the plane texture is the Gaussian-weighted mean (sigma
     `sharp_sigma` texels) of the views' samples around its centre, each at its exact spot on the
     plane (a pixel's ray meets the plane there); False: each sample rounded to its nearest texel,
