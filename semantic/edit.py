@@ -17,11 +17,14 @@ what else is left in the object's cells, pressed against a surface) are inpainte
 2D (colour and depth, OpenCV's Telea, each surface from its own pixels outside the footprint; or,
 with `plane_texture`, from one texture per plane in the plane's coordinates); with `plane_offsets`
 (default) a hole pixel on a surface plane whose spot some training view saw takes that colour (the
-views' pixels of the plane back-projected into its 2D coordinates and averaged), one no view saw
+views' pixels of the plane back-projected into its 2D coordinates, each at its exact spot, weighted
+by their distance to the texel: `sharp_texture`), one no view saw
 keeps the per-view inpainting plus the texture's fine detail copied along its dominant offsets
 (the peaks of its masked autocorrelation: a wallpaper's period, the planks' direction); with
-`deshadow` (default) the object's shadow is first lifted off the planes (what is darker than around
-it in the region the object covers along each plane's normal: an assumed light, none is read), in
+`deshadow` (default) the object's shadow is first lifted off the planes (with `shadow_from_data`,
+default: on each plane the object lies on one side of, the dark connected parts that meet what the
+object covers along the plane's normal, brightened to the plane's brightness around them; no light
+is read), in
 the kept Gaussians and in the training views the fill is fitted to; new Gaussians are
 seeded on the surface planes with the inpainted colour; then the new
 Gaussians and the remaining ones that lie mostly inside the hole are fine-tuned on those views
@@ -97,7 +100,7 @@ class EditOptions:
     Gaussians that the field labels another object (neither the text's class nor a surface's) is
     kept as rendered: something else stood there (a chair under the table); False: every
     off-surface footprint pixel is inpainted as the surface behind it."""
-    deshadow: bool = False
+    deshadow: bool = True
     """Lift the object's shadow off the surfaces it stood on and against: on each plane, the region
     the object covers along the plane's normal (its shadow under a light in front of the plane, an
     assumption: no light is known) is brightened by the ratio of the plane's median brightness
@@ -106,6 +109,15 @@ class EditOptions:
     deshadow_split: bool = True
     """With `deshadow`: only what in the region is darker than the ring's 10th percentile is taken
     as shadow and brightened (False: the whole region)."""
+    shadow_from_data: bool = True
+    """With `deshadow`: the shadow is what the plane's kept Gaussians show darker than
+    `shadow_ratio` of the ring's median (smoothed over a cell), in the connected dark regions that
+    meet the object's grown cover, within the ring's outer edge (a point light's shadow falls beside
+    the cover too); those Gaussians below the ring's median are brightened by the ring's median over
+    theirs (replaces the grown cover and `deshadow_split`). Only on the planes the object stands
+    on one side of (the floor under it, the wall behind it)."""
+    shadow_ratio: float = 0.8
+    """With `shadow_from_data`: a cell is dark below this fraction of the ring's median brightness."""
     deshadow_margin: float = 0.03
     """The shadow region is the object's cover grown by this fraction of the scene's extent."""
     plane_offsets: bool = True
@@ -122,6 +134,13 @@ class EditOptions:
     offset_count: int = 8
     """How many dominant offsets a plane texture is filled along (their copies averaged); 0: only
     the texels some training view saw recolour the hole."""
+    sharp_texture: bool = True
+    """With `plane_offsets`: a texel of the plane texture is the Gaussian-weighted mean (sigma
+    `sharp_sigma` texels) of the views' samples around its centre, each at its exact spot on the
+    plane (a pixel's ray meets the plane there); False: each sample rounded to its nearest texel,
+    the texels averaged and blurred by 0.8 texel (which halves the wallpaper's fine contrast)."""
+    sharp_sigma: float = 0.25
+    """With `sharp_texture`: the weight's sigma in texels (samples within one texel count)."""
     footprint_sources_off: bool = True
     """The per-view inpainting takes no colour from the object's footprint (False: from every known
     pixel of the surface, as before)."""
@@ -411,6 +430,28 @@ def offset_fill(image: np.ndarray, known: np.ndarray, need: np.ndarray, offsets,
     return out, avail
 
 
+def sharp_samples(spots: np.ndarray, colours: np.ndarray, known: np.ndarray, sigma: float,
+                  fallback: np.ndarray) -> np.ndarray:
+    """A texture [h, w, C] from scattered samples (`spots` [M, 2]: (u, v) = (column, row) texel
+    coordinates, `colours` [M, C]): at each `known` texel the mean of the samples within one texel
+    of its centre weighted by a Gaussian of `sigma` texels; `fallback` [h, w, C] where none is near
+    (and at the texels not known)."""
+    from scipy.spatial import cKDTree
+
+    out = np.asarray(fallback, np.float64).copy()
+    ys, xs = np.nonzero(known)
+    if len(spots) == 0 or len(ys) == 0:
+        return out
+    dist, idx = cKDTree(spots).query(np.stack([xs, ys], 1).astype(np.float64), k=8, distance_upper_bound=1.0)
+    near = np.isfinite(dist)
+    wt = np.where(near, np.exp(-0.5 * (np.where(near, dist, 0.0) / max(sigma, 1e-3)) ** 2), 0.0)
+    total = wt.sum(1)
+    got = total > 1e-3
+    mean = (wt[..., None] * colours[np.where(near, idx, 0)]).sum(1) / np.maximum(total, 1e-12)[:, None]
+    out[ys[got], xs[got]] = mean[got]
+    return out
+
+
 def _plane_frame(n: np.ndarray, off: float, lo: np.ndarray, hi: np.ndarray, cell: float, cap: int = 1024):
     """(origin [3], axes [2, 3], (h, w)) of a texel grid on the plane n.x + off = 0 over the box
     lo..hi (origin: the plane point at the box's lowest (u, v)), at most `cap` texels a side."""
@@ -477,13 +518,19 @@ class ShadowZone:
 
 
 def shadow_zones(cv2, planes, means: np.ndarray, obj: np.ndarray, kept_on: list[np.ndarray], lum: np.ndarray,
-                 lo: np.ndarray, hi: np.ndarray, cell: float, margin_cells: int, split: bool = False) -> list[ShadowZone]:
+                 lo: np.ndarray, hi: np.ndarray, cell: float, margin_cells: int, split: bool = False,
+                 dark_ratio: float | None = None) -> list[ShadowZone]:
     """Per plane, the object's shadow region (the `obj` Gaussians' centres projected along the
     plane's normal, grown by `margin_cells`) and its gain: the median `lum` of the kept Gaussians
     on the plane (`kept_on[k]` [N] bool) in a ring around it over the median inside; planes whose
     region is not darker than its ring (gain < 1.05) or has too few Gaussians to tell are left out.
     `split`: only what inside is darker than the ring's 10th percentile is the shadow (the rest of
-    the region is lit), its gain the ring's median over that part's."""
+    the region is lit), its gain the ring's median over that part's. `dark_ratio` (the shadow from
+    the data): the region is instead the connected parts of the plane darker than `dark_ratio` x the
+    ring's median (the kept Gaussians' `lum` splatted into the cells, smoothed by one cell) that meet
+    the grown cover, within the ring's outer edge; what there is below the ring's median is the
+    shadow, its gain the ring's median over that part's; a plane the object is not on one side of
+    (more than a tenth of its Gaussians on either side: a desk top at the height of the bed) gets none."""
     zones = []
     for k, (n, off) in enumerate(planes):
         origin, axes, (h, w) = _plane_frame(n, off, lo, hi, cell)
@@ -504,7 +551,38 @@ def shadow_zones(cv2, planes, means: np.ndarray, obj: np.ndarray, kept_on: list[
         sz.zone = ring
         pring = sz.inside(means[on])
         sz.zone = zone
-        if pin.sum() < 10 or pring.sum() < 10:
+        if pring.sum() < 10:
+            continue
+        if dark_ratio is not None:
+            side = np.sign(means[obj] @ n + off)
+            if min((side > 0).mean(), (side < 0).mean()) > 0.1:
+                continue  # the object is not on one side of this plane: it cannot cast its shadow on it
+            lit = float(np.median(lum[on][pring]))
+            uv_on = (means[on] - origin) @ axes.T / cell
+            gi, gj = np.round(uv_on[:, 1]).astype(np.int64), np.round(uv_on[:, 0]).astype(np.int64)
+            g_ok = (gi >= 0) & (gi < h) & (gj >= 0) & (gj < w)
+            acc, cnt = np.zeros((h, w)), np.zeros((h, w))
+            np.add.at(acc, (gi[g_ok], gj[g_ok]), lum[on][g_ok])
+            np.add.at(cnt, (gi[g_ok], gj[g_ok]), 1.0)
+            acc, cnt = cv2.GaussianBlur(acc, (0, 0), 1.0), cv2.GaussianBlur(cnt, (0, 0), 1.0)
+            smooth = acc / np.maximum(cnt, 1e-9)
+            bound = grow(cover, 4 * margin_cells + 2) > 0
+            dark = ((cnt > 0.05) & (smooth < dark_ratio * lit) & bound).astype(np.uint8)
+            _, lab = cv2.connectedComponents(dark, connectivity=8)
+            meet = np.unique(lab[zone & (dark > 0)])
+            sz.zone = np.isin(lab, meet[meet > 0])
+            sz.below = lit
+            pin = sz.inside(means[on])
+            inside = lum[on][pin]
+            inside = inside[inside < lit]
+            if len(inside) < 10:
+                continue
+            gain = float(lit / max(np.median(inside), 1e-6))
+            if gain >= 1.05:
+                sz.gain = min(gain, 3.0)
+                zones.append(sz)
+            continue
+        if pin.sum() < 10:
             continue
         inside = lum[on][pin]
         if split:
@@ -554,6 +632,7 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
         cell = 0.75 * float(np.median(zs)) / fx  # under a training pixel where the hole is
         origin, axes, (h, w) = _plane_frame(n, off, lo, hi, cell)
         acc, wsum, need = np.zeros((h * w, 3)), np.zeros(h * w), np.zeros(h * w, bool)
+        spots, colours = [], []  # every sample at its exact texel coordinates (sharp_texture)
 
         def texels(cam, mask, depth):
             o, d = _rays(cam)
@@ -566,9 +645,12 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
             cam = cameras[pv["view"]]
             seen = pv["known"] == k
             if seen.any():
-                flat, ok, _ = texels(cam, seen, pv["unbounded"][k])
+                flat, ok, uv = texels(cam, seen, pv["unbounded"][k])
                 np.add.at(acc, flat[ok], targets[pv["view"]][seen][ok].astype(np.float64))
                 np.add.at(wsum, flat[ok], 1.0)
+                if options.sharp_texture:
+                    spots.append(uv[ok])
+                    colours.append(targets[pv["view"]][seen][ok].astype(np.float64))
             mine = pv["hole"] & (pv["surface"] == k)
             if mine.any():
                 flat, ok, _ = texels(cam, mine, pv["z"])
@@ -582,6 +664,8 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
         wsum = cv2.GaussianBlur(wsum.reshape(h, w), (0, 0), 0.8)
         known = wsum > 0.25 * float(np.median(wsum[wsum > 0]))
         tex = acc / np.maximum(wsum, 1e-9)[..., None]
+        if options.sharp_texture and spots:
+            tex = sharp_samples(np.concatenate(spots), np.concatenate(colours), known, options.sharp_sigma, tex)
         seen8 = (np.clip(tex, 0, 255) + 0.5).astype(np.uint8)  # what the views saw of the plane
         if options.offset_detail > 0:  # only what is finer than offset_detail texels is copied
             m = known.astype(np.float64)
@@ -679,7 +763,8 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         kept_on = [keep & seen & (dist[k] < tol) & (dist.argmin(0) == k) for k in range(len(planes))]
         dc = t["sh"][:, 0].double().numpy() * C0 + 0.5
         zones = shadow_zones(cv2, planes, means, drop, kept_on, dc.mean(1), lo - 2 * pad, hi + 2 * pad,
-                             0.01 * extent, max(1, int(round(options.deshadow_margin / 0.01))), options.deshadow_split)
+                             0.01 * extent, max(1, int(round(options.deshadow_margin / 0.01))), options.deshadow_split,
+                             options.shadow_ratio if options.shadow_from_data else None)
         sh_all = t["sh"].clone()
         for z in zones:
             mine = np.flatnonzero(kept_on[z.plane])[z.inside(means[kept_on[z.plane]])]
