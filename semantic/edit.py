@@ -21,8 +21,8 @@ views' pixels of the plane back-projected into its 2D coordinates, each at its e
 by their distance to the texel: `sharp_texture`), one no view saw
 keeps the per-view inpainting plus the texture's fine detail copied along its dominant offsets
 (the peaks of its masked autocorrelation: a wallpaper's period, the planks' direction); with
-`deshadow` (default) the object's shadow is first lifted off the planes (with `shadow_from_data`,
-default: on each plane the object lies on one side of, the dark connected parts that meet what the
+`deshadow` (off by default: on validation it costs the bed's outside 0.14 dB) the object's shadow
+is first lifted off the planes (with `shadow_from_data`, default when `deshadow` is on: on each plane the object lies on one side of, the dark connected parts that meet what the
 object covers along the plane's normal, brightened to the plane's brightness around them; no light
 is read), in
 the kept Gaussians and in the training views the fill is fitted to; new Gaussians are
@@ -100,7 +100,7 @@ class EditOptions:
     Gaussians that the field labels another object (neither the text's class nor a surface's) is
     kept as rendered: something else stood there (a chair under the table); False: every
     off-surface footprint pixel is inpainted as the surface behind it."""
-    deshadow: bool = True
+    deshadow: bool = False
     """Lift the object's shadow off the surfaces it stood on and against: on each plane, the region
     the object covers along the plane's normal (its shadow under a light in front of the plane, an
     assumption: no light is known) is brightened by the ratio of the plane's median brightness
