@@ -122,13 +122,12 @@ def project_torch(means: Tensor, quats: Tensor, scales: Tensor, viewmat: Tensor,
 
 
 class _ProjectExt(torch.autograd.Function):
-    # forward runs without autograd recording, so the inputs need no detach; viewmat and K need no
-    # gradient (`project` checks); an output without a gradient reaches the kernel as an empty tensor
     @staticmethod
     def forward(ctx, means, quats, scales, viewmat, K, width, height, near):
-        means, quats, scales = means.contiguous(), quats.contiguous(), scales.contiguous()
-        means2d, conics, depths, radii, rect = torch.ops.econsg_project.forward(means, quats, scales, viewmat, K, width,
-                                                                               height, near)
+        ops = torch.ops.econsg_project
+        means, quats, scales = (t.detach().contiguous() for t in (means, quats, scales))
+        viewmat, K = viewmat.detach(), K.detach()
+        means2d, conics, depths, radii, rect = ops.forward(means, quats, scales, viewmat, K, width, height, near)
         ctx.save_for_backward(means, quats, scales, viewmat, K)
         ctx.args = (width, height, near)
         ctx.mark_non_differentiable(radii, rect)
@@ -137,9 +136,14 @@ class _ProjectExt(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g_means2d, g_conics, g_depths, _g_radii, _g_rect):
         means, quats, scales, viewmat, K = ctx.saved_tensors
-        grads = [means.new_empty(0) if g is None else g for g in (g_means2d, g_conics, g_depths)]
-        g_means, g_quats, g_scales = torch.ops.econsg_project.backward(means, quats, scales, viewmat, K, *ctx.args,
-                                                                       *grads)
+        width, height, near = ctx.args
+        zeros = lambda g, like: torch.zeros_like(like) if g is None else g  # noqa: E731
+        n = means.shape[0]
+        g_means, g_quats, g_scales = torch.ops.econsg_project.backward(
+            means, quats, scales, viewmat, K, width, height, near,
+            zeros(g_means2d, means.new_empty(n, 2)), zeros(g_conics, means.new_empty(n, 3)),
+            zeros(g_depths, means.new_empty(n)),
+        )
         return g_means, g_quats, g_scales, None, None, None, None, None
 
 
