@@ -171,9 +171,9 @@ inline void basis(int degree, S x, S y, S z, S* Y, S (*dY)[3]) {
   // each of its sums where it could (in statement order), which differs between the forward and
   // the backward (where the derivatives use them too); spelt out here, fused or rounded as it was.
   const S c3 = zero + T(3), c4 = zero + T(4);
-  if (!dY) {
-    const S i9 = fmadd(c3, xx, -yy), i11 = fmadd(c4, zz, -xx) - yy, i15 = fmadd(-c3, yy, xx);
-    const S i12 = fmadd(-c3, yy, fmadd(-c3, xx, zz + zz));
+  // band 3 from its inner factors (3 xx - yy, 4 zz - xx - yy, 2 zz - 3 xx - 3 yy, xx - 3 yy),
+  // which the forward and the backward round differently
+  auto band3 = [&](const S& i9, const S& i11, const S& i12, const S& i15) {
     Y[9] = T(C3[0]) * y * i9;
     Y[10] = T(C3[1]) * xy * z;
     Y[11] = T(C3[2]) * y * i11;
@@ -181,18 +181,15 @@ inline void basis(int degree, S x, S y, S z, S* Y, S (*dY)[3]) {
     Y[13] = T(C3[4]) * x * i11;
     Y[14] = T(C3[5]) * z * (xx - yy);
     Y[15] = T(C3[6]) * x * i15;
+  };
+  if (!dY) {
+    band3(fmadd(c3, xx, -yy), fmadd(c4, zz, -xx) - yy, fmadd(-c3, yy, fmadd(-c3, xx, zz + zz)),
+          fmadd(-c3, yy, xx));
     return;
   }
   const S yy3 = rounded(T(3) * yy), zz4 = rounded(T(4) * zz), zz6 = rounded(T(6) * zz);
-  const S i9 = fmadd(c3, xx, -yy), i11 = (zz4 - xx) - yy, i12 = fmadd(-c3, xx, zz + zz) - yy3, i15 = xx - yy3;
+  band3(fmadd(c3, xx, -yy), (zz4 - xx) - yy, fmadd(-c3, xx, zz + zz) - yy3, xx - yy3);
   const S d3 = fmadd(c3, xx, -yy3);  // 3 xx - 3 yy
-  Y[9] = T(C3[0]) * y * i9;
-  Y[10] = T(C3[1]) * xy * z;
-  Y[11] = T(C3[2]) * y * i11;
-  Y[12] = T(C3[3]) * z * i12;
-  Y[13] = T(C3[4]) * x * i11;
-  Y[14] = T(C3[5]) * z * (xx - yy);
-  Y[15] = T(C3[6]) * x * i15;
   {
     dY[9][0] = T(C3[0]) * T(6) * xy; dY[9][1] = T(C3[0]) * d3; dY[9][2] = zero;
     dY[10][0] = T(C3[1]) * yz; dY[10][1] = T(C3[1]) * xz; dY[10][2] = T(C3[1]) * xy;
