@@ -340,9 +340,7 @@ def plane_texture(cv2, plane, planes, means: np.ndarray, rgb: np.ndarray, opac: 
     if on.sum() < 3:
         return None
     origin, axes, (h, w) = _plane_frame(n, off, lo, hi, cell, cap=2048)
-    uv = (means[on] - origin) @ axes.T / cell
-    j, i = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
-    ok = (i >= 0) & (i < h) & (j >= 0) & (j < w)
+    i, j, ok = _texel((means[on] - origin) @ axes.T / cell, h, w)
     acc = np.zeros((h * w, 3))
     wsum = np.zeros(h * w)
     flat = i[ok] * w + j[ok]
@@ -452,6 +450,13 @@ def sharp_samples(spots: np.ndarray, colours: np.ndarray, known: np.ndarray, sig
     return out
 
 
+def _texel(uv: np.ndarray, h: int, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Plane coordinates in texels [M, 2] (u = column, v = row) -> (row, column, inside the h x w
+    texture) of the nearest texel."""
+    i, j = np.round(uv[:, 1]).astype(np.int64), np.round(uv[:, 0]).astype(np.int64)
+    return i, j, (i >= 0) & (i < h) & (j >= 0) & (j < w)
+
+
 def _plane_frame(n: np.ndarray, off: float, lo: np.ndarray, hi: np.ndarray, cell: float, cap: int = 1024):
     """(origin [3], axes [2, 3], (h, w)) of a texel grid on the plane n.x + off = 0 over the box
     lo..hi (origin: the plane point at the box's lowest (u, v)), at most `cap` texels a side."""
@@ -508,10 +513,7 @@ class ShadowZone:
     below: float = np.inf  # only what is darker than this (DC colour, 0..1) is in the shadow
 
     def inside(self, pts: np.ndarray) -> np.ndarray:  # [M, 3] points on the plane -> [M] bool
-        uv = (pts - self.origin) @ self.axes.T / self.cell
-        i, j = np.round(uv[:, 1]).astype(np.int64), np.round(uv[:, 0]).astype(np.int64)
-        h, w = self.zone.shape
-        ok = (i >= 0) & (i < h) & (j >= 0) & (j < w)
+        i, j, ok = _texel((pts - self.origin) @ self.axes.T / self.cell, *self.zone.shape)
         out = np.zeros(len(pts), bool)
         out[ok] = self.zone[i[ok], j[ok]]
         return out
@@ -536,9 +538,7 @@ def shadow_zones(cv2, planes, means: np.ndarray, obj: np.ndarray, kept_on: list[
         origin, axes, (h, w) = _plane_frame(n, off, lo, hi, cell)
         pts = means[obj]
         pts = pts - (pts @ n + off)[:, None] * n[None]
-        uv = (pts - origin) @ axes.T / cell
-        i, j = np.round(uv[:, 1]).astype(np.int64), np.round(uv[:, 0]).astype(np.int64)
-        ok = (i >= 0) & (i < h) & (j >= 0) & (j < w)
+        i, j, ok = _texel((pts - origin) @ axes.T / cell, h, w)
         cover = np.zeros((h, w), np.uint8)
         cover[i[ok], j[ok]] = 1
         cover = cv2.morphologyEx(cover, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
@@ -558,9 +558,7 @@ def shadow_zones(cv2, planes, means: np.ndarray, obj: np.ndarray, kept_on: list[
             if min((side > 0).mean(), (side < 0).mean()) > 0.1:
                 continue  # the object is not on one side of this plane: it cannot cast its shadow on it
             lit = float(np.median(lum[on][pring]))
-            uv_on = (means[on] - origin) @ axes.T / cell
-            gi, gj = np.round(uv_on[:, 1]).astype(np.int64), np.round(uv_on[:, 0]).astype(np.int64)
-            g_ok = (gi >= 0) & (gi < h) & (gj >= 0) & (gj < w)
+            gi, gj, g_ok = _texel((means[on] - origin) @ axes.T / cell, h, w)
             acc, cnt = np.zeros((h, w)), np.zeros((h, w))
             np.add.at(acc, (gi[g_ok], gj[g_ok]), lum[on][g_ok])
             np.add.at(cnt, (gi[g_ok], gj[g_ok]), 1.0)
@@ -637,8 +635,7 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
         def texels(cam, mask, depth):
             o, d = _rays(cam)
             uv = (o + depth[mask][:, None] * d[mask] - origin) @ axes.T / cell
-            i, j = np.round(uv[:, 1]).astype(np.int64), np.round(uv[:, 0]).astype(np.int64)
-            ok = (i >= 0) & (i < h) & (j >= 0) & (j < w)
+            i, j, ok = _texel(uv, h, w)
             return i * w + j, ok, uv
 
         for pv in plane_views:
