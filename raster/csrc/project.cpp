@@ -1,4 +1,4 @@
-// EWA projection of 3D Gaussians (raster/project.py), forward and exact backward, per Gaussian.
+// EWA projection of 3D Gaussians (raster/project.py), forward and exact backward.
 //
 // The same arithmetic as `project_torch` in raster/project.py, written out per Gaussian so one
 // pass replaces the ~150 small tensor operations (and their autograd nodes) of the PyTorch
@@ -6,7 +6,14 @@
 // (behind the near plane, or with a degenerate 2D covariance) gets the placeholder values of the
 // PyTorch version and a zero gradient: the rasteriser never reads it.
 //
-// Registered as torch.ops.econsg_project.{forward,backward}.
+// Two kernels with the same results bit for bit: the per-Gaussian one (session 5's, kept verbatim:
+// every fit in the README rests on its roundings) and a batched one that runs a vector register of
+// Gaussians at a time (about 5x faster). The build compiles with -ffp-contract=fast (GCC's default
+// in C++), so the compiler fuses some a * b + c into one rounding, and where it does depends on the
+// code's shape; the batched kernel reproduces the per-Gaussian kernel's choices (see compute_batch).
+//
+// Registered as torch.ops.econsg_project.{forward,backward} (batched) and
+// {forward_single,backward_single} (per Gaussian, the reference the tests hold the batched one to).
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 #include <torch/library.h>
@@ -15,7 +22,12 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
 #include <vector>
+
+#if defined(__AVX__)
+#include <immintrin.h>
+#endif
 
 namespace {
 
@@ -23,6 +35,9 @@ constexpr int TILE = 16;
 constexpr double EPS2D = 0.3;  // raster/project.py EPS2D
 
 using econsg::parallel_chunks;
+// Gaussians per thread before a batched call splits: a batch costs 10-40 ns a Gaussian, so below
+// this a second std::thread (started per call) costs more than it saves.
+constexpr int64_t MIN_PER_THREAD = 1 << 16;
 
 struct Camera {
   double R[3][3], t[3], fx, fy, cx, cy, lim_x_pos, lim_x_neg, lim_y_pos, lim_y_neg, near;
@@ -221,6 +236,347 @@ void backward_impl(const Camera& cam, const T* means, const T* quats, const T* s
   });
 }
 
+// ---- The batched kernel --------------------------------------------------------------------
+// Gaussians go through in batches of one vector register of lanes (AVX-512: 16 float, 8 double;
+// AVX2: 8, 4): each lane runs the expressions of the per-Gaussian kernel above, in the same order,
+// with the branches turned into selects; the batch is gathered from and scattered to the [N, k]
+// layouts. GCC fuses a * b + c here where it fused it in the per-Gaussian kernel (the first product
+// of a sum, in statement order), except in J W's rows for float (compute_batch), where the scalar
+// kernel's basic-block vectoriser grouped the sums differently; those are spelt out. Checked bit for
+// bit against the per-Gaussian kernel, float32 and float64, forward and backward, under rotated
+// cameras (tests/raster/test_project_ext.py), here and in a -march=x86-64-v3 build.
+#if defined(__AVX512F__)
+constexpr int LANE_BYTES = 64;
+#else
+constexpr int LANE_BYTES = 32;  // AVX2 registers (on narrower targets GCC splits the vectors)
+#endif
+template <typename T>
+struct Lanes;
+template <>
+struct Lanes<float> {
+  static constexpr int N = LANE_BYTES / 4;
+  typedef float V __attribute__((vector_size(LANE_BYTES)));
+  typedef int32_t M __attribute__((vector_size(LANE_BYTES)));
+};
+template <>
+struct Lanes<double> {
+  static constexpr int N = LANE_BYTES / 8;
+  typedef double V __attribute__((vector_size(LANE_BYTES)));
+  typedef int64_t M __attribute__((vector_size(LANE_BYTES)));
+};
+
+// sqrt, ceil and floor lane by lane: one AVX-512 instruction, or two AVX ones on 256-bit halves,
+// else per lane (all exact, so every path gives the same bits)
+#if defined(__AVX512F__)
+template <typename V>
+inline V vsqrt(V a) {
+  if constexpr (sizeof(a[0]) == 4) return (V)_mm512_sqrt_ps((__m512)a);
+  else return (V)_mm512_sqrt_pd((__m512d)a);
+}
+template <typename V>
+inline V vceil(V a) {
+  if constexpr (sizeof(a[0]) == 4) return (V)_mm512_roundscale_ps((__m512)a, _MM_FROUND_TO_POS_INF | _MM_FROUND_NO_EXC);
+  else return (V)_mm512_roundscale_pd((__m512d)a, _MM_FROUND_TO_POS_INF | _MM_FROUND_NO_EXC);
+}
+template <typename V>
+inline V vfloor(V a) {
+  if constexpr (sizeof(a[0]) == 4) return (V)_mm512_roundscale_ps((__m512)a, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+  else return (V)_mm512_roundscale_pd((__m512d)a, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+}
+#elif defined(__AVX__)
+template <int OP, typename V>
+inline V halves(V a) {  // OP 0: sqrt, 1: ceil, 2: floor, on each 256-bit half
+  for (size_t h = 0; h < sizeof(V); h += 32) {
+    char* p = reinterpret_cast<char*>(&a) + h;
+    if constexpr (sizeof(a[0]) == 4) {
+      __m256 x = _mm256_loadu_ps(reinterpret_cast<float*>(p));
+      x = OP == 0 ? _mm256_sqrt_ps(x) : OP == 1 ? _mm256_round_ps(x, _MM_FROUND_TO_POS_INF | _MM_FROUND_NO_EXC)
+                                                : _mm256_round_ps(x, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+      _mm256_storeu_ps(reinterpret_cast<float*>(p), x);
+    } else {
+      __m256d x = _mm256_loadu_pd(reinterpret_cast<double*>(p));
+      x = OP == 0 ? _mm256_sqrt_pd(x) : OP == 1 ? _mm256_round_pd(x, _MM_FROUND_TO_POS_INF | _MM_FROUND_NO_EXC)
+                                                : _mm256_round_pd(x, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+      _mm256_storeu_pd(reinterpret_cast<double*>(p), x);
+    }
+  }
+  return a;
+}
+template <typename V>
+inline V vsqrt(V a) { return halves<0>(a); }
+template <typename V>
+inline V vceil(V a) { return halves<1>(a); }
+template <typename V>
+inline V vfloor(V a) { return halves<2>(a); }
+#else
+template <typename V>
+inline V vsqrt(V a) {
+  for (int l = 0; l < int(sizeof(V) / sizeof(a[0])); ++l) a[l] = std::sqrt(a[l]);
+  return a;
+}
+template <typename V>
+inline V vceil(V a) {
+  for (int l = 0; l < int(sizeof(V) / sizeof(a[0])); ++l) a[l] = std::ceil(a[l]);
+  return a;
+}
+template <typename V>
+inline V vfloor(V a) {
+  for (int l = 0; l < int(sizeof(V) / sizeof(a[0])); ++l) a[l] = std::floor(a[l]);
+  return a;
+}
+#endif
+// std::max / std::min lane by lane (the same NaN behaviour: the first argument unless the comparison holds)
+template <typename V>
+inline V vmax(V a, V b) { return a < b ? b : a; }
+template <typename V>
+inline V vmin(V a, V b) { return b < a ? b : a; }
+
+// rows [i0, i0 + n) of the [N, COLS] array p as COLS lane vectors (lanes past n repeat row
+// i0 + n - 1); a null p reads as zeros
+template <int COLS, typename T>
+inline void gather(const T* p, int64_t i0, int n, typename Lanes<T>::V* out) {
+  constexpr int NL = Lanes<T>::N;
+  if (!p) {
+    for (int j = 0; j < COLS; ++j) out[j] = typename Lanes<T>::V{};
+    return;
+  }
+  T buf[COLS][NL];
+  for (int l = 0; l < NL; ++l) {
+    const T* row = p + COLS * (i0 + std::min(l, n - 1));
+    for (int j = 0; j < COLS; ++j) buf[j][l] = row[j];
+  }
+  std::memcpy(out, buf, sizeof(buf));
+}
+template <int COLS, typename T>
+inline void scatter(T* p, int64_t i0, int n, const typename Lanes<T>::V* in) {
+  for (int l = 0; l < n; ++l)
+    for (int j = 0; j < COLS; ++j) p[COLS * (i0 + l) + j] = in[j][l];
+}
+
+// The value as rounded, opaque to the compiler: no multiply-add is fused across it.
+template <typename S>
+inline S rounded(S v) {
+#if defined(__x86_64__)
+#if defined(__AVX512F__)
+  constexpr size_t reg = 64;
+#elif defined(__AVX__)
+  constexpr size_t reg = 32;
+#else
+  constexpr size_t reg = 16;
+#endif
+  if constexpr (sizeof(S) <= reg) asm("" : "+v"(v));
+  else asm("" : "+m"(v));  // a vector wider than a register: through memory
+#else
+  asm("" : "+m"(v));
+#endif
+  return v;
+}
+
+// Everything the backward needs of a batch of Gaussians, recomputed from the inputs (cheaper than storing).
+template <typename T>
+struct LocalB {
+  typedef typename Lanes<T>::V V;
+  typedef typename Lanes<T>::M M;
+  V x, y, z, inv_z, tx, ty, jx, jx_z, jy, jy_z;
+  M clamp_x, clamp_y, valid;
+  V qn[4], qnorm, r[3][3], jw0[3], jw1[3], m0[3], m1[3], u0[3], u1[3], a, b, c, det;
+};
+
+template <typename T>
+inline void compute_batch(const Camera& cam, const typename Lanes<T>::V* m, const typename Lanes<T>::V* quat,
+                          const typename Lanes<T>::V* scale, LocalB<T>& L) {
+  typedef typename Lanes<T>::V V;
+  const V one = V{} + T(1);
+  V p[3];
+  for (int i = 0; i < 3; ++i) p[i] = T(cam.R[i][0]) * m[0] + T(cam.R[i][1]) * m[1] + T(cam.R[i][2]) * m[2] + T(cam.t[i]);
+  L.x = p[0];
+  L.y = p[1];
+  L.z = p[2];
+  L.valid = L.z > T(cam.near);
+  const V zs = L.valid ? L.z : one;
+  L.inv_z = T(1) / zs;
+  const V xz = L.x / zs, yz = L.y / zs;
+  const V cxv = vmin(vmax(xz, V{} + T(-cam.lim_x_neg)), V{} + T(cam.lim_x_pos));
+  const V cyv = vmin(vmax(yz, V{} + T(-cam.lim_y_neg)), V{} + T(cam.lim_y_pos));
+  L.clamp_x = cxv != xz;
+  L.clamp_y = cyv != yz;
+  L.tx = zs * cxv;
+  L.ty = zs * cyv;
+  const T fx = T(cam.fx), fy = T(cam.fy);
+  L.jx = fx * L.inv_z;
+  L.jx_z = fx * L.tx * L.inv_z * L.inv_z;
+  L.jy = fy * L.inv_z;
+  L.jy_z = fy * L.ty * L.inv_z * L.inv_z;
+  // J W's rows. The scalar kernel's compiler fused these differently for float: its basic-block
+  // vectoriser put jw0[0..2] and jw1[0] in one 4-lane group and fused the R[2] product there
+  // (jx R0 rounded), and jw1[1..2] in a 2-lane group fusing the jy R1 product; for double it fused
+  // the first product everywhere (read off its gimple; a plain loop here fuses the first product).
+  for (int k = 0; k < 3; ++k) {
+    if constexpr (sizeof(T) == 4) {
+      L.jw0[k] = rounded(L.jx * T(cam.R[0][k])) - L.jx_z * T(cam.R[2][k]);
+      if (k == 0) L.jw1[k] = rounded(L.jy * T(cam.R[1][k])) - L.jy_z * T(cam.R[2][k]);
+      else L.jw1[k] = L.jy * T(cam.R[1][k]) - L.jy_z * T(cam.R[2][k]);
+    } else {
+      L.jw0[k] = L.jx * T(cam.R[0][k]) - L.jx_z * T(cam.R[2][k]);
+      L.jw1[k] = L.jy * T(cam.R[1][k]) - L.jy_z * T(cam.R[2][k]);
+    }
+  }
+  L.qnorm = vsqrt(quat[0] * quat[0] + quat[1] * quat[1] + quat[2] * quat[2] + quat[3] * quat[3]);
+  for (int i = 0; i < 4; ++i) L.qn[i] = quat[i] / L.qnorm;
+  const V w = L.qn[0], x = L.qn[1], y = L.qn[2], z = L.qn[3];
+  const V xx = x * x, yy = y * y, zz = z * z, xy = x * y, xz2 = x * z, yz2 = y * z, wx = w * x, wy = w * y, wz = w * z;
+  L.r[0][0] = T(1) - T(2) * (yy + zz); L.r[0][1] = T(2) * (xy - wz); L.r[0][2] = T(2) * (xz2 + wy);
+  L.r[1][0] = T(2) * (xy + wz); L.r[1][1] = T(1) - T(2) * (xx + zz); L.r[1][2] = T(2) * (yz2 - wx);
+  L.r[2][0] = T(2) * (xz2 - wy); L.r[2][1] = T(2) * (yz2 + wx); L.r[2][2] = T(1) - T(2) * (xx + yy);
+  for (int j = 0; j < 3; ++j) {
+    L.m0[j] = L.jw0[0] * L.r[0][j] + L.jw0[1] * L.r[1][j] + L.jw0[2] * L.r[2][j];
+    L.m1[j] = L.jw1[0] * L.r[0][j] + L.jw1[1] * L.r[1][j] + L.jw1[2] * L.r[2][j];
+    L.u0[j] = scale[j] * L.m0[j];
+    L.u1[j] = scale[j] * L.m1[j];
+  }
+  L.a = L.u0[0] * L.u0[0] + L.u0[1] * L.u0[1] + L.u0[2] * L.u0[2] + T(EPS2D);
+  L.b = L.u0[0] * L.u1[0] + L.u0[1] * L.u1[1] + L.u0[2] * L.u1[2];
+  L.c = L.u1[0] * L.u1[0] + L.u1[1] * L.u1[1] + L.u1[2] * L.u1[2] + T(EPS2D);
+  L.det = L.a * L.c - L.b * L.b;
+  L.valid = L.valid & (L.det > T(0));
+}
+
+template <typename T>
+void forward_batched(const Camera& cam, const T* means, const T* quats, const T* scales, int64_t N, T* means2d,
+                  T* conics, T* depths, int32_t* radii, int32_t* rect) {
+  typedef typename Lanes<T>::V V;
+  typedef typename Lanes<T>::M M;
+  constexpr int NL = Lanes<T>::N;
+  const int n_tx = (cam.W + TILE - 1) / TILE, n_ty = (cam.H + TILE - 1) / TILE;
+  parallel_chunks(N, [&](int64_t lo, int64_t hi) {
+    LocalB<T> L;
+    V m[3], q[4], sc[3];
+    for (int64_t i0 = lo; i0 < hi; i0 += NL) {
+      const int n = int(std::min<int64_t>(NL, hi - i0));
+      gather<3>(means, i0, n, m);
+      gather<4>(quats, i0, n, q);
+      gather<3>(scales, i0, n, sc);
+      compute_batch<T>(cam, m, q, sc, L);
+      const V zero = V{}, one = V{} + T(1);
+      const V zs = L.z > T(cam.near) ? L.z : one;
+      const V uv[2] = {T(cam.fx) * L.x / zs + T(cam.cx), T(cam.fy) * L.y / zs + T(cam.cy)};
+      const V u = uv[0], v = uv[1];
+      const V ds = L.valid ? L.det : one;
+      const V cn[3] = {L.c / ds, -L.b / ds, L.a / ds};
+      const V mid = T(0.5) * (L.a + L.c);
+      const V lam = mid + vsqrt(vmax(mid * mid - L.det, V{} + T(0.1)));
+      V radius = L.valid ? vceil(T(3) * vsqrt(vmax(lam, zero))) : zero;
+      const M on_screen = (u + radius >= T(0)) & (u - radius <= T(cam.W - 1)) & (v + radius >= T(0)) &
+                          (v - radius <= T(cam.H - 1));
+      radius = (on_screen & (radius > T(0))) ? radius : zero;
+      auto clampt = [&](V val, int hi_) { return vmin(vmax(val, zero), V{} + T(hi_)); };
+      const V rc[4] = {clampt(vceil((u - radius - T(TILE - 1)) / T(TILE)), n_tx - 1),
+                       clampt(vfloor((u + radius) / T(TILE)), n_tx - 1),
+                       clampt(vceil((v - radius - T(TILE - 1)) / T(TILE)), n_ty - 1),
+                       clampt(vfloor((v + radius) / T(TILE)), n_ty - 1)};
+      scatter<2>(means2d, i0, n, uv);
+      scatter<1>(depths, i0, n, &L.z);
+      scatter<3>(conics, i0, n, cn);
+      for (int l = 0; l < n; ++l) {
+        const int64_t i = i0 + l;
+        for (int j = 0; j < 4; ++j) rect[4 * i + j] = int32_t(rc[j][l]);
+        radii[i] = int32_t(radius[l]);
+      }
+    }
+  }, MIN_PER_THREAD);
+}
+
+template <typename T>
+void backward_batched(const Camera& cam, const T* means, const T* quats, const T* scales, int64_t N,
+                   const T* g_means2d, const T* g_conics, const T* g_depths, T* g_means, T* g_quats, T* g_scales) {
+  typedef typename Lanes<T>::V V;
+  constexpr int NL = Lanes<T>::N;
+  parallel_chunks(N, [&](int64_t lo, int64_t hi) {
+    LocalB<T> L;
+    V m[3], qq[4], sc[3], gm2[2], gcn[3], gdep;
+    for (int64_t i0 = lo; i0 < hi; i0 += NL) {
+      const int n = int(std::min<int64_t>(NL, hi - i0));
+      gather<3>(means, i0, n, m);
+      gather<4>(quats, i0, n, qq);
+      gather<3>(scales, i0, n, sc);
+      gather<2>(g_means2d, i0, n, gm2);
+      gather<3>(g_conics, i0, n, gcn);
+      gather<1>(g_depths, i0, n, &gdep);
+      compute_batch<T>(cam, m, qq, sc, L);
+      const V gu = gm2[0], gv = gm2[1];
+      const V gc0 = gcn[0], gc1 = gcn[1], gc2 = gcn[2];
+      // conic = (c, -b, a) / det, det = a c - b^2
+      const V id = T(1) / L.det, id2 = id * id;
+      const V a = L.a, b = L.b, c = L.c;
+      const V ga = gc0 * (-c * c * id2) + gc1 * (b * c * id2) + gc2 * (id - a * c * id2);
+      const V gb = gc0 * (T(2) * b * c * id2) + gc1 * (-id - T(2) * b * b * id2) + gc2 * (T(2) * a * b * id2);
+      const V gcc = gc0 * (id - c * a * id2) + gc1 * (b * a * id2) + gc2 * (-a * a * id2);
+      V gM0[3], gM1[3], gs[3];
+      for (int j = 0; j < 3; ++j) {
+        const V gu0 = T(2) * ga * L.u0[j] + gb * L.u1[j];
+        const V gu1 = gb * L.u0[j] + T(2) * gcc * L.u1[j];
+        gs[j] = gu0 * L.m0[j] + gu1 * L.m1[j];
+        gM0[j] = gu0 * sc[j];
+        gM1[j] = gu1 * sc[j];
+      }
+      V G[3][3], gjw0[3], gjw1[3];
+      for (int k = 0; k < 3; ++k) {
+        gjw0[k] = gM0[0] * L.r[k][0] + gM0[1] * L.r[k][1] + gM0[2] * L.r[k][2];
+        gjw1[k] = gM1[0] * L.r[k][0] + gM1[1] * L.r[k][1] + gM1[2] * L.r[k][2];
+        for (int j = 0; j < 3; ++j) G[k][j] = gM0[j] * L.jw0[k] + gM1[j] * L.jw1[k];
+      }
+      // rotation of the unit quaternion, then through the normalisation
+      const V w = L.qn[0], x = L.qn[1], y = L.qn[2], z = L.qn[3];
+      V gqn[4], gq[4];
+      gqn[0] = T(2) * (-z * G[0][1] + y * G[0][2] + z * G[1][0] - x * G[1][2] - y * G[2][0] + x * G[2][1]);
+      gqn[1] = T(2) * (y * G[0][1] + z * G[0][2] + y * G[1][0] - T(2) * x * G[1][1] - w * G[1][2] + z * G[2][0] +
+                       w * G[2][1] - T(2) * x * G[2][2]);
+      gqn[2] = T(2) * (-T(2) * y * G[0][0] + x * G[0][1] + w * G[0][2] + x * G[1][0] + z * G[1][2] - w * G[2][0] +
+                       z * G[2][1] - T(2) * y * G[2][2]);
+      gqn[3] = T(2) * (-T(2) * z * G[0][0] - w * G[0][1] + x * G[0][2] + w * G[1][0] - T(2) * z * G[1][1] +
+                       y * G[1][2] + x * G[2][0] + y * G[2][1]);
+      const V dot = gqn[0] * L.qn[0] + gqn[1] * L.qn[1] + gqn[2] * L.qn[2] + gqn[3] * L.qn[3];
+      for (int k = 0; k < 4; ++k) gq[k] = (gqn[k] - L.qn[k] * dot) / L.qnorm;
+      // the Jacobian J W: jw0 = jx R0 - jx_z R2, jw1 = jy R1 - jy_z R2
+      V gjx = V{}, gjxz = V{}, gjy = V{}, gjyz = V{};
+      for (int k = 0; k < 3; ++k) {
+        gjx += gjw0[k] * T(cam.R[0][k]);
+        gjxz -= gjw0[k] * T(cam.R[2][k]);
+        gjy += gjw1[k] * T(cam.R[1][k]);
+        gjyz -= gjw1[k] * T(cam.R[2][k]);
+      }
+      const T fx = T(cam.fx), fy = T(cam.fy);
+      const V iz = L.inv_z;
+      V g_inv_z = gjx * fx + gjxz * fx * L.tx * T(2) * iz + gjy * fy + gjyz * fy * L.ty * T(2) * iz;
+      const V gtx = gjxz * fx * iz * iz, gty = gjyz * fy * iz * iz;
+      V gx = V{}, gy = V{}, gz = V{};
+      // tx = z * clamp(x / z): x where unclamped, z * limit where clamped
+      gz = L.clamp_x ? gz + gtx * (L.tx * iz) : gz;
+      gx = L.clamp_x ? gx : gx + gtx;
+      gz = L.clamp_y ? gz + gty * (L.ty * iz) : gz;
+      gy = L.clamp_y ? gy : gy + gty;
+      gz += -g_inv_z * iz * iz;
+      // u = fx x / z + cx, v = fy y / z + cy
+      gx += gu * fx * iz;
+      gy += gv * fy * iz;
+      gz += -(gu * fx * L.x + gv * fy * L.y) * iz * iz;
+      gz += gdep;
+      V gm[3];
+      for (int j = 0; j < 3; ++j) gm[j] = T(cam.R[0][j]) * gx + T(cam.R[1][j]) * gy + T(cam.R[2][j]) * gz;
+      // a culled Gaussian gets a zero gradient
+      const V zero = V{};
+      for (int j = 0; j < 3; ++j) {
+        gm[j] = L.valid ? gm[j] : zero;
+        gs[j] = L.valid ? gs[j] : zero;
+      }
+      for (int k = 0; k < 4; ++k) gq[k] = L.valid ? gq[k] : zero;
+      scatter<3>(g_means, i0, n, gm);
+      scatter<4>(g_quats, i0, n, gq);
+      scatter<3>(g_scales, i0, n, gs);
+    }
+  }, MIN_PER_THREAD);
+}
+
 void check_input(const at::Tensor& t, const char* name, int64_t N, int64_t cols) {
   TORCH_CHECK(!t.is_cuda(), "project ext: ", name, " must be a CPU tensor");
   TORCH_CHECK(t.is_contiguous(), "project ext: ", name, " must be contiguous");
@@ -229,6 +585,7 @@ void check_input(const at::Tensor& t, const char* name, int64_t N, int64_t cols)
 
 }  // namespace
 
+template <bool BATCHED>
 std::vector<at::Tensor> project_forward(at::Tensor means, at::Tensor quats, at::Tensor scales, at::Tensor viewmat,
                                         at::Tensor K, int64_t W, int64_t H, double near) {
   const int64_t N = means.size(0);
@@ -245,13 +602,15 @@ std::vector<at::Tensor> project_forward(at::Tensor means, at::Tensor quats, at::
   auto radii = at::empty({N}, opts.dtype(at::kInt));
   auto rect = at::empty({N, 4}, opts.dtype(at::kInt));
   AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "project_forward", [&] {
-    forward_impl<scalar_t>(cam, means.data_ptr<scalar_t>(), quats.data_ptr<scalar_t>(), scales.data_ptr<scalar_t>(), N,
-                           means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(), depths.data_ptr<scalar_t>(),
-                           radii.data_ptr<int32_t>(), rect.data_ptr<int32_t>());
+    auto kernel = BATCHED ? forward_batched<scalar_t> : forward_impl<scalar_t>;
+    kernel(cam, means.data_ptr<scalar_t>(), quats.data_ptr<scalar_t>(), scales.data_ptr<scalar_t>(), N,
+           means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(), depths.data_ptr<scalar_t>(),
+           radii.data_ptr<int32_t>(), rect.data_ptr<int32_t>());
   });
   return {means2d, conics, depths, radii, rect};
 }
 
+template <bool BATCHED>
 std::vector<at::Tensor> project_backward(at::Tensor means, at::Tensor quats, at::Tensor scales, at::Tensor viewmat,
                                          at::Tensor K, int64_t W, int64_t H, double near, at::Tensor g_means2d,
                                          at::Tensor g_conics, at::Tensor g_depths) {
@@ -261,14 +620,19 @@ std::vector<at::Tensor> project_backward(at::Tensor means, at::Tensor quats, at:
   auto gm2 = g_means2d.to(dt).contiguous(), gc = g_conics.to(dt).contiguous(), gd = g_depths.to(dt).contiguous();
   auto g_means = at::empty_like(means), g_quats = at::empty_like(quats), g_scales = at::empty_like(scales);
   AT_DISPATCH_FLOATING_TYPES(dt, "project_backward", [&] {
-    backward_impl<scalar_t>(cam, means.data_ptr<scalar_t>(), quats.data_ptr<scalar_t>(), scales.data_ptr<scalar_t>(), N,
-                            gm2.data_ptr<scalar_t>(), gc.data_ptr<scalar_t>(), gd.data_ptr<scalar_t>(),
-                            g_means.data_ptr<scalar_t>(), g_quats.data_ptr<scalar_t>(), g_scales.data_ptr<scalar_t>());
+    auto kernel = BATCHED ? backward_batched<scalar_t> : backward_impl<scalar_t>;
+    kernel(cam, means.data_ptr<scalar_t>(), quats.data_ptr<scalar_t>(), scales.data_ptr<scalar_t>(), N,
+           gm2.data_ptr<scalar_t>(), gc.data_ptr<scalar_t>(), gd.data_ptr<scalar_t>(), g_means.data_ptr<scalar_t>(),
+           g_quats.data_ptr<scalar_t>(), g_scales.data_ptr<scalar_t>());
   });
   return {g_means, g_quats, g_scales};
 }
 
+// forward / backward: the batched kernel; forward_single / backward_single: the per-Gaussian one
+// (what the batched kernel must equal bit for bit: tests/raster/test_project_ext.py)
 TORCH_LIBRARY(econsg_project, m) {
-  m.def("forward", &project_forward);
-  m.def("backward", &project_backward);
+  m.def("forward", &project_forward<true>);
+  m.def("backward", &project_backward<true>);
+  m.def("forward_single", &project_forward<false>);
+  m.def("backward_single", &project_backward<false>);
 }

@@ -75,3 +75,51 @@ def test_a_camera_that_needs_gradient_takes_the_torch_path():
     p = project(s["means"], s["quats"], s["scales"], viewmat, s["K"], W, H)
     p.means2d.sum().backward()
     assert viewmat.grad is not None and torch.isfinite(viewmat.grad).all()
+
+
+def _rotated_scene(n: int, W: int, H: int, seed: int, dtype):
+    """Gaussians seen by a camera with a general rotation (no zero entries: an axis-aligned or
+    one-axis camera zeroes products, and a kernel that rounds them differently can still agree),
+    some behind it, some on the near plane, many outside the field of view, some tiny."""
+    g = torch.Generator().manual_seed(seed)
+    q = torch.randn(4, generator=g, dtype=torch.float64)
+    w, x, y, z = (q / q.norm()).tolist()
+    R = torch.tensor([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                      [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]], dtype=torch.float64)
+    t = torch.randn(3, generator=g, dtype=torch.float64)
+    viewmat = torch.eye(4, dtype=torch.float64)
+    viewmat[:3, :3], viewmat[:3, 3] = R, t
+    f = W * (0.6 + float(torch.rand(1, generator=g)))
+    K = torch.tensor([[f, 0, W / 2 + 3.3], [0, 1.01 * f, H / 2 - 2.1], [0, 0, 1]], dtype=torch.float64)
+    cam = torch.randn(n, 3, generator=g, dtype=torch.float64) * torch.tensor([1.5, 1.2, 1.0], dtype=torch.float64)
+    cam[:, 2] = 3 * cam[:, 2].abs() + 0.3
+    k = n // 10
+    cam[:k, 2] = -cam[:k, 2]  # behind the camera
+    cam[k:2 * k, 2] = 0.005 + 0.01 * torch.rand(k, generator=g, dtype=torch.float64)  # about the near plane
+    scales = torch.exp(torch.randn(n, 3, generator=g, dtype=torch.float64) - 2.5)
+    scales[2 * k:3 * k] *= 1e-4
+    ins = [(cam - t) @ R, torch.randn(n, 4, generator=g, dtype=torch.float64), scales]
+    grads = [torch.randn(n, c, generator=g, dtype=torch.float64) for c in (2, 3)] + [torch.randn(n, generator=g, dtype=torch.float64)]
+    cast = lambda ts: [v.to(dtype).contiguous() for v in ts]  # noqa: E731
+    return cast(ins), viewmat.to(dtype), K.to(dtype), cast(grads)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_batched_kernel_equals_the_per_gaussian_one_under_rotated_cameras(dtype):
+    """Every output and gradient of the batched kernel equals the per-Gaussian kernel's bit for bit
+    (their compilers fuse a * b + c in different places unless the batched code is written for it)."""
+    ops = torch.ops.econsg_project
+    W, H = 160, 120
+    for seed in range(3):
+        ins, viewmat, K, grads = _rotated_scene(1003, W, H, seed, dtype)  # not a multiple of a batch
+        fwd = ops.forward(*ins, viewmat, K, W, H, 0.01)
+        ref = ops.forward_single(*ins, viewmat, K, W, H, 0.01)
+        radii = ref[3]
+        assert 0 < int((radii > 0).sum()) < 1003 * 0.8  # culled, off-screen and visible ones
+        for name, a, b in zip(("means2d", "conics", "depths", "radii", "rect"), fwd, ref):
+            assert torch.equal(a, b), f"{name} differs (seed {seed})"
+        bwd = ops.backward(*ins, viewmat, K, W, H, 0.01, *grads)
+        ref = ops.backward_single(*ins, viewmat, K, W, H, 0.01, *grads)
+        for name, a, b in zip(("means", "quats", "scales"), bwd, ref):
+            assert torch.equal(a, b), f"the gradient of {name} differs (seed {seed})"
