@@ -3,6 +3,10 @@ table the relevancy defaults (`render.negatives`, `evaluate.relevancy_threshold`
 on the validation scene `configs/val.yaml` (never on the demo the README reports).
 
     .venv/bin/python scripts/choose_relevancy.py configs/val.yaml
+    .venv/bin/python scripts/choose_relevancy.py configs/val-fixed.yaml scene.synthetic.seed=101
+
+The localisation filter is not chosen here but by the field's protocol (`evaluate.loc_filter`:
+LangSplat's 30 px at LERF-OVS's size, scaled to the view); the rows show how much it matters.
 
 Reads render's latent maps and stored negatives, the autoencoder's g(T) and the ground truth; the
 metrics are `stages.evaluate.relevancy_scores`, the relevancy `stages.render.class_relevancy`.
@@ -17,12 +21,14 @@ import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+from stages.evaluate import LERF_FILTER_FRACTION, filter_side  # noqa: E402
 
 THRESHOLDS = (0.3, 0.4, 0.5, 0.6, 0.7)
-FILTERS = (1, 10, 30)
+FILTERS = (0.0, 0.015, LERF_FILTER_FRACTION, 0.06, 0.12, 0.22)
+"""Fractions of sqrt(H W) (0.22: LERF's 30 px unscaled at 160x120)."""
 
 
-def main(config: str) -> None:
+def main(config: str, overrides: list[str]) -> None:
     import torch
 
     from pipeline.api import session
@@ -30,7 +36,7 @@ def main(config: str) -> None:
     from stages.render import class_relevancy
 
     torch.set_num_threads(1)
-    s = session(config)
+    s = session(config, overrides)
     ingest, render, ae, features = (s.open_latest(n) for n in ("ingest", "render", "autoencoder", "features"))
     gt_names = ingest.strings("class_names")
     vocab = features.strings("class_names") if "class_names" in features else gt_names
@@ -38,19 +44,23 @@ def main(config: str) -> None:
     text = torch.as_tensor(ae.np("text_latents").astype(np.float32))
     canonical = torch.as_tensor(render.np("canonical_latents").astype(np.float32))
     iou_labels = s.open_latest("evaluate").attrs.get("miou")
-    print(f"{config}: label mIoU {iou_labels:.3f}")
+    print(f"{config} {' '.join(overrides)}: label mIoU {iou_labels:.3f}")
     print(f"{'negatives':<11} {'filter':>6} {'loc_acc':>8}  " + "  ".join(f"mIoU@{t:g}" for t in THRESHOLDS))
     for negatives in ("canonical", "vocabulary"):
         with torch.no_grad():
             rel = torch.stack([class_relevancy(F, text, canonical, negatives == "vocabulary") for F in maps])
         fake = {"relevancy": rel.numpy()}
-        for filter_px in FILTERS:
-            rows = [relevancy_scores(ingest, fake, vocab, gt_names, t, filter_px) for t in THRESHOLDS]
-            print(f"{negatives:<11} {filter_px:>6} {rows[0]['loc_acc']:>8.3f}  "
+        for fraction in FILTERS:
+            rows = [relevancy_scores(ingest, fake, vocab, gt_names, t, fraction) for t in THRESHOLDS]
+            print(f"{negatives:<11} {filter_side(fraction, tuple(maps.shape[1:3])):>6} {rows[0]['loc_acc']:>8.3f}  "
                   + "  ".join(f"{r['relevancy_miou']:>8.3f}" for r in rows))
+    stored = {"relevancy": np.asarray(render["relevancy"][...], np.float32)}
+    print(f"render's own maps ({render.attrs.get('relevancy_negatives')} negatives, from the unrounded field): loc_acc "
+          + "  ".join(f"{filter_side(f, tuple(maps.shape[1:3]))} px {relevancy_scores(ingest, stored, vocab, gt_names, 0.3, f)['loc_acc']:.3f}"
+                      for f in FILTERS))
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 2:
-        sys.exit("usage: choose_relevancy.py CONFIG")
-    main(sys.argv[1])
+    if len(sys.argv) < 2:
+        sys.exit("usage: choose_relevancy.py CONFIG [KEY=VALUE ...]")
+    main(sys.argv[1], sys.argv[2:])

@@ -10,7 +10,8 @@ upstream stage (their provenance). This stage reads ground truth: it is its job.
 exactly DESIGN.md's keys (ratios in [0, 1]) plus `class_iou` {class name: IoU} for the classes
 present. Query quality, from render's relevancy maps of every vocabulary class (`relevancy_scores`):
 `loc_acc`, LERF's localisation accuracy (a query is a hit when the peak of its mean-filtered
-relevancy map falls inside the queried object; here the ground-truth mask stands in for LERF's
+relevancy map falls inside the queried object; the filter scaled to the view's size as LangSplat's
+30 px is to its LERF-OVS frames; here the ground-truth mask stands in for LERF's
 boxes), over every (test view, class present in it); `relevancy_miou`, the mean over the classes
 present of the IoU of relevancy > `relevancy_threshold` with the object, accumulated over the test
 views; per class in `class_loc_acc` / `class_relevancy_iou`. A metric that needs what the scene lacks (labels) is left out, never zero, and the
@@ -35,6 +36,8 @@ VERSION = 2
 INPUTS = ("ingest", "features", "assign", "splat_rgb", "splat_semantic", "render")
 READS_GROUND_TRUTH = True
 PSNR_CAP_DB = 100.0
+LERF_FILTER_FRACTION = 30 / math.sqrt(1264 * 832)
+"""LangSplat's localisation filter side (30 px) over its LERF-OVS frames' sqrt(H W)."""
 METRIC_KEYS = ("miou", "macc", "loc_acc", "relevancy_miou", "psnr", "miou_2d_raw", "miou_2d_crr", "timings_s", "num_gaussians", "latent_dim")
 
 
@@ -46,8 +49,12 @@ class Params:
     relevancy_threshold: float = RELEVANCY_THRESHOLD
     """Relevancy above which a pixel belongs to the query's mask (relevancy_miou); the threshold
     `econsg query` and `econsg view` select with, chosen on the validation scene configs/val.yaml."""
-    loc_filter_px: int = 30
-    """Side of the mean filter applied to a relevancy map before its peak is located (LERF: 30x30)."""
+    loc_filter: float = LERF_FILTER_FRACTION
+    """Side of the mean filter applied to a relevancy map before its peak is located, as a fraction
+    of the view's geometric-mean side sqrt(H W), rounded to whole pixels (at least 1; 0 = no
+    filter). The default is the field's protocol at our size: LangSplat's LERF-OVS localisation
+    filters with a 30x30 mean on 1264x832 frames, 0.029 of their sqrt(H W) (4 px at 160x120, where
+    an unscaled 30 px box would span a fifth of the view and average a small object away)."""
 
 
 def _name_key(name: str) -> str:
@@ -138,8 +145,13 @@ def psnr_on_test_views(ingest, render) -> tuple[float, np.ndarray]:
     return float(np.mean(values)), values
 
 
+def filter_side(fraction: float, shape: tuple[int, ...]) -> int:
+    """The mean filter's side in pixels for a view of `shape` (..., H, W): `fraction` of sqrt(H W)."""
+    return max(1, int(round(fraction * math.sqrt(shape[-2] * shape[-1]))))
+
+
 def relevancy_scores(ingest, render, pred_names: list[str], gt_names: list[str], threshold: float,
-                     filter_px: int) -> dict[str, Any]:
+                     filter_fraction: float) -> dict[str, Any]:
     """loc_acc and relevancy_miou (see the module docstring) with their per-class values, over the
     vocabulary classes that are ground-truth classes present in the test views."""
     import cv2
@@ -150,6 +162,7 @@ def relevancy_scores(ingest, render, pred_names: list[str], gt_names: list[str],
         raise StageError(f"render.relevancy: shape {tuple(rel_all.shape)}, expected ({len(test)} test views, "
                          f"{len(pred_names)} classes, H, W)")
     lookup = prediction_to_gt_index(pred_names, gt_names)
+    filter_px = filter_side(filter_fraction, tuple(rel_all.shape))
     hits, tries = np.zeros(len(pred_names), np.int64), np.zeros(len(pred_names), np.int64)
     inter, union = np.zeros(len(pred_names), np.int64), np.zeros(len(pred_names), np.int64)
     for t, view in enumerate(test):
@@ -173,7 +186,8 @@ def relevancy_scores(ingest, render, pred_names: list[str], gt_names: list[str],
     iou = inter / np.maximum(union, 1)
     return {"loc_acc": float(hits.sum() / tries.sum()), "relevancy_miou": float(iou[present].mean()),
             "class_loc_acc": {pred_names[c]: float(hits[c] / tries[c]) for c in np.flatnonzero(present)},
-            "class_relevancy_iou": {pred_names[c]: float(iou[c]) for c in np.flatnonzero(present)}}
+            "class_relevancy_iou": {pred_names[c]: float(iou[c]) for c in np.flatnonzero(present)},
+            "loc_filter_px": filter_px}
 
 
 def timings(inputs: Inputs) -> dict[str, float]:
@@ -216,12 +230,13 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
         out.add("class_names", np.asarray(gt_names, dtype=object), ("class",))
         out.attrs["class_acc"] = {gt_names[c]: float(scores.class_acc[c]) for c in np.flatnonzero(scores.present)}
         out.attrs["pixel_acc"] = scores.pixel_acc
-        if params.loc_filter_px < 1:
-            raise StageError(f"evaluate.loc_filter_px: expected a positive side in pixels, got {params.loc_filter_px}")
+        if not (0.0 <= params.loc_filter < 1.0):
+            raise StageError(f"evaluate.loc_filter: expected a fraction of the view's size in [0, 1), got {params.loc_filter}")
         if "relevancy" in render:
-            rs = relevancy_scores(ingest, render, pred_names, gt_names, params.relevancy_threshold, params.loc_filter_px)
+            rs = relevancy_scores(ingest, render, pred_names, gt_names, params.relevancy_threshold, params.loc_filter)
             if rs:
                 metrics["loc_acc"], metrics["relevancy_miou"] = rs["loc_acc"], rs["relevancy_miou"]
+                out.attrs["loc_filter_px"] = rs["loc_filter_px"]
                 out.attrs["class_loc_acc"], out.attrs["class_relevancy_iou"] = rs["class_loc_acc"], rs["class_relevancy_iou"]
                 metrics["class_relevancy_iou"] = rs["class_relevancy_iou"]
             else:

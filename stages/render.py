@@ -89,7 +89,7 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
     k, C = latents.shape[1], text.shape[0]
     maps = np.zeros((len(test), H, W, k), np.float16)
     labels = np.full((len(test), H, W), -1, np.int16)
-    relevancy = np.zeros((len(test), C, H, W), np.float16)
+    relevancy = np.zeros((len(test), C, H, W), np.float32)  # float32: a map's peak must not be a tie made by rounding
     rgb = np.zeros((len(test), H, W, 3), np.uint8)
     sh = t("sh")
     times = []
@@ -102,7 +102,7 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
             times.append((time.perf_counter() - t0) * 1000.0)
             maps[i] = F.numpy().astype(np.float16)
             labels[i] = lab.numpy().astype(np.int16)
-            relevancy[i] = class_relevancy(F, text, negatives, params.negatives == "vocabulary").numpy().astype(np.float16)
+            relevancy[i] = class_relevancy(F, text, negatives, params.negatives == "vocabulary").numpy()
             rgb[i] = (render_rgb(geom, sh, cam, bg_t).numpy() * 255.0 + 0.5).astype(np.uint8)
     out = Outputs()
     out.add("latent_maps", maps, ("test_view", "y", "x", "latent"))

@@ -160,9 +160,33 @@ def test_relevancy_metrics_localise_and_threshold_against_the_ground_truth():
     raster order, which for "floor" is in the unlabelled band (predicted floor there): a miss."""
     from stages import evaluate as ev
 
-    metrics = json.loads(run(ev.Params(loc_filter_px=1)).files["metrics.json"])
+    metrics = json.loads(run(ev.Params(loc_filter=0.0)).files["metrics.json"])
     ious, _ = expected_scores()
     assert metrics["relevancy_miou"] == pytest.approx(ious.mean())
     assert metrics["class_relevancy_iou"] == pytest.approx(dict(zip(scene.CLASSES, ious)))
     assert metrics["loc_acc"] == pytest.approx(4 / 6)
     assert json.loads(run(ev.Params(relevancy_threshold=0.95)).files["metrics.json"])["relevancy_miou"] == 0.0
+
+
+def test_localisation_filter_scales_with_the_view_so_a_small_object_keeps_its_peak():
+    """A 6x6 object at relevancy 0.9 beside a 50x50 patch of wall at 0.6 in a 120x160 view: the
+    field's 30 px box at LERF-OVS's size is 4 px here and peaks on the object (a hit); an unscaled
+    30 px box averages the object away and peaks on the patch (a miss)."""
+    from stages import evaluate as ev
+
+    assert ev.filter_side(ev.LERF_FILTER_FRACTION, (120, 160)) == 4
+    assert ev.filter_side(ev.LERF_FILTER_FRACTION, (832, 1264)) == 30
+    assert ev.filter_side(0.0, (120, 160)) == 1
+    labels = np.zeros((1, 120, 160), np.int16)  # wall
+    labels[0, 20:26, 30:36] = 1  # lamp
+    rel = np.full((1, 2, 120, 160), 0.05, np.float32)
+    rel[0, 1, 20:26, 30:36] = 0.9
+    rel[0, 1, 60:110, 90:140] = 0.6
+    ingest, render = {"test": np.array([0]), "labels": labels}, {"relevancy": rel}
+    names = ["wall", "lamp"]
+
+    def lamp_hit(fraction):
+        return ev.relevancy_scores(ingest, render, names, names, 0.5, fraction)["class_loc_acc"]["lamp"]
+
+    assert lamp_hit(ev.LERF_FILTER_FRACTION) == 1.0
+    assert lamp_hit(30 / math.sqrt(120 * 160)) == 0.0
