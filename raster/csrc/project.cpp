@@ -382,8 +382,11 @@ struct LocalB {
   V qn[4], qnorm, r[3][3], jw0[3], jw1[3], m0[3], m1[3], u0[3], u1[3], a, b, c, det;
 };
 
+// Not inlined, as compute_local is not in the per-Gaussian kernel's build: inlined, its products
+// could fuse into the callers' sums (GCC inlined it for double on -march=x86-64-v3, and the
+// backward's float64 gradients then differed in the last bits).
 template <typename T>
-inline void compute_batch(const Camera& cam, const typename Lanes<T>::V* m, const typename Lanes<T>::V* quat,
+__attribute__((noinline)) void compute_batch(const Camera& cam, const typename Lanes<T>::V* m, const typename Lanes<T>::V* quat,
                           const typename Lanes<T>::V* scale, LocalB<T>& L) {
   typedef typename Lanes<T>::V V;
   const V one = V{} + T(1);
