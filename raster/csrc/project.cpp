@@ -244,7 +244,9 @@ void backward_impl(const Camera& cam, const T* means, const T* quats, const T* s
 // of a sum, in statement order), except in J W's rows for float (compute_batch), where the scalar
 // kernel's basic-block vectoriser grouped the sums differently; those are spelt out. Checked bit for
 // bit against the per-Gaussian kernel, float32 and float64, forward and backward, under rotated
-// cameras (tests/raster/test_project_ext.py), here and in a -march=x86-64-v3 build.
+// cameras (tests/raster/test_project_ext.py), in this project's -march=native build (AVX-512) and
+// in -march=x86-64-v3 (AVX2 + FMA) and -march=x86-64 (no FMA) builds of both kernels. Another
+// compiler or target may fuse otherwise: the test says so there.
 #if defined(__AVX512F__)
 constexpr int LANE_BYTES = 64;
 #else
@@ -386,8 +388,9 @@ struct LocalB {
 // could fuse into the callers' sums (GCC inlined it for double on -march=x86-64-v3, and the
 // backward's float64 gradients then differed in the last bits).
 template <typename T>
-__attribute__((noinline)) void compute_batch(const Camera& cam, const typename Lanes<T>::V* m, const typename Lanes<T>::V* quat,
-                          const typename Lanes<T>::V* scale, LocalB<T>& L) {
+__attribute__((noinline)) void compute_batch(const Camera& cam, const typename Lanes<T>::V* m,
+                                             const typename Lanes<T>::V* quat, const typename Lanes<T>::V* scale,
+                                             LocalB<T>& L) {
   typedef typename Lanes<T>::V V;
   const V one = V{} + T(1);
   V p[3];

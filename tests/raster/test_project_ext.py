@@ -1,4 +1,5 @@
-"""The C++ EWA projection (raster/csrc/project.cpp) against the PyTorch reference `project_torch`."""
+"""The C++ EWA projection (raster/csrc/project.cpp) against the PyTorch reference `project_torch`, and its
+batched kernel against its per-Gaussian one, bit for bit."""
 
 from __future__ import annotations
 
