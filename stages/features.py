@@ -17,10 +17,11 @@ from pathlib import Path
 import numpy as np
 
 from backends.scoring import classify
-from backends.text import check_vocabulary, checkpoint_files, make_text_encoder, prompts_for
+from backends.text import check_vocabulary, checkpoint_files, prompts_for
 from backends.vlm_simulated import SimulatedVLM, feature_shape, simulate_view
 from backends.vlm_simulated_v2 import SimulatedVLMv2
 from pipeline.stage import Context, Inputs, Outputs, StageError
+from semantic.text import load_text_encoder
 from pipeline.config import between, positive, non_negative, unit, one_of
 
 VERSION = 1
@@ -140,7 +141,9 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
         if params.model not in ("v1", "v2"):
             raise StageError(f"features.model: expected 'v1' or 'v2', got {params.model!r}")
         names = check_vocabulary(class_names, "ingest.class_names")
-        encoder = make_text_encoder("minilm" if params.text_encoder == "auto" else params.text_encoder,
+        # the process's cached encoder: `render` encodes the canonical negatives with the same one,
+        # so a run of the whole graph loads it once
+        encoder = load_text_encoder("minilm" if params.text_encoder == "auto" else params.text_encoder,
                                     params.checkpoint)
         labels_gt = ingest["labels"]
         fh, fw = feature_shape(H, W, scale)
@@ -168,7 +171,7 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
 
         names = check_vocabulary(list(params.vocabulary) or class_names, "features.vocabulary")
         extractor = MaskCLIPFeatures(params.checkpoint, "features.checkpoint", params.clip_short_side)
-        encoder = make_text_encoder("clip" if params.text_encoder == "auto" else params.text_encoder, params.checkpoint)
+        encoder = load_text_encoder("clip" if params.text_encoder == "auto" else params.text_encoder, params.checkpoint)
         text = encoder.encode(prompts_for(names, params.prompt_template))
         if text.shape[1] != extractor.dim:
             raise StageError(f"features.text_encoder: {encoder.name} gives {text.shape[1]}-d embeddings but the CLIP "
