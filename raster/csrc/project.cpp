@@ -18,6 +18,7 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include "rounding.h"
 #include "threads.h"
 
 #include <algorithm>
@@ -35,6 +36,7 @@ constexpr int TILE = 16;
 constexpr double EPS2D = 0.3;  // raster/project.py EPS2D
 
 using econsg::parallel_chunks;
+using econsg::rounded;
 // Gaussians per thread before a batched call splits: a batch costs 10-40 ns a Gaussian, so below
 // this a second std::thread (started per call) costs more than it saves.
 constexpr int64_t MIN_PER_THREAD = 1 << 16;
@@ -355,24 +357,6 @@ inline void scatter(T* p, int64_t i0, int n, const typename Lanes<T>::V* in) {
     for (int j = 0; j < COLS; ++j) p[COLS * (i0 + l) + j] = in[j][l];
 }
 
-// The value as rounded, opaque to the compiler: no multiply-add is fused across it.
-template <typename S>
-inline S rounded(S v) {
-#if defined(__x86_64__)
-#if defined(__AVX512F__)
-  constexpr size_t reg = 64;
-#elif defined(__AVX__)
-  constexpr size_t reg = 32;
-#else
-  constexpr size_t reg = 16;
-#endif
-  if constexpr (sizeof(S) <= reg) asm("" : "+v"(v));
-  else asm("" : "+m"(v));  // a vector wider than a register: through memory
-#else
-  asm("" : "+m"(v));
-#endif
-  return v;
-}
 
 // Everything the backward needs of a batch of Gaussians, recomputed from the inputs (cheaper than storing).
 template <typename T>

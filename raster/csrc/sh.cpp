@@ -9,6 +9,7 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include "rounding.h"
 #include "threads.h"
 
 #include <algorithm>
@@ -31,6 +32,7 @@ constexpr double C3[7] = {-0.5900435899266435, 2.890611442640554, -0.45704579946
                           -0.4570457994644658, 1.445305721320277, -0.5900435899266435};
 
 using econsg::parallel_chunks;
+using econsg::rounded;
 // Gaussians per thread before a call splits: a batch costs 10-40 ns a Gaussian, so below this a
 // second std::thread (started per call) costs more than it saves; measured on 20k Gaussians, two
 // threads were no faster than one even on the best tenth of the calls, and up to 2.5x slower
@@ -84,27 +86,10 @@ inline V vsqrt(V a) {
 #endif
 }
 
-// The value as rounded, opaque to the compiler: no multiply-add is fused across it. The scalar
-// kernel this replaced looped over run-time degree and channel counts, so its running sums began
-// from a rounded product (C0 dc, or 0) and fused only the products inside the loop; the unrolled
-// loops here put the same barrier where the loop's boundary was.
-template <typename S>
-inline S rounded(S v) {
-#if defined(__x86_64__)
-#if defined(__AVX512F__)
-  constexpr size_t reg = 64;
-#elif defined(__AVX__)
-  constexpr size_t reg = 32;
-#else
-  constexpr size_t reg = 16;
-#endif
-  if constexpr (sizeof(S) <= reg) asm("" : "+v"(v));
-  else asm("" : "+m"(v));  // a vector wider than a register: through memory
-#else
-  asm("" : "+m"(v));
-#endif
-  return v;
-}
+// rounded() (rounding.h) marks a product that stays rounded. The scalar kernel this replaced looped
+// over run-time degree and channel counts, so its running sums began from a rounded product (C0 dc,
+// or 0) and fused only the products inside the loop; the unrolled loops here put the same barrier
+// where the loop's boundary was.
 
 // a * b + c with one rounding, lane by lane
 template <typename S>
