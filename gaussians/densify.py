@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from gaussians.model import inverse_sigmoid
+from gaussians.model import activate_opacities, activate_scales, inverse_sigmoid, split_as_reference
 
 # 3DGS trains 30k iterations, densifies from 500 to 15k every 100 and resets opacity every 3k;
 # a run of any length keeps these proportions (see DensifySchedule.scaled).
@@ -141,14 +141,14 @@ def _split_samples(model: torch.nn.Module, names: list[str], select: Tensor, n_s
                    generator: torch.Generator | None = None) -> dict[str, Tensor]:
     """The `n_split` samples of each selected Gaussian (split's new rows, sample-major), per name."""
     means = model.means.detach()[select]  # [M, 3]
-    scales = torch.exp(model.log_scales.detach()[select])  # [M, 3]
+    scales = activate_scales(model.log_scales.detach()[select])  # [M, 3]
     rot = quat_to_rotmat(model.quats.detach()[select])  # [M, 3, 3]
     noise = torch.randn((n_split,) + means.shape, generator=generator, dtype=means.dtype).to(means.device)  # [S, M, 3]
     offsets = torch.einsum("mij,smj->smi", rot, noise * scales)
     extra = {n: getattr(model, n).detach()[select].repeat((n_split,) + (1,) * (getattr(model, n).ndim - 1))
              for n in names}
     extra["means"] = (means[None] + offsets).reshape(-1, 3)
-    extra["log_scales"] = torch.log(scales / (0.8 * n_split)).repeat(n_split, 1)
+    extra["log_scales"] = split_as_reference(torch.log, scales / (0.8 * n_split)).repeat(n_split, 1)
     return extra
 
 
@@ -225,9 +225,9 @@ def densify_and_prune(model: torch.nn.Module, optimizer: torch.optim.Optimizer, 
         t = getattr(model, name).detach()[src]
         return torch.cat([t, samples[name].to(t.dtype)]) if n_samples else t
 
-    remove = torch.sigmoid(column("opacity_logits")) < min_opacity
+    remove = activate_opacities(column("opacity_logits")) < min_opacity
     if prune_large:
-        remove |= torch.exp(column("log_scales")).max(dim=-1).values > max_world_size * extent
+        remove |= activate_scales(column("log_scales")).max(dim=-1).values > max_world_size * extent
         if max_screen_size > 0:
             # radii are known only for the Gaussians that existed before this round: the unsplit
             # originals come first; new Gaussians have no radius yet
@@ -259,7 +259,7 @@ def _candidates(model: torch.nn.Module, grads: Tensor, grad_threshold: float, ex
                 max_gaussians: int) -> tuple[Tensor, Tensor]:
     """(to_clone, to_split) [N] bool: the densification candidates, capped by `max_gaussians`."""
     n0 = model.means.shape[0]
-    max_scale = torch.exp(model.log_scales.detach()).max(dim=-1).values  # [N]
+    max_scale = activate_scales(model.log_scales.detach()).max(dim=-1).values  # [N]
     candidates = grads >= grad_threshold
     if max_gaussians:
         budget = max(0, max_gaussians - n0)
@@ -287,9 +287,9 @@ def densify_and_prune_stepwise(model: torch.nn.Module, optimizer: torch.optim.Op
     # cloned Gaussians are appended, so the split mask gets False for them
     split(model, optimizer, torch.cat([to_split, to_split.new_zeros(n_clone)]), generator=generator)
 
-    remove = torch.sigmoid(model.opacity_logits.detach()) < min_opacity
+    remove = activate_opacities(model.opacity_logits.detach()) < min_opacity
     if prune_large:
-        remove |= torch.exp(model.log_scales.detach()).max(dim=-1).values > max_world_size * extent
+        remove |= activate_scales(model.log_scales.detach()).max(dim=-1).values > max_world_size * extent
         if max_screen_size > 0:
             radii = stats.max_radii.new_zeros(model.means.shape[0])
             radii[: n0 - n_split] = stats.max_radii[~to_split]

@@ -40,6 +40,44 @@ def knn_initial_scales(points: np.ndarray, k: int = 3, min_scale: float = 1e-7) 
     return np.sqrt(np.maximum(d2, min_scale ** 2))
 
 
+TORCH_GRAIN = 32768
+"""at::internal::GRAIN_SIZE (torch 2.13): torch splits an elementwise CPU op into one part per
+thread, each at least this long."""
+REFERENCE_THREADS = 2
+"""The thread count whose split every machine reproduces: the 2-core machine the README's tables
+come from."""
+
+
+def split_as_reference(fn, x: Tensor) -> Tensor:
+    """fn (an elementwise torch op) of x as torch computes it on REFERENCE_THREADS threads, whatever
+    this process's thread count.
+
+    Torch runs each thread's part in SIMD blocks and the part's last few elements through a scalar
+    loop, and for sigmoid the two round differently (a 2-ulp difference, measured), so which
+    elements get the scalar loop, and so the result, depended on the thread count: the demo's fit
+    with another seed ended with 39996 Gaussians on one thread and 39997 on two. Here each of the
+    reference's parts is computed on its own, in serial pieces that start at multiples of
+    TORCH_GRAIN from the part's start (a multiple of every SIMD block), so every element takes the
+    path it takes on the reference; autograd follows the pieces."""
+    n = x.numel()
+    if n <= TORCH_GRAIN:  # one part on any thread count
+        return fn(x)
+    parts = min(REFERENCE_THREADS, -(-n // TORCH_GRAIN))
+    chunk = -(-n // parts)
+    flat = x.reshape(-1)
+    pieces = [fn(flat[s:min(start + chunk, s + TORCH_GRAIN, n)])
+              for start in range(0, n, chunk) for s in range(start, min(start + chunk, n), TORCH_GRAIN)]
+    return torch.cat(pieces).view(x.shape)
+
+
+def activate_scales(log_scales: Tensor) -> Tensor:
+    return split_as_reference(torch.exp, log_scales)
+
+
+def activate_opacities(opacity_logits: Tensor) -> Tensor:
+    return split_as_reference(torch.sigmoid, opacity_logits)
+
+
 def inverse_sigmoid(p: float) -> float:
     return math.log(p / (1.0 - p))
 
@@ -111,10 +149,10 @@ class GaussianModel(torch.nn.Module):
         return int(self.means.shape[0])
 
     def scales(self) -> Tensor:
-        return torch.exp(self.log_scales)  # [N, 3]
+        return activate_scales(self.log_scales)  # [N, 3]
 
     def opacities(self) -> Tensor:
-        return torch.sigmoid(self.opacity_logits)  # [N]
+        return activate_opacities(self.opacity_logits)  # [N]
 
     def unit_quats(self) -> Tensor:
         return torch.nn.functional.normalize(self.quats, dim=-1)  # [N, 4]

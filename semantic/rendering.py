@@ -31,8 +31,10 @@ class Geometry:
 
     @classmethod
     def from_raw(cls, means: Tensor, log_scales: Tensor, quats: Tensor, opacity_logits: Tensor) -> "Geometry":
-        return cls(means, torch.nn.functional.normalize(quats, dim=-1), torch.exp(log_scales),
-                   torch.sigmoid(opacity_logits))
+        from gaussians.model import activate_opacities, activate_scales
+
+        return cls(means, torch.nn.functional.normalize(quats, dim=-1), activate_scales(log_scales),
+                   activate_opacities(opacity_logits))
 
     @classmethod
     def from_artifact(cls, a: ArtifactView) -> "Geometry":

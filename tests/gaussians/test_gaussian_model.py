@@ -49,3 +49,33 @@ def test_shape_mismatch_is_rejected():
     with pytest.raises(ValueError, match="quats"):
         GaussianModel(torch.zeros(3, 3), torch.zeros(3, 3), torch.zeros(3, 3), torch.zeros(3),
                       torch.zeros(3, 1, 3), torch.zeros(3, 15, 3))
+
+
+def test_activations_do_not_depend_on_the_thread_count():
+    """torch's sigmoid gives another last bit to the elements its per-thread scalar tail computes,
+    so plain torch.sigmoid of this vector differs between one and two threads; the model's
+    activations give the two-thread values on any thread count, gradients included."""
+    import torch
+
+    from gaussians.model import activate_opacities, activate_scales
+
+    x = torch.randn(39998, generator=torch.Generator().manual_seed(1)) * 2
+    z = torch.randn(39998, 3, generator=torch.Generator().manual_seed(3))
+    gx = torch.randn(39998, generator=torch.Generator().manual_seed(2))
+    before = torch.get_num_threads()
+    try:
+        plain, ours = {}, {}
+        for nt in (1, 2, 3):
+            torch.set_num_threads(nt)
+            plain[nt] = torch.sigmoid(x)
+            xl, zl = x.clone().requires_grad_(), z.clone().requires_grad_()
+            o, s = activate_opacities(xl), activate_scales(zl)
+            (o * gx).sum().backward()
+            s.sum().backward()
+            ours[nt] = (o.detach(), xl.grad, s.detach(), zl.grad)
+    finally:
+        torch.set_num_threads(before)
+    assert not torch.equal(plain[1], plain[2])  # the failure this guards against, on this torch
+    assert torch.equal(ours[2][0], plain[2])
+    for nt in (1, 3):
+        assert all(torch.equal(a, b) for a, b in zip(ours[nt], ours[2]))
