@@ -28,6 +28,17 @@ Environment: `ECONSG_BENCH_EDIT_CONFIG` (default configs/demo.yaml) picks the sc
 under outputs/<its name>/); `ECONSG_BENCH_EDIT_OPTIONS="name=value,..."` overrides fields of the
 removal's `EditOptions` (e.g. `residue=false,flat_seeds=false`: how the defaults are measured both
 ways); an overridden run's pictures go to their own folder (the options are in its hash).
+
+`ECONSG_BENCH_EDIT_SEEDS="0,1,2"`: one fit's removal figure is one draw (a last-bit change of a
+kernel moved the demo's sofa by 5 dB), so the removals are measured on each of these fits of the
+scene (`splat_rgb.train.seed`; each fitted first by the pipeline's runner with that override,
+through splat_semantic, cached and keyed like any run) and the headline rows are over the fits:
+`edit_hole_psnr_db` (and the gain, the outside drop, each object's figures) the mean over the
+seeds, `edit_hole_psnr_min_db` the worst seed's mean, `edit_outside_drop_worst_db` the largest
+outside drop of any object on any seed (the per-removal outside target holds when it is <= 0.1 dB),
+`edit_remove_s` the slowest removal of all; per seed `edit_seed<s>_hole_psnr_db` and
+`edit_seed<s>_outside_drop_worst_db`. Unset: the cached fit of the config as it is (its default
+seed), the rows as before.
 """
 
 from __future__ import annotations
@@ -67,6 +78,90 @@ def option_overrides(text: str | None = None) -> dict:
                 out[name] = kind(value)
             except ValueError:
                 raise ValueError(f"ECONSG_BENCH_EDIT_OPTIONS: {name} expects a {kind.__name__}, got {value!r}") from None
+    return out
+
+
+def fit_seeds(text: str | None = None) -> list[int] | None:
+    """`ECONSG_BENCH_EDIT_SEEDS` ("0,1,2") as distinct seeds in their order; None when unset or
+    empty (one fit, the config's own); a clear error for anything but non-negative integers."""
+    text = os.environ.get("ECONSG_BENCH_EDIT_SEEDS", "") if text is None else text
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    if not items:
+        return None
+    seeds: list[int] = []
+    for item in items:
+        if not item.isdigit():
+            raise ValueError(f"ECONSG_BENCH_EDIT_SEEDS: expected comma-separated seeds >= 0 (e.g. 0,1,2), got {item!r}")
+        if int(item) in seeds:
+            raise ValueError(f"ECONSG_BENCH_EDIT_SEEDS: seed {item} is given twice")
+        seeds.append(int(item))
+    return seeds
+
+
+def seed_overrides(seed: int) -> list[str]:
+    """The `--set` overrides of one fit of the scene."""
+    return [f"splat_rgb.train.seed={seed}"]
+
+
+FIT_UNTIL = "splat_semantic"  # what measure() reads: ingest .. splat_semantic (skip_reason's stages)
+
+
+def fit(config: Path, seed: int, log=print) -> None:
+    """Fit the scene with `seed` through splat_semantic by the pipeline's runner (cached: a fit
+    already in the cache is read back, nothing runs; its pointers are `latest.fit_seed<seed>`, so the
+    config's own `latest` stays where it was)."""
+    from pipeline.api import run as run_pipeline
+
+    result = run_pipeline(config, seed_overrides(seed), until=FIT_UNTIL, variant=f"fit_seed{seed}", progress=False)
+    log(f"  fit seed {seed}: {len(result.ran)} stage(s) ran, {len(result.results) - len(result.ran)} cached")
+
+
+def figures(rows: dict[str, dict]) -> list[tuple[str, float, str]]:
+    """The benchmark's rows of one fit: object -> figures (from `measure`)."""
+    mean = lambda f: sum(f(r) for r in rows.values()) / len(rows)  # noqa: E731
+    out = [
+        ("edit_hole_psnr_db", mean(lambda r: r["after_hole_db"]), "dB"),
+        ("edit_hole_psnr_gain_db", mean(lambda r: r["after_hole_db"] - r["before_hole_db"]), "dB"),
+        ("edit_outside_psnr_drop_db", mean(lambda r: r["unedited_outside_db"] - r["after_outside_db"]), "dB"),
+        ("edit_remove_s", max(r["seconds"] for r in rows.values()), "s"),
+        ("edit_remove_cpu_s", max(r["cpu_s"] for r in rows.values()), "s"),
+        ("edit_hole_oracle_blur4_db", mean(lambda r: r["oracle_db"]), "dB"),
+    ]
+    for obj, r in rows.items():
+        out += [(f"edit_{obj}_hole_before_db", r["before_hole_db"], "dB"),
+                (f"edit_{obj}_hole_after_db", r["after_hole_db"], "dB"),
+                (f"edit_{obj}_outside_drop_db", r["unedited_outside_db"] - r["after_outside_db"], "dB"),
+                (f"edit_{obj}_hole_vs_shadowed_truth_db", r["after_vs_shadowed_db"], "dB"),
+                (f"edit_{obj}_shadowed_truth_db", r["shadowed_truth_db"], "dB")]
+    return out
+
+
+def seed_figures(per_seed: dict[int, dict[str, dict]]) -> list[tuple[str, float, str]]:
+    """The rows over fits (seed -> `measure`'s rows): each row of `figures` as the mean over the
+    seeds (the slowest removal: the max), `edit_hole_psnr_min_db` (the worst seed's mean),
+    `edit_outside_drop_worst_db` (the largest per-object outside drop of any seed) and per seed its
+    mean hole PSNR, its mean outside drop and its worst object's outside drop."""
+    if not per_seed:
+        raise ValueError("seed_figures: no seed was measured")
+    each = {s: figures(rows) for s, rows in per_seed.items()}
+    names = [n for n, _, _ in next(iter(each.values()))]
+    if any([n for n, _, _ in f] != names for f in each.values()):
+        raise ValueError("seed_figures: the seeds were measured on different objects")
+    units = {n: u for n, _, u in next(iter(each.values()))}
+    value = {s: {n: v for n, v, _ in f} for s, f in each.items()}
+    out = []
+    for n in names:
+        vals = [value[s][n] for s in each]
+        out.append((n, max(vals) if n in ("edit_remove_s", "edit_remove_cpu_s") else sum(vals) / len(vals), units[n]))
+    worst = {s: max(r["unedited_outside_db"] - r["after_outside_db"] for r in rows.values())
+             for s, rows in per_seed.items()}
+    out += [("edit_hole_psnr_min_db", min(value[s]["edit_hole_psnr_db"] for s in each), "dB"),
+            ("edit_outside_drop_worst_db", max(worst.values()), "dB"),
+            ("edit_fit_seeds", float(len(each)), "")]
+    for s in each:
+        out += [(f"edit_seed{s}_hole_psnr_db", value[s]["edit_hole_psnr_db"], "dB"),
+                (f"edit_seed{s}_outside_psnr_drop_db", value[s]["edit_outside_psnr_drop_db"], "dB"),
+                (f"edit_seed{s}_outside_drop_worst_db", worst[s], "dB")]
     return out
 
 
@@ -120,9 +215,10 @@ def truth_with_shadow(scene, obj: str, views: list[int]) -> dict:
 
 
 def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=print,
-            overrides: dict | None = None) -> dict[str, dict]:
+            overrides: dict | None = None, fit_seed: int | None = None) -> dict[str, dict]:
     """object -> figures (before / after / unedited, inside / outside, seconds, counts); `overrides`:
-    EditOptions fields of the removal with fill (default: none, the defaults)."""
+    EditOptions fields of the removal with fill (default: none, the defaults); `fit_seed`: the
+    fit of the scene with this `splat_rgb.train.seed` (default: the config's own)."""
     import numpy as np
 
     from apps.edit import (edit_folder, edit_scene, removal_scores, render_scene_rgb, truth_without, view_scores,
@@ -131,7 +227,7 @@ def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=p
     from pipeline.store import Store
     from semantic.edit import EditOptions
 
-    scene = load_scene(config, [])
+    scene = load_scene(config, [] if fit_seed is None else seed_overrides(fit_seed))
     score = scene.scorer("vocabulary")
     views = scene.ingest.np("test").tolist()
     unedited = {**scene.arrays, "latents": scene.latents}
@@ -172,7 +268,8 @@ def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=p
                 f"{after.summary()}")
             if pictures:
                 bg = scene.ingest.attrs.get("background")
-                folder = edit_folder(scene.session, "remove", obj, options=overrides or None)
+                named = {**overrides, **({} if fit_seed is None else {"fit_seed": fit_seed})}
+                folder = edit_folder(scene.session, "remove", obj, options=named or None)
                 renders = {"scene": render_scene_rgb(unedited, scene.ingest, views, bg),
                            "removed": render_scene_rgb(before.arrays, scene.ingest, views, bg),
                            "filled": render_scene_rgb(after.arrays, scene.ingest, views, bg), "truth": truth}
@@ -188,28 +285,26 @@ def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=p
 
 
 def run() -> list[tuple[str, float, str]]:
-    why = skip_reason()
-    if why:
-        print(f"  bench.edit: skipped: {why}", file=sys.stderr)
+    seeds = fit_seeds()
+    overrides = option_overrides()
+    log = lambda m: print(m, file=sys.stderr)  # noqa: E731
+    if seeds is None:
+        why = skip_reason()
+        if why:
+            print(f"  bench.edit: skipped: {why}", file=sys.stderr)
+            return []
+        print(f"  bench.edit: {CONFIG}", file=sys.stderr)
+        return figures(measure(log=log, overrides=overrides))
+    if not CONFIG.is_file():
+        print(f"  bench.edit: skipped: {CONFIG} does not exist (run from the repository root)", file=sys.stderr)
         return []
-    print(f"  bench.edit: {CONFIG}", file=sys.stderr)
-    rows = measure(log=lambda m: print(m, file=sys.stderr), overrides=option_overrides())
-    mean = lambda f: sum(f(r) for r in rows.values()) / len(rows)  # noqa: E731
-    figures = [
-        ("edit_hole_psnr_db", mean(lambda r: r["after_hole_db"]), "dB"),
-        ("edit_hole_psnr_gain_db", mean(lambda r: r["after_hole_db"] - r["before_hole_db"]), "dB"),
-        ("edit_outside_psnr_drop_db", mean(lambda r: r["unedited_outside_db"] - r["after_outside_db"]), "dB"),
-        ("edit_remove_s", max(r["seconds"] for r in rows.values()), "s"),
-        ("edit_remove_cpu_s", max(r["cpu_s"] for r in rows.values()), "s"),
-        ("edit_hole_oracle_blur4_db", mean(lambda r: r["oracle_db"]), "dB"),
-    ]
-    for obj, r in rows.items():
-        figures += [(f"edit_{obj}_hole_before_db", r["before_hole_db"], "dB"),
-                    (f"edit_{obj}_hole_after_db", r["after_hole_db"], "dB"),
-                    (f"edit_{obj}_outside_drop_db", r["unedited_outside_db"] - r["after_outside_db"], "dB"),
-                    (f"edit_{obj}_hole_vs_shadowed_truth_db", r["after_vs_shadowed_db"], "dB"),
-                    (f"edit_{obj}_shadowed_truth_db", r["shadowed_truth_db"], "dB")]
-    return figures
+    per_seed = {}
+    for seed in seeds:
+        print(f"  bench.edit: {CONFIG}, fit seed {seed}", file=sys.stderr)
+        fit(CONFIG, seed, log=log)
+        per_seed[seed] = measure(log=log, overrides=overrides, fit_seed=seed)
+        log(f"  fit seed {seed}: hole {figures(per_seed[seed])[0][1]:.3f} dB")
+    return seed_figures(per_seed)
 
 
 if __name__ == "__main__":

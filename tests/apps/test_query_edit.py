@@ -408,3 +408,43 @@ def test_bench_edit_option_overrides_are_typed_and_bad_ones_are_clear_errors():
                       ("max_new=lots", "int")):
         with pytest.raises(ValueError, match=word):
             option_overrides(bad)
+
+
+def test_bench_edit_fit_seeds_parse_and_bad_ones_are_clear_errors():
+    from bench.edit import fit_seeds, seed_overrides
+
+    assert fit_seeds("") is None and fit_seeds(" , ") is None
+    assert fit_seeds("0, 2,1") == [0, 2, 1]
+    assert seed_overrides(2) == ["splat_rgb.train.seed=2"]
+    for bad, word in (("0,x", "'x'"), ("-1", "'-1'"), ("1.5", "'1.5'"), ("1,1", "twice")):
+        with pytest.raises(ValueError, match=word):
+            fit_seeds(bad)
+
+
+def test_bench_edit_seed_rows_are_means_over_fits_and_the_worst_outside_of_any():
+    from bench.edit import figures, seed_figures
+
+    def row(after, outside_drop, seconds, before=5.0):
+        return {"before_hole_db": before, "after_hole_db": after, "before_outside_db": 30.0,
+                "after_outside_db": 30.0 - outside_drop, "unedited_outside_db": 30.0, "seconds": seconds,
+                "cpu_s": seconds / 2, "oracle_db": 18.0, "after_vs_shadowed_db": 11.0, "shadowed_truth_db": 12.0}
+
+    per_seed = {0: {"sofa": row(18.0, -0.2, 10.0), "bed": row(20.0, 0.0, 12.0)},
+                1: {"sofa": row(19.0, 0.05, 30.0), "bed": row(17.0, 0.75, 11.0)}}
+    got = {n: v for n, v, _ in seed_figures(per_seed)}
+    one = {n: v for n, v, _ in figures(per_seed[1])}
+    assert one["edit_hole_psnr_db"] == pytest.approx(18.0) and one["edit_outside_psnr_drop_db"] == pytest.approx(0.4)
+    assert got["edit_hole_psnr_db"] == pytest.approx((19.0 + 18.0) / 2)  # the mean of the seeds' means
+    assert got["edit_hole_psnr_min_db"] == pytest.approx(18.0)
+    assert got["edit_seed0_hole_psnr_db"] == pytest.approx(19.0) and got["edit_seed1_hole_psnr_db"] == pytest.approx(18.0)
+    assert got["edit_bed_hole_after_db"] == pytest.approx(18.5)
+    assert got["edit_hole_psnr_gain_db"] == pytest.approx(18.5 - 5.0)
+    # the mean outside passes, one removal of one fit does not: the worst is over every seed and object
+    assert got["edit_outside_psnr_drop_db"] == pytest.approx((-0.1 + 0.4) / 2)
+    assert got["edit_outside_drop_worst_db"] == pytest.approx(0.75)
+    assert got["edit_seed0_outside_drop_worst_db"] == pytest.approx(0.0)
+    assert got["edit_bed_outside_drop_db"] == pytest.approx(0.375)
+    assert got["edit_remove_s"] == 30.0 and got["edit_remove_cpu_s"] == 15.0  # the slowest of all, not a mean
+    assert got["edit_fit_seeds"] == 2
+    with pytest.raises(ValueError, match="different objects"):
+        seed_figures({0: per_seed[0], 1: {"sofa": per_seed[1]["sofa"]}})
