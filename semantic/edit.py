@@ -141,6 +141,17 @@ class EditOptions:
     the texels averaged and blurred by 0.8 texel (which halves the wallpaper's fine contrast)."""
     sharp_sigma: float = 0.25
     """With `sharp_texture`: the weight's sigma in texels (samples within one texel count)."""
+    lattice: bool = False
+    """With `plane_offsets`: where a plane's texture repeats on a 2D lattice (a wallpaper's motif),
+    the lattice (two period vectors, to a fraction of a texel: `fit_lattice`) is estimated from the
+    views' samples of the plane, every sample folded into one lattice cell by its exact spot
+    (`Lattice.motif`: the mean relative detail at each phase), and a hole pixel no view saw gets
+    its per-view inpainting times (1 + the motif at its phase): the hidden wallpaper continues the
+    visible one in phase. A plane whose fold explains less than `lattice_min_r2` of its detail keeps
+    the offset fill. False: the offset fill everywhere."""
+    lattice_min_r2: float = 0.2
+    """With `lattice`: the least fraction of the samples' detail variance (luminance, relative to a
+    blur of `offset_detail` texels) the folded motif must explain for the lattice to be used."""
     footprint_sources_off: bool = True
     """The per-view inpainting takes no colour from the object's footprint (False: from every known
     pixel of the surface, as before)."""
@@ -371,6 +382,19 @@ def _correlate(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.roll(c, (h - 1, w - 1), (0, 1))[:2 * h - 1, :2 * w - 1]
 
 
+def _masked_ncc(lum: np.ndarray, known: np.ndarray, min_overlap: float) -> np.ndarray:
+    """The masked normalised autocorrelation [2h - 1, 2w - 1] of `lum` [h, w] over its `known`
+    texels (offset (dy, dx) at index (h - 1 + dy, w - 1 + dx); -1 where the overlap is below
+    `min_overlap` of the known texels)."""
+    m = known.astype(np.float64)
+    x = (lum - lum[known].mean()) * m
+    num = _correlate(x, x)
+    e1, e2 = _correlate(x * x, m), _correlate(m, x * x)
+    overlap = _correlate(m, m)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where((overlap > min_overlap * m.sum()) & (e1 > 0) & (e2 > 0), num / np.sqrt(e1 * e2), -1.0)
+
+
 def dominant_offsets(image: np.ndarray, known: np.ndarray, count: int = 8, min_shift: int = 3,
                      min_overlap: float = 0.25) -> list[tuple[int, int, float]]:
     """The `count` offsets (dy, dx, score) along which `image` [h, w, C] best repeats itself over
@@ -379,16 +403,9 @@ def dominant_offsets(image: np.ndarray, known: np.ndarray, count: int = 8, min_s
     texels from zero and with at least `min_overlap` of the known texels overlapping."""
     from scipy import ndimage
 
-    m = known.astype(np.float64)
-    if m.sum() < 16:
+    if known.sum() < 16:
         return []
-    lum = np.asarray(image, np.float64).mean(-1)
-    x = (lum - lum[known].mean()) * m
-    num = _correlate(x, x)
-    e1, e2 = _correlate(x * x, m), _correlate(m, x * x)
-    overlap = _correlate(m, m)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ncc = np.where((overlap > min_overlap * m.sum()) & (e1 > 0) & (e2 > 0), num / np.sqrt(e1 * e2), -1.0)
+    ncc = _masked_ncc(np.asarray(image, np.float64).mean(-1), known, min_overlap)
     h, w = known.shape
     dy, dx = np.mgrid[-(h - 1):h, -(w - 1):w]
     # true local maxima only (not the slope of the central lobe cut off at min_shift)
@@ -396,6 +413,125 @@ def dominant_offsets(image: np.ndarray, known: np.ndarray, count: int = 8, min_s
     peak &= np.maximum(np.abs(dy), np.abs(dx)) >= min_shift
     order = np.argsort(-ncc[peak])[:count]
     return [(int(a), int(b), float(c)) for a, b, c in zip(dy[peak][order], dx[peak][order], ncc[peak][order])]
+
+
+@dataclass
+class Lattice:
+    """A 2D lattice of a plane texture: `basis` [2, 2], its rows the two period vectors in texel
+    (u, v) = (column, row) coordinates; `r2` the fraction of the samples' detail its fold explains;
+    `motif` [C, B, B] the mean relative detail at each phase (bins of the lattice cell)."""
+
+    basis: np.ndarray
+    r2: float
+    motif: np.ndarray | None = None
+
+    def phase(self, uv: np.ndarray) -> np.ndarray:  # [M, 2] texel coordinates -> [M, 2] in [0, 1)
+        return np.mod(uv @ np.linalg.inv(self.basis), 1.0)
+
+    def at(self, uv: np.ndarray) -> np.ndarray:  # [M, 2] -> [M, C]: the motif, bilinear, periodic
+        b = self.motif.shape[-1]
+        f = self.phase(uv) * b - 0.5
+        i0 = np.floor(f).astype(np.int64)
+        t = f - i0
+        out = 0.0
+        for di in (0, 1):
+            for dj in (0, 1):
+                wt = (t[:, 0] if di else 1 - t[:, 0]) * (t[:, 1] if dj else 1 - t[:, 1])
+                out = out + wt[:, None] * self.motif[:, (i0[:, 0] + di) % b, (i0[:, 1] + dj) % b].T
+        return out
+
+
+def _fold(phase: np.ndarray, values: np.ndarray, bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-bin mean [C, B, B] and count [B, B] of `values` [M, C] at `phase` [M, 2] in [0, 1)."""
+    k = np.minimum((phase * bins).astype(np.int64), bins - 1)
+    flat = k[:, 0] * bins + k[:, 1]
+    count = np.bincount(flat, minlength=bins * bins).astype(np.float64)
+    sums = np.stack([np.bincount(flat, values[:, c], minlength=bins * bins) for c in range(values.shape[1])])
+    return (sums / np.maximum(count, 1.0)).reshape(-1, bins, bins), count.reshape(bins, bins)
+
+
+def fold_r2(basis: np.ndarray, uv: np.ndarray, values: np.ndarray, bins: int = 12) -> float:
+    """The fraction of the variance of `values` [M] (zero-mean detail) that their mean at each
+    phase of the lattice `basis` explains (1: the detail repeats exactly on the lattice)."""
+    try:
+        inv = np.linalg.inv(basis)
+    except np.linalg.LinAlgError:
+        return 0.0
+    mean, count = _fold(np.mod(uv @ inv, 1.0), values[:, None], bins)
+    total = float(((values - values.mean()) ** 2).sum())
+    return float((count * (mean[0] - values.mean()) ** 2).sum() / max(total, 1e-12))
+
+
+def _reduce(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Lagrange-Gauss reduction: the shortest basis of the lattice spanned by a and b."""
+    if a @ a > b @ b:
+        a, b = b, a
+    for _ in range(32):
+        mu = round(float(a @ b) / float(a @ a))
+        if mu == 0:
+            break
+        b = b - mu * a
+        if b @ b < a @ a:
+            a, b = b, a
+    return a, b
+
+
+def fit_lattice(detail: np.ndarray, known: np.ndarray, uv: np.ndarray, values: np.ndarray,
+                min_period: float = 2.5, min_overlap: float = 0.25, max_samples: int = 200_000,
+                rng: np.random.Generator | None = None) -> Lattice | None:
+    """The 2D lattice the plane's texture repeats on, or None. `detail` [h, w] (luminance detail of
+    the texture on its `known` texels) gives the start: the peaks of its masked autocorrelation,
+    refined to a fraction of a texel (a parabola through each peak's neighbours), the two shortest
+    strong non-collinear ones reduced to a basis, then fitted by least squares to every peak that
+    lies on it; then the basis that best folds the samples (`uv` [M, 2] their exact texel
+    coordinates, `values` [M] their detail) into one lattice cell (`fold_r2`, Nelder-Mead)."""
+    from scipy import ndimage
+    from scipy.optimize import minimize
+
+    h, w = known.shape
+    if known.sum() < 64 or len(uv) < 256:
+        return None
+    ncc = _masked_ncc(np.asarray(detail, np.float64), known, min_overlap)
+    dy, dx = np.mgrid[-(h - 1):h, -(w - 1):w]
+    peak = (ncc == ndimage.maximum_filter(ncc, size=3)) & (ncc > 0.1) & (np.hypot(dy, dx) >= min_period)
+    peak[:, :1] = peak[:, -1:] = peak[:1, :] = peak[-1:, :] = False
+    ys, xs = np.nonzero(peak)
+    if len(ys) < 2:
+        return None
+
+    def vertex(c, l, r):  # sub-texel offset of a parabola's vertex through (-1, l), (0, c), (1, r)
+        den = l - 2 * c + r
+        return np.where(den < 0, 0.5 * (l - r) / np.where(den < 0, den, -1.0), 0.0).clip(-0.5, 0.5)
+
+    c = ncc[ys, xs]
+    fy = vertex(c, np.maximum(ncc[ys - 1, xs], -1), np.maximum(ncc[ys + 1, xs], -1))
+    fx = vertex(c, np.maximum(ncc[ys, xs - 1], -1), np.maximum(ncc[ys, xs + 1], -1))
+    pts = np.stack([dx[ys, xs] + fx, dy[ys, xs] + fy], 1)  # (u, v) offsets
+    strong = c >= 0.5 * c.max()
+    order = np.flatnonzero(strong)[np.argsort(np.hypot(*pts[strong].T))]
+    a = pts[order[0]]
+    b = next((pts[i] for i in order[1:] if abs(a[0] * pts[i][1] - a[1] * pts[i][0])
+              > 0.5 * np.hypot(*a) * np.hypot(*pts[i])), None)
+    if b is None:
+        return None
+    basis = np.stack(_reduce(a, b))
+    ij = pts @ np.linalg.inv(basis)
+    on = (np.abs(ij - np.round(ij)).max(1) < 0.15) & (np.abs(np.round(ij)).sum(1) > 0)
+    if on.sum() >= 3:
+        fitted, *_ = np.linalg.lstsq(np.round(ij[on]), pts[on], rcond=None)
+        if abs(np.linalg.det(fitted)) > 0.5 * abs(np.linalg.det(basis)):
+            basis = fitted
+    if len(uv) > max_samples:
+        pick = (rng or np.random.default_rng(0)).choice(len(uv), max_samples, replace=False)
+        uv, values = uv[pick], values[pick]
+    values = values - values.mean()
+    best = minimize(lambda x: -fold_r2(x.reshape(2, 2), uv, values), basis.ravel(), method="Nelder-Mead",
+                    options={"initial_simplex": basis.ravel() + np.vstack([np.zeros(4), 0.05 * np.eye(4)]),
+                             "xatol": 1e-3, "fatol": 1e-5, "maxiter": 400})
+    basis = np.stack(_reduce(*best.x.reshape(2, 2)))
+    if np.hypot(*basis[0]) < min_period:
+        return None
+    return Lattice(basis, fold_r2(basis, uv, values))
 
 
 def offset_fill(image: np.ndarray, known: np.ndarray, need: np.ndarray, offsets, passes: int = 64) -> tuple[np.ndarray, np.ndarray]:
@@ -614,12 +750,15 @@ def _deshadow_view(cam: Camera, img: np.ndarray, depth: np.ndarray, alpha: np.nd
 
 
 def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_views, lo, hi,
-                                  options: EditOptions) -> int:
+                                  options: EditOptions, counts: dict | None = None,
+                                  log: Callable[[str], None] = lambda msg: None) -> int:
     """Recolour, in place, the hole pixels of `targets` on each surface plane from one texture of
     that plane: the training views' seen pixels of the plane (outside the object's footprint)
     back-projected into its 2D coordinates and averaged, the texels no view saw filled along the
     texture's dominant offsets (`dominant_offsets`, `offset_fill`); a pixel whose texel neither a
     view saw nor an offset reached keeps its per-view inpainting.
+    With `lattice`, a plane whose texture repeats on a lattice gives its unseen hole pixels the
+    lattice's motif at their phase instead (`fit_lattice`; `counts["lattice_planes"]`).
     Returns how many texels were filled by offsets."""
     fx = float(np.median([float(c.K[0, 0]) for c in cameras]))
     filled_by_offsets = 0
@@ -645,7 +784,7 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
                 flat, ok, uv = texels(cam, seen, pv["unbounded"][k])
                 np.add.at(acc, flat[ok], targets[pv["view"]][seen][ok].astype(np.float64))
                 np.add.at(wsum, flat[ok], 1.0)
-                if options.sharp_texture:
+                if options.sharp_texture or options.lattice:
                     spots.append(uv[ok])
                     colours.append(targets[pv["view"]][seen][ok].astype(np.float64))
             mine = pv["hole"] & (pv["surface"] == k)
@@ -664,6 +803,9 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
         if options.sharp_texture and spots:
             tex = sharp_samples(np.concatenate(spots), np.concatenate(colours), known, options.sharp_sigma, tex)
         seen8 = (np.clip(tex, 0, 255) + 0.5).astype(np.uint8)  # what the views saw of the plane
+        lat = _plane_lattice(cv2, tex, known, spots, colours, options, k, log) if options.lattice and spots else None
+        if lat is not None and counts is not None:
+            counts["lattice_planes"] = counts.get("lattice_planes", 0) + 1
         if options.offset_detail > 0:  # only what is finer than offset_detail texels is copied
             m = known.astype(np.float64)
             low = cv2.GaussianBlur(tex * m[..., None], (0, 0), options.offset_detail) / np.maximum(
@@ -687,6 +829,7 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
             i, j = np.round(uv[:, 1]).astype(np.int64), np.round(uv[:, 0]).astype(np.int64)
             i, j = np.clip(i, 0, h - 1), np.clip(j, 0, w - 1)
             was_seen = ok & known[i, j]
+            periodic = ok & ~was_seen if lat is not None else np.zeros_like(ok)
             ok &= avail[i, j]
             if options.offset_detail > 0:  # unseen: the per-view inpainting plus the copied detail
                 base = targets[pv["view"]][ys, xs].astype(np.float32)
@@ -694,8 +837,40 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
                 seen_look = cv2.remap(seen8, uv[:, 0].astype(np.float32)[:, None], uv[:, 1].astype(np.float32)[:, None],
                                       cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[:, 0]
                 look = np.where(was_seen[:, None], seen_look, look)  # seen by some view: that colour
+            if periodic.any():  # unseen on a lattice: the per-view inpainting times the motif at its phase
+                base = targets[pv["view"]][ys[periodic], xs[periodic]].astype(np.float64)
+                look[periodic] = (np.clip(base * (1.0 + lat.at(uv[periodic])), 0, 255) + 0.5).astype(np.uint8)
+                ok = ok | periodic
             targets[pv["view"]][ys[ok], xs[ok]] = look[ok]
     return filled_by_offsets
+
+
+def _plane_lattice(cv2, tex: np.ndarray, known: np.ndarray, spots: list, colours: list, options: EditOptions,
+                   plane: int, log: Callable[[str], None]) -> Lattice | None:
+    """The lattice of one plane's texture `tex` [h, w, 3] (float, its `known` texels) with its
+    motif folded from the views' samples (`spots` [M, 2] texel coordinates, `colours` [M, 3]), or
+    None where the fold explains less than `options.lattice_min_r2` of the detail."""
+    uv = np.concatenate(spots)
+    col = np.concatenate(colours)
+    sigma = options.offset_detail if options.offset_detail > 0 else 3.0
+    m = known.astype(np.float64)
+    low = cv2.GaussianBlur(tex * m[..., None], (0, 0), sigma) / np.maximum(
+        cv2.GaussianBlur(m, (0, 0), sigma), 1e-6)[..., None]
+    at = cv2.remap(low.astype(np.float32), uv[:, 0].astype(np.float32)[:, None], uv[:, 1].astype(np.float32)[:, None],
+                   cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[:, 0].astype(np.float64)
+    rel = col / np.maximum(at, 1.0) - 1.0  # [M, 3] relative detail: the motif modulates the shading
+    lum = col.mean(1) / np.maximum(at.mean(1), 1.0) - 1.0
+    lat = fit_lattice(np.where(known, (tex - low).mean(-1), 0.0), known, uv, lum,
+                      rng=np.random.default_rng(options.seed))
+    if lat is None:
+        log(f"lattice: plane {plane}: none found")
+        return None
+    log(f"lattice: plane {plane}: periods ({lat.basis[0, 0]:.3f}, {lat.basis[0, 1]:.3f}), "
+        f"({lat.basis[1, 0]:.3f}, {lat.basis[1, 1]:.3f}) texels, fold explains {lat.r2:.3f}")
+    if lat.r2 < options.lattice_min_r2:
+        return None
+    lat.motif = _fold(lat.phase(uv), rel, 16)[0]
+    return lat
 
 
 def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the full scene
@@ -873,7 +1048,7 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
             holes.append(hole)
     if options.plane_offsets and plane_views:
         counts["offset_texels"] = _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_views,
-                                                                 lo - 2 * pad, hi + 2 * pad, options)
+                                                                 lo - 2 * pad, hi + 2 * pad, options, counts, log)
     new_rgb = [targets[vi][ys, xs] for vi, ys, xs in picks]
     counts["hole_pixels"] = int(sum(h.sum() for h in holes))
     new_pts_a = np.concatenate(new_pts) if new_pts else np.zeros((0, 3))

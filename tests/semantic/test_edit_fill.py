@@ -3,7 +3,7 @@ shadow zone's gain. Pure numpy / OpenCV, no scene."""
 
 import numpy as np
 
-from semantic.edit import dominant_offsets, offset_fill, shadow_zones, sharp_samples
+from semantic.edit import Lattice, dominant_offsets, fit_lattice, fold_r2, offset_fill, shadow_zones, sharp_samples
 
 
 def _wallpaper(h=60, w=80, period=9, seed=0):
@@ -159,3 +159,76 @@ def test_no_shadow_from_data_on_a_plane_the_object_straddles():
     assert len(shadow_zones(cv2, plane, means, is_obj, [~is_obj], lum, lo, hi, 0.04, 3, dark_ratio=0.8)) == 1
     means[is_obj, 2] -= 0.6  # now the object reaches through the plane (a desk top at its height)
     assert shadow_zones(cv2, plane, means, is_obj, [~is_obj], lum, lo, hi, 0.04, 3, dark_ratio=0.8) == []
+
+
+_BASIS = np.array([[4.31, 4.27], [4.27, -4.31]])  # a centred lattice, periods of 6.07 texels: off the texel grid
+
+
+def _dots(uv: np.ndarray, basis=_BASIS) -> np.ndarray:
+    """Dark dots at the lattice points (radius 0.22 of the cell) on a light ground: [M] luminance."""
+    ph = np.mod(uv @ np.linalg.inv(basis), 1.0)
+    return 180.0 - 90.0 * (np.hypot(*(ph - 0.5).T) < 0.22)
+
+
+def _plane_samples(value, h=70, w=90, seed=0):
+    """Views' samples of a plane texture at random exact spots, 3 a texel, outside a hidden square
+    (rows 25-45, columns 35-60), and the texture they give (the rounded texel means)."""
+    rng = np.random.default_rng(seed)
+    spots = rng.uniform([0, 0], [w - 1, h - 1], (3 * h * w, 2))
+    hide = (spots[:, 1] > 24.5) & (spots[:, 1] < 45.5) & (spots[:, 0] > 34.5) & (spots[:, 0] < 60.5)
+    spots = spots[~hide]
+    lum = value(spots) + rng.normal(0, 6, len(spots))
+    acc, cnt = np.zeros((h, w)), np.zeros((h, w))
+    i, j = np.round(spots[:, 1]).astype(int), np.round(spots[:, 0]).astype(int)
+    np.add.at(acc, (i, j), lum)
+    np.add.at(cnt, (i, j), 1.0)
+    known = cnt > 0
+    tex = np.where(known, acc / np.maximum(cnt, 1), 0.0)
+    return spots, lum, tex, known
+
+
+def test_fit_lattice_finds_periods_off_the_texel_grid_and_its_motif_continues_the_dots_in_phase():
+    spots, lum, tex, known = _plane_samples(_dots)
+    detail = np.where(known, tex - tex[known].mean(), 0.0)
+    lat = fit_lattice(detail, known, spots, lum - lum.mean())
+    assert lat is not None and lat.r2 > 0.5, lat
+    # the same lattice: the true periods are integer combinations of the found ones, to 0.03 texel
+    ij = _BASIS @ np.linalg.inv(lat.basis)
+    assert np.abs(ij - np.round(ij)).max() < 0.03 / 4.3, (lat.basis, ij)
+    assert abs(abs(np.linalg.det(lat.basis)) - abs(np.linalg.det(_BASIS))) < 0.02 * abs(np.linalg.det(_BASIS))
+    # the motif (as the fill folds it: relative to the mean) predicts the hidden dots
+    mean = lum.mean()
+    from semantic.edit import _fold
+
+    lat.motif = _fold(lat.phase(spots), (lum / mean - 1.0)[:, None], 16)[0]
+    vv, uu = np.mgrid[25:46, 35:61]
+    hidden = np.stack([uu.ravel(), vv.ravel()], 1).astype(float)
+    pred = mean * (1 + lat.at(hidden)[:, 0])
+    truth = _dots(hidden)
+    assert np.corrcoef(pred, truth)[0, 1] > 0.8
+    assert np.abs(pred - truth).mean() < 0.4 * np.abs(mean - truth).mean()  # far better than a flat fill
+    # the integer texel offsets of the autocorrelation copy the dots out of phase
+    offsets = dominant_offsets(np.repeat(detail[..., None], 3, -1), known, count=8)
+    out, _ = offset_fill(np.repeat(tex[..., None], 3, -1), known, np.ones_like(known), offsets)
+    copied = out[vv, uu, 0].ravel()
+    assert np.abs(pred - truth).mean() < 0.7 * np.abs(copied - truth).mean()
+
+
+def test_fit_lattice_finds_nothing_to_fold_in_noise():
+    rng = np.random.default_rng(3)
+    field = rng.normal(0, 30, (70, 90))
+    value = lambda uv: field[np.clip(np.round(uv[:, 1]).astype(int), 0, 69), np.clip(np.round(uv[:, 0]).astype(int), 0, 89)]  # noqa: E731
+    spots, lum, tex, known = _plane_samples(value, seed=4)
+    lat = fit_lattice(np.where(known, tex - tex[known].mean(), 0.0), known, spots, lum - lum.mean())
+    assert lat is None or lat.r2 < 0.1, lat
+    assert fold_r2(_BASIS, spots, lum - lum.mean()) < 0.05
+
+
+def test_lattice_motif_is_periodic_and_bilinear():
+    motif = np.zeros((1, 4, 4))
+    motif[0, 1, 2] = 1.0
+    lat = Lattice(np.array([[4.0, 0.0], [0.0, 8.0]]), 1.0, motif)
+    at_bin = np.array([[1.5, 2.5]]) / 4 @ lat.basis  # the centre of bin (1, 2) in texel coordinates
+    assert lat.at(at_bin)[0, 0] == 1.0
+    assert lat.at(at_bin + lat.basis[0] * 3 - lat.basis[1] * 2)[0, 0] == 1.0  # a lattice vector away: the same
+    assert lat.at(at_bin + np.array([[0.5, 0.0]]) @ lat.basis / 4)[0, 0] == 0.5  # half a bin over: halfway
