@@ -36,8 +36,9 @@ through splat_semantic, cached and keyed like any run) and the headline rows are
 `edit_hole_psnr_db` (and the gain, the outside drop, each object's figures) the mean over the
 seeds, `edit_hole_psnr_min_db` the worst seed's mean, `edit_outside_drop_worst_db` the largest
 outside drop of any object on any seed (the per-removal outside target holds when it is <= 0.1 dB),
-`edit_remove_s` the slowest removal of all; per seed `edit_seed<s>_hole_psnr_db` and
-`edit_seed<s>_outside_drop_worst_db`. Unset: the cached fit of the config as it is (its default
+`edit_remove_s` the slowest removal of all; per seed `edit_seed<s>_hole_psnr_db`,
+`edit_seed<s>_outside_drop_worst_db` and each object's `edit_seed<s>_<object>_hole_after_db` /
+`_outside_drop_db`. Unset: the cached fit of the config as it is (its default
 seed), the rows as before.
 """
 
@@ -162,6 +163,9 @@ def seed_figures(per_seed: dict[int, dict[str, dict]]) -> list[tuple[str, float,
         out += [(f"edit_seed{s}_hole_psnr_db", value[s]["edit_hole_psnr_db"], "dB"),
                 (f"edit_seed{s}_outside_psnr_drop_db", value[s]["edit_outside_psnr_drop_db"], "dB"),
                 (f"edit_seed{s}_outside_drop_worst_db", worst[s], "dB")]
+        for obj in per_seed[s]:
+            out += [(f"edit_seed{s}_{obj}_hole_after_db", value[s][f"edit_{obj}_hole_after_db"], "dB"),
+                    (f"edit_seed{s}_{obj}_outside_drop_db", value[s][f"edit_{obj}_outside_drop_db"], "dB")]
     return out
 
 

@@ -149,6 +149,12 @@ class EditOptions:
     its per-view inpainting times (1 + the motif at its phase): the hidden wallpaper continues the
     visible one in phase. A plane whose fold explains less than `lattice_min_r2` of its detail keeps
     the offset fill. False: the offset fill everywhere."""
+    behind_planes: bool = False
+    """A footprint pixel lies on a surface plane only where the plane is behind the object there
+    (its depth at least 0.97 of the full scene's rendered depth): what the object hid lies behind
+    it. A table top in front of the sofa, a little higher than its seat, is a plane there too, and
+    where its plane crossed the sofa's box in front of the seat the hole was painted as a shelf.
+    False: every plane, wherever it meets the object's box (grown)."""
     lattice_min_r2: float = 0.2
     """With `lattice`: the least fraction of the samples' detail variance (luminance, relative to a
     blur of `offset_detail` texels) the folded motif must explain for the lattice to be used."""
@@ -307,7 +313,8 @@ def _rays(cam: Camera) -> tuple[np.ndarray, np.ndarray]:  # origin [3], directio
 
 
 def plane_depths(cam: Camera, planes, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """[P, H, W] z-depth at which each pixel's ray meets each plane inside the box lo..hi (inf elsewhere)."""
+    """[P, H, W] z-depth at which each pixel's ray meets each plane inside the box lo..hi (inf
+    elsewhere; lo, hi [3] or [P, 3], a box per plane)."""
     o, d = _rays(cam)
     out = np.full((len(planes), cam.height, cam.width), np.inf)
     for k, (n, off) in enumerate(planes):
@@ -315,7 +322,8 @@ def plane_depths(cam: Camera, planes, lo: np.ndarray, hi: np.ndarray) -> np.ndar
         with np.errstate(divide="ignore", invalid="ignore"):
             t = -(o @ n + off) / denom
         p = o + t[..., None] * d
-        inside = np.all((p >= lo) & (p <= hi), -1) & (t > 0.05) & np.isfinite(t)
+        lo_k, hi_k = (lo[k], hi[k]) if np.ndim(lo) == 2 else (lo, hi)
+        inside = np.all((p >= lo_k) & (p <= hi_k), -1) & (t > 0.05) & np.isfinite(t)
         out[k][inside] = t[inside]
     return out
 
@@ -413,6 +421,13 @@ def dominant_offsets(image: np.ndarray, known: np.ndarray, count: int = 8, min_s
     peak &= np.maximum(np.abs(dy), np.abs(dx)) >= min_shift
     order = np.argsort(-ncc[peak])[:count]
     return [(int(a), int(b), float(c)) for a, b, c in zip(dy[peak][order], dx[peak][order], ncc[peak][order])]
+
+
+def planes_behind(pd: np.ndarray, front: np.ndarray, footprint: np.ndarray, ratio: float = 0.97) -> np.ndarray:
+    """`pd` [P, H, W] (the planes' depths, `plane_depths`) with inf where a `footprint` pixel's
+    plane lies in front of what the full scene shows there (depth below `ratio` x `front` [H, W]):
+    the surface an object hid is behind it (`behind_planes`)."""
+    return np.where((pd < ratio * front[None]) & footprint[None], np.inf, pd)
 
 
 @dataclass
@@ -856,8 +871,10 @@ def _plane_lattice(cv2, tex: np.ndarray, known: np.ndarray, spots: list, colours
     m = known.astype(np.float64)
     low = cv2.GaussianBlur(tex * m[..., None], (0, 0), sigma) / np.maximum(
         cv2.GaussianBlur(m, (0, 0), sigma), 1e-6)[..., None]
-    at = cv2.remap(low.astype(np.float32), uv[:, 0].astype(np.float32)[:, None], uv[:, 1].astype(np.float32)[:, None],
-                   cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[:, 0].astype(np.float64)
+    from scipy.ndimage import map_coordinates
+
+    at = np.stack([map_coordinates(low[..., c], [uv[:, 1], uv[:, 0]], order=1, mode="nearest")  # bilinear
+                   for c in range(low.shape[-1])], 1)
     rel = col / np.maximum(at, 1.0) - 1.0  # [M, 3] relative detail: the motif modulates the shading
     lum = col.mean(1) / np.maximum(at.mean(1), 1.0) - 1.0
     lat = fit_lattice(np.where(known, (tex - low).mean(-1), 0.0), known, uv, lum,
@@ -1002,6 +1019,11 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                 known_surface = np.full((H, W), -1, np.int64)
                 if planes:
                     pd = plane_depths(cam, planes, lo - pad, hi + pad)  # [P, H, W]
+                    if options.behind_planes:  # a surface the object hid lies behind it, not in front
+                        front = raster.render(full.means, full.quats, full.scales, full.opacities,
+                                              view_colors(t["sh"], full.means, cam.center), cam.viewmat, cam.K,
+                                              cam.width, cam.height, background).depth.numpy()
+                        pd = planes_behind(pd, front, footprint)
                     nearest = pd.argmin(0)
                     z = np.take_along_axis(pd, nearest[None], 0)[0]
                     on = np.isfinite(z)

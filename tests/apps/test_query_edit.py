@@ -443,6 +443,7 @@ def test_bench_edit_seed_rows_are_means_over_fits_and_the_worst_outside_of_any()
     assert got["edit_outside_psnr_drop_db"] == pytest.approx((-0.1 + 0.4) / 2)
     assert got["edit_outside_drop_worst_db"] == pytest.approx(0.75)
     assert got["edit_seed0_outside_drop_worst_db"] == pytest.approx(0.0)
+    assert got["edit_seed1_bed_outside_drop_db"] == pytest.approx(0.75) and got["edit_seed0_sofa_hole_after_db"] == 18.0
     assert got["edit_bed_outside_drop_db"] == pytest.approx(0.375)
     assert got["edit_remove_s"] == 30.0 and got["edit_remove_cpu_s"] == 15.0  # the slowest of all, not a mean
     assert got["edit_fit_seeds"] == 2

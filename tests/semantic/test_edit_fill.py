@@ -3,7 +3,8 @@ shadow zone's gain. Pure numpy / OpenCV, no scene."""
 
 import numpy as np
 
-from semantic.edit import Lattice, dominant_offsets, fit_lattice, fold_r2, offset_fill, shadow_zones, sharp_samples
+from semantic.edit import (Lattice, dominant_offsets, fit_lattice, fold_r2, offset_fill, planes_behind, shadow_zones,
+                           sharp_samples)
 
 
 def _wallpaper(h=60, w=80, period=9, seed=0):
@@ -232,3 +233,20 @@ def test_lattice_motif_is_periodic_and_bilinear():
     assert lat.at(at_bin)[0, 0] == 1.0
     assert lat.at(at_bin + lat.basis[0] * 3 - lat.basis[1] * 2)[0, 0] == 1.0  # a lattice vector away: the same
     assert lat.at(at_bin + np.array([[0.5, 0.0]]) @ lat.basis / 4)[0, 0] == 0.5  # half a bin over: halfway
+
+
+def test_planes_behind_drop_a_shelf_in_front_of_the_object_but_not_the_floor_behind_it():
+    h, w = 4, 6
+    footprint = np.zeros((h, w), bool)
+    footprint[1:3, 1:4] = True
+    front = np.full((h, w), 3.0)  # the object's (or outside it, the room's) rendered depth
+    floor = np.full((h, w), 3.5)  # behind the object
+    shelf = np.full((h, w), 2.6)  # a table top's plane crossing the object's box in front of it
+    pd = np.stack([floor, shelf, np.full((h, w), np.inf)])
+    out = planes_behind(pd, front, footprint)
+    assert np.array_equal(out[0], floor)  # behind: kept everywhere
+    assert np.isinf(out[1][footprint]).all() and np.array_equal(out[1][~footprint], shelf[~footprint])
+    assert np.isinf(out[2]).all()
+    assert np.array_equal(np.argmin(out, 0)[footprint], np.zeros(footprint.sum()))  # the hole is the floor's
+    near = planes_behind(np.stack([np.full((h, w), 2.95)]), front, footprint)  # within 3 %: the surface it stood on
+    assert np.isfinite(near).all()
