@@ -20,7 +20,10 @@ with `plane_texture`, from one texture per plane in the plane's coordinates); wi
 views' pixels of the plane back-projected into its 2D coordinates, each at its exact spot, weighted
 by their distance to the texel: `sharp_texture`), one no view saw
 keeps the per-view inpainting plus the texture's fine detail copied along its dominant offsets
-(the peaks of its masked autocorrelation: a wallpaper's period, the planks' direction); with
+(the peaks of its masked autocorrelation: a wallpaper's period, the planks' direction), or, where
+the plane's texture repeats on a 2D lattice (`lattice`, default), times the motif folded from
+every seen sample at its phase (the hidden wallpaper in phase with the visible); a hole pixel lies
+only on a plane behind the object there (`behind_planes`, default); with
 `deshadow` (off by default: on validation it costs the bed's outside 0.14 dB) the object's shadow
 is first lifted off the planes (with `shadow_from_data`, default when `deshadow` is on: on each plane the object lies on one side of, the dark connected parts that meet what the
 object covers along the plane's normal, brightened to the plane's brightness around them; no light
@@ -141,20 +144,22 @@ class EditOptions:
     the texels averaged and blurred by 0.8 texel (which halves the wallpaper's fine contrast)."""
     sharp_sigma: float = 0.25
     """With `sharp_texture`: the weight's sigma in texels (samples within one texel count)."""
-    lattice: bool = False
+    lattice: bool = True
     """With `plane_offsets`: where a plane's texture repeats on a 2D lattice (a wallpaper's motif),
     the lattice (two period vectors, to a fraction of a texel: `fit_lattice`) is estimated from the
     views' samples of the plane, every sample folded into one lattice cell by its exact spot
     (`Lattice.motif`: the mean relative detail at each phase), and a hole pixel no view saw gets
     its per-view inpainting times (1 + the motif at its phase): the hidden wallpaper continues the
     visible one in phase. A plane whose fold explains less than `lattice_min_r2` of its detail keeps
-    the offset fill. False: the offset fill everywhere."""
-    behind_planes: bool = False
+    the offset fill. False: the offset fill everywhere. On by the mean over three fits of
+    configs/val.yaml (README "Object removal")."""
+    behind_planes: bool = True
     """A footprint pixel lies on a surface plane only where the plane is behind the object there
     (its depth at least 0.97 of the full scene's rendered depth): what the object hid lies behind
     it. A table top in front of the sofa, a little higher than its seat, is a plane there too, and
     where its plane crossed the sofa's box in front of the seat the hole was painted as a shelf.
-    False: every plane, wherever it meets the object's box (grown)."""
+    False: every plane, wherever it meets the object's box (grown). On by the mean over three fits
+    of configs/val.yaml."""
     lattice_min_r2: float = 0.2
     """With `lattice`: the least fraction of the samples' detail variance (luminance, relative to a
     blur of `offset_detail` texels) the folded motif must explain for the lattice to be used."""
