@@ -496,62 +496,102 @@ def _reduce(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return a, b
 
 
-def fit_lattice(detail: np.ndarray, known: np.ndarray, uv: np.ndarray, values: np.ndarray,
-                min_period: float = 2.5, min_overlap: float = 0.25, max_samples: int = 200_000,
-                rng: np.random.Generator | None = None) -> Lattice | None:
-    """The 2D lattice the plane's texture repeats on, or None. `detail` [h, w] (luminance detail of
-    the texture on its `known` texels) gives the start: the peaks of its masked autocorrelation,
-    refined to a fraction of a texel (a parabola through each peak's neighbours), the two shortest
-    strong non-collinear ones reduced to a basis, then fitted by least squares to every peak that
-    lies on it; then the basis that best folds the samples (`uv` [M, 2] their exact texel
-    coordinates, `values` [M] their detail) into one lattice cell (`fold_r2`, Nelder-Mead)."""
+def _subtexel_peaks(img: np.ndarray, threshold: float, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Local maxima of `img` [H, W] above `threshold` (a `size` window) as offsets (u, v) from its
+    centre (H // 2, W // 2), refined to a fraction of a pixel by a parabola through each one's
+    neighbours, and their values."""
     from scipy import ndimage
+
+    pk = (img == ndimage.maximum_filter(img, size=size)) & (img > threshold)
+    pk[:, :1] = pk[:, -1:] = pk[:1, :] = pk[-1:, :] = False
+    ys, xs = np.nonzero(pk)
+    c = img[ys, xs]
+
+    def vertex(l, r):  # sub-pixel offset of the vertex of the parabola through (-1, l), (0, c), (1, r)
+        den = l - 2 * c + r
+        return np.where(den < 0, 0.5 * (l - r) / np.where(den < 0, den, -1.0), 0.0).clip(-0.5, 0.5)
+
+    fy, fx = vertex(img[ys - 1, xs], img[ys + 1, xs]), vertex(img[ys, xs - 1], img[ys, xs + 1])
+    return np.stack([xs - img.shape[1] // 2 + fx, ys - img.shape[0] // 2 + fy], 1), c
+
+
+def _one_of_each_pair(pts: np.ndarray) -> np.ndarray:  # offsets come in +- pairs: keep one
+    return (pts[:, 1] > 0) | ((pts[:, 1] == 0) & (pts[:, 0] > 0))
+
+
+def fit_lattice(detail: np.ndarray, known: np.ndarray, uv: np.ndarray, values: np.ndarray,
+                min_period: float = 2.5, min_repeats: int = 50, min_overlap: float = 0.25,
+                max_samples: int = 200_000, candidates: int = 12, starts: int = 3,
+                rng: np.random.Generator | None = None) -> Lattice | None:
+    """The 2D lattice the plane's texture repeats on, or None: the basis whose fold of the samples
+    (`uv` [M, 2] their exact texel coordinates, `values` [M] their detail) into one lattice cell
+    explains most of their variance (`fold_r2`). Candidates from `detail` [h, w] (the texture's
+    luminance detail on its `known` texels): every reduced basis spanned by two of the `candidates`
+    shortest peaks of its masked autocorrelation (offsets) and by two of the 8 strongest peaks of
+    its power spectrum (reciprocal vectors), all refined to a fraction of a texel by a parabola;
+    the `starts` best, each tried with its index-2 sublattices (a centred lattice's peaks are weaker
+    than its conventional cell's), are polished by Nelder-Mead on the fold. Periods shorter than
+    `min_period` texels and cells seen fewer than `min_repeats` times (their area against the known
+    texels': a cell near the texture's size would only copy it) are not lattices."""
     from scipy.optimize import minimize
 
     h, w = known.shape
     if known.sum() < 64 or len(uv) < 256:
         return None
-    ncc = _masked_ncc(np.asarray(detail, np.float64), known, min_overlap)
-    dy, dx = np.mgrid[-(h - 1):h, -(w - 1):w]
-    peak = (ncc == ndimage.maximum_filter(ncc, size=3)) & (ncc > 0.1) & (np.hypot(dy, dx) >= min_period)
-    peak[:, :1] = peak[:, -1:] = peak[:1, :] = peak[-1:, :] = False
-    ys, xs = np.nonzero(peak)
-    if len(ys) < 2:
-        return None
-
-    def vertex(c, l, r):  # sub-texel offset of a parabola's vertex through (-1, l), (0, c), (1, r)
-        den = l - 2 * c + r
-        return np.where(den < 0, 0.5 * (l - r) / np.where(den < 0, den, -1.0), 0.0).clip(-0.5, 0.5)
-
-    c = ncc[ys, xs]
-    fy = vertex(c, np.maximum(ncc[ys - 1, xs], -1), np.maximum(ncc[ys + 1, xs], -1))
-    fx = vertex(c, np.maximum(ncc[ys, xs - 1], -1), np.maximum(ncc[ys, xs + 1], -1))
-    pts = np.stack([dx[ys, xs] + fx, dy[ys, xs] + fy], 1)  # (u, v) offsets
-    strong = c >= 0.5 * c.max()
-    order = np.flatnonzero(strong)[np.argsort(np.hypot(*pts[strong].T))]
-    a = pts[order[0]]
-    b = next((pts[i] for i in order[1:] if abs(a[0] * pts[i][1] - a[1] * pts[i][0])
-              > 0.5 * np.hypot(*a) * np.hypot(*pts[i])), None)
-    if b is None:
-        return None
-    basis = np.stack(_reduce(a, b))
-    ij = pts @ np.linalg.inv(basis)
-    on = (np.abs(ij - np.round(ij)).max(1) < 0.15) & (np.abs(np.round(ij)).sum(1) > 0)
-    if on.sum() >= 3:
-        fitted, *_ = np.linalg.lstsq(np.round(ij[on]), pts[on], rcond=None)
-        if abs(np.linalg.det(fitted)) > 0.5 * abs(np.linalg.det(basis)):
-            basis = fitted
     if len(uv) > max_samples:
         pick = (rng or np.random.default_rng(0)).choice(len(uv), max_samples, replace=False)
         uv, values = uv[pick], values[pick]
     values = values - values.mean()
-    best = minimize(lambda x: -fold_r2(x.reshape(2, 2), uv, values), basis.ravel(), method="Nelder-Mead",
-                    options={"initial_simplex": basis.ravel() + np.vstack([np.zeros(4), 0.05 * np.eye(4)]),
-                             "xatol": 1e-3, "fatol": 1e-5, "maxiter": 400})
-    basis = np.stack(_reduce(*best.x.reshape(2, 2)))
-    if np.hypot(*basis[0]) < min_period:
+    max_area = float(known.sum()) / min_repeats
+    quick = lambda B: fold_r2(B, uv[::4], values[::4])  # noqa: E731  candidates ranked on a quarter
+
+    def valid(B):
+        return np.hypot(*B[0]) >= min_period and 1e-6 < abs(np.linalg.det(B)) <= max_area
+
+    bases = []
+    ncc = _masked_ncc(np.asarray(detail, np.float64), known, min_overlap)
+    pts, _ = _subtexel_peaks(ncc, 0.1, 3)
+    pts = pts[_one_of_each_pair(pts) & (np.hypot(*pts.T) >= min_period)]
+    pts = pts[np.argsort(np.hypot(*pts.T))][:candidates]
+    for i, a in enumerate(pts):
+        for b in pts[i + 1:]:
+            if abs(a[0] * b[1] - a[1] * b[0]) > 0.5 * np.hypot(*a) * np.hypot(*b):
+                bases.append(np.stack(_reduce(a, b)))
+    pad = 4  # the spectrum zero-padded 4x: its peaks to a quarter of a frequency bin, then the parabola
+    power = np.fft.fftshift(np.abs(np.fft.fft2(np.where(known, detail, 0.0), (pad * h, pad * w))) ** 2)
+    freq, strength = _subtexel_peaks(power / max(float(power.max()), 1e-30), 0.05, 5)
+    freq = freq / np.array([pad * w, pad * h])  # cycles per texel
+    f = np.hypot(*freq.T)
+    keep = _one_of_each_pair(freq) & (f < 1.0 / min_period) & (f > 2.0 / min(h, w))
+    freq = freq[keep][np.argsort(-strength[keep])][:8]
+    for i, a in enumerate(freq):
+        for b in freq[i + 1:]:
+            K = np.stack([a, b])
+            if abs(np.linalg.det(K)) > 0.3 * np.hypot(*a) * np.hypot(*b):
+                bases.append(np.stack(_reduce(*np.linalg.inv(K).T)))  # the real basis of reciprocal K
+    bases = [B for B in bases if valid(B)]
+    if not bases:
         return None
-    return Lattice(basis, fold_r2(basis, uv, values))
+    best, best_r2 = None, -1.0
+    tried: list[np.ndarray] = []
+    for B in sorted(bases, key=quick, reverse=True):
+        if any(np.abs(B @ np.linalg.inv(T) - np.round(B @ np.linalg.inv(T))).max() < 0.05
+               and abs(abs(np.linalg.det(B)) - abs(np.linalg.det(T))) < 0.05 * abs(np.linalg.det(T)) for T in tried):
+            continue  # the same lattice as one tried
+        tried.append(B)
+        a, b = B
+        subs = [np.stack(_reduce(*S)) for S in (np.stack([a / 2, b]), np.stack([a, b / 2]), np.stack([(a + b) / 2, b]))]
+        B = max([B] + [S for S in subs if valid(S)], key=quick)
+        res = minimize(lambda x: -fold_r2(x.reshape(2, 2), uv[::2], values[::2]), B.ravel(), method="Nelder-Mead",
+                       options={"initial_simplex": B.ravel() + np.vstack([np.zeros(4), 0.05 * np.eye(4)]),
+                                "xatol": 1e-3, "fatol": 1e-5, "maxiter": 400})
+        B = np.stack(_reduce(*res.x.reshape(2, 2)))
+        r2 = fold_r2(B, uv, values) if valid(B) else -1.0
+        if r2 > best_r2:
+            best, best_r2 = B, r2
+        if len(tried) == starts:
+            break
+    return None if best is None else Lattice(best, best_r2)
 
 
 def offset_fill(image: np.ndarray, known: np.ndarray, need: np.ndarray, offsets, passes: int = 64) -> tuple[np.ndarray, np.ndarray]:
