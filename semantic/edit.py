@@ -160,6 +160,11 @@ class EditOptions:
     where its plane crossed the sofa's box in front of the seat the hole was painted as a shelf.
     False: every plane, wherever it meets the object's box (grown). On by the mean over three fits
     of configs/val.yaml."""
+    lattice_seen: bool = True
+    """With `lattice`: a hole pixel some view saw on a lattice plane gets the seen texture's shading
+    (its blur of `offset_detail` texels) times (1 + the motif) too, instead of the seen texture
+    (whose detail the views' pixels blur); False: the seen texture. On by the rule on the mean over
+    three fits of configs/val.yaml (+0.02 dB: a margin one run hardly tells)."""
     lattice_min_r2: float = 0.2
     """With `lattice`: the least fraction of the samples' detail variance (luminance, relative to a
     blur of `offset_detail` texels) the folded motif must explain for the lattice to be used."""
@@ -866,6 +871,12 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
         lat = _plane_lattice(cv2, tex, known, spots, colours, options, k, log) if options.lattice and spots else None
         if lat is not None and counts is not None:
             counts["lattice_planes"] = counts.get("lattice_planes", 0) + 1
+        low_seen = None
+        if lat is not None and options.lattice_seen:  # the seen texture's shading, without its (blurred) detail
+            m = known.astype(np.float64)
+            sig = options.offset_detail if options.offset_detail > 0 else 3.0
+            low_seen = (cv2.GaussianBlur(tex * m[..., None], (0, 0), sig) / np.maximum(
+                cv2.GaussianBlur(m, (0, 0), sig), 1e-6)[..., None]).astype(np.float32)
         if options.offset_detail > 0:  # only what is finer than offset_detail texels is copied
             m = known.astype(np.float64)
             low = cv2.GaussianBlur(tex * m[..., None], (0, 0), options.offset_detail) / np.maximum(
@@ -901,6 +912,12 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
                 base = targets[pv["view"]][ys[periodic], xs[periodic]].astype(np.float64)
                 look[periodic] = (np.clip(base * (1.0 + lat.at(uv[periodic])), 0, 255) + 0.5).astype(np.uint8)
                 ok = ok | periodic
+            if low_seen is not None and was_seen.any():  # seen: its shading times the motif too
+                at = cv2.remap(low_seen, uv[was_seen, 0].astype(np.float32)[:, None],
+                               uv[was_seen, 1].astype(np.float32)[:, None], cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_REPLICATE)[:, 0].astype(np.float64)
+                look[was_seen] = (np.clip(at * (1.0 + lat.at(uv[was_seen])), 0, 255) + 0.5).astype(np.uint8)
+                ok = ok | was_seen
             targets[pv["view"]][ys[ok], xs[ok]] = look[ok]
     return filled_by_offsets
 
