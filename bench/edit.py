@@ -39,7 +39,9 @@ outside drop of any object on any seed (the per-removal outside target holds whe
 `edit_remove_s` the slowest removal of all; per seed `edit_seed<s>_hole_psnr_db`,
 `edit_seed<s>_outside_drop_worst_db` and each object's `edit_seed<s>_<object>_hole_after_db` /
 `_outside_drop_db`. Unset: the cached fit of the config as it is (its default
-seed), the rows as before.
+seed), the rows as before. A fit the loop makes runs with this process's thread count: make the
+fits with the thread count of `econsg run` (no `OMP_NUM_THREADS=1`), as splat_rgb's arrays were
+seen to depend on it (the demo's seeds 1 and 2: another Gaussian count with one thread).
 """
 
 from __future__ import annotations
