@@ -20,7 +20,10 @@ with `plane_texture`, from one texture per plane in the plane's coordinates); wi
 views' pixels of the plane back-projected into its 2D coordinates, each at its exact spot, weighted
 by their distance to the texel: `sharp_texture`), one no view saw
 keeps the per-view inpainting plus the texture's fine detail copied along its dominant offsets
-(the peaks of its masked autocorrelation: a wallpaper's period, the planks' direction); with
+(the peaks of its masked autocorrelation: a wallpaper's period, the planks' direction), or, where
+the plane's texture repeats on a 2D lattice (`lattice`, default), times the motif folded from
+every seen sample at its phase (the hidden wallpaper in phase with the visible); a hole pixel lies
+only on a plane behind the object there (`behind_planes`, default); with
 `deshadow` (off by default: on validation it costs the bed's outside 0.14 dB) the object's shadow
 is first lifted off the planes (with `shadow_from_data`, default when `deshadow` is on: on each plane the object lies on one side of, the dark connected parts that meet what the
 object covers along the plane's normal, brightened to the plane's brightness around them; no light
@@ -141,6 +144,30 @@ class EditOptions:
     the texels averaged and blurred by 0.8 texel (which halves the wallpaper's fine contrast)."""
     sharp_sigma: float = 0.25
     """With `sharp_texture`: the weight's sigma in texels (samples within one texel count)."""
+    lattice: bool = True
+    """With `plane_offsets`: where a plane's texture repeats on a 2D lattice (a wallpaper's motif),
+    the lattice (two period vectors, to a fraction of a texel: `fit_lattice`) is estimated from the
+    views' samples of the plane, every sample folded into one lattice cell by its exact spot
+    (`Lattice.motif`: the mean relative detail at each phase), and a hole pixel no view saw gets
+    its per-view inpainting times (1 + the motif at its phase): the hidden wallpaper continues the
+    visible one in phase. A plane whose fold explains less than `lattice_min_r2` of its detail keeps
+    the offset fill. False: the offset fill everywhere. On by the mean over three fits of
+    configs/val.yaml (README "Object removal")."""
+    behind_planes: bool = True
+    """A footprint pixel lies on a surface plane only where the plane is behind the object there
+    (its depth at least 0.97 of the full scene's rendered depth): what the object hid lies behind
+    it. A table top in front of the sofa, a little higher than its seat, is a plane there too, and
+    where its plane crossed the sofa's box in front of the seat the hole was painted as a shelf.
+    False: every plane, wherever it meets the object's box (grown). On by the mean over three fits
+    of configs/val.yaml."""
+    lattice_seen: bool = True
+    """With `lattice`: a hole pixel some view saw on a lattice plane gets the seen texture's shading
+    (its blur of `offset_detail` texels) times (1 + the motif) too, instead of the seen texture
+    (whose detail the views' pixels blur); False: the seen texture. On by the rule on the mean over
+    three fits of configs/val.yaml (+0.02 dB: a margin one run hardly tells)."""
+    lattice_min_r2: float = 0.2
+    """With `lattice`: the least fraction of the samples' detail variance (luminance, relative to a
+    blur of `offset_detail` texels) the folded motif must explain for the lattice to be used."""
     footprint_sources_off: bool = True
     """The per-view inpainting takes no colour from the object's footprint (False: from every known
     pixel of the surface, as before)."""
@@ -296,7 +323,8 @@ def _rays(cam: Camera) -> tuple[np.ndarray, np.ndarray]:  # origin [3], directio
 
 
 def plane_depths(cam: Camera, planes, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """[P, H, W] z-depth at which each pixel's ray meets each plane inside the box lo..hi (inf elsewhere)."""
+    """[P, H, W] z-depth at which each pixel's ray meets each plane inside the box lo..hi (inf
+    elsewhere; lo, hi [3] or [P, 3], a box per plane)."""
     o, d = _rays(cam)
     out = np.full((len(planes), cam.height, cam.width), np.inf)
     for k, (n, off) in enumerate(planes):
@@ -304,7 +332,8 @@ def plane_depths(cam: Camera, planes, lo: np.ndarray, hi: np.ndarray) -> np.ndar
         with np.errstate(divide="ignore", invalid="ignore"):
             t = -(o @ n + off) / denom
         p = o + t[..., None] * d
-        inside = np.all((p >= lo) & (p <= hi), -1) & (t > 0.05) & np.isfinite(t)
+        lo_k, hi_k = (lo[k], hi[k]) if np.ndim(lo) == 2 else (lo, hi)
+        inside = np.all((p >= lo_k) & (p <= hi_k), -1) & (t > 0.05) & np.isfinite(t)
         out[k][inside] = t[inside]
     return out
 
@@ -371,6 +400,19 @@ def _correlate(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.roll(c, (h - 1, w - 1), (0, 1))[:2 * h - 1, :2 * w - 1]
 
 
+def _masked_ncc(lum: np.ndarray, known: np.ndarray, min_overlap: float) -> np.ndarray:
+    """The masked normalised autocorrelation [2h - 1, 2w - 1] of `lum` [h, w] over its `known`
+    texels (offset (dy, dx) at index (h - 1 + dy, w - 1 + dx); -1 where the overlap is below
+    `min_overlap` of the known texels)."""
+    m = known.astype(np.float64)
+    x = (lum - lum[known].mean()) * m
+    num = _correlate(x, x)
+    e1, e2 = _correlate(x * x, m), _correlate(m, x * x)
+    overlap = _correlate(m, m)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where((overlap > min_overlap * m.sum()) & (e1 > 0) & (e2 > 0), num / np.sqrt(e1 * e2), -1.0)
+
+
 def dominant_offsets(image: np.ndarray, known: np.ndarray, count: int = 8, min_shift: int = 3,
                      min_overlap: float = 0.25) -> list[tuple[int, int, float]]:
     """The `count` offsets (dy, dx, score) along which `image` [h, w, C] best repeats itself over
@@ -379,16 +421,9 @@ def dominant_offsets(image: np.ndarray, known: np.ndarray, count: int = 8, min_s
     texels from zero and with at least `min_overlap` of the known texels overlapping."""
     from scipy import ndimage
 
-    m = known.astype(np.float64)
-    if m.sum() < 16:
+    if known.sum() < 16:
         return []
-    lum = np.asarray(image, np.float64).mean(-1)
-    x = (lum - lum[known].mean()) * m
-    num = _correlate(x, x)
-    e1, e2 = _correlate(x * x, m), _correlate(m, x * x)
-    overlap = _correlate(m, m)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ncc = np.where((overlap > min_overlap * m.sum()) & (e1 > 0) & (e2 > 0), num / np.sqrt(e1 * e2), -1.0)
+    ncc = _masked_ncc(np.asarray(image, np.float64).mean(-1), known, min_overlap)
     h, w = known.shape
     dy, dx = np.mgrid[-(h - 1):h, -(w - 1):w]
     # true local maxima only (not the slope of the central lobe cut off at min_shift)
@@ -396,6 +431,172 @@ def dominant_offsets(image: np.ndarray, known: np.ndarray, count: int = 8, min_s
     peak &= np.maximum(np.abs(dy), np.abs(dx)) >= min_shift
     order = np.argsort(-ncc[peak])[:count]
     return [(int(a), int(b), float(c)) for a, b, c in zip(dy[peak][order], dx[peak][order], ncc[peak][order])]
+
+
+def planes_behind(pd: np.ndarray, front: np.ndarray, footprint: np.ndarray, ratio: float = 0.97) -> np.ndarray:
+    """`pd` [P, H, W] (the planes' depths, `plane_depths`) with inf where a `footprint` pixel's
+    plane lies in front of what the full scene shows there (depth below `ratio` x `front` [H, W]):
+    the surface an object hid is behind it (`behind_planes`)."""
+    return np.where((pd < ratio * front[None]) & footprint[None], np.inf, pd)
+
+
+@dataclass
+class Lattice:
+    """A 2D lattice of a plane texture: `basis` [2, 2], its rows the two period vectors in texel
+    (u, v) = (column, row) coordinates; `r2` the fraction of the samples' detail its fold explains;
+    `motif` [C, B, B] the mean relative detail at each phase (bins of the lattice cell)."""
+
+    basis: np.ndarray
+    r2: float
+    motif: np.ndarray | None = None
+
+    def phase(self, uv: np.ndarray) -> np.ndarray:  # [M, 2] texel coordinates -> [M, 2] in [0, 1)
+        return np.mod(uv @ np.linalg.inv(self.basis), 1.0)
+
+    def at(self, uv: np.ndarray) -> np.ndarray:  # [M, 2] -> [M, C]: the motif, bilinear, periodic
+        b = self.motif.shape[-1]
+        f = self.phase(uv) * b - 0.5
+        i0 = np.floor(f).astype(np.int64)
+        t = f - i0
+        out = 0.0
+        for di in (0, 1):
+            for dj in (0, 1):
+                wt = (t[:, 0] if di else 1 - t[:, 0]) * (t[:, 1] if dj else 1 - t[:, 1])
+                out = out + wt[:, None] * self.motif[:, (i0[:, 0] + di) % b, (i0[:, 1] + dj) % b].T
+        return out
+
+
+def _fold(phase: np.ndarray, values: np.ndarray, bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-bin mean [C, B, B] and count [B, B] of `values` [M, C] at `phase` [M, 2] in [0, 1)."""
+    k = np.minimum((phase * bins).astype(np.int64), bins - 1)
+    flat = k[:, 0] * bins + k[:, 1]
+    count = np.bincount(flat, minlength=bins * bins).astype(np.float64)
+    sums = np.stack([np.bincount(flat, values[:, c], minlength=bins * bins) for c in range(values.shape[1])])
+    return (sums / np.maximum(count, 1.0)).reshape(-1, bins, bins), count.reshape(bins, bins)
+
+
+def fold_r2(basis: np.ndarray, uv: np.ndarray, values: np.ndarray, bins: int = 12) -> float:
+    """The fraction of the variance of `values` [M] (zero-mean detail) that their mean at each
+    phase of the lattice `basis` explains (1: the detail repeats exactly on the lattice)."""
+    try:
+        inv = np.linalg.inv(basis)
+    except np.linalg.LinAlgError:
+        return 0.0
+    mean, count = _fold(np.mod(uv @ inv, 1.0), values[:, None], bins)
+    total = float(((values - values.mean()) ** 2).sum())
+    return float((count * (mean[0] - values.mean()) ** 2).sum() / max(total, 1e-12))
+
+
+def _reduce(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Lagrange-Gauss reduction: the shortest basis of the lattice spanned by a and b."""
+    if a @ a > b @ b:
+        a, b = b, a
+    for _ in range(32):
+        mu = round(float(a @ b) / float(a @ a))
+        if mu == 0:
+            break
+        b = b - mu * a
+        if b @ b < a @ a:
+            a, b = b, a
+    return a, b
+
+
+def _subtexel_peaks(img: np.ndarray, threshold: float, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Local maxima of `img` [H, W] above `threshold` (a `size` window) as offsets (u, v) from its
+    centre (H // 2, W // 2), refined to a fraction of a pixel by a parabola through each one's
+    neighbours, and their values."""
+    from scipy import ndimage
+
+    pk = (img == ndimage.maximum_filter(img, size=size)) & (img > threshold)
+    pk[:, :1] = pk[:, -1:] = pk[:1, :] = pk[-1:, :] = False
+    ys, xs = np.nonzero(pk)
+    c = img[ys, xs]
+
+    def vertex(l, r):  # sub-pixel offset of the vertex of the parabola through (-1, l), (0, c), (1, r)
+        den = l - 2 * c + r
+        return np.where(den < 0, 0.5 * (l - r) / np.where(den < 0, den, -1.0), 0.0).clip(-0.5, 0.5)
+
+    fy, fx = vertex(img[ys - 1, xs], img[ys + 1, xs]), vertex(img[ys, xs - 1], img[ys, xs + 1])
+    return np.stack([xs - img.shape[1] // 2 + fx, ys - img.shape[0] // 2 + fy], 1), c
+
+
+def _one_of_each_pair(pts: np.ndarray) -> np.ndarray:  # offsets come in +- pairs: keep one
+    return (pts[:, 1] > 0) | ((pts[:, 1] == 0) & (pts[:, 0] > 0))
+
+
+def fit_lattice(detail: np.ndarray, known: np.ndarray, uv: np.ndarray, values: np.ndarray,
+                min_period: float = 2.5, min_repeats: int = 50, min_overlap: float = 0.25,
+                max_samples: int = 200_000, candidates: int = 12, starts: int = 3,
+                rng: np.random.Generator | None = None) -> Lattice | None:
+    """The 2D lattice the plane's texture repeats on, or None: the basis whose fold of the samples
+    (`uv` [M, 2] their exact texel coordinates, `values` [M] their detail) into one lattice cell
+    explains most of their variance (`fold_r2`). Candidates from `detail` [h, w] (the texture's
+    luminance detail on its `known` texels): every reduced basis spanned by two of the `candidates`
+    shortest peaks of its masked autocorrelation (offsets) and by two of the 8 strongest peaks of
+    its power spectrum (reciprocal vectors), all refined to a fraction of a texel by a parabola;
+    the `starts` best, each tried with its index-2 sublattices (a centred lattice's peaks are weaker
+    than its conventional cell's), are polished by Nelder-Mead on the fold. Periods shorter than
+    `min_period` texels and cells seen fewer than `min_repeats` times (their area against the known
+    texels': a cell near the texture's size would only copy it) are not lattices."""
+    from scipy.optimize import minimize
+
+    h, w = known.shape
+    if known.sum() < 64 or len(uv) < 256:
+        return None
+    if len(uv) > max_samples:
+        pick = (rng or np.random.default_rng(0)).choice(len(uv), max_samples, replace=False)
+        uv, values = uv[pick], values[pick]
+    values = values - values.mean()
+    max_area = float(known.sum()) / min_repeats
+    quick = lambda B: fold_r2(B, uv[::4], values[::4])  # noqa: E731  candidates ranked on a quarter
+
+    def valid(B):
+        return np.hypot(*B[0]) >= min_period and 1e-6 < abs(np.linalg.det(B)) <= max_area
+
+    bases = []
+    ncc = _masked_ncc(np.asarray(detail, np.float64), known, min_overlap)
+    pts, _ = _subtexel_peaks(ncc, 0.1, 3)
+    pts = pts[_one_of_each_pair(pts) & (np.hypot(*pts.T) >= min_period)]
+    pts = pts[np.argsort(np.hypot(*pts.T))][:candidates]
+    for i, a in enumerate(pts):
+        for b in pts[i + 1:]:
+            if abs(a[0] * b[1] - a[1] * b[0]) > 0.5 * np.hypot(*a) * np.hypot(*b):
+                bases.append(np.stack(_reduce(a, b)))
+    pad = 4  # the spectrum zero-padded 4x: its peaks to a quarter of a frequency bin, then the parabola
+    power = np.fft.fftshift(np.abs(np.fft.fft2(np.where(known, detail, 0.0), (pad * h, pad * w))) ** 2)
+    freq, strength = _subtexel_peaks(power / max(float(power.max()), 1e-30), 0.05, 5)
+    freq = freq / np.array([pad * w, pad * h])  # cycles per texel
+    f = np.hypot(*freq.T)
+    keep = _one_of_each_pair(freq) & (f < 1.0 / min_period) & (f > 2.0 / min(h, w))
+    freq = freq[keep][np.argsort(-strength[keep])][:8]
+    for i, a in enumerate(freq):
+        for b in freq[i + 1:]:
+            K = np.stack([a, b])
+            if abs(np.linalg.det(K)) > 0.3 * np.hypot(*a) * np.hypot(*b):
+                bases.append(np.stack(_reduce(*np.linalg.inv(K).T)))  # the real basis of reciprocal K
+    bases = [B for B in bases if valid(B)]
+    if not bases:
+        return None
+    best, best_r2 = None, -1.0
+    tried: list[np.ndarray] = []
+    for B in sorted(bases, key=quick, reverse=True):
+        if any(np.abs(B @ np.linalg.inv(T) - np.round(B @ np.linalg.inv(T))).max() < 0.05
+               and abs(abs(np.linalg.det(B)) - abs(np.linalg.det(T))) < 0.05 * abs(np.linalg.det(T)) for T in tried):
+            continue  # the same lattice as one tried
+        tried.append(B)
+        a, b = B
+        subs = [np.stack(_reduce(*S)) for S in (np.stack([a / 2, b]), np.stack([a, b / 2]), np.stack([(a + b) / 2, b]))]
+        B = max([B] + [S for S in subs if valid(S)], key=quick)
+        res = minimize(lambda x: -fold_r2(x.reshape(2, 2), uv[::2], values[::2]), B.ravel(), method="Nelder-Mead",
+                       options={"initial_simplex": B.ravel() + np.vstack([np.zeros(4), 0.05 * np.eye(4)]),
+                                "xatol": 1e-3, "fatol": 1e-5, "maxiter": 400})
+        B = np.stack(_reduce(*res.x.reshape(2, 2)))
+        r2 = fold_r2(B, uv, values) if valid(B) else -1.0
+        if r2 > best_r2:
+            best, best_r2 = B, r2
+        if len(tried) == starts:
+            break
+    return None if best is None else Lattice(best, best_r2)
 
 
 def offset_fill(image: np.ndarray, known: np.ndarray, need: np.ndarray, offsets, passes: int = 64) -> tuple[np.ndarray, np.ndarray]:
@@ -614,12 +815,15 @@ def _deshadow_view(cam: Camera, img: np.ndarray, depth: np.ndarray, alpha: np.nd
 
 
 def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_views, lo, hi,
-                                  options: EditOptions) -> int:
+                                  options: EditOptions, counts: dict | None = None,
+                                  log: Callable[[str], None] = lambda msg: None) -> int:
     """Recolour, in place, the hole pixels of `targets` on each surface plane from one texture of
     that plane: the training views' seen pixels of the plane (outside the object's footprint)
     back-projected into its 2D coordinates and averaged, the texels no view saw filled along the
     texture's dominant offsets (`dominant_offsets`, `offset_fill`); a pixel whose texel neither a
     view saw nor an offset reached keeps its per-view inpainting.
+    With `lattice`, a plane whose texture repeats on a lattice gives its unseen hole pixels the
+    lattice's motif at their phase instead (`fit_lattice`; `counts["lattice_planes"]`).
     Returns how many texels were filled by offsets."""
     fx = float(np.median([float(c.K[0, 0]) for c in cameras]))
     filled_by_offsets = 0
@@ -645,7 +849,7 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
                 flat, ok, uv = texels(cam, seen, pv["unbounded"][k])
                 np.add.at(acc, flat[ok], targets[pv["view"]][seen][ok].astype(np.float64))
                 np.add.at(wsum, flat[ok], 1.0)
-                if options.sharp_texture:
+                if options.sharp_texture or options.lattice:
                     spots.append(uv[ok])
                     colours.append(targets[pv["view"]][seen][ok].astype(np.float64))
             mine = pv["hole"] & (pv["surface"] == k)
@@ -664,6 +868,15 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
         if options.sharp_texture and spots:
             tex = sharp_samples(np.concatenate(spots), np.concatenate(colours), known, options.sharp_sigma, tex)
         seen8 = (np.clip(tex, 0, 255) + 0.5).astype(np.uint8)  # what the views saw of the plane
+        lat = _plane_lattice(cv2, tex, known, spots, colours, options, k, log) if options.lattice and spots else None
+        if lat is not None and counts is not None:
+            counts["lattice_planes"] = counts.get("lattice_planes", 0) + 1
+        low_seen = None
+        if lat is not None and options.lattice_seen:  # the seen texture's shading, without its (blurred) detail
+            m = known.astype(np.float64)
+            sig = options.offset_detail if options.offset_detail > 0 else 3.0
+            low_seen = (cv2.GaussianBlur(tex * m[..., None], (0, 0), sig) / np.maximum(
+                cv2.GaussianBlur(m, (0, 0), sig), 1e-6)[..., None]).astype(np.float32)
         if options.offset_detail > 0:  # only what is finer than offset_detail texels is copied
             m = known.astype(np.float64)
             low = cv2.GaussianBlur(tex * m[..., None], (0, 0), options.offset_detail) / np.maximum(
@@ -687,6 +900,7 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
             i, j = np.round(uv[:, 1]).astype(np.int64), np.round(uv[:, 0]).astype(np.int64)
             i, j = np.clip(i, 0, h - 1), np.clip(j, 0, w - 1)
             was_seen = ok & known[i, j]
+            periodic = ok & ~was_seen if lat is not None else np.zeros_like(ok)
             ok &= avail[i, j]
             if options.offset_detail > 0:  # unseen: the per-view inpainting plus the copied detail
                 base = targets[pv["view"]][ys, xs].astype(np.float32)
@@ -694,8 +908,48 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
                 seen_look = cv2.remap(seen8, uv[:, 0].astype(np.float32)[:, None], uv[:, 1].astype(np.float32)[:, None],
                                       cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[:, 0]
                 look = np.where(was_seen[:, None], seen_look, look)  # seen by some view: that colour
+            if periodic.any():  # unseen on a lattice: the per-view inpainting times the motif at its phase
+                base = targets[pv["view"]][ys[periodic], xs[periodic]].astype(np.float64)
+                look[periodic] = (np.clip(base * (1.0 + lat.at(uv[periodic])), 0, 255) + 0.5).astype(np.uint8)
+                ok = ok | periodic
+            if low_seen is not None and was_seen.any():  # seen: its shading times the motif too
+                at = cv2.remap(low_seen, uv[was_seen, 0].astype(np.float32)[:, None],
+                               uv[was_seen, 1].astype(np.float32)[:, None], cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_REPLICATE)[:, 0].astype(np.float64)
+                look[was_seen] = (np.clip(at * (1.0 + lat.at(uv[was_seen])), 0, 255) + 0.5).astype(np.uint8)
+                ok = ok | was_seen
             targets[pv["view"]][ys[ok], xs[ok]] = look[ok]
     return filled_by_offsets
+
+
+def _plane_lattice(cv2, tex: np.ndarray, known: np.ndarray, spots: list, colours: list, options: EditOptions,
+                   plane: int, log: Callable[[str], None]) -> Lattice | None:
+    """The lattice of one plane's texture `tex` [h, w, 3] (float, its `known` texels) with its
+    motif folded from the views' samples (`spots` [M, 2] texel coordinates, `colours` [M, 3]), or
+    None where the fold explains less than `options.lattice_min_r2` of the detail."""
+    uv = np.concatenate(spots)
+    col = np.concatenate(colours)
+    sigma = options.offset_detail if options.offset_detail > 0 else 3.0
+    m = known.astype(np.float64)
+    low = cv2.GaussianBlur(tex * m[..., None], (0, 0), sigma) / np.maximum(
+        cv2.GaussianBlur(m, (0, 0), sigma), 1e-6)[..., None]
+    from scipy.ndimage import map_coordinates
+
+    at = np.stack([map_coordinates(low[..., c], [uv[:, 1], uv[:, 0]], order=1, mode="nearest")  # bilinear
+                   for c in range(low.shape[-1])], 1)
+    rel = col / np.maximum(at, 1.0) - 1.0  # [M, 3] relative detail: the motif modulates the shading
+    lum = col.mean(1) / np.maximum(at.mean(1), 1.0) - 1.0
+    lat = fit_lattice(np.where(known, (tex - low).mean(-1), 0.0), known, uv, lum,
+                      rng=np.random.default_rng(options.seed))
+    if lat is None:
+        log(f"lattice: plane {plane}: none found")
+        return None
+    log(f"lattice: plane {plane}: periods ({lat.basis[0, 0]:.3f}, {lat.basis[0, 1]:.3f}), "
+        f"({lat.basis[1, 0]:.3f}, {lat.basis[1, 1]:.3f}) texels, fold explains {lat.r2:.3f}")
+    if lat.r2 < options.lattice_min_r2:
+        return None
+    lat.motif = _fold(lat.phase(uv), rel, 16)[0]
+    return lat
 
 
 def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the full scene
@@ -827,6 +1081,11 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                 known_surface = np.full((H, W), -1, np.int64)
                 if planes:
                     pd = plane_depths(cam, planes, lo - pad, hi + pad)  # [P, H, W]
+                    if options.behind_planes:  # a surface the object hid lies behind it, not in front
+                        front = raster.render(full.means, full.quats, full.scales, full.opacities,
+                                              view_colors(t["sh"], full.means, cam.center), cam.viewmat, cam.K,
+                                              cam.width, cam.height, background).depth.numpy()
+                        pd = planes_behind(pd, front, footprint)
                     nearest = pd.argmin(0)
                     z = np.take_along_axis(pd, nearest[None], 0)[0]
                     on = np.isfinite(z)
@@ -873,7 +1132,7 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
             holes.append(hole)
     if options.plane_offsets and plane_views:
         counts["offset_texels"] = _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_views,
-                                                                 lo - 2 * pad, hi + 2 * pad, options)
+                                                                 lo - 2 * pad, hi + 2 * pad, options, counts, log)
     new_rgb = [targets[vi][ys, xs] for vi, ys, xs in picks]
     counts["hole_pixels"] = int(sum(h.sum() for h in holes))
     new_pts_a = np.concatenate(new_pts) if new_pts else np.zeros((0, 3))
