@@ -27,7 +27,7 @@ from raster.reference import rasterize_torch_tiles
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 # Literals, read by the cache keys without importing this module (pipeline/keys.py): every stage
 # whose code reaches this module has these sources and flags in its key.
-NATIVE_SOURCES = ("csrc/rasterize.cpp", "csrc/losses.cpp", "csrc/project.cpp", "csrc/sh.cpp", "csrc/threads.h", "csrc/rounding.h")
+NATIVE_SOURCES = ("csrc/rasterize.cpp", "csrc/losses.cpp", "csrc/project.cpp", "csrc/sh.cpp", "csrc/threads.h", "csrc/simd.h")
 NATIVE_FLAGS = ("-O3", "-march=native", "-pthread")
 NATIVE_LDFLAGS = ("-pthread",)
 SOURCES = [ROOT / "raster" / s for s in NATIVE_SOURCES if s.endswith(".cpp")]

@@ -18,7 +18,7 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
-#include "rounding.h"
+#include "simd.h"
 #include "threads.h"
 
 #include <algorithm>
@@ -36,6 +36,8 @@ constexpr int TILE = 16;
 constexpr double EPS2D = 0.3;  // raster/project.py EPS2D
 
 using econsg::parallel_chunks;
+using econsg::Lanes;
+using econsg::LANE_BYTES;
 using econsg::rounded;
 // Gaussians per thread before a batched call splits: a batch costs 10-40 ns a Gaussian, so below
 // this a second std::thread (started per call) costs more than it saves.
@@ -249,25 +251,6 @@ void backward_impl(const Camera& cam, const T* means, const T* quats, const T* s
 // cameras (tests/raster/test_project_ext.py), in this project's -march=native build (AVX-512) and
 // in -march=x86-64-v3 (AVX2 + FMA) and -march=x86-64 (no FMA) builds of both kernels. Another
 // compiler or target may fuse otherwise: the test says so there.
-#if defined(__AVX512F__)
-constexpr int LANE_BYTES = 64;
-#else
-constexpr int LANE_BYTES = 32;  // AVX2 registers (on narrower targets GCC splits the vectors)
-#endif
-template <typename T>
-struct Lanes;
-template <>
-struct Lanes<float> {
-  static constexpr int N = LANE_BYTES / 4;
-  typedef float V __attribute__((vector_size(LANE_BYTES)));
-  typedef int32_t M __attribute__((vector_size(LANE_BYTES)));
-};
-template <>
-struct Lanes<double> {
-  static constexpr int N = LANE_BYTES / 8;
-  typedef double V __attribute__((vector_size(LANE_BYTES)));
-  typedef int64_t M __attribute__((vector_size(LANE_BYTES)));
-};
 
 // sqrt, ceil and floor lane by lane: one AVX-512 instruction, or two AVX ones on 256-bit halves,
 // else per lane (all exact, so every path gives the same bits)

@@ -9,7 +9,7 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
-#include "rounding.h"
+#include "simd.h"
 #include "threads.h"
 
 #include <algorithm>
@@ -32,6 +32,8 @@ constexpr double C3[7] = {-0.5900435899266435, 2.890611442640554, -0.45704579946
                           -0.4570457994644658, 1.445305721320277, -0.5900435899266435};
 
 using econsg::parallel_chunks;
+using econsg::Lanes;
+using econsg::LANE_BYTES;
 using econsg::rounded;
 // Gaussians per thread before a call splits: a batch costs 10-40 ns a Gaussian, so below this a
 // second std::thread (started per call) costs more than it saves; measured on 20k Gaussians, two
@@ -47,23 +49,6 @@ constexpr int64_t MIN_PER_THREAD = 1 << 16;
 // compiler fused other products, so there the last bits may differ from its results.
 // The coefficient sums then run per Gaussian over a basis read back from the batch, fully
 // unrolled for the degree and (for C = 3, the colour model) the channel count.
-#if defined(__AVX512F__)
-constexpr int LANE_BYTES = 64;
-#else
-constexpr int LANE_BYTES = 32;  // AVX2 registers (on narrower targets GCC splits the vectors)
-#endif
-template <typename T>
-struct Lanes;
-template <>
-struct Lanes<float> {
-  static constexpr int N = LANE_BYTES / 4;
-  typedef float V __attribute__((vector_size(LANE_BYTES)));
-};
-template <>
-struct Lanes<double> {
-  static constexpr int N = LANE_BYTES / 8;
-  typedef double V __attribute__((vector_size(LANE_BYTES)));
-};
 
 // sqrt lane by lane: one AVX-512 instruction, two AVX ones on 256-bit halves, else per lane
 template <typename V>
@@ -86,7 +71,7 @@ inline V vsqrt(V a) {
 #endif
 }
 
-// rounded() (rounding.h) marks a product that stays rounded. The scalar kernel this replaced looped
+// rounded() (simd.h) marks a product that stays rounded. The scalar kernel this replaced looped
 // over run-time degree and channel counts, so its running sums began from a rounded product (C0 dc,
 // or 0) and fused only the products inside the loop; the unrolled loops here put the same barrier
 // where the loop's boundary was.
