@@ -10,7 +10,7 @@ RASTER_STAMP := build/raster_ext/.built
 help:
 	@echo "make scene [SCENE=demo|room0|lego]  set up .venv if needed, run configs/\$$SCENE.yaml"
 	@echo "make test                           set up .venv if needed, run the test suite"
-	@echo "make bench                          benchmarks: a table, and outputs/bench.json"
+	@echo "make bench [EDIT_SEEDS=0,1,2]        benchmarks: a table, and outputs/bench.json (removal over those fits)"
 	@echo "make ablation [SCENE=demo]          the paper's Table 4/5 rows on one scene"
 	@echo "make study [STUDY_SCENES=8]         Table 4/5 rows and baselines over procedural test scenes, 95% CIs"
 
@@ -33,8 +33,11 @@ test: setup
 	$(PY) -m pytest tests/pipeline/test_dask_s3.py
 	$(PY) -m pytest --ignore=tests/pipeline/test_dask_s3.py
 
+# The removal benchmark over three fits of the demo (one fit's removal figure is one draw; the two
+# extra fits cost ~6 min the first time, then they are cached): EDIT_SEEDS= for one fit.
+EDIT_SEEDS ?= 0,1,2
 bench: setup
-	$(PY) -m bench
+	ECONSG_BENCH_EDIT_SEEDS=$(EDIT_SEEDS) $(PY) -m bench
 
 ablation: setup
 	$(PY) -m apps.ablation configs/$(SCENE).yaml
