@@ -868,19 +868,15 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
         if options.sharp_texture and spots:
             tex = sharp_samples(np.concatenate(spots), np.concatenate(colours), known, options.sharp_sigma, tex)
         seen8 = (np.clip(tex, 0, 255) + 0.5).astype(np.uint8)  # what the views saw of the plane
-        lat = _plane_lattice(cv2, tex, known, spots, colours, options, k, log) if options.lattice and spots else None
+        # the seen texture's shading: what the offsets copy is finer than it, the motif modulates it
+        low = (_masked_blur(cv2, tex, known, options.offset_detail if options.offset_detail > 0 else 3.0)
+               if options.offset_detail > 0 or (options.lattice and spots) else None)
+        lat = _plane_lattice(tex, known, low, spots, colours, options, k, log) if options.lattice and spots else None
         if lat is not None and counts is not None:
             counts["lattice_planes"] = counts.get("lattice_planes", 0) + 1
-        low_seen = None
-        if lat is not None and options.lattice_seen:  # the seen texture's shading, without its (blurred) detail
-            m = known.astype(np.float64)
-            sig = options.offset_detail if options.offset_detail > 0 else 3.0
-            low_seen = (cv2.GaussianBlur(tex * m[..., None], (0, 0), sig) / np.maximum(
-                cv2.GaussianBlur(m, (0, 0), sig), 1e-6)[..., None]).astype(np.float32)
+        # seen on a lattice plane: the shading without its (blurred) detail, times the motif
+        low_seen = low.astype(np.float32) if lat is not None and options.lattice_seen else None
         if options.offset_detail > 0:  # only what is finer than offset_detail texels is copied
-            m = known.astype(np.float64)
-            low = cv2.GaussianBlur(tex * m[..., None], (0, 0), options.offset_detail) / np.maximum(
-                cv2.GaussianBlur(m, (0, 0), options.offset_detail), 1e-6)[..., None]
             tex = np.where(known[..., None], tex - low, 0.0)
         offsets = dominant_offsets(tex, known, options.offset_count)
         tex, avail = offset_fill(tex, known, need, offsets)
@@ -922,17 +918,21 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
     return filled_by_offsets
 
 
-def _plane_lattice(cv2, tex: np.ndarray, known: np.ndarray, spots: list, colours: list, options: EditOptions,
-                   plane: int, log: Callable[[str], None]) -> Lattice | None:
-    """The lattice of one plane's texture `tex` [h, w, 3] (float, its `known` texels) with its
-    motif folded from the views' samples (`spots` [M, 2] texel coordinates, `colours` [M, 3]), or
-    None where the fold explains less than `options.lattice_min_r2` of the detail."""
+def _masked_blur(cv2, tex: np.ndarray, known: np.ndarray, sigma: float) -> np.ndarray:
+    """`tex` [h, w, C] blurred by `sigma` texels over its `known` texels only (normalised convolution)."""
+    m = known.astype(np.float64)
+    return cv2.GaussianBlur(tex * m[..., None], (0, 0), sigma) / np.maximum(
+        cv2.GaussianBlur(m, (0, 0), sigma), 1e-6)[..., None]
+
+
+def _plane_lattice(tex: np.ndarray, known: np.ndarray, low: np.ndarray, spots: list, colours: list,
+                   options: EditOptions, plane: int, log: Callable[[str], None]) -> Lattice | None:
+    """The lattice of one plane's texture `tex` [h, w, 3] (float, its `known` texels; `low` its
+    shading, `_masked_blur`) with its motif folded from the views' samples (`spots` [M, 2] texel
+    coordinates, `colours` [M, 3]), or None where the fold explains less than
+    `options.lattice_min_r2` of the detail."""
     uv = np.concatenate(spots)
     col = np.concatenate(colours)
-    sigma = options.offset_detail if options.offset_detail > 0 else 3.0
-    m = known.astype(np.float64)
-    low = cv2.GaussianBlur(tex * m[..., None], (0, 0), sigma) / np.maximum(
-        cv2.GaussianBlur(m, (0, 0), sigma), 1e-6)[..., None]
     from scipy.ndimage import map_coordinates
 
     at = np.stack([map_coordinates(low[..., c], [uv[:, 1], uv[:, 0]], order=1, mode="nearest")  # bilinear
