@@ -53,9 +53,8 @@ def split_as_reference(fn, x: Tensor) -> Tensor:
     this process's thread count.
 
     Torch runs each thread's part in SIMD blocks and the part's last few elements through a scalar
-    loop, and for sigmoid the two round differently (a 2-ulp difference, measured), so which
-    elements get the scalar loop, and so the result, depended on the thread count: the demo's fit
-    with another seed ended with 39996 Gaussians on one thread and 39997 on two. Here each of the
+    loop, and for sigmoid the two round differently, so which elements get the scalar loop, and so
+    a whole fit, depended on the thread count (README, "Artifacts you can trust"). Here each of the
     reference's parts is computed on its own, in serial pieces that start at multiples of
     TORCH_GRAIN from the part's start (a multiple of every SIMD block), so every element takes the
     path it takes on the reference; autograd follows the pieces."""
