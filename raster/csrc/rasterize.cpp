@@ -333,6 +333,19 @@ inline std::vector<int> tile_schedule(const int64_t* offsets, int n_tiles, int n
   return order;
 }
 
+// Calls fn(std::integral_constant<int, DC>) with DC = D for the channel counts training renders
+// (3 colours + depth; the 6-channel latent field; the benchmark's 9 + depth), else DC = 0 (the
+// count at run time). The kernels' channel loops are unrolled for the constant counts.
+template <typename F>
+inline void with_channels(int D, F&& fn) {
+  switch (D) {
+    case 4: fn(std::integral_constant<int, 4>{}); break;
+    case 6: fn(std::integral_constant<int, 6>{}); break;
+    case 10: fn(std::integral_constant<int, 10>{}); break;
+    default: fn(std::integral_constant<int, 0>{});
+  }
+}
+
 template <typename T>
 struct FwdTile {
   T* trans;
@@ -343,28 +356,29 @@ struct FwdTile {
 };
 
 // One list entry (Gaussian g at position pos1 - 1 of the tile's list) over rows ry0..ry1 of the
-// NL-lane window starting at tile column s.
-template <typename T, int NL>
+// NL-lane window starting at tile column s; DC > 0: the channel count D as a constant (the
+// channel loop unrolled), else st.D.
+//
+// Rows run in pairs: the two rows' powers are pre-tested together (one branch for two rows), and
+// each row's step then runs without a branch on whether a lane draws. A row in which no lane
+// draws writes back what it read: its weights are +0, and acc + (+-0) * f is acc, because acc
+// starts at +0 and a sum of them never becomes -0. Every lane runs the expressions it ran one row
+// at a time, so the results are the same bit for bit.
+template <typename T, int NL, int DC = 0>
 inline void fwd_entry(const FwdTile<T>& st, int s, int ry0, int ry1, int x0, int y0, T mx, T my, T ca, T cb,
                       T cc, T o, T pmin, const T* f, typename Lanes<T>::L pos1, int& alive) {
   typedef typename LanesN<T, NL>::V V;
   typedef typename LanesN<T, NL>::I I;
   const T alpha_min = T(1.0 / 255.0);
+  const int D = DC > 0 ? DC : st.D;
   V px;
   for (int i = 0; i < NL; ++i) px[i] = T(i) + T(x0 + s);
   const V dx = mx - px;
   const V qx = ca * dx * dx;
-  for (int r = ry0; r <= ry1; ++r) {
-    const int at = r * TILE + s;
-    const T dy = my - T(y0 + r);
-    const V power = T(-0.5) * (qx + cc * dy * dy) - cb * dx * dy;
-    const I dn = load_v<I>(st.done + at);
-    const I maybe = (dn == 0) & (power >= pmin);
-    if (!any_lane(maybe)) continue;
+  auto step = [&](int at, const V& power, const I& dn, const I& maybe) __attribute__((always_inline)) {
     V alpha = o * exp_nonpos<T, NL>(power < T(0) ? power : V{});
     alpha = alpha < T(0.99) ? alpha : V{} + T(0.99);
     const I hit = maybe & (power <= T(0)) & (alpha >= alpha_min);
-    if (!any_lane(hit)) continue;
     const V tr = load_v<V>(st.trans + at);
     const V next_t = tr * (T(1) - alpha);
     const I stop = hit & (next_t < T(1e-4));
@@ -377,7 +391,28 @@ inline void fwd_entry(const FwdTile<T>& st, int s, int ry0, int ry1, int x0, int
     store_v(st.trans + at, ok ? next_t : tr);
     store_v(st.last + at, ok ? I{} + pos1 : load_v<I>(st.last + at));
     T* a = st.acc + at;
-    for (int d = 0; d < st.D; ++d) store_v(a + d * TILE_PIX, load_v<V>(a + d * TILE_PIX) + w * f[d]);
+    for (int d = 0; d < D; ++d) store_v(a + d * TILE_PIX, load_v<V>(a + d * TILE_PIX) + w * f[d]);
+  };
+  auto power_at = [&](int r) __attribute__((always_inline)) {
+    const T dy = my - T(y0 + r);
+    return V(T(-0.5) * (qx + cc * dy * dy) - cb * dx * dy);
+  };
+  int r = ry0;
+  for (; r < ry1; r += 2) {
+    const int at0 = r * TILE + s, at1 = at0 + TILE;
+    const V power0 = power_at(r), power1 = power_at(r + 1);
+    const I dn0 = load_v<I>(st.done + at0), dn1 = load_v<I>(st.done + at1);
+    const I maybe0 = (dn0 == 0) & (power0 >= pmin), maybe1 = (dn1 == 0) & (power1 >= pmin);
+    if (!any_lane(maybe0 | maybe1)) continue;
+    step(at0, power0, dn0, maybe0);
+    step(at1, power1, dn1, maybe1);
+  }
+  if (r == ry1) {
+    const int at = r * TILE + s;
+    const V power = power_at(r);
+    const I dn = load_v<I>(st.done + at);
+    const I maybe = (dn == 0) & (power >= pmin);
+    if (any_lane(maybe)) step(at, power, dn, maybe);
   }
 }
 
@@ -533,10 +568,14 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* fea
         const int nl = entry_window(b, x0, x1, s);
         rows_done += std::max(0, ry1 - ry0 + 1);
         lanes_done += int64_t(nl) * std::max(0, ry1 - ry0 + 1);
-        if (nl == 8)
-          fwd_entry<T, 8>(st, s, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
-        else
-          fwd_entry<T, 16>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
+        auto run = [&](auto dc) __attribute__((always_inline)) {
+          constexpr int DC = decltype(dc)::value;
+          if (nl == 8)
+            fwd_entry<T, 8, DC>(st, s, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
+          else
+            fwd_entry<T, 16, DC>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
+        };
+        with_channels(D, run);
       }
       store_fwd_tile<T, L>(st.acc, st.trans, st.last, D, x0, x1, y0, y1, W, head, out, t_final, n_contrib, alpha,
                            depth);
