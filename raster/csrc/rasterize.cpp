@@ -19,6 +19,7 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include "simd.h"
 #include "threads.h"
 #include <atomic>
 #include <barrier>
@@ -598,14 +599,20 @@ struct BwdTile {
 };
 
 // One list entry over rows ry0..ry1 of the NL-lane window at column s, back to front: writes the
-// entry's 6 + D gradient slots and returns true, or returns false when no pixel took it.
-template <typename T, int NL>
+// entry's 6 + D gradient slots and returns true, or returns false when no pixel took it. DC > 0:
+// the channel count D as a constant, and the entry's feature gradients stay in registers across
+// its rows (else in st.gf). Unrolled, GCC would fuse the first g_alpha sum's other product
+// (-dL/dT_final * inv) instead of gdd * (...), as the loop does, so that product is kept rounded.
+template <typename T, int NL, int DC = 0>
 inline bool bwd_entry(const BwdTile<T>& st, int s, int ry0, int ry1, int x0, int y0, T mx, T my, T ca, T cb,
                       T cc, T o, T pmin, const T* f, typename Lanes<T>::L pos, T* slot) {
   typedef typename LanesN<T, NL>::V V;
   typedef typename LanesN<T, NL>::I I;
   const T alpha_min = T(1.0 / 255.0);
-  const int D = st.D;
+  const int D = DC > 0 ? DC : st.D;
+  V gfr[DC > 0 ? DC : 1];  // DC > 0: this entry's feature gradients (zero until its first pixel)
+  if constexpr (DC > 0)
+    for (int d = 0; d < DC; ++d) gfr[d] = V{};
   V px;
   for (int i = 0; i < NL; ++i) px[i] = T(i) + T(x0 + s);
   const V dx = mx - px;
@@ -625,20 +632,23 @@ inline bool bwd_entry(const BwdTile<T>& st, int s, int ry0, int ry1, int x0, int
     if (!any_lane(ok)) continue;
     if (!touched) {
       touched = true;
-      std::fill(st.gf, st.gf + size_t(D) * NL, T(0));
+      if constexpr (DC == 0) std::fill(st.gf, st.gf + size_t(D) * NL, T(0));
     }
     const V inv = ok ? T(1) / (T(1) - alpha) : V{};
     const V tr = load_v<V>(st.trans + at);
     const V t_before = tr * inv;
     store_v(st.trans + at, ok ? t_before : tr);
     const V w = alpha * t_before;  // 0 where not ok
-    V g_alpha = -load_v<V>(st.gt_tfin + at) * inv;
+    V g_alpha = econsg::rounded(V(-load_v<V>(st.gt_tfin + at) * inv));
     T* bh = st.behind + at;
     const T* gd = st.gout + at;
     for (int d = 0; d < D; ++d) {
       const V gdd = load_v<V>(gd + d * TILE_PIX);
       const V bhd = load_v<V>(bh + d * TILE_PIX);
-      store_v(st.gf + d * NL, load_v<V>(st.gf + d * NL) + w * gdd);
+      if constexpr (DC > 0)
+        gfr[d] = gfr[d] + w * gdd;
+      else
+        store_v(st.gf + d * NL, load_v<V>(st.gf + d * NL) + w * gdd);
       g_alpha += gdd * (f[d] * t_before - bhd * inv);
       store_v(bh + d * TILE_PIX, bhd + w * f[d]);
     }
@@ -659,7 +669,7 @@ inline bool bwd_entry(const BwdTile<T>& st, int s, int ry0, int ry1, int x0, int
   slot[3] = sum_window<T, NL>(gb, s);
   slot[4] = sum_window<T, NL>(gc, s);
   slot[5] = sum_window<T, NL>(go, s);
-  for (int d = 0; d < D; ++d) slot[6 + d] = sum_window<T, NL>(load_v<V>(st.gf + d * NL), s);
+  for (int d = 0; d < D; ++d) slot[6 + d] = sum_window<T, NL>(DC > 0 ? gfr[d] : load_v<V>(st.gf + d * NL), s);
   return true;
 }
 
@@ -726,9 +736,13 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
         const int nl = entry_window(b, x0, x1, w0);
         rows_done += std::max(0, ry1 - ry0 + 1);
         lanes_done += int64_t(nl) * std::max(0, ry1 - ry0 + 1);
-        const bool touched =
-            nl == 8 ? bwd_entry<T, 8>(st, w0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s)
-                    : bwd_entry<T, 16>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s);
+        bool touched = false;
+        auto run = [&](auto dc) __attribute__((always_inline)) {
+          constexpr int DC = decltype(dc)::value;
+          touched = nl == 8 ? bwd_entry<T, 8, DC>(st, w0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s)
+                            : bwd_entry<T, 16, DC>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s);
+        };
+        with_channels(D, run);
         if (!touched) std::fill(s, s + S, T(0));
       }
     }
