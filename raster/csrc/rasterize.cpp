@@ -219,6 +219,25 @@ inline float box_power_min(const int32_t* b) {
   std::memcpy(&v, b + 4, sizeof(v));
   return v;
 }
+// The cache lines of a list entry's Gaussian (reach box, mean, conic, opacity, features), asked
+// for PREFETCH_AHEAD entries before the kernels read them. A tile's list runs in depth order, so
+// each entry's data lies at a random place; without this the first load of the box missed the
+// cache on most entries (perf: ~9 % of the backward's samples on that one load). No arithmetic
+// changes. always_inline: GCC takes a function made only of prefetches for one without effects
+// and deletes its calls (a plain inline helper left no prefetch in the object code).
+constexpr int PREFETCH_AHEAD = 4;
+template <typename T>
+__attribute__((always_inline)) inline void prefetch_entry(int32_t g, const int32_t* boxes, const T* means2d, const T* conics, const T* opac,
+                           const T* feat, int D) {
+  __builtin_prefetch(boxes + BOX * g);
+  __builtin_prefetch(means2d + 2 * g);
+  __builtin_prefetch(conics + 3 * g);
+  __builtin_prefetch(opac + g);
+  const T* f = feat + int64_t(g) * D;
+  __builtin_prefetch(f);
+  __builtin_prefetch(f + D - 1);
+}
+
 template <typename T>
 void reach_boxes(const T* conics, const T* means2d, const T* opac, const int64_t* order, int64_t M,
                  int32_t* boxes /* [N, BOX] x0, x1, y0, y1, power bound */, int64_t g_lo = 0,
@@ -555,6 +574,7 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* fea
       int alive = (x1 - x0 + 1) * (y1 - y0 + 1);
       const int64_t beg = offsets[tile], end = offsets[tile + 1];
       for (int64_t k = beg; k < end && alive > 0; ++k) {
+        if (k + PREFETCH_AHEAD < end) prefetch_entry(ids[k + PREFETCH_AHEAD], boxes, means2d, conics, opac, feat, D);
         const int32_t g = ids[k];
         const int32_t* b = boxes + BOX * g;
         if (b[1] < x0 || b[0] > x1) continue;
@@ -718,6 +738,7 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
       // entries behind every pixel's last contributor get no gradient
       std::fill(slots.get() + (beg + max_last) * S, slots.get() + end * S, T(0));
       for (int64_t k = beg + max_last - 1; k >= beg; --k) {
+        if (k - PREFETCH_AHEAD >= beg) prefetch_entry(ids[k - PREFETCH_AHEAD], boxes, means2d, conics, opac, feat, D);
         T* s = slots.get() + k * S;
         const int32_t g = ids[k];
         const int32_t* b = boxes + BOX * g;
