@@ -355,7 +355,8 @@ inline std::vector<int> tile_schedule(const int64_t* offsets, int n_tiles, int n
 
 // Calls fn(std::integral_constant<int, DC>) with DC = D for the channel counts training renders
 // (3 colours + depth; the 6-channel latent field; the benchmark's 9 + depth), else DC = 0 (the
-// count at run time). The kernels' channel loops are unrolled for the constant counts.
+// count at run time). The kernels' channel loops are unrolled for the constant counts. The
+// kernels dispatch once a call, around their threads (per entry it cost the forward ~5 %).
 template <typename F>
 inline void with_channels(int D, F&& fn) {
   switch (D) {
@@ -553,6 +554,8 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* fea
   for (int i = 0; i < TILE; ++i) iota[i] = T(i);
   const std::vector<int> schedule = tile_schedule(offsets, n_tiles, num_threads_());
   std::atomic<int> next_tile{0};
+  with_channels(D, [&](auto dc) {  // the channel count as a constant once a call, not per entry
+  constexpr int DC = decltype(dc)::value;
   run_threads(num_threads_(), [&](int) {
     int64_t lanes_done = 0, rows_done = 0;
     std::vector<V> acc(size_t(TILE) * D), trans(TILE);  // V-typed storage: aligned rows
@@ -589,20 +592,17 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* fea
         const int nl = entry_window(b, x0, x1, s);
         rows_done += std::max(0, ry1 - ry0 + 1);
         lanes_done += int64_t(nl) * std::max(0, ry1 - ry0 + 1);
-        auto run = [&](auto dc) __attribute__((always_inline)) {
-          constexpr int DC = decltype(dc)::value;
-          if (nl == 8)
-            fwd_entry<T, 8, DC>(st, s, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
-          else
-            fwd_entry<T, 16, DC>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
-        };
-        with_channels(D, run);
+        if (nl == 8)
+          fwd_entry<T, 8, DC>(st, s, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
+        else
+          fwd_entry<T, 16, DC>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
       }
       store_fwd_tile<T, L>(st.acc, st.trans, st.last, D, x0, x1, y0, y1, W, head, out, t_final, n_contrib, alpha,
                            depth);
     }
     g_lanes_fwd += lanes_done;
     g_rows_fwd += rows_done;
+  });
   });
   g_calls_fwd += 1;
 }
@@ -713,6 +713,8 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
   const std::vector<int> schedule = tile_schedule(offsets, n_tiles, nt);
   std::atomic<int> next_tile{0};
   std::barrier tiles_done(nt);
+  with_channels(D, [&](auto dc) {  // the channel count as a constant once a call, not per entry
+  constexpr int DC = decltype(dc)::value;
   run_threads(nt, [&](int thread) {
     int64_t lanes_done = 0, rows_done = 0;
     std::vector<V> behind(size_t(TILE) * D), gout(size_t(TILE) * D), gf(D), trans(TILE), gt_tfin(TILE);
@@ -757,13 +759,9 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
         const int nl = entry_window(b, x0, x1, w0);
         rows_done += std::max(0, ry1 - ry0 + 1);
         lanes_done += int64_t(nl) * std::max(0, ry1 - ry0 + 1);
-        bool touched = false;
-        auto run = [&](auto dc) __attribute__((always_inline)) {
-          constexpr int DC = decltype(dc)::value;
-          touched = nl == 8 ? bwd_entry<T, 8, DC>(st, w0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s)
-                            : bwd_entry<T, 16, DC>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s);
-        };
-        with_channels(D, run);
+        const bool touched =
+            nl == 8 ? bwd_entry<T, 8, DC>(st, w0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s)
+                    : bwd_entry<T, 16, DC>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s);
         if (!touched) std::fill(s, s + S, T(0));
       }
     }
@@ -794,6 +792,7 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
       for (int d = 0; d < C; ++d) gf[d] += sl[6 + d];
       if (head) head->g_depths[g] += sl[6 + C];
     }
+  });
   });
   g_calls_bwd += 1;
 }
