@@ -10,7 +10,7 @@ torch.profiler records every op; they are grouped by name:
   raster fwd     econsg_raster::forward / composite_forward / bin  (tile binning and compositing)
   raster bwd     econsg_raster::backward / composite_backward
   loss           econsg_losses::* for RGB; the field's cosine-CE and L2 for semantics
-  optimizer      the Adam step (torch's `Optimizer.step` region)
+  optimizer      the Adam step (gaussians/adam.py's `adam_step` region, or torch's `Optimizer.step`)
   densification  densify_and_prune (its `densify` region), amortised over the iterations
   other torch    every other op (activations, concatenations, autograd glue)
   python         the rest of the step's wall time: the interpreter between ops
@@ -64,7 +64,7 @@ def _scene(device: str = "cpu"):
 
 
 def _category(name: str) -> str | None:
-    if name.startswith("Optimizer.step"):
+    if name.startswith("Optimizer.step") or name == "adam_step":
         return "optimizer"
     if name == "densify":
         return "densification"

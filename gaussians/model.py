@@ -48,6 +48,51 @@ REFERENCE_THREADS = 2
 come from."""
 
 
+def reference_pieces(n: int) -> list[tuple[int, int]]:
+    """[start, end) of the serial pieces that reproduce torch's REFERENCE_THREADS-thread split of
+    an elementwise op over n elements (each piece is one part on any thread count)."""
+    if n <= TORCH_GRAIN:
+        return [(0, n)]
+    parts = min(REFERENCE_THREADS, -(-n // TORCH_GRAIN))
+    chunk = -(-n // parts)
+    return [(s, min(start + chunk, s + TORCH_GRAIN, n))
+            for start in range(0, n, chunk) for s in range(start, min(start + chunk, n), TORCH_GRAIN)]
+
+
+def _pieces_into(fn, x: Tensor) -> Tensor:
+    """fn of x, each reference piece computed on its own into one output tensor (no autograd)."""
+    flat = x.reshape(-1)
+    out = torch.empty_like(flat)
+    for s, e in reference_pieces(flat.numel()):
+        fn(flat[s:e], out=out[s:e])
+    return out.view(x.shape)
+
+
+# d fn(x) / dx from (grad, x, fn(x)), as torch's own derivatives compute it (derivatives.yaml:
+# exp: grad * result, sigmoid: sigmoid_backward(grad, result), log: grad / self): elementwise
+# products and quotients round the same on any split, so one call over the whole tensor equals
+# the per-piece backward of the pieces' autograd graph.
+_BACKWARDS = {
+    torch.exp: lambda g, x, y: g * y,
+    torch.sigmoid: lambda g, x, y: torch.ops.aten.sigmoid_backward(g, y),
+    torch.log: lambda g, x, y: g / x,
+}
+
+
+class _SplitAsReference(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: Tensor, fn) -> Tensor:
+        y = _pieces_into(fn, x)
+        ctx.fn = fn
+        ctx.save_for_backward(x, y)
+        return y
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        x, y = ctx.saved_tensors
+        return _BACKWARDS[ctx.fn](grad, x, y), None
+
+
 def split_as_reference(fn, x: Tensor) -> Tensor:
     """fn (an elementwise torch op) of x as torch computes it on REFERENCE_THREADS threads, whatever
     this process's thread count.
@@ -57,16 +102,19 @@ def split_as_reference(fn, x: Tensor) -> Tensor:
     a whole fit, depended on the thread count (README, "Artifacts you can trust"). Here each of the
     reference's parts is computed on its own, in serial pieces that start at multiples of
     TORCH_GRAIN from the part's start (a multiple of every SIMD block), so every element takes the
-    path it takes on the reference; autograd follows the pieces."""
+    path it takes on the reference. The pieces are written into one output tensor, and for exp,
+    sigmoid and log the gradient is one elementwise op over the whole tensor (no slice and
+    concatenation nodes in the training step's graph); any other fn goes through autograd piece
+    by piece."""
     n = x.numel()
     if n <= TORCH_GRAIN:  # one part on any thread count
         return fn(x)
-    parts = min(REFERENCE_THREADS, -(-n // TORCH_GRAIN))
-    chunk = -(-n // parts)
+    if fn in _BACKWARDS:
+        if torch.is_grad_enabled() and x.requires_grad:
+            return _SplitAsReference.apply(x, fn)
+        return _pieces_into(fn, x)
     flat = x.reshape(-1)
-    pieces = [fn(flat[s:min(start + chunk, s + TORCH_GRAIN, n)])
-              for start in range(0, n, chunk) for s in range(start, min(start + chunk, n), TORCH_GRAIN)]
-    return torch.cat(pieces).view(x.shape)
+    return torch.cat([fn(flat[s:e]) for s, e in reference_pieces(n)]).view(x.shape)
 
 
 def activate_scales(log_scales: Tensor) -> Tensor:

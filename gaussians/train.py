@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from gaussians import adam
 from gaussians import densify as dc
 from gaussians.losses import photometric_loss, psnr, ssim
 from gaussians.model import GaussianModel
@@ -158,7 +159,7 @@ def fit(model: GaussianModel, images: Tensor, viewmats: Tensor, Ks: Tensor, cfg:
             # the gradient in NDC units at either size; radii in full-size pixels
             radii = res.radii if it >= coarse_until else res.radii * cfg.coarse_factor
             stats.update(means2d_grad, radii, w_v, h_v)
-        optimizer.step()
+        adam.step(optimizer)  # torch's fused Adam, bit for bit (gaussians/adam.py)
         optimizer.zero_grad(set_to_none=True)
         bad = model.first_nonfinite()
         if bad is not None:

@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from gaussians import adam
 from semantic.autoencoder import cosine_logits, masked_cross_entropy
 from semantic.rendering import Camera, FrozenRenderer, Geometry, render_channels, view_colors
 
@@ -232,7 +233,7 @@ def fit_field(geometry_raw: dict[str, Tensor],  # means, log_scales, quats, opac
             loss = loss + (rgb - view.image).abs().mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        opt.step()
+        adam.step(opt)  # torch's fused Adam, bit for bit (gaussians/adam.py)
         times.append((time.perf_counter() - t0) * 1000.0)
         losses.append(float(loss.detach())); ces.append(float(ce.detach())); sems.append(float(l2.detach()))
     geometry_out = {n: raw[n].detach() for n in raw} if refine_geometry else None

@@ -79,3 +79,25 @@ def test_activations_do_not_depend_on_the_thread_count():
     assert torch.equal(ours[2][0], plain[2])
     for nt in (1, 3):
         assert all(torch.equal(a, b) for a, b in zip(ours[nt], ours[2]))
+
+
+def test_split_as_reference_equals_the_piecewise_graph():
+    """The one-node split (pieces written into one tensor, one elementwise backward) gives the
+    values and gradients of the plain piece-by-piece autograd graph, for every fn it covers."""
+    from gaussians.model import reference_pieces, split_as_reference
+
+    g = torch.Generator().manual_seed(5)
+    for fn, x in ((torch.exp, torch.randn(40001, 3, generator=g) * 3),
+                  (torch.sigmoid, torch.randn(70001, generator=g) * 8),
+                  (torch.log, torch.rand(50000, generator=g) * 5 + 1e-6)):
+        grad = torch.randn(x.shape, generator=g)
+        a, b = x.clone().requires_grad_(), x.clone().requires_grad_()
+        ya = split_as_reference(fn, a)
+        yb = torch.cat([fn(b.reshape(-1)[s:e]) for s, e in reference_pieces(b.numel())]).view(b.shape)
+        (ya * grad).sum().backward()
+        (yb * grad).sum().backward()
+        assert torch.equal(ya, yb) and torch.equal(a.grad, b.grad), fn.__name__
+        with torch.no_grad():
+            assert torch.equal(split_as_reference(fn, x), yb.detach()), fn.__name__
+    assert reference_pieces(100) == [(0, 100)]
+    assert reference_pieces(120000) == [(0, 32768), (32768, 60000), (60000, 92768), (92768, 120000)]
