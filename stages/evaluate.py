@@ -150,6 +150,15 @@ def filter_side(fraction: float, shape: tuple[int, ...]) -> int:
     return max(1, int(round(fraction * math.sqrt(shape[-2] * shape[-1]))))
 
 
+def peak_in_object(relevancy: np.ndarray, obj: np.ndarray, filter_px: int) -> bool:
+    """LERF's localisation trial: does the peak of the mean-filtered relevancy [H, W] (first in
+    raster order on ties) fall inside the object's mask [H, W] bool?"""
+    import cv2
+
+    smooth = cv2.blur(relevancy, (filter_px, filter_px), borderType=cv2.BORDER_REPLICATE) if filter_px > 1 else relevancy
+    return bool(obj.flat[int(np.argmax(smooth))])
+
+
 def relevancy_scores(ingest, render, pred_names: list[str], gt_names: list[str], threshold: float,
                      filter_fraction: float) -> dict[str, Any]:
     """loc_acc and relevancy_miou (see the module docstring) with their per-class values, over the
@@ -175,9 +184,8 @@ def relevancy_scores(ingest, render, pred_names: list[str], gt_names: list[str],
             obj = gt == g
             above = (rel[c] > threshold) & labelled
             if obj.any():
-                smooth = cv2.blur(rel[c], (filter_px, filter_px), borderType=cv2.BORDER_REPLICATE) if filter_px > 1 else rel[c]
                 tries[c] += 1
-                hits[c] += bool(obj.flat[int(np.argmax(smooth))])
+                hits[c] += peak_in_object(rel[c], obj, filter_px)
             inter[c] += int((above & obj).sum())
             union[c] += int((above | obj).sum())
     present = tries > 0
