@@ -451,6 +451,23 @@ inline void fwd_entry(const FwdTile<T>& st, int s, int ry0, int ry1, int x0, int
   }
 }
 
+// Without AVX-512 a 16-float GCC vector is wider than any register, and GCC (12) lowers its
+// comparisons and selects lane by lane, in scalar code (measured on AVX2: the forward and backward
+// about 4x slower than on an AVX-512 machine of the same FMA peak). There a whole-row float entry
+// runs as two 8-lane windows, columns 0-7 then 8-15, each in one AVX2 register: every pixel is
+// composited by the same expressions (pixels are independent), and the backward adds the two
+// windows' per-lane sums as the 16-lane tree's first halving step does (lane i + lane i + 8), so
+// the results are the same bit for bit.
+#if defined(__AVX512F__)
+constexpr bool SPLIT_ROWS = false;
+#else
+constexpr bool SPLIT_ROWS = true;
+#endif
+template <typename T>
+constexpr bool split_rows() {
+  return SPLIT_ROWS && std::is_same<T, float>::value;
+}
+
 // The window an entry runs on: 8 lanes starting at column s when its box covers fewer than 8 of
 // the tile's columns, else the whole row (s = 0). Returns the lane count.
 inline int entry_window(const int32_t* b, int x0, int x1, int& s) {
@@ -606,10 +623,14 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* fea
         const int nl = entry_window(b, x0, x1, s);
         rows_done += std::max(0, ry1 - ry0 + 1);
         lanes_done += int64_t(nl) * std::max(0, ry1 - ry0 + 1);
-        if (nl == 8)
+        if (nl == 8) {
           fwd_entry<T, 8, DC>(st, s, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
-        else
+        } else if constexpr (split_rows<T>()) {
+          fwd_entry<T, 8, DC>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
+          fwd_entry<T, 8, DC>(st, 8, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
+        } else {
           fwd_entry<T, 16, DC>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
+        }
       }
       store_fwd_tile<T, L>(st.acc, st.trans, st.last, D, x0, x1, y0, y1, W, head, out, t_final, n_contrib, alpha,
                            depth);
@@ -639,7 +660,8 @@ struct BwdTile {
 // (-dL/dT_final * inv) instead of gdd * (...), as the loop does, so that product is kept rounded.
 template <typename T, int NL, int DC = 0>
 inline bool bwd_entry(const BwdTile<T>& st, int s, int ry0, int ry1, int x0, int y0, T mx, T my, T ca, T cb,
-                      T cc, T o, T pmin, const T* f, typename Lanes<T>::L pos, T* slot) {
+                      T cc, T o, T pmin, const T* f, typename Lanes<T>::L pos, T* slot,
+                      T* lanes_out = nullptr) {
   typedef typename LanesN<T, NL>::V V;
   typedef typename LanesN<T, NL>::I I;
   const T alpha_min = T(1.0 / 255.0);
@@ -697,6 +719,16 @@ inline bool bwd_entry(const BwdTile<T>& st, int s, int ry0, int ry1, int x0, int
     gc -= T(0.5) * g_power * dy * dy;
   }
   if (!touched) return false;
+  if (lanes_out) {  // the per-lane sums, 6 + D vectors of NL lanes, for the caller to add
+    store_v(lanes_out, gmx);
+    store_v(lanes_out + NL, gmy);
+    store_v(lanes_out + 2 * NL, ga);
+    store_v(lanes_out + 3 * NL, gb);
+    store_v(lanes_out + 4 * NL, gc);
+    store_v(lanes_out + 5 * NL, go);
+    for (int d = 0; d < D; ++d) store_v(lanes_out + (6 + d) * NL, DC > 0 ? gfr[d] : load_v<V>(st.gf + d * NL));
+    return true;
+  }
   slot[0] = sum_window<T, NL>(gmx, s);
   slot[1] = sum_window<T, NL>(gmy, s);
   slot[2] = sum_window<T, NL>(ga, s);
@@ -733,6 +765,7 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
     int64_t lanes_done = 0, rows_done = 0;
     std::vector<V> behind(size_t(TILE) * D), gout(size_t(TILE) * D), gf(D), trans(TILE), gt_tfin(TILE);
     std::vector<I> last(TILE);
+    std::vector<T> halves(split_rows<T>() ? size_t(2) * S * 8 : 0);  // the two windows' per-lane sums
     const BwdTile<T> st{reinterpret_cast<T*>(trans.data()), reinterpret_cast<T*>(gt_tfin.data()),
                         reinterpret_cast<L*>(last.data()), reinterpret_cast<T*>(behind.data()),
                         reinterpret_cast<T*>(gout.data()), reinterpret_cast<T*>(gf.data()), D};
@@ -773,9 +806,26 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
         const int nl = entry_window(b, x0, x1, w0);
         rows_done += std::max(0, ry1 - ry0 + 1);
         lanes_done += int64_t(nl) * std::max(0, ry1 - ry0 + 1);
-        const bool touched =
-            nl == 8 ? bwd_entry<T, 8, DC>(st, w0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s)
-                    : bwd_entry<T, 16, DC>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s);
+        bool touched;
+        if (nl == 8) {
+          touched = bwd_entry<T, 8, DC>(st, w0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s);
+        } else if constexpr (split_rows<T>()) {
+          // two 8-lane windows; the 16-lane sum is the 8-lane tree of lane i + lane i + 8
+          typedef typename LanesN<T, 8>::V V8;
+          T* lo = halves.data();
+          T* hi = lo + size_t(S) * 8;
+          const bool t_lo = bwd_entry<T, 8, DC>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s, lo);
+          const bool t_hi = bwd_entry<T, 8, DC>(st, 8, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s, hi);
+          touched = t_lo || t_hi;
+          if (touched) {
+            if (!t_lo) std::fill(lo, lo + size_t(S) * 8, T(0));
+            if (!t_hi) std::fill(hi, hi + size_t(S) * 8, T(0));
+            for (int j = 0; j < S; ++j)
+              s[j] = sum_window<T, 8>(V8(load_v<V8>(lo + j * 8) + load_v<V8>(hi + j * 8)), 0);
+          }
+        } else {
+          touched = bwd_entry<T, 16, DC>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s);
+        }
         if (!touched) std::fill(s, s + S, T(0));
       }
     }
