@@ -23,7 +23,7 @@ box, mean, conic, opacity and D features (44 + 4 D bytes), plus per pixel the ou
 the incoming grads (backward), plus the backward's per-entry gradient slots (written and read).
 
 The peak is measured here by a probe in the same extension: 10 independent FMA chains on the
-same 16-float GCC vectors the kernels use (`fma_probe`), and a streaming read of a 128 MB buffer
+vectors the kernels' float rows run on (`fma_probe`: 16 floats with AVX-512, 8 with AVX2), and a streaming read of a 128 MB buffer
 (`read_probe`). Kernel and FMA probe are timed in CPU seconds (the threads' own run time), so the
 fraction does not depend on how busy the shared machine is; `raster_fwd_bwd_cpu_ms` is that CPU
 time per fwd + bwd call, summed over the threads.

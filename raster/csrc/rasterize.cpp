@@ -1056,10 +1056,13 @@ double thread_cpu_seconds() {
   return double(ts.tv_sec) + 1e-9 * double(ts.tv_nsec);
 }
 
-// Peak probe: `iters` rounds of 10 independent FMA chains on the same 16-float vectors the
-// rasteriser uses, on `threads` threads -> GFLOP per CPU second, i.e. per core (an FMA counts 2).
+// Peak probe: `iters` rounds of 10 independent FMA chains on the vectors the rasteriser's float
+// rows run on (16 floats with AVX-512, else the 8-float windows: 10 chains of 16 floats would not
+// fit AVX2's 16 registers and would measure the stack, not the FMA units), on `threads` threads
+// -> GFLOP per CPU second, i.e. per core (an FMA counts 2).
 double fma_probe(int64_t iters, int64_t threads) {
-  typedef Lanes<float>::V V;
+  constexpr int NL = SPLIT_ROWS ? 8 : 16;
+  typedef LanesN<float, NL>::V V;
   const int nt = int(std::max<int64_t>(1, threads));
   std::vector<float> sink(nt);
   std::vector<double> cpu(nt);
@@ -1073,14 +1076,14 @@ double fma_probe(int64_t iters, int64_t threads) {
       a5 = a5 * m + c; a6 = a6 * m + c; a7 = a7 * m + c; a8 = a8 * m + c; a9 = a9 * m + c;
     }
     const V s = a0 + a1 + a2 + a3 + a4 + a5 + a6 + a7 + a8 + a9;
-    sink[t] = s[0] + s[15];
+    sink[t] = s[0] + s[NL - 1];
     cpu[t] = thread_cpu_seconds() - c0;
   });
   double sec = 0;
   for (double c : cpu) sec += c;
   volatile float keep = sink[0];
   (void)keep;
-  return double(nt) * double(iters) * 10.0 * 16.0 * 2.0 / sec / 1e9;
+  return double(nt) * double(iters) * 10.0 * NL * 2.0 / sec / 1e9;
 }
 
 // Bandwidth probe: sum a float buffer of `n` elements `reps` times on `threads` threads (each its
