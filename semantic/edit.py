@@ -165,6 +165,21 @@ class EditOptions:
     (its blur of `offset_detail` texels) times (1 + the motif) too, instead of the seen texture
     (whose detail the views' pixels blur); False: the seen texture. On by the rule on the mean over
     three fits of configs/val.yaml (+0.02 dB: a margin one run hardly tells)."""
+    light_shadow: bool = False
+    """Lift the object's shadow as one point light casts it: the light's position is estimated from
+    the data (`estimate_light_shadow`: the position whose shadow of the object, its Gaussians'
+    occupancy, best explains the darkening of the planes around it; no light is read), and what of
+    each plane the object lies on one side of is in that shadow (its segment to the light passes
+    through the object) is brightened by the plane's lit-over-shadowed ratio next to the shadow's
+    edge, in the kept Gaussians and in the training views the fill is fitted to. Unlike `deshadow`,
+    a dark part of a plane outside the object's shadow (its own shading, another object's shadow,
+    a dark plank) is left as it is."""
+    light_cell: float = 0.006
+    light_others: bool = False
+    """With `light_shadow`: the light is sought with the other objects' shadows too (the kept Gaussians
+    off the surface planes that the field labels no surface), over the whole planes, and a plane
+    point another object shadows keeps its shadow; False: the object's own shadow alone, near it."""
+    """With `light_shadow`: the object's occupancy cell, as a fraction of the scene's extent."""
     lattice_min_r2: float = 0.2
     """With `lattice`: the least fraction of the samples' detail variance (luminance, relative to a
     blur of `offset_detail` texels) the folded motif must explain for the lattice to be used."""
@@ -796,6 +811,207 @@ def shadow_zones(cv2, planes, means: np.ndarray, obj: np.ndarray, kept_on: list[
     return zones
 
 
+@dataclass
+class LightShadow:
+    """The removed object's shadow under one point light estimated from the data
+    (`estimate_light_shadow`): a point is in it where its segment to `light` passes through the
+    object's occupancy grid (`origin`, `cell`, `occ` [nx, ny, nz] bool); on plane k it is brightened
+    by `gains[k]` (planes without a gain are left as they are)."""
+
+    light: np.ndarray  # [3]
+    origin: np.ndarray  # [3]
+    cell: float
+    occ: np.ndarray  # [nx, ny, nz] bool
+    gains: dict
+    r2: float = 0.0
+    others: tuple | None = None  # (origin, occ) of the other objects: their shadow stays
+    planes: list | None = None
+
+    def gain(self, k: int, pts: np.ndarray) -> np.ndarray:  # [M] the lift of plane k's points in the shadow
+        a, c, g = self.gains[k]
+        lam = _lambert(self.planes, k, pts, self.light)
+        return np.clip((a + c * lam) / np.maximum(a + g * lam, 1e-3), 1.0, 3.0)
+
+    def blocked(self, pts: np.ndarray, chunk: int = 4096) -> np.ndarray:  # [M, 3] -> [M] bool
+        """In the object's shadow and in no other object's (that one stays when it is gone)."""
+        b = shadow_blocked(pts, self.light, self.origin, self.cell, self.occ, chunk)
+        if self.others is not None and b.any():
+            b[b] = ~shadow_blocked(pts[b], self.light, self.others[0], self.cell, self.others[1], chunk)
+        return b
+
+
+def occupancy(points: np.ndarray, cell: float, grow: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """(origin [3], occ [nx, ny, nz] bool): the cells of `cell` holding any of `points` [M, 3],
+    closed and grown by `grow` cells (the object's volume from its Gaussians' centres)."""
+    from scipy import ndimage
+
+    origin = points.min(0) - (grow + 1) * cell
+    idx = np.floor((points - origin) / cell).astype(np.int64)
+    shape = idx.max(0) + grow + 2
+    occ = np.zeros(shape, bool)
+    occ[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    occ = ndimage.binary_closing(occ, np.ones((3, 3, 3), bool)) | occ
+    if grow > 0:
+        occ = ndimage.binary_dilation(occ, np.ones((3, 3, 3), bool), iterations=grow)
+    return origin, occ
+
+
+def shadow_blocked(pts: np.ndarray, light: np.ndarray, origin: np.ndarray, cell: float, occ: np.ndarray,
+                   chunk: int = 4096) -> np.ndarray:
+    """[M] bool: the segment from each of `pts` [M, 3] to `light` [3] passes through an occupied
+    cell of `occ` (sampled every half cell inside the grid's box, from one cell off the point)."""
+    pts = np.asarray(pts, np.float64)
+    out = np.zeros(len(pts), bool)
+    lo, hi = origin, origin + np.array(occ.shape) * cell
+    for a in range(0, len(pts), chunk):
+        p = pts[a:a + chunk]
+        d = light[None] - p
+        length = np.linalg.norm(d, axis=1)
+        d = d / np.maximum(length, 1e-12)[:, None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1, t2 = (lo[None] - p) / d, (hi[None] - p) / d
+        t_in = np.nanmax(np.where(np.isnan(t1), -np.inf, np.minimum(t1, t2)), 1)
+        t_out = np.nanmin(np.where(np.isnan(t1), np.inf, np.maximum(t1, t2)), 1)
+        t_in, t_out = np.maximum(t_in, cell), np.minimum(t_out, length)
+        live = t_out > t_in
+        if not live.any():
+            continue
+        steps = int(np.ceil(float((t_out - t_in)[live].max()) / (0.5 * cell))) + 1
+        s = t_in[live, None] + 0.5 * cell * np.arange(steps)[None]  # [L, S]
+        q = p[live, None] + s[..., None] * d[live, None]
+        ijk = np.floor((q - origin) / cell).astype(np.int64)
+        ok = (s <= t_out[live, None]) & np.all((ijk >= 0) & (ijk < np.array(occ.shape)), -1)
+        ijk = np.where(ok[..., None], ijk, 0)
+        hit = occ[ijk[..., 0], ijk[..., 1], ijk[..., 2]] & ok
+        out[np.flatnonzero(live) + a] = hit.any(1)
+    return out
+
+
+def _lambert(planes, k: int, pts: np.ndarray, light: np.ndarray) -> np.ndarray:  # [M]: cos to the light
+    d = light[None] - pts
+    return np.maximum(d @ planes[k][0], 0.0) / np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+
+
+def estimate_light_shadow(planes, means: np.ndarray, obj: np.ndarray, on_plane: list[np.ndarray], lum: np.ndarray,
+                          box_lo: np.ndarray, box_hi: np.ndarray, cell: float, min_gain: float = 1.1,
+                          min_r2: float = 0.02, samples: int = 3000,
+                          rng: np.random.Generator | None = None, others: np.ndarray | None = None,
+                          local: np.ndarray | None = None, viewer: np.ndarray | None = None) -> LightShadow | None:
+    """The one point light whose shading and shadow of the object (`obj` [N] bool, its Gaussians'
+    centres in an occupancy grid of `cell`; with `others`, the other objects' too) best explain the
+    brightness of the kept Gaussians on the planes (`on_plane[k]` [N] bool): on each plane
+    lum = a + c cos(to the light) where lit, a + g cos where shadowed (Lambert with an ambient term,
+    least squares per plane); the light position is searched over the box `box_lo`..`box_hi` (a
+    coarse grid, then three finer ones around the best) for the largest gain in explained variance
+    over the same model without the shadow. A plane point in the object's shadow (near it: `local`)
+    is then brightened by (a + c cos) / (a + g cos) (`LightShadow.gain`); planes whose gain is below
+    `min_gain` at the median shadowed point get none. None when the shadow explains less than
+    `min_r2` of the variance or no plane is darker in it."""
+    rng = rng or np.random.default_rng(0)
+    if viewer is not None:  # each plane's normal towards the side the views see it from (a light lights that side)
+        planes = [(n, off) if float(viewer @ n + off) >= 0 else (-n, -off) for n, off in planes]
+    origin, occ = occupancy(means[obj], cell, grow=0)
+    blockers = obj | others if others is not None else obj
+    e_cell = 2.0 * cell
+    e_origin, e_occ = occupancy(means[blockers], e_cell, grow=0)
+    o_occ = occupancy(means[others], cell, grow=0) if others is not None and others.any() else None
+    masks = [m & local if local is not None and others is None else m for m in on_plane]
+    idx = np.concatenate([np.flatnonzero(m) for m in masks]) if masks else np.zeros(0, np.int64)
+    which = np.concatenate([np.full(int(m.sum()), k) for k, m in enumerate(masks)]) if masks else idx
+    if len(idx) < 50:
+        return None
+    pick = rng.choice(len(idx), size=min(samples, len(idx)), replace=False)
+    pts, ys, ks = means[idx[pick]], lum[idx[pick]], which[pick]
+    sst = sum(float(((ys[ks == k] - ys[ks == k].mean()) ** 2).sum()) for k in np.unique(ks))
+    if sst <= 0:
+        return None
+
+    def fit(light, b):
+        ssr, coef = 0.0, {}
+        for k in np.unique(ks):
+            m = ks == k
+            lam = _lambert(planes, int(k), pts[m], light)
+            X = np.stack([np.ones(m.sum()), lam * ~b[m], lam * b[m]], 1) if b is not None else \
+                np.stack([np.ones(m.sum()), lam], 1)
+            sol, *_ = np.linalg.lstsq(X, ys[m], rcond=None)
+            ssr += float(((X @ sol - ys[m]) ** 2).sum())
+            coef[int(k)] = sol
+        return 1.0 - ssr / sst, coef
+
+    # a light nearer a plane than the object is cannot cast the object's shadow on that plane
+    reach = {int(k): float(np.max(means[obj] @ planes[int(k)][0] + planes[int(k)][1])) for k in np.unique(ks)}
+
+    def beyond(light):  # the planes the light is nearer than the object: no shadow of it there
+        return [k for k, r in reach.items() if float(light @ planes[k][0] + planes[k][1]) <= r]
+
+    def score(light):
+        if viewer is not None and any(float(light @ n + off) <= 0 for n, off in planes):
+            return -1.0  # behind a plane the views see: it cannot light it
+        b = shadow_blocked(pts, light, e_origin, e_cell, e_occ)
+        for k in beyond(light):
+            b[ks == k] = False
+        if b.sum() < 20 or b.sum() > len(b) - 20:
+            return -1.0
+        return fit(light, b)[0] - fit(light, None)[0]
+
+    box_lo, box_hi = np.asarray(box_lo, np.float64), np.asarray(box_hi, np.float64)
+    step = (box_hi - box_lo) / 5.0
+    best, best_s = None, -1.0
+    for c in (box_lo + step * np.array([i, j, k]) for i in range(6) for j in range(6) for k in range(6)):
+        s = score(c)
+        if s > best_s:
+            best, best_s = c, s
+    for _ in range(3):
+        if best is None:
+            return None
+        step = step / 2.5
+        centre = best
+        for c in (np.clip(centre + step * np.array([i, j, k]), box_lo, box_hi)
+                  for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)):
+            s = score(c)
+            if s > best_s:
+                best, best_s = c, s
+    if best is None or best_s < min_r2:
+        return None
+    b = shadow_blocked(pts, best, e_origin, e_cell, e_occ)
+    for k in beyond(best):
+        b[ks == k] = False
+    _, coef = fit(best, b)
+    ls = LightShadow(best, origin, cell, occ, {}, best_s, o_occ, planes)
+    for k, (a, c, g) in coef.items():
+        mine = idx[which == k]
+        if local is not None:
+            mine = mine[local[mine]]
+        sh = mine[ls.blocked(means[mine])] if len(mine) else mine
+        if len(sh) < 10 or not c > g or k in beyond(best):
+            continue
+        ls.gains[k] = (float(a), float(c), float(g))
+        if float(np.median(ls.gain(k, means[sh]))) < min_gain:
+            del ls.gains[k]
+    return ls if ls.gains else None
+
+
+def _light_deshadow_view(cam: Camera, img: np.ndarray, depth: np.ndarray, alpha: np.ndarray, planes,
+                         ls: LightShadow, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """`img` with its pixels on a plane with a gain, inside the box lo..hi and in the light's shadow of
+    the object, brightened by that plane's gain."""
+    unbounded = plane_depths(cam, planes, np.full(3, -np.inf), np.full(3, np.inf))
+    on = _plane_pixels(unbounded, depth, alpha, 0.04, 0.5, np.ones(depth.shape, bool))
+    out = img.astype(np.float64)
+    o, d = _rays(cam)
+    for k in ls.gains:
+        mine = on == k
+        if not mine.any():
+            continue
+        pts = o + unbounded[k][mine][:, None] * d[mine]
+        ys, xs = np.nonzero(mine)
+        inb = np.all((pts >= lo) & (pts <= hi), 1)
+        hit = np.zeros(len(pts), bool)
+        hit[inb] = ls.blocked(pts[inb])
+        out[ys[hit], xs[hit]] *= ls.gain(k, pts[hit])[:, None]
+    return (np.clip(out, 0, 255) + 0.5).astype(np.uint8)
+
+
 def _deshadow_view(cam: Camera, img: np.ndarray, depth: np.ndarray, alpha: np.ndarray, planes,
                    zones: list[ShadowZone]) -> np.ndarray:
     """`img` with its pixels on a plane inside that plane's shadow zone brightened by its gain."""
@@ -1027,6 +1243,52 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                 sh_all[m, 1:] = sh_all[m, 1:] * z.gain
         t["sh"] = sh_all
         counts["deshadowed_planes"] = len(zones)
+    light = None
+    if options.light_shadow and planes:
+        from gaussians.sh import C0
+
+        dist = np.abs(np.stack([means @ n + d for n, d in planes]))
+        blo, bhi = lo - 3 * pad, hi + 3 * pad
+        local = np.all((means >= blo) & (means <= bhi), axis=1)
+        objm = sel | residue
+
+        def one_side(k):  # a plane the object reaches through (a desk top at its height) gets no shadow
+            side = np.sign(means[objm] @ planes[k][0] + planes[k][1])
+            return min((side > 0).mean(), (side < 0).mean()) <= 0.1
+
+        whole = [keep & (dist[k] < tol) & (dist.argmin(0) == k) if one_side(k) else np.zeros_like(keep)
+                 for k in range(len(planes))]
+        on_k = [m & local for m in whole]
+        # the other objects (off every surface plane; not labelled a surface): their shadows tell where
+        # the light is too, and where one of them shadows a plane the shadow stays
+        others = keep & seen & (dist.min(0) > 2 * tol) & ~objm
+        if labels is not None:
+            on_s = keep & seen & (dist.min(0) < tol)
+            surf = {int(np.bincount(labels[on_s & (dist.argmin(0) == k)]).argmax())
+                    for k in range(len(planes)) if (on_s & (dist.argmin(0) == k)).any()}
+            others &= ~np.isin(labels, sorted(surf))
+        dc = t["sh"][:, 0].double().numpy() * C0 + 0.5
+        light = estimate_light_shadow(planes, means, objm, [m & seen for m in whole], dc.mean(1),
+                                      np.percentile(means, 2, 0), np.percentile(means, 98, 0),
+                                      options.light_cell * extent, rng=np.random.default_rng(options.seed),
+                                      others=others if options.light_others else None, local=local,
+                                      viewer=np.mean([c.center.double().numpy() for c in cameras], 0))
+        lifted = 0
+        if light is not None:
+            sh_all = t["sh"].clone()
+            for k in light.gains:
+                cand = np.flatnonzero(on_k[k])
+                mine = cand[light.blocked(means[cand])]
+                if len(mine):
+                    m = torch.as_tensor(mine)
+                    gain = torch.as_tensor(light.gain(k, means[mine]), dtype=sh_all.dtype)[:, None]
+                    sh_all[m, 0] = (gain * (sh_all[m, 0] * C0 + 0.5) - 0.5) / C0
+                    sh_all[m, 1:] = sh_all[m, 1:] * gain[:, None]
+                    lifted += len(mine)
+            t["sh"] = sh_all
+            log(f"light shadow: light at ({light.light[0]:.2f}, {light.light[1]:.2f}, {light.light[2]:.2f}), split "
+                f"explains {light.r2:.3f} more, planes {sorted(light.gains)}")
+        counts["light_lifted"] = lifted
     rest = {n: a[keep] for n, a in t.items()}
     rest_geom = full.subset(torch.as_tensor(keep))
     textures = []
@@ -1072,6 +1334,8 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                 hole = hole | (footprint & (render_channels(rest_geom, in_cells_rest, cam, torch.zeros(1))[..., 0].numpy() > 0.5))
             if zones:  # the training view with the object's shadow lifted as well
                 img = _deshadow_view(cam, img, depth, alpha, planes, zones)
+            if light is not None:  # the training view with the light's shadow of the object lifted
+                img = _light_deshadow_view(cam, img, depth, alpha, planes, light, blo, bhi)
             target = np.where(footprint[..., None], rgb8, img)
             if hole.any():
                 hole8 = hole.astype(np.uint8)

@@ -250,3 +250,58 @@ def test_planes_behind_drop_a_shelf_in_front_of_the_object_but_not_the_floor_beh
     assert np.array_equal(np.argmin(out, 0)[footprint], np.zeros(footprint.sum()))  # the hole is the floor's
     near = planes_behind(np.stack([np.full((h, w), 2.95)]), front, footprint)  # within 3 %: the surface it stood on
     assert np.isfinite(near).all()
+
+
+def _lit_floor(light, shadowed=True, seed=0, n=6000):
+    """A floor (z = 0) of noisy albedo lit by a point light at `light` (ambient + Lambert, a hard shadow
+    of 0.35 where a table top at z 0.7 over |x|, |y| < 0.4 blocks it), and the top's Gaussians."""
+    rng = np.random.default_rng(seed)
+    floor = np.c_[rng.uniform(-2.5, 2.5, (n, 2)), np.zeros(n)]
+    g = np.linspace(-0.4, 0.4, 17)
+    top = np.array([[x, y, z] for x in g for y in g for z in (0.68, 0.72)])
+    lam = (light[2] - floor[:, 2]) / np.linalg.norm(light[None] - floor, axis=1)
+    at_top = floor + (0.7 / light[2]) * (light[None] - floor)  # where the segment to the light crosses z 0.7
+    blocked = np.all(np.abs(at_top[:, :2]) < 0.4, 1) if shadowed else np.zeros(n, bool)
+    albedo = 0.6 * (1 + 0.1 * rng.normal(size=n))
+    lum = albedo * (0.38 + 0.85 * lam * np.where(blocked, 0.35, 1.0))
+    means = np.concatenate([floor, top])
+    is_obj = np.r_[np.zeros(n, bool), np.ones(len(top), bool)]
+    return means, is_obj, np.r_[lum, np.zeros(len(top))], blocked, albedo * (0.38 + 0.85 * lam)
+
+
+def test_light_shadow_finds_the_light_and_lifts_its_shadow_to_the_lit_floor():
+    from semantic.edit import estimate_light_shadow
+
+    light = np.array([0.6, -0.4, 2.0])
+    means, is_obj, lum, blocked, lit = _lit_floor(light)
+    plane = [(np.array([0.0, 0.0, 1.0]), 0.0)]
+    ls = estimate_light_shadow(plane, means, is_obj, [~is_obj], lum, np.array([-2.5, -2.5, 0.8]),
+                               np.array([2.5, 2.5, 2.6]), 0.025, samples=1500, viewer=np.array([0.0, 0.0, 1.5]))
+    assert ls is not None and 0 in ls.gains
+    assert np.linalg.norm(ls.light - light) < 0.5, ls.light
+    floor = means[~is_obj]
+    got = ls.blocked(floor)
+    assert (got == blocked).mean() > 0.97, (got == blocked).mean()  # the shadow's outline, to a cell or so
+    lifted = lum[~is_obj][got] * ls.gain(0, floor[got])
+    err_lifted = np.abs(lifted - lit[got]).mean()
+    err_dark = np.abs(lum[~is_obj][got] - lit[got]).mean()
+    assert err_lifted < 0.25 * err_dark, (err_lifted, err_dark)
+
+
+def test_no_light_shadow_on_a_floor_without_a_shadow():
+    from semantic.edit import estimate_light_shadow
+
+    means, is_obj, lum, _, _ = _lit_floor(np.array([0.6, -0.4, 2.0]), shadowed=False, seed=1)
+    plane = [(np.array([0.0, 0.0, 1.0]), 0.0)]
+    assert estimate_light_shadow(plane, means, is_obj, [~is_obj], lum, np.array([-2.5, -2.5, 0.8]),
+                                 np.array([2.5, 2.5, 2.6]), 0.025, samples=1500,
+                                 viewer=np.array([0.0, 0.0, 1.5])) is None
+
+
+def test_shadow_blocked_is_the_segment_through_the_occupied_cells():
+    from semantic.edit import occupancy, shadow_blocked
+
+    origin, occ = occupancy(np.array([[0.0, 0.0, 1.0], [0.1, 0.0, 1.0]]), 0.05, grow=0)
+    light = np.array([0.0, 0.0, 3.0])
+    pts = np.array([[0.02, 0.01, 0.0], [1.0, 0.0, 0.0], [0.02, 0.01, 2.0]])  # under, beside, above the cells
+    assert shadow_blocked(pts, light, origin, 0.05, occ).tolist() == [True, False, False]
