@@ -175,10 +175,6 @@ class EditOptions:
     a dark part of a plane outside the object's shadow (its own shading, another object's shadow,
     a dark plank) is left as it is."""
     light_cell: float = 0.006
-    light_others: bool = False
-    """With `light_shadow`: the light is sought with the other objects' shadows too (the kept Gaussians
-    off the surface planes that the field labels no surface), over the whole planes, and a plane
-    point another object shadows keeps its shadow; False: the object's own shadow alone, near it."""
     """With `light_shadow`: the object's occupancy cell, as a fraction of the scene's extent."""
     lattice_min_r2: float = 0.2
     """With `lattice`: the least fraction of the samples' detail variance (luminance, relative to a
@@ -198,6 +194,14 @@ class EditOptions:
     residue: bool = True
     """The fill also drops what is left in the object's cells off every surface plane (a part of it
     its masks missed); needs `cluster`."""
+    shading_fit: bool = False
+    """With `plane_offsets`: a hole pixel no view saw on a surface plane starts from the plane's
+    shading (`robust_shading`: a quadratic fitted to the seen texture, its shadows and highlights left
+    out) instead of the per-view inpainting (which continues the hole's edge, the object's shadow
+    there included); the lattice's motif or the offsets' detail is applied to it as before."""
+    residue_off: float = 2.0
+    """With `residue`: a Gaussian in the object's cells is off the surface planes when farther from
+    every one than this many plane tolerances (1 % of the scene's extent each)."""
     seed: int = 0
     """Seed of the sampled hole pixels, the plane fits and the view order."""
 
@@ -824,7 +828,6 @@ class LightShadow:
     occ: np.ndarray  # [nx, ny, nz] bool
     gains: dict
     r2: float = 0.0
-    others: tuple | None = None  # (origin, occ) of the other objects: their shadow stays
     planes: list | None = None
 
     def gain(self, k: int, pts: np.ndarray) -> np.ndarray:  # [M] the lift of plane k's points in the shadow
@@ -833,11 +836,7 @@ class LightShadow:
         return np.clip((a + c * lam) / np.maximum(a + g * lam, 1e-3), 1.0, 3.0)
 
     def blocked(self, pts: np.ndarray, chunk: int = 4096) -> np.ndarray:  # [M, 3] -> [M] bool
-        """In the object's shadow and in no other object's (that one stays when it is gone)."""
-        b = shadow_blocked(pts, self.light, self.origin, self.cell, self.occ, chunk)
-        if self.others is not None and b.any():
-            b[b] = ~shadow_blocked(pts[b], self.light, self.others[0], self.cell, self.others[1], chunk)
-        return b
+        return shadow_blocked(pts, self.light, self.origin, self.cell, self.occ, chunk)
 
 
 def occupancy(points: np.ndarray, cell: float, grow: int = 1) -> tuple[np.ndarray, np.ndarray]:
@@ -895,27 +894,27 @@ def _lambert(planes, k: int, pts: np.ndarray, light: np.ndarray) -> np.ndarray: 
 def estimate_light_shadow(planes, means: np.ndarray, obj: np.ndarray, on_plane: list[np.ndarray], lum: np.ndarray,
                           box_lo: np.ndarray, box_hi: np.ndarray, cell: float, min_gain: float = 1.1,
                           min_r2: float = 0.02, samples: int = 3000,
-                          rng: np.random.Generator | None = None, others: np.ndarray | None = None,
-                          local: np.ndarray | None = None, viewer: np.ndarray | None = None) -> LightShadow | None:
+                          rng: np.random.Generator | None = None, local: np.ndarray | None = None,
+                          viewer: np.ndarray | None = None) -> LightShadow | None:
     """The one point light whose shading and shadow of the object (`obj` [N] bool, its Gaussians'
-    centres in an occupancy grid of `cell`; with `others`, the other objects' too) best explain the
-    brightness of the kept Gaussians on the planes (`on_plane[k]` [N] bool): on each plane
+    centres in an occupancy grid of `cell`) best explain the brightness `lum` of the kept Gaussians
+    on the planes near it (`on_plane[k] & local` [N] bool): on each plane
     lum = a + c cos(to the light) where lit, a + g cos where shadowed (Lambert with an ambient term,
     least squares per plane); the light position is searched over the box `box_lo`..`box_hi` (a
     coarse grid, then three finer ones around the best) for the largest gain in explained variance
     over the same model without the shadow. A plane point in the object's shadow (near it: `local`)
     is then brightened by (a + c cos) / (a + g cos) (`LightShadow.gain`); planes whose gain is below
     `min_gain` at the median shadowed point get none. None when the shadow explains less than
-    `min_r2` of the variance or no plane is darker in it."""
+    `min_r2` of the variance or no plane is darker in it. `viewer` (a point the views see the planes
+    from): a light behind a plane cannot light it, and the object casts no shadow on a plane the
+    light is nearer to than the object is."""
     rng = rng or np.random.default_rng(0)
     if viewer is not None:  # each plane's normal towards the side the views see it from (a light lights that side)
         planes = [(n, off) if float(viewer @ n + off) >= 0 else (-n, -off) for n, off in planes]
     origin, occ = occupancy(means[obj], cell, grow=0)
-    blockers = obj | others if others is not None else obj
-    e_cell = 2.0 * cell
-    e_origin, e_occ = occupancy(means[blockers], e_cell, grow=0)
-    o_occ = occupancy(means[others], cell, grow=0) if others is not None and others.any() else None
-    masks = [m & local if local is not None and others is None else m for m in on_plane]
+    e_cell = 2.0 * cell  # the search on a coarser grid
+    e_origin, e_occ = occupancy(means[obj], e_cell, grow=0)
+    masks = [m & local for m in on_plane] if local is not None else list(on_plane)
     idx = np.concatenate([np.flatnonzero(m) for m in masks]) if masks else np.zeros(0, np.int64)
     which = np.concatenate([np.full(int(m.sum()), k) for k, m in enumerate(masks)]) if masks else idx
     if len(idx) < 50:
@@ -977,7 +976,7 @@ def estimate_light_shadow(planes, means: np.ndarray, obj: np.ndarray, on_plane: 
     for k in beyond(best):
         b[ks == k] = False
     _, coef = fit(best, b)
-    ls = LightShadow(best, origin, cell, occ, {}, best_s, o_occ, planes)
+    ls = LightShadow(best, origin, cell, occ, {}, best_s, planes)
     for k, (a, c, g) in coef.items():
         mine = idx[which == k]
         if local is not None:
@@ -1084,6 +1083,7 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
         if options.sharp_texture and spots:
             tex = sharp_samples(np.concatenate(spots), np.concatenate(colours), known, options.sharp_sigma, tex)
         seen8 = (np.clip(tex, 0, 255) + 0.5).astype(np.uint8)  # what the views saw of the plane
+        shade = robust_shading(tex, known, rng=np.random.default_rng(options.seed)) if options.shading_fit else None
         # the seen texture's shading: what the offsets copy is finer than it, the motif modulates it
         low = (_masked_blur(cv2, tex, known, options.offset_detail if options.offset_detail > 0 else 3.0)
                if options.offset_detail > 0 or (options.lattice and spots) else None)
@@ -1112,8 +1112,14 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
             i, j = np.round(uv[:, 1]).astype(np.int64), np.round(uv[:, 0]).astype(np.int64)
             i, j = np.clip(i, 0, h - 1), np.clip(j, 0, w - 1)
             was_seen = ok & known[i, j]
+            in_tex = ok.copy()
             periodic = ok & ~was_seen if lat is not None else np.zeros_like(ok)
             ok &= avail[i, j]
+            if shade is not None:  # unseen: the plane's shading continued, not the per-view inpainting's edge
+                base_all = cv2.remap(shade, uv[:, 0].astype(np.float32)[:, None], uv[:, 1].astype(np.float32)[:, None],
+                                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[:, 0]
+                unseen = in_tex & ~was_seen
+                targets[pv["view"]][ys[unseen], xs[unseen]] = (np.clip(base_all[unseen], 0, 255) + 0.5).astype(np.uint8)
             if options.offset_detail > 0:  # unseen: the per-view inpainting plus the copied detail
                 base = targets[pv["view"]][ys, xs].astype(np.float32)
                 look = (np.clip(base + look, 0, 255) + 0.5).astype(np.uint8)
@@ -1132,6 +1138,36 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
                 ok = ok | was_seen
             targets[pv["view"]][ys[ok], xs[ok]] = look[ok]
     return filled_by_offsets
+
+
+def robust_shading(tex: np.ndarray, known: np.ndarray, rounds: int = 4, low: float = 0.75, high: float = 1.35,
+                   samples: int = 20000, rng: np.random.Generator | None = None) -> np.ndarray:
+    """[h, w, C] a quadratic in the texel coordinates fitted per channel to the `known` texels of
+    `tex` [h, w, C], robustly: after each round the texels darker than `low` or brighter than `high`
+    times the fit (a shadow, a highlight, another surface) are left out of the next: the plane's
+    shading continued smoothly across a hole whose edge lies in the object's shadow."""
+    h, w = known.shape
+    ii, jj = np.nonzero(known)
+    if len(ii) < 12:
+        return np.where(known[..., None], tex, tex[known].mean(0) if known.any() else 0.0)
+    rng = rng or np.random.default_rng(0)
+    if len(ii) > samples:
+        pick = rng.choice(len(ii), size=samples, replace=False)
+        ii, jj = ii[pick], jj[pick]
+    design = lambda i, j: np.stack([np.ones_like(i, dtype=np.float64), i, j, i * i, i * j, j * j], -1)  # noqa: E731
+    u, v = 2.0 * ii / max(h - 1, 1) - 1.0, 2.0 * jj / max(w - 1, 1) - 1.0
+    X, Y = design(u, v), tex[ii, jj].astype(np.float64)
+    lum = Y.mean(1)
+    keep = np.ones(len(ii), bool)
+    coef = None
+    for _ in range(rounds):
+        if keep.sum() < 12:
+            break
+        coef = np.linalg.lstsq(X[keep], Y[keep], rcond=None)[0]
+        ratio = lum / np.maximum((X @ coef).mean(1), 1e-6)
+        keep = (ratio > low) & (ratio < high)
+    gi, gj = np.mgrid[0:h, 0:w].astype(np.float64)
+    return (design(2.0 * gi / max(h - 1, 1) - 1.0, 2.0 * gj / max(w - 1, 1) - 1.0) @ coef).astype(np.float32)
 
 
 def _masked_blur(cv2, tex: np.ndarray, known: np.ndarray, sigma: float) -> np.ndarray:
@@ -1213,7 +1249,7 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         # of those surfaces, is the object's (a part its masks missed, floaters of the wall it hid):
         # it goes with it; another object standing beside it (a chair at the table) stays
         dist = np.abs(np.stack([means @ n + d for n, d in planes]))
-        off_planes = dist.min(0) > 2 * tol
+        off_planes = dist.min(0) > options.residue_off * tol
         on = ring & (dist.min(0) < tol)
         surface_classes = {int(np.bincount(labels[on & (dist.argmin(0) == k)]).argmax())
                            for k in range(len(planes)) if (on & (dist.argmin(0) == k)).any()}
@@ -1259,19 +1295,10 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         whole = [keep & (dist[k] < tol) & (dist.argmin(0) == k) if one_side(k) else np.zeros_like(keep)
                  for k in range(len(planes))]
         on_k = [m & local for m in whole]
-        # the other objects (off every surface plane; not labelled a surface): their shadows tell where
-        # the light is too, and where one of them shadows a plane the shadow stays
-        others = keep & seen & (dist.min(0) > 2 * tol) & ~objm
-        if labels is not None:
-            on_s = keep & seen & (dist.min(0) < tol)
-            surf = {int(np.bincount(labels[on_s & (dist.argmin(0) == k)]).argmax())
-                    for k in range(len(planes)) if (on_s & (dist.argmin(0) == k)).any()}
-            others &= ~np.isin(labels, sorted(surf))
         dc = t["sh"][:, 0].double().numpy() * C0 + 0.5
         light = estimate_light_shadow(planes, means, objm, [m & seen for m in whole], dc.mean(1),
                                       np.percentile(means, 2, 0), np.percentile(means, 98, 0),
-                                      options.light_cell * extent, rng=np.random.default_rng(options.seed),
-                                      others=others if options.light_others else None, local=local,
+                                      options.light_cell * extent, rng=np.random.default_rng(options.seed), local=local,
                                       viewer=np.mean([c.center.double().numpy() for c in cameras], 0))
         lifted = 0
         if light is not None:

@@ -305,3 +305,20 @@ def test_shadow_blocked_is_the_segment_through_the_occupied_cells():
     light = np.array([0.0, 0.0, 3.0])
     pts = np.array([[0.02, 0.01, 0.0], [1.0, 0.0, 0.0], [0.02, 0.01, 2.0]])  # under, beside, above the cells
     assert shadow_blocked(pts, light, origin, 0.05, occ).tolist() == [True, False, False]
+
+
+def test_robust_shading_continues_the_lit_gradient_under_a_shadowed_hole():
+    from semantic.edit import robust_shading
+
+    rng = np.random.default_rng(3)
+    h, w = 60, 90
+    i, j = np.mgrid[0:h, 0:w].astype(float)
+    lit = 120.0 + 0.8 * j - 0.3 * i + 0.004 * (j - 40) ** 2  # a smooth shading across the plane
+    shadow = (np.abs(i - 30) < 14) & (np.abs(j - 45) < 20)  # the object's shadow around its hole
+    hole = (np.abs(i - 30) < 9) & (np.abs(j - 45) < 14)
+    tex = lit * np.where(shadow, 0.6, 1.0) * (1 + 0.08 * rng.normal(size=(h, w)))
+    tex = np.repeat(tex[..., None], 3, -1)
+    fit = robust_shading(tex, ~hole)
+    err = np.abs(fit[hole, 0] - lit[hole]).mean()
+    assert err < 0.05 * lit[hole].mean(), err
+    assert err < 0.25 * np.abs(0.6 * lit[hole] - lit[hole]).mean()  # not the shadowed edge's level
