@@ -23,7 +23,10 @@ keeps the per-view inpainting plus the texture's fine detail copied along its do
 (the peaks of its masked autocorrelation: a wallpaper's period, the planks' direction), or, where
 the plane's texture repeats on a 2D lattice (`lattice`, default), times the motif folded from
 every seen sample at its phase (the hidden wallpaper in phase with the visible); a hole pixel lies
-only on a plane behind the object there (`behind_planes`, default); with
+only on a plane behind the object there (`behind_planes`, default); with `light_shadow` (default)
+the object's shadow is lifted where one point light, its position estimated from the planes'
+brightness around the object (Lambert shading and a hard shadow of the object's occupancy), casts
+it; with
 `deshadow` (off by default: on validation it costs the bed's outside 0.14 dB) the object's shadow
 is first lifted off the planes (with `shadow_from_data`, default when `deshadow` is on: on each plane the object lies on one side of, the dark connected parts that meet what the
 object covers along the plane's normal, brightened to the plane's brightness around them; no light
@@ -165,7 +168,7 @@ class EditOptions:
     (its blur of `offset_detail` texels) times (1 + the motif) too, instead of the seen texture
     (whose detail the views' pixels blur); False: the seen texture. On by the rule on the mean over
     three fits of configs/val.yaml (+0.02 dB: a margin one run hardly tells)."""
-    light_shadow: bool = False
+    light_shadow: bool = True
     """Lift the object's shadow as one point light casts it: the light's position is estimated from
     the data (`estimate_light_shadow`: the position whose shadow of the object, its Gaussians'
     occupancy, best explains the darkening of the planes around it; no light is read), and what of
@@ -173,7 +176,9 @@ class EditOptions:
     through the object) is brightened by the plane's lit-over-shadowed ratio next to the shadow's
     edge, in the kept Gaussians and in the training views the fill is fitted to. Unlike `deshadow`,
     a dark part of a plane outside the object's shadow (its own shading, another object's shadow,
-    a dark plank) is left as it is."""
+    a dark plank) is left as it is. Where no light explains the darkening (the sofa and the bed on
+    validation: their shadows fall mostly behind them) nothing is lifted. On by the mean over three
+    fits of configs/val.yaml (README "Object removal")."""
     light_cell: float = 0.006
     """With `light_shadow`: the object's occupancy cell, as a fraction of the scene's extent."""
     lattice_min_r2: float = 0.2
