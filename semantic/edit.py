@@ -23,7 +23,10 @@ keeps the per-view inpainting plus the texture's fine detail copied along its do
 (the peaks of its masked autocorrelation: a wallpaper's period, the planks' direction), or, where
 the plane's texture repeats on a 2D lattice (`lattice`, default), times the motif folded from
 every seen sample at its phase (the hidden wallpaper in phase with the visible); a hole pixel lies
-only on a plane behind the object there (`behind_planes`, default); with
+only on a plane behind the object there (`behind_planes`, default); with `light_shadow` (default)
+the object's shadow is lifted where one point light, its position estimated from the planes'
+brightness around the object (Lambert shading and a hard shadow of the object's occupancy), casts
+it; with
 `deshadow` (off by default: on validation it costs the bed's outside 0.14 dB) the object's shadow
 is first lifted off the planes (with `shadow_from_data`, default when `deshadow` is on: on each plane the object lies on one side of, the dark connected parts that meet what the
 object covers along the plane's normal, brightened to the plane's brightness around them; no light
@@ -165,6 +168,19 @@ class EditOptions:
     (its blur of `offset_detail` texels) times (1 + the motif) too, instead of the seen texture
     (whose detail the views' pixels blur); False: the seen texture. On by the rule on the mean over
     three fits of configs/val.yaml (+0.02 dB: a margin one run hardly tells)."""
+    light_shadow: bool = True
+    """Lift the object's shadow as one point light casts it: the light's position is estimated from
+    the data (`estimate_light_shadow`: the position whose shadow of the object, its Gaussians'
+    occupancy, best explains the darkening of the planes around it; no light is read), and what of
+    each plane the object lies on one side of is in that shadow (its segment to the light passes
+    through the object) is brightened by the plane's lit-over-shadowed ratio next to the shadow's
+    edge, in the kept Gaussians and in the training views the fill is fitted to. Unlike `deshadow`,
+    a dark part of a plane outside the object's shadow (its own shading, another object's shadow,
+    a dark plank) is left as it is. Where no light explains the darkening (the sofa and the bed on
+    validation: their shadows fall mostly behind them) nothing is lifted. On by the mean over three
+    fits of configs/val.yaml (README "Object removal")."""
+    light_cell: float = 0.006
+    """With `light_shadow`: the object's occupancy cell, as a fraction of the scene's extent."""
     lattice_min_r2: float = 0.2
     """With `lattice`: the least fraction of the samples' detail variance (luminance, relative to a
     blur of `offset_detail` texels) the folded motif must explain for the lattice to be used."""
@@ -183,6 +199,14 @@ class EditOptions:
     residue: bool = True
     """The fill also drops what is left in the object's cells off every surface plane (a part of it
     its masks missed); needs `cluster`."""
+    shading_fit: bool = False
+    """With `plane_offsets`: a hole pixel no view saw on a surface plane starts from the plane's
+    shading (`robust_shading`: a quadratic fitted to the seen texture, its shadows and highlights left
+    out) instead of the per-view inpainting (which continues the hole's edge, the object's shadow
+    there included); the lattice's motif or the offsets' detail is applied to it as before."""
+    residue_off: float = 2.0
+    """With `residue`: a Gaussian in the object's cells is off the surface planes when farther from
+    every one than this many plane tolerances (1 % of the scene's extent each)."""
     seed: int = 0
     """Seed of the sampled hole pixels, the plane fits and the view order."""
 
@@ -796,6 +820,202 @@ def shadow_zones(cv2, planes, means: np.ndarray, obj: np.ndarray, kept_on: list[
     return zones
 
 
+@dataclass
+class LightShadow:
+    """The removed object's shadow under one point light estimated from the data
+    (`estimate_light_shadow`): a point is in it where its segment to `light` passes through the
+    object's occupancy grid (`origin`, `cell`, `occ` [nx, ny, nz] bool); on plane k it is brightened
+    by `gains[k]` (planes without a gain are left as they are)."""
+
+    light: np.ndarray  # [3]
+    origin: np.ndarray  # [3]
+    cell: float
+    occ: np.ndarray  # [nx, ny, nz] bool
+    gains: dict
+    r2: float = 0.0
+    planes: list | None = None
+
+    def gain(self, k: int, pts: np.ndarray) -> np.ndarray:  # [M] the lift of plane k's points in the shadow
+        a, c, g = self.gains[k]
+        lam = _lambert(self.planes, k, pts, self.light)
+        return np.clip((a + c * lam) / np.maximum(a + g * lam, 1e-3), 1.0, 3.0)
+
+    def blocked(self, pts: np.ndarray, chunk: int = 4096) -> np.ndarray:  # [M, 3] -> [M] bool
+        return shadow_blocked(pts, self.light, self.origin, self.cell, self.occ, chunk)
+
+
+def occupancy(points: np.ndarray, cell: float, grow: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """(origin [3], occ [nx, ny, nz] bool): the cells of `cell` holding any of `points` [M, 3],
+    closed and grown by `grow` cells (the object's volume from its Gaussians' centres)."""
+    from scipy import ndimage
+
+    origin = points.min(0) - (grow + 1) * cell
+    idx = np.floor((points - origin) / cell).astype(np.int64)
+    shape = idx.max(0) + grow + 2
+    occ = np.zeros(shape, bool)
+    occ[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    occ = ndimage.binary_closing(occ, np.ones((3, 3, 3), bool)) | occ
+    if grow > 0:
+        occ = ndimage.binary_dilation(occ, np.ones((3, 3, 3), bool), iterations=grow)
+    return origin, occ
+
+
+def shadow_blocked(pts: np.ndarray, light: np.ndarray, origin: np.ndarray, cell: float, occ: np.ndarray,
+                   chunk: int = 4096) -> np.ndarray:
+    """[M] bool: the segment from each of `pts` [M, 3] to `light` [3] passes through an occupied
+    cell of `occ` (sampled every half cell inside the grid's box, from one cell off the point)."""
+    pts = np.asarray(pts, np.float64)
+    out = np.zeros(len(pts), bool)
+    lo, hi = origin, origin + np.array(occ.shape) * cell
+    for a in range(0, len(pts), chunk):
+        p = pts[a:a + chunk]
+        d = light[None] - p
+        length = np.linalg.norm(d, axis=1)
+        d = d / np.maximum(length, 1e-12)[:, None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1, t2 = (lo[None] - p) / d, (hi[None] - p) / d
+        t_in = np.nanmax(np.where(np.isnan(t1), -np.inf, np.minimum(t1, t2)), 1)
+        t_out = np.nanmin(np.where(np.isnan(t1), np.inf, np.maximum(t1, t2)), 1)
+        t_in, t_out = np.maximum(t_in, cell), np.minimum(t_out, length)
+        live = t_out > t_in
+        if not live.any():
+            continue
+        steps = int(np.ceil(float((t_out - t_in)[live].max()) / (0.5 * cell))) + 1
+        s = t_in[live, None] + 0.5 * cell * np.arange(steps)[None]  # [L, S]
+        q = p[live, None] + s[..., None] * d[live, None]
+        ijk = np.floor((q - origin) / cell).astype(np.int64)
+        ok = (s <= t_out[live, None]) & np.all((ijk >= 0) & (ijk < np.array(occ.shape)), -1)
+        ijk = np.where(ok[..., None], ijk, 0)
+        hit = occ[ijk[..., 0], ijk[..., 1], ijk[..., 2]] & ok
+        out[np.flatnonzero(live) + a] = hit.any(1)
+    return out
+
+
+def _lambert(planes, k: int, pts: np.ndarray, light: np.ndarray) -> np.ndarray:  # [M]: cos to the light
+    d = light[None] - pts
+    return np.maximum(d @ planes[k][0], 0.0) / np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+
+
+def estimate_light_shadow(planes, means: np.ndarray, obj: np.ndarray, on_plane: list[np.ndarray], lum: np.ndarray,
+                          box_lo: np.ndarray, box_hi: np.ndarray, cell: float, min_gain: float = 1.1,
+                          min_r2: float = 0.02, samples: int = 3000,
+                          rng: np.random.Generator | None = None, local: np.ndarray | None = None,
+                          viewer: np.ndarray | None = None) -> LightShadow | None:
+    """The one point light whose shading and shadow of the object (`obj` [N] bool, its Gaussians'
+    centres in an occupancy grid of `cell`) best explain the brightness `lum` of the kept Gaussians
+    on the planes near it (`on_plane[k] & local` [N] bool): on each plane
+    lum = a + c cos(to the light) where lit, a + g cos where shadowed (Lambert with an ambient term,
+    least squares per plane); the light position is searched over the box `box_lo`..`box_hi` (a
+    coarse grid, then three finer ones around the best) for the largest gain in explained variance
+    over the same model without the shadow. A plane point in the object's shadow (near it: `local`)
+    is then brightened by (a + c cos) / (a + g cos) (`LightShadow.gain`); planes whose gain is below
+    `min_gain` at the median shadowed point get none. None when the shadow explains less than
+    `min_r2` of the variance or no plane is darker in it. `viewer` (a point the views see the planes
+    from): a light behind a plane cannot light it, and the object casts no shadow on a plane the
+    light is nearer to than the object is."""
+    rng = rng or np.random.default_rng(0)
+    if viewer is not None:  # each plane's normal towards the side the views see it from (a light lights that side)
+        planes = [(n, off) if float(viewer @ n + off) >= 0 else (-n, -off) for n, off in planes]
+    origin, occ = occupancy(means[obj], cell, grow=0)
+    e_cell = 2.0 * cell  # the search on a coarser grid
+    e_origin, e_occ = occupancy(means[obj], e_cell, grow=0)
+    masks = [m & local for m in on_plane] if local is not None else list(on_plane)
+    idx = np.concatenate([np.flatnonzero(m) for m in masks]) if masks else np.zeros(0, np.int64)
+    which = np.concatenate([np.full(int(m.sum()), k) for k, m in enumerate(masks)]) if masks else idx
+    if len(idx) < 50:
+        return None
+    pick = rng.choice(len(idx), size=min(samples, len(idx)), replace=False)
+    pts, ys, ks = means[idx[pick]], lum[idx[pick]], which[pick]
+    sst = sum(float(((ys[ks == k] - ys[ks == k].mean()) ** 2).sum()) for k in np.unique(ks))
+    if sst <= 0:
+        return None
+
+    def fit(light, b):
+        ssr, coef = 0.0, {}
+        for k in np.unique(ks):
+            m = ks == k
+            lam = _lambert(planes, int(k), pts[m], light)
+            X = np.stack([np.ones(m.sum()), lam * ~b[m], lam * b[m]], 1) if b is not None else \
+                np.stack([np.ones(m.sum()), lam], 1)
+            sol, *_ = np.linalg.lstsq(X, ys[m], rcond=None)
+            ssr += float(((X @ sol - ys[m]) ** 2).sum())
+            coef[int(k)] = sol
+        return 1.0 - ssr / sst, coef
+
+    # a light nearer a plane than the object is cannot cast the object's shadow on that plane
+    reach = {int(k): float(np.max(means[obj] @ planes[int(k)][0] + planes[int(k)][1])) for k in np.unique(ks)}
+
+    def beyond(light):  # the planes the light is nearer than the object: no shadow of it there
+        return [k for k, r in reach.items() if float(light @ planes[k][0] + planes[k][1]) <= r]
+
+    def score(light):
+        if viewer is not None and any(float(light @ n + off) <= 0 for n, off in planes):
+            return -1.0  # behind a plane the views see: it cannot light it
+        b = shadow_blocked(pts, light, e_origin, e_cell, e_occ)
+        for k in beyond(light):
+            b[ks == k] = False
+        if b.sum() < 20 or b.sum() > len(b) - 20:
+            return -1.0
+        return fit(light, b)[0] - fit(light, None)[0]
+
+    box_lo, box_hi = np.asarray(box_lo, np.float64), np.asarray(box_hi, np.float64)
+    step = (box_hi - box_lo) / 5.0
+    best, best_s = None, -1.0
+    for c in (box_lo + step * np.array([i, j, k]) for i in range(6) for j in range(6) for k in range(6)):
+        s = score(c)
+        if s > best_s:
+            best, best_s = c, s
+    for _ in range(3):
+        if best is None:
+            return None
+        step = step / 2.5
+        centre = best
+        for c in (np.clip(centre + step * np.array([i, j, k]), box_lo, box_hi)
+                  for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)):
+            s = score(c)
+            if s > best_s:
+                best, best_s = c, s
+    if best is None or best_s < min_r2:
+        return None
+    b = shadow_blocked(pts, best, e_origin, e_cell, e_occ)
+    for k in beyond(best):
+        b[ks == k] = False
+    _, coef = fit(best, b)
+    ls = LightShadow(best, origin, cell, occ, {}, best_s, planes)
+    for k, (a, c, g) in coef.items():
+        mine = idx[which == k]
+        if local is not None:
+            mine = mine[local[mine]]
+        sh = mine[ls.blocked(means[mine])] if len(mine) else mine
+        if len(sh) < 10 or not c > g or k in beyond(best):
+            continue
+        ls.gains[k] = (float(a), float(c), float(g))
+        if float(np.median(ls.gain(k, means[sh]))) < min_gain:
+            del ls.gains[k]
+    return ls if ls.gains else None
+
+
+def _light_deshadow_view(cam: Camera, img: np.ndarray, depth: np.ndarray, alpha: np.ndarray, planes,
+                         ls: LightShadow, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """`img` with its pixels on a plane with a gain, inside the box lo..hi and in the light's shadow of
+    the object, brightened by that plane's gain."""
+    unbounded = plane_depths(cam, planes, np.full(3, -np.inf), np.full(3, np.inf))
+    on = _plane_pixels(unbounded, depth, alpha, 0.04, 0.5, np.ones(depth.shape, bool))
+    out = img.astype(np.float64)
+    o, d = _rays(cam)
+    for k in ls.gains:
+        mine = on == k
+        if not mine.any():
+            continue
+        pts = o + unbounded[k][mine][:, None] * d[mine]
+        ys, xs = np.nonzero(mine)
+        inb = np.all((pts >= lo) & (pts <= hi), 1)
+        hit = np.zeros(len(pts), bool)
+        hit[inb] = ls.blocked(pts[inb])
+        out[ys[hit], xs[hit]] *= ls.gain(k, pts[hit])[:, None]
+    return (np.clip(out, 0, 255) + 0.5).astype(np.uint8)
+
+
 def _deshadow_view(cam: Camera, img: np.ndarray, depth: np.ndarray, alpha: np.ndarray, planes,
                    zones: list[ShadowZone]) -> np.ndarray:
     """`img` with its pixels on a plane inside that plane's shadow zone brightened by its gain."""
@@ -868,6 +1088,7 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
         if options.sharp_texture and spots:
             tex = sharp_samples(np.concatenate(spots), np.concatenate(colours), known, options.sharp_sigma, tex)
         seen8 = (np.clip(tex, 0, 255) + 0.5).astype(np.uint8)  # what the views saw of the plane
+        shade = robust_shading(tex, known, rng=np.random.default_rng(options.seed)) if options.shading_fit else None
         # the seen texture's shading: what the offsets copy is finer than it, the motif modulates it
         low = (_masked_blur(cv2, tex, known, options.offset_detail if options.offset_detail > 0 else 3.0)
                if options.offset_detail > 0 or (options.lattice and spots) else None)
@@ -896,8 +1117,14 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
             i, j = np.round(uv[:, 1]).astype(np.int64), np.round(uv[:, 0]).astype(np.int64)
             i, j = np.clip(i, 0, h - 1), np.clip(j, 0, w - 1)
             was_seen = ok & known[i, j]
+            in_tex = ok.copy()
             periodic = ok & ~was_seen if lat is not None else np.zeros_like(ok)
             ok &= avail[i, j]
+            if shade is not None:  # unseen: the plane's shading continued, not the per-view inpainting's edge
+                base_all = cv2.remap(shade, uv[:, 0].astype(np.float32)[:, None], uv[:, 1].astype(np.float32)[:, None],
+                                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[:, 0]
+                unseen = in_tex & ~was_seen
+                targets[pv["view"]][ys[unseen], xs[unseen]] = (np.clip(base_all[unseen], 0, 255) + 0.5).astype(np.uint8)
             if options.offset_detail > 0:  # unseen: the per-view inpainting plus the copied detail
                 base = targets[pv["view"]][ys, xs].astype(np.float32)
                 look = (np.clip(base + look, 0, 255) + 0.5).astype(np.uint8)
@@ -916,6 +1143,36 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
                 ok = ok | was_seen
             targets[pv["view"]][ys[ok], xs[ok]] = look[ok]
     return filled_by_offsets
+
+
+def robust_shading(tex: np.ndarray, known: np.ndarray, rounds: int = 4, low: float = 0.75, high: float = 1.35,
+                   samples: int = 20000, rng: np.random.Generator | None = None) -> np.ndarray:
+    """[h, w, C] a quadratic in the texel coordinates fitted per channel to the `known` texels of
+    `tex` [h, w, C], robustly: after each round the texels darker than `low` or brighter than `high`
+    times the fit (a shadow, a highlight, another surface) are left out of the next: the plane's
+    shading continued smoothly across a hole whose edge lies in the object's shadow."""
+    h, w = known.shape
+    ii, jj = np.nonzero(known)
+    if len(ii) < 12:
+        return np.where(known[..., None], tex, tex[known].mean(0) if known.any() else 0.0)
+    rng = rng or np.random.default_rng(0)
+    if len(ii) > samples:
+        pick = rng.choice(len(ii), size=samples, replace=False)
+        ii, jj = ii[pick], jj[pick]
+    design = lambda i, j: np.stack([np.ones_like(i, dtype=np.float64), i, j, i * i, i * j, j * j], -1)  # noqa: E731
+    u, v = 2.0 * ii / max(h - 1, 1) - 1.0, 2.0 * jj / max(w - 1, 1) - 1.0
+    X, Y = design(u, v), tex[ii, jj].astype(np.float64)
+    lum = Y.mean(1)
+    keep = np.ones(len(ii), bool)
+    coef = None
+    for _ in range(rounds):
+        if keep.sum() < 12:
+            break
+        coef = np.linalg.lstsq(X[keep], Y[keep], rcond=None)[0]
+        ratio = lum / np.maximum((X @ coef).mean(1), 1e-6)
+        keep = (ratio > low) & (ratio < high)
+    gi, gj = np.mgrid[0:h, 0:w].astype(np.float64)
+    return (design(2.0 * gi / max(h - 1, 1) - 1.0, 2.0 * gj / max(w - 1, 1) - 1.0) @ coef).astype(np.float32)
 
 
 def _masked_blur(cv2, tex: np.ndarray, known: np.ndarray, sigma: float) -> np.ndarray:
@@ -997,7 +1254,7 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         # of those surfaces, is the object's (a part its masks missed, floaters of the wall it hid):
         # it goes with it; another object standing beside it (a chair at the table) stays
         dist = np.abs(np.stack([means @ n + d for n, d in planes]))
-        off_planes = dist.min(0) > 2 * tol
+        off_planes = dist.min(0) > options.residue_off * tol
         on = ring & (dist.min(0) < tol)
         surface_classes = {int(np.bincount(labels[on & (dist.argmin(0) == k)]).argmax())
                            for k in range(len(planes)) if (on & (dist.argmin(0) == k)).any()}
@@ -1027,6 +1284,43 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                 sh_all[m, 1:] = sh_all[m, 1:] * z.gain
         t["sh"] = sh_all
         counts["deshadowed_planes"] = len(zones)
+    light = None
+    if options.light_shadow and planes:
+        from gaussians.sh import C0
+
+        dist = np.abs(np.stack([means @ n + d for n, d in planes]))
+        blo, bhi = lo - 3 * pad, hi + 3 * pad
+        local = np.all((means >= blo) & (means <= bhi), axis=1)
+        objm = sel | residue
+
+        def one_side(k):  # a plane the object reaches through (a desk top at its height) gets no shadow
+            side = np.sign(means[objm] @ planes[k][0] + planes[k][1])
+            return min((side > 0).mean(), (side < 0).mean()) <= 0.1
+
+        whole = [keep & (dist[k] < tol) & (dist.argmin(0) == k) if one_side(k) else np.zeros_like(keep)
+                 for k in range(len(planes))]
+        on_k = [m & local for m in whole]
+        dc = t["sh"][:, 0].double().numpy() * C0 + 0.5
+        light = estimate_light_shadow(planes, means, objm, [m & seen for m in whole], dc.mean(1),
+                                      np.percentile(means, 2, 0), np.percentile(means, 98, 0),
+                                      options.light_cell * extent, rng=np.random.default_rng(options.seed), local=local,
+                                      viewer=np.mean([c.center.double().numpy() for c in cameras], 0))
+        lifted = 0
+        if light is not None:
+            sh_all = t["sh"].clone()
+            for k in light.gains:
+                cand = np.flatnonzero(on_k[k])
+                mine = cand[light.blocked(means[cand])]
+                if len(mine):
+                    m = torch.as_tensor(mine)
+                    gain = torch.as_tensor(light.gain(k, means[mine]), dtype=sh_all.dtype)[:, None]
+                    sh_all[m, 0] = (gain * (sh_all[m, 0] * C0 + 0.5) - 0.5) / C0
+                    sh_all[m, 1:] = sh_all[m, 1:] * gain[:, None]
+                    lifted += len(mine)
+            t["sh"] = sh_all
+            log(f"light shadow: light at ({light.light[0]:.2f}, {light.light[1]:.2f}, {light.light[2]:.2f}), split "
+                f"explains {light.r2:.3f} more, planes {sorted(light.gains)}")
+        counts["light_lifted"] = lifted
     rest = {n: a[keep] for n, a in t.items()}
     rest_geom = full.subset(torch.as_tensor(keep))
     textures = []
@@ -1072,6 +1366,8 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                 hole = hole | (footprint & (render_channels(rest_geom, in_cells_rest, cam, torch.zeros(1))[..., 0].numpy() > 0.5))
             if zones:  # the training view with the object's shadow lifted as well
                 img = _deshadow_view(cam, img, depth, alpha, planes, zones)
+            if light is not None:  # the training view with the light's shadow of the object lifted
+                img = _light_deshadow_view(cam, img, depth, alpha, planes, light, blo, bhi)
             target = np.where(footprint[..., None], rgb8, img)
             if hole.any():
                 hole8 = hole.astype(np.uint8)
