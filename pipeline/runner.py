@@ -104,6 +104,28 @@ class RunResult:
         return [r.name for r in self.results if r.action == "ran"]
 
 
+@functools.lru_cache(maxsize=1)
+def cpu_vector_level() -> str:
+    """The machine and the vector extensions that change a CPU run's roundings (provenance, never
+    in a key): the same code gives other last bits with AVX-512 than with AVX2 (torch's kernels
+    dispatch on it, GCC's -march=native contracts and vectorises for it), so an artifact says
+    which it was made with, e.g. "x86_64 avx512f avx2 fma"."""
+    import platform
+
+    machine = platform.machine() or "unknown"
+    flags: set[str] = set()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith(("flags", "Features")):
+                    flags = set(line.split(":", 1)[1].split())
+                    break
+    except OSError:
+        pass
+    wanted = ("avx512f", "avx2", "fma", "sse4_2", "asimd", "sve")
+    return " ".join([machine] + [f for f in wanted if f in flags])
+
+
 def _code_version() -> str:
     try:
         version = importlib.metadata.version("econsg")
@@ -531,7 +553,8 @@ class Session:
                 "input_keys": planned.input_keys, "files": planned.files,
                 "code": planned.code, "source_hash": _code_hash(planned.code), "code_version": _code_version(),
                 "key_libraries": planned.libraries, "libraries": planned.libraries,
-                "device": ctx.device, "started": started, "published": sorted(outputs.files),
+                "device": ctx.device, "cpu": cpu_vector_level(), "started": started,
+                "published": sorted(outputs.files),
                 # when, and in which run: the report draws the stages of one run on a time line
                 "started_unix": round(started_unix, 3), "run_id": self._active.get("run_id", ""),
             }

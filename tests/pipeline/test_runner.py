@@ -40,6 +40,8 @@ def test_first_run_runs_all_then_everything_is_cached(toy):
     assert art.attrs["duration_s"] >= 0 and art.attrs["peak_rss_gb"] > 0
     assert art.attrs["input_keys"] == {"double": s.plan["double"].key}
     assert "numpy" in art.attrs["libraries"]
+    import platform
+    assert art.attrs["cpu"].split()[0] == platform.machine()  # provenance: the vector level it ran with
     metrics = json.loads((toy["root"] / "outputs" / "toy" / "metrics.json").read_text())
     assert metrics == {"total": 36.0}
     frames = s.open_latest("double")["frames"]
