@@ -463,9 +463,12 @@ constexpr bool SPLIT_ROWS = false;
 #else
 constexpr bool SPLIT_ROWS = true;
 #endif
+// The build's choice, switchable at run time (`set_row_windows`) so that a test can hold the two
+// paths to the same bits on any machine.
+std::atomic<bool> g_split_rows{SPLIT_ROWS};
 template <typename T>
-constexpr bool split_rows() {
-  return SPLIT_ROWS && std::is_same<T, float>::value;
+inline bool split_rows() {
+  return std::is_same<T, float>::value && g_split_rows.load(std::memory_order_relaxed);
 }
 
 // The window an entry runs on: 8 lanes starting at column s when its box covers fewer than 8 of
@@ -585,6 +588,7 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* fea
   for (int i = 0; i < TILE; ++i) iota[i] = T(i);
   const std::vector<int> schedule = tile_schedule(offsets, n_tiles, num_threads_());
   std::atomic<int> next_tile{0};
+  const bool split = split_rows<T>();
   with_channels(D, [&](auto dc) {  // the channel count as a constant once a call, not per entry
   constexpr int DC = decltype(dc)::value;
   run_threads(num_threads_(), [&](int) {
@@ -625,7 +629,7 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* fea
         lanes_done += int64_t(nl) * std::max(0, ry1 - ry0 + 1);
         if (nl == 8) {
           fwd_entry<T, 8, DC>(st, s, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
-        } else if constexpr (split_rows<T>()) {
+        } else if (split) {
           fwd_entry<T, 8, DC>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
           fwd_entry<T, 8, DC>(st, 8, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
         } else {
@@ -759,13 +763,14 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
   const std::vector<int> schedule = tile_schedule(offsets, n_tiles, nt);
   std::atomic<int> next_tile{0};
   std::barrier tiles_done(nt);
+  const bool split = split_rows<T>();
   with_channels(D, [&](auto dc) {  // the channel count as a constant once a call, not per entry
   constexpr int DC = decltype(dc)::value;
   run_threads(nt, [&](int thread) {
     int64_t lanes_done = 0, rows_done = 0;
     std::vector<V> behind(size_t(TILE) * D), gout(size_t(TILE) * D), gf(D), trans(TILE), gt_tfin(TILE);
     std::vector<I> last(TILE);
-    std::vector<T> halves(split_rows<T>() ? size_t(2) * S * 8 : 0);  // the two windows' per-lane sums
+    std::vector<T> halves(split ? size_t(2) * S * 8 : 0);  // the two windows' per-lane sums
     const BwdTile<T> st{reinterpret_cast<T*>(trans.data()), reinterpret_cast<T*>(gt_tfin.data()),
                         reinterpret_cast<L*>(last.data()), reinterpret_cast<T*>(behind.data()),
                         reinterpret_cast<T*>(gout.data()), reinterpret_cast<T*>(gf.data()), D};
@@ -809,7 +814,7 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
         bool touched;
         if (nl == 8) {
           touched = bwd_entry<T, 8, DC>(st, w0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s);
-        } else if constexpr (split_rows<T>()) {
+        } else if (split) {
           // two 8-lane windows; the 16-lane sum is the 8-lane tree of lane i + lane i + 8
           typedef typename LanesN<T, 8>::V V8;
           T* lo = halves.data();
@@ -1056,6 +1061,11 @@ double thread_cpu_seconds() {
   return double(ts.tv_sec) + 1e-9 * double(ts.tv_nsec);
 }
 
+// Whole-row float entries as two 8-lane windows (true) or one 16-lane vector (false): the same
+// bits either way (tests/raster/test_ext_determinism.py); returns the previous setting.
+bool set_row_windows(bool on) { return g_split_rows.exchange(on); }
+bool row_windows() { return g_split_rows.load(); }
+
 // Peak probe: `iters` rounds of 10 independent FMA chains on the vectors the rasteriser's float
 // rows run on (16 floats with AVX-512, else the 8-float windows: 10 chains of 16 floats would not
 // fit AVX2's 16 registers and would measure the stack, not the FMA units), on `threads` threads
@@ -1185,5 +1195,7 @@ TORCH_LIBRARY(econsg_raster, m) {
   m.def("stats", &stats);
   m.def("depth_order", &depth_order);
   m.def("fma_probe", &fma_probe);
+  m.def("set_row_windows", &set_row_windows);
+  m.def("row_windows", &row_windows);
   m.def("read_probe", &read_probe);
 }

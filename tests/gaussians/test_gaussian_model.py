@@ -75,7 +75,9 @@ def test_activations_do_not_depend_on_the_thread_count():
             ours[nt] = (o.detach(), xl.grad, s.detach(), zl.grad)
     finally:
         torch.set_num_threads(before)
-    assert not torch.equal(plain[1], plain[2])  # the failure this guards against, on this torch
+    # The failure this guards against: plain[1] != plain[2] on the AVX-512 hosts of sessions 7-8
+    # (torch's scalar tail rounds otherwise than its AVX-512 sigmoid); on session 9's AVX2 host the
+    # two agree, so that is not asserted here: what is, holds on both.
     assert torch.equal(ours[2][0], plain[2])
     for nt in (1, 3):
         assert all(torch.equal(a, b) for a, b in zip(ours[nt], ours[2]))

@@ -31,6 +31,37 @@ def test_backward_is_bit_identical_across_runs_and_thread_counts():
             assert torch.equal(a, b)
 
 
+@pytest.mark.parametrize("channels", [3, 4, 6, 7, 10])
+def test_row_windows_give_the_bits_of_whole_rows(channels):
+    """A whole-row float entry runs as one 16-lane vector (the AVX-512 build's default) or as two
+    8-lane windows (the default without AVX-512, where GCC lowers 16-float comparisons to scalar
+    code): the same images, depths, alphas and gradients bit for bit, on 1 and 2 threads. D = 4, 6
+    and 10 (with the depth channel: 3, 5, 9 colours) take the unrolled kernels, the rest the loop."""
+    ext = _ext.module()
+    scene = {k: (v.float() if torch.is_tensor(v) else v)
+             for k, v in mixed_scene(4000, channels, 96, 80, seed=7).items()}
+
+    def run(windows, threads):
+        before, old = ext.set_row_windows(windows), torch.get_num_threads()
+        torch.set_num_threads(threads)
+        try:
+            leaves = with_grad(scene)
+            res = render(**leaves, backend="cpu")
+            (res.image.square().sum() + res.depth.sum() + res.alpha.sum()).backward()
+            return [res.image.detach(), res.depth.detach(), res.alpha.detach()] + [leaves[k].grad.clone() for k in PARAMS]
+        finally:
+            torch.set_num_threads(old)
+            ext.set_row_windows(before)
+
+    default = ext.row_windows()
+    whole = run(False, 1)
+    assert whole[0].abs().sum() > 0 and all(torch.isfinite(t).all() for t in whole)
+    for threads in (1, 2):
+        for a, b in zip(whole, run(True, threads)):
+            assert torch.equal(a, b)
+    assert ext.row_windows() == default
+
+
 def test_work_counters_count_rows_lanes_and_calls_then_reset():
     ext = _ext.module()
     scene = {k: (v.float() if torch.is_tensor(v) else v) for k, v in mixed_scene(500, 3, 64, 48, seed=1).items()}
