@@ -266,8 +266,13 @@ class Session:
                 else:
                     note = []
                     try:
-                        if self.store.read_attrs(name, planned.key).get("reproducible") is False:
+                        attrs = self.store.read_attrs(name, planned.key)
+                        if attrs.get("reproducible") is False:
                             note = ["fresh, but not bit-reproducible (made where float atomics reorder sums, e.g. CUDA)"]
+                        made_on, here = attrs.get("cpu"), cpu_vector_level()
+                        if attrs.get("device", "cpu") == "cpu" and made_on and made_on != here:
+                            note.append(f"fresh, made on {made_on} (this machine: {here}): rerun here, it "
+                                        "would give other last bits")
                     except (OSError, ValueError):
                         pass
                     out.append(StageStatus(name, "fresh", planned.key, note))

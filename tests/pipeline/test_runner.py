@@ -49,6 +49,18 @@ def test_first_run_runs_all_then_everything_is_cached(toy):
     assert s.open_latest("ingest").strings("names") == ["a", "bb", "ccc"]
 
 
+def test_status_says_when_an_artifact_was_made_on_another_vector_level(toy, monkeypatch):
+    from pipeline import runner
+
+    Session(toy["cfg"]).run()
+    assert all(st.reasons == [] for st in Session(toy["cfg"]).status())
+    here = runner.cpu_vector_level()
+    monkeypatch.setattr(runner, "cpu_vector_level", lambda: "x86_64 some-other-level")
+    notes = [st.reasons for st in Session(toy["cfg"]).status()]
+    assert all(st.state == "fresh" for st in Session(toy["cfg"]).status())  # still fresh: not in the key
+    assert all(len(n) == 1 and f"made on {here}" in n[0] and "x86_64 some-other-level" in n[0] for n in notes)
+
+
 def test_published_files_come_back_from_the_cache(toy):
     Session(toy["cfg"]).run()
     target = toy["root"] / "outputs" / "toy" / "metrics.json"
