@@ -116,6 +116,7 @@ def measure() -> list[tuple[str, float, str]]:
         warm_up(headline)
         wall, cpu = time_fwd_bwd_cpu(headline, reps=15)
         rows = [("raster_fwd_bwd_ms", wall, "ms"), ("raster_render_cpu_ms", cpu, "ms")]
+        rows += _other_row_path(headline)
         for n, w, h in [(5000, 160, 120), (20000, 160, 120), (80000, 160, 120), (20000, 320, 240), (20000, 640, 480)]:
             reps = 7 if w * h * n <= 20000 * 320 * 240 else 3
             ms = time_fwd_bwd(make_scene(n, w, h), reps=reps)
@@ -123,6 +124,26 @@ def measure() -> list[tuple[str, float, str]]:
     finally:
         torch.set_num_threads(old_threads)
     return rows + measure_cuda()
+
+
+def _other_row_path(scene: dict) -> list[tuple[str, float, str]]:
+    """The headline again on the kernels' other path for whole-row entries (the same bits): one
+    16-lane vector a row where the build uses two 8-lane windows (without AVX-512), or the windows
+    where it uses 16-lane rows. Which is this machine's default, and what the other would cost."""
+    from raster import _ext
+
+    ext = _ext.module()
+    if ext is None:
+        return []
+    default = bool(ext.row_windows())
+    ext.set_row_windows(not default)
+    try:
+        warm_up(scene)
+        wall = time_fwd_bwd(scene, reps=7)
+    finally:
+        ext.set_row_windows(default)
+    return [("raster_row_windows_default", float(default), "bool"),
+            ("raster_fwd_bwd_ms_" + ("whole_rows" if default else "row_windows"), wall, "ms")]
 
 
 def measure_cuda() -> list[tuple[str, float, str]]:
