@@ -34,6 +34,17 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} cores, {mem}, Python {platform.python_version()}"
 
 
+def merge(previous: dict, owner: dict, rows: list, ran: set) -> tuple[dict, dict]:
+    """bench.json after a run of some modules: the other modules' figures of earlier runs stay; a
+    module that ran now replaces all of its own, so a figure it no longer gives (another seed
+    list's, another config's) goes. `owner` ({figure: module}, the sidecar bench.modules.json)
+    tells them apart; a figure of unknown module stays unless this run gives it."""
+    kept = {n: v for n, v in previous.items() if owner.get(n) not in ran}
+    figures = {**kept, **{n: v for _, n, v, _ in rows}}
+    owners = {n: m for n, m in owner.items() if n in kept} | {n: mod for mod, n, _, _ in rows}
+    return figures, owners
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(prog="python -m bench", description=__doc__)
     ap.add_argument("only", nargs="*", help="benchmark modules to run (default: all)")
@@ -66,9 +77,12 @@ def main() -> int:
         print(f"{n:<{width}}  {v:>12.4g}  {u:<5}  {mod}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    payload = {n: v for _, n, v, _ in rows}
+    side = out.with_name(out.stem + ".modules.json")
     previous = json.loads(out.read_text()) if out.exists() and args.only else {}
-    out.write_text(json.dumps({**previous, **payload}, indent=2, sort_keys=True) + "\n")
+    owner = json.loads(side.read_text()) if side.exists() and args.only else {}
+    figures, owner = merge(previous, owner, rows, {mod for mod in names if mod not in failed})
+    out.write_text(json.dumps(figures, indent=2, sort_keys=True) + "\n")
+    side.write_text(json.dumps(owner, indent=2, sort_keys=True) + "\n")
     print(f"\nwrote {out}")
     return 1 if failed else 0
 
