@@ -407,12 +407,14 @@ def timings_section(inputs: Mapping[str, ArtifactView]) -> str:
     for name, a in provenance.items():
         d = a.get("duration_s")
         total += float(d or 0.0)
+        made_on = " ".join(str(v) for v in (a.get("device"), a.get("cpu")) if v) or "—"
         rows.append([name, "—" if d is None else f"{float(d):.2f}",
-                     "—" if a.get("peak_rss_gb") is None else f"{float(a['peak_rss_gb']):.2f}"])
-    rows.append(["total", f"{total:.2f}", ""])
-    return (table(["stage", "seconds (when its artifact was made)", "peak memory GB"], rows)
+                     "—" if a.get("peak_rss_gb") is None else f"{float(a['peak_rss_gb']):.2f}", made_on])
+    rows.append(["total", f"{total:.2f}", "", ""])
+    return (table(["stage", "seconds (when its artifact was made)", "peak memory GB", "made on"], rows)
             + "<p>Seconds are the recorded duration of the run that produced each artifact; a cached stage "
-              "cost nothing on a later run.</p>" + timeline_svg(provenance))
+              "cost nothing on a later run. \"Made on\": the device and the CPU's vector level; the same code "
+              "gives other last bits with AVX-512 than with AVX2.</p>" + timeline_svg(provenance))
 
 
 def timeline_svg(provenance: Mapping[str, Mapping[str, Any]], width: int = 760) -> str:

@@ -36,6 +36,7 @@ def test_page_is_self_contained_and_has_every_section():
                  "raw VLM labels", "CRR labels", "Per-class IoU", "Stage timings", "Ablation", "w/o CRR"):
         assert text in page, text
     assert "seconds (when its artifact was made)" in page and "<th>this run</th>" not in page
+    assert "<th>made on</th>" in page
     assert "89.0 %" in page  # the fake scene's mIoU (see test_evaluate)
 
 
