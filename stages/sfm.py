@@ -84,10 +84,12 @@ class Params:
     seed: int = 0
     """Random seed of COLMAP's RANSAC and mapper, for repeatable runs."""
     deterministic: bool = True
-    """Bit-identical points run to run: SIFT extraction and triangulation / mapping (bundle
-    adjustment) on one thread. Threaded extraction stores the views in the order its threads
-    finish, so image ids, and with them the points, vary (demo: 2411 to 2414 points); matching
-    stays threaded (each pair is independent). Off: every step on `threads` threads."""
+    """Bit-identical points run to run: SIFT extraction, matching and triangulation / mapping
+    (bundle adjustment) on one thread. Threaded extraction stores the views in the order its
+    threads finish, so image ids, and with them the points, vary (demo: 2411 to 2414 points);
+    threaded matching was kept until session 9, when one CI run of the determinism test got 381
+    points on two threads against 385 on one (the pairs' verified matches reach the database in the
+    order the threads finish). Off: every step on `threads` threads."""
 
 
 @contextlib.contextmanager
@@ -337,7 +339,7 @@ def run(params: Params, inputs: Inputs, ctx: Context) -> Outputs:
             elif step == "extract SIFT":
                 _extract(params, db_path, image_dir, train, K, device, ordered_threads)
             elif step == "match":
-                matcher = _match(params, db_path, len(train), device, num_threads)
+                matcher = _match(params, db_path, len(train), device, ordered_threads)
                 ctx.log(f"sfm: {matcher} matching of {len(train)} views")
             elif known:
                 reconstruction = _triangulate_known(params, db_path, image_dir, work, c2w, ordered_threads)
