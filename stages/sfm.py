@@ -88,8 +88,8 @@ class Params:
     (bundle adjustment) on one thread. Threaded extraction stores the views in the order its
     threads finish, so image ids, and with them the points, vary (demo: 2411 to 2414 points);
     threaded matching was kept until session 9, when one CI run of the determinism test got 381
-    points on two threads against 385 on one (the pairs' verified matches reach the database in the
-    order the threads finish). Off: every step on `threads` threads."""
+    points on two threads against 385 on one (not traced; likely the order in which the threads
+    write the verified pairs to the database). Off: every step on `threads` threads."""
 
 
 @contextlib.contextmanager
