@@ -29,6 +29,10 @@ under outputs/<its name>/); `ECONSG_BENCH_EDIT_OPTIONS="name=value,..."` overrid
 removal's `EditOptions` (e.g. `residue=false,flat_seeds=false`: how the defaults are measured both
 ways); an overridden run's pictures go to their own folder (the options are in its hash).
 
+`ECONSG_BENCH_EDIT_SET="stage.param=value,..."`: `--set` overrides of the scene itself (e.g.
+`scene.synthetic.seed=101` with configs/val-fixed.yaml: a validation room with the demo's furniture),
+applied to every fit, removal and skip check; an overridden run's pictures get their own folder.
+
 `ECONSG_BENCH_EDIT_SEEDS="0,1,2"`: one fit's removal figure is one draw (a last-bit change of a
 kernel moved the demo's sofa by 5 dB), so the removals are measured on each of these fits of the
 scene (`splat_rgb.train.seed`; each fitted first by the pipeline's runner with that override,
@@ -101,9 +105,26 @@ def fit_seeds(text: str | None = None) -> list[int] | None:
     return seeds
 
 
-def seed_overrides(seed: int) -> list[str]:
-    """The `--set` overrides of one fit of the scene."""
-    return [f"splat_rgb.train.seed={seed}"]
+def scene_overrides(text: str | None = None) -> list[str]:
+    """`ECONSG_BENCH_EDIT_SET` ("stage.param=value,...") as `--set` overrides of the scene; a clear
+    ValueError on an item that is not stage.param=value (the config's loader checks the rest)."""
+    text = os.environ.get("ECONSG_BENCH_EDIT_SET", "") if text is None else text
+    out = []
+    for item in (i.strip() for i in text.split(",")):
+        if not item:
+            continue
+        key, eq, _ = item.partition("=")
+        if not eq or "." not in key or not key.strip():
+            raise ValueError(f"ECONSG_BENCH_EDIT_SET: expected stage.param=value, got {item!r}")
+        out.append(item)
+    return out
+
+
+def seed_overrides(seed: int | None, scene: list[str] | None = None) -> list[str]:
+    """The `--set` overrides of one fit of the scene (`scene`: ECONSG_BENCH_EDIT_SET's, then the
+    fit's seed; None: the config's own seed)."""
+    base = scene_overrides() if scene is None else list(scene)
+    return base + ([] if seed is None else [f"splat_rgb.train.seed={seed}"])
 
 
 FIT_UNTIL = "splat_semantic"  # what measure() reads: ingest .. splat_semantic (skip_reason's stages)
@@ -174,7 +195,8 @@ def seed_figures(per_seed: dict[int, dict[str, dict]]) -> list[tuple[str, float,
 def skip_reason(config: Path = CONFIG) -> str | None:
     from bench import missing_scene
 
-    return missing_scene(config, ("ingest", "features", "assign", "splat_rgb", "autoencoder", "splat_semantic"))
+    return missing_scene(config, ("ingest", "features", "assign", "splat_rgb", "autoencoder", "splat_semantic"),
+                         scene_overrides())
 
 
 def oracle_smooth_psnr(scene, obj: str, views: list[int], truth: dict, sigma: float = 4.0) -> float:
@@ -233,7 +255,7 @@ def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=p
     from pipeline.store import Store
     from semantic.edit import EditOptions
 
-    scene = load_scene(config, [] if fit_seed is None else seed_overrides(fit_seed))
+    scene = load_scene(config, seed_overrides(fit_seed))
     score = scene.scorer("vocabulary")
     views = scene.ingest.np("test").tolist()
     unedited = {**scene.arrays, "latents": scene.latents}
@@ -248,7 +270,7 @@ def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=p
             truth = truth_without(scene, obj, views)
             before = edit_scene(scene, obj, "remove", today, score=score)
             cpu0 = time.process_time()
-            after = edit_scene(scene, obj, "remove", EditOptions(**overrides), score=score)
+            after = edit_scene(scene, obj, "remove", EditOptions(**overrides), score=score, log=lambda m: log(f"    {obj}: {m}"))
             cpu = time.process_time() - cpu0
             b = removal_scores(scene, before.arrays, obj, views, truth, unedited)
             oracle = oracle_smooth_psnr(scene, obj, views, truth)
@@ -274,7 +296,8 @@ def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=p
                 f"{after.summary()}")
             if pictures:
                 bg = scene.ingest.attrs.get("background")
-                named = {**overrides, **({} if fit_seed is None else {"fit_seed": fit_seed})}
+                named = {**overrides, **({} if fit_seed is None else {"fit_seed": fit_seed}),
+                         **({"set": ",".join(scene_overrides())} if scene_overrides() else {})}
                 folder = edit_folder(scene.session, "remove", obj, options=named or None)
                 renders = {"scene": render_scene_rgb(unedited, scene.ingest, views, bg),
                            "removed": render_scene_rgb(before.arrays, scene.ingest, views, bg),
@@ -299,14 +322,14 @@ def run() -> list[tuple[str, float, str]]:
         if why:
             print(f"  bench.edit: skipped: {why}", file=sys.stderr)
             return []
-        print(f"  bench.edit: {CONFIG}", file=sys.stderr)
+        print(f"  bench.edit: {CONFIG} {' '.join(scene_overrides())}", file=sys.stderr)
         return figures(measure(log=log, overrides=overrides))
     if not CONFIG.is_file():
         print(f"  bench.edit: skipped: {CONFIG} does not exist (run from the repository root)", file=sys.stderr)
         return []
     per_seed = {}
     for seed in seeds:
-        print(f"  bench.edit: {CONFIG}, fit seed {seed}", file=sys.stderr)
+        print(f"  bench.edit: {CONFIG} {' '.join(scene_overrides())}, fit seed {seed}", file=sys.stderr)
         fit(CONFIG, seed, log=log)
         per_seed[seed] = measure(log=log, overrides=overrides, fit_seed=seed)
         log(f"  fit seed {seed}: hole {figures(per_seed[seed])[0][1]:.3f} dB")

@@ -179,6 +179,14 @@ class EditOptions:
     a dark plank) is left as it is. Where no light explains the darkening (the sofa and the bed on
     validation: their shadows fall mostly behind them) nothing is lifted. On by the mean over three
     fits of configs/val.yaml (README "Object removal")."""
+    light_check: bool = True
+    """With `light_shadow`: a found light is used only if it passes a check that reads no truth: its
+    search, cross-validated in two folds (the planes' points split in halves, the light searched on
+    each half), must explain at least the same 2 % more of the variance on the half it was not
+    searched on (`LightShadow.r2_held`). A light that fits noise (the best of a search over ~300
+    positions) explains nothing on new points. On by the rule on configs/val.yaml (three fits: the
+    same figures, every table's light passes) and the six val-fixed rooms (one sofa light refused
+    there, its removal nearer the truth inside and out; README "Object removal")."""
     light_cell: float = 0.006
     """With `light_shadow`: the object's occupancy cell, as a fraction of the scene's extent."""
     lattice_min_r2: float = 0.2
@@ -834,6 +842,7 @@ class LightShadow:
     gains: dict
     r2: float = 0.0
     planes: list | None = None
+    r2_held: float | None = None  # the same gain on points the search did not see (None: too few)
 
     def gain(self, k: int, pts: np.ndarray) -> np.ndarray:  # [M] the lift of plane k's points in the shadow
         a, c, g = self.gains[k]
@@ -900,7 +909,8 @@ def estimate_light_shadow(planes, means: np.ndarray, obj: np.ndarray, on_plane: 
                           box_lo: np.ndarray, box_hi: np.ndarray, cell: float, min_gain: float = 1.1,
                           min_r2: float = 0.02, samples: int = 3000,
                           rng: np.random.Generator | None = None, local: np.ndarray | None = None,
-                          viewer: np.ndarray | None = None) -> LightShadow | None:
+                          viewer: np.ndarray | None = None, check: bool = False,
+                          notes: dict | None = None) -> LightShadow | None:
     """The one point light whose shading and shadow of the object (`obj` [N] bool, its Gaussians'
     centres in an occupancy grid of `cell`) best explain the brightness `lum` of the kept Gaussians
     on the planes near it (`on_plane[k] & local` [N] bool): on each plane
@@ -912,7 +922,10 @@ def estimate_light_shadow(planes, means: np.ndarray, obj: np.ndarray, on_plane: 
     `min_gain` at the median shadowed point get none. None when the shadow explains less than
     `min_r2` of the variance or no plane is darker in it. `viewer` (a point the views see the planes
     from): a light behind a plane cannot light it, and the object casts no shadow on a plane the
-    light is nearer to than the object is."""
+    light is nearer to than the object is. `check`: None as well when the light's cross-validated
+    gain (`LightShadow.r2_held`) is below `min_r2` or cannot be measured (fewer than 100 points).
+    `notes` (a dict): gets the light the search found, its gain and cross-validated gain, even when
+    it is refused."""
     rng = rng or np.random.default_rng(0)
     if viewer is not None:  # each plane's normal towards the side the views see it from (a light lights that side)
         planes = [(n, off) if float(viewer @ n + off) >= 0 else (-n, -off) for n, off in planes]
@@ -925,12 +938,18 @@ def estimate_light_shadow(planes, means: np.ndarray, obj: np.ndarray, on_plane: 
     if len(idx) < 50:
         return None
     pick = rng.choice(len(idx), size=min(samples, len(idx)), replace=False)
-    pts, ys, ks = means[idx[pick]], lum[idx[pick]], which[pick]
-    sst = sum(float(((ys[ks == k] - ys[ks == k].mean()) ** 2).sum()) for k in np.unique(ks))
-    if sst <= 0:
-        return None
+    # a light nearer a plane than the object is cannot cast the object's shadow on that plane
+    reach = {int(k): float(np.max(means[obj] @ planes[int(k)][0] + planes[int(k)][1])) for k in np.unique(which)}
 
-    def fit(light, b):
+    def beyond(light):  # the planes the light is nearer than the object: no shadow of it there
+        return [k for k, r in reach.items() if float(light @ planes[k][0] + planes[k][1]) <= r]
+
+    def sample(sel):  # (points, brightness, plane, total variance about each plane's mean)
+        pts, ys, ks = means[idx[sel]], lum[idx[sel]], which[sel]
+        return pts, ys, ks, sum(float(((ys[ks == k] - ys[ks == k].mean()) ** 2).sum()) for k in np.unique(ks))
+
+    def fit(light, b, smp):
+        pts, ys, ks, sst = smp
         ssr, coef = 0.0, {}
         for k in np.unique(ks):
             m = ks == k
@@ -942,46 +961,72 @@ def estimate_light_shadow(planes, means: np.ndarray, obj: np.ndarray, on_plane: 
             coef[int(k)] = sol
         return 1.0 - ssr / sst, coef
 
-    # a light nearer a plane than the object is cannot cast the object's shadow on that plane
-    reach = {int(k): float(np.max(means[obj] @ planes[int(k)][0] + planes[int(k)][1])) for k in np.unique(ks)}
+    def in_shadow(light, smp):
+        b = shadow_blocked(smp[0], light, e_origin, e_cell, e_occ)
+        for k in beyond(light):
+            b[smp[2] == k] = False
+        return b
 
-    def beyond(light):  # the planes the light is nearer than the object: no shadow of it there
-        return [k for k, r in reach.items() if float(light @ planes[k][0] + planes[k][1]) <= r]
-
-    def score(light):
+    def score(light, smp):
         if viewer is not None and any(float(light @ n + off) <= 0 for n, off in planes):
             return -1.0  # behind a plane the views see: it cannot light it
-        b = shadow_blocked(pts, light, e_origin, e_cell, e_occ)
-        for k in beyond(light):
-            b[ks == k] = False
+        b = in_shadow(light, smp)
         if b.sum() < 20 or b.sum() > len(b) - 20:
             return -1.0
-        return fit(light, b)[0] - fit(light, None)[0]
+        return fit(light, b, smp)[0] - fit(light, None, smp)[0]
 
     box_lo, box_hi = np.asarray(box_lo, np.float64), np.asarray(box_hi, np.float64)
-    step = (box_hi - box_lo) / 5.0
-    best, best_s = None, -1.0
-    for c in (box_lo + step * np.array([i, j, k]) for i in range(6) for j in range(6) for k in range(6)):
-        s = score(c)
-        if s > best_s:
-            best, best_s = c, s
-    for _ in range(3):
-        if best is None:
-            return None
-        step = step / 2.5
-        centre = best
-        for c in (np.clip(centre + step * np.array([i, j, k]), box_lo, box_hi)
-                  for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)):
-            s = score(c)
+
+    def search(smp):  # (the best light, its gain): a coarse grid over the box, then three finer ones
+        step = (box_hi - box_lo) / 5.0
+        best, best_s = None, -1.0
+        for c in (box_lo + step * np.array([i, j, k]) for i in range(6) for j in range(6) for k in range(6)):
+            s = score(c, smp)
             if s > best_s:
                 best, best_s = c, s
+        for _ in range(3):
+            if best is None:
+                return None, best_s
+            step = step / 2.5
+            centre = best
+            for c in (np.clip(centre + step * np.array([i, j, k]), box_lo, box_hi)
+                      for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)):
+                s = score(c, smp)
+                if s > best_s:
+                    best, best_s = c, s
+        return best, best_s
+
+    main = sample(pick)
+    if main[3] <= 0:
+        return None
+    best, best_s = search(main)
     if best is None or best_s < min_r2:
         return None
-    b = shadow_blocked(pts, best, e_origin, e_cell, e_occ)
-    for k in beyond(best):
-        b[ks == k] = False
-    _, coef = fit(best, b)
-    ls = LightShadow(best, origin, cell, occ, {}, best_s, planes)
+    _, coef = fit(best, in_shadow(best, main), main)
+    # `check` (`LightShadow.r2_held`): two-fold cross-validation of the search: the points split in
+    # two halves, the light searched on each and its gain measured on the other; the lesser gain
+    r2_held = None
+    perm = rng.permutation(len(idx))
+    half = min(samples, len(idx) // 2)
+    if check and half >= 50:
+        folds = [sample(perm[:half]), sample(perm[half:2 * half])]
+        gains = []
+        for f, other in ((0, 1), (1, 0)):
+            lf, _ = search(folds[f])
+            o = folds[other]
+            b = in_shadow(lf, o) if lf is not None else None
+            if lf is None or o[3] <= 0 or not 0 < b.sum() < len(b):
+                gains.append(0.0)
+            else:
+                gains.append(fit(lf, b, o)[0] - fit(lf, None, o)[0])
+        r2_held = float(min(gains))
+    if notes is not None:
+        notes.update(light=best, r2=best_s, r2_held=r2_held)
+    if check and (r2_held is None or r2_held < min_r2):
+        if notes is not None:
+            notes["refused"] = True
+        return None
+    ls = LightShadow(best, origin, cell, occ, {}, best_s, planes, r2_held)
     for k, (a, c, g) in coef.items():
         mine = idx[which == k]
         if local is not None:
@@ -1304,8 +1349,13 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         light = estimate_light_shadow(planes, means, objm, [m & seen for m in whole], dc.mean(1),
                                       np.percentile(means, 2, 0), np.percentile(means, 98, 0),
                                       options.light_cell * extent, rng=np.random.default_rng(options.seed), local=local,
+                                      check=options.light_check, notes=(found := {}),
                                       viewer=np.mean([c.center.double().numpy() for c in cameras], 0))
         lifted = 0
+        if light is None and found.get("refused"):
+            held = "n/a" if found["r2_held"] is None else f"{found['r2_held']:.3f}"
+            log(f"light shadow: the light found at ({found['light'][0]:.2f}, {found['light'][1]:.2f}, "
+                f"{found['light'][2]:.2f}) explains {found['r2']:.3f} more but {held} on held-out points: refused")
         if light is not None:
             sh_all = t["sh"].clone()
             for k in light.gains:
@@ -1318,8 +1368,9 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                     sh_all[m, 1:] = sh_all[m, 1:] * gain[:, None]
                     lifted += len(mine)
             t["sh"] = sh_all
+            held = "n/a" if light.r2_held is None else f"{light.r2_held:.3f}"
             log(f"light shadow: light at ({light.light[0]:.2f}, {light.light[1]:.2f}, {light.light[2]:.2f}), split "
-                f"explains {light.r2:.3f} more, planes {sorted(light.gains)}")
+                f"explains {light.r2:.3f} more ({held} on held-out points), planes {sorted(light.gains)}")
         counts["light_lifted"] = lifted
     rest = {n: a[keep] for n, a in t.items()}
     rest_geom = full.subset(torch.as_tensor(keep))

@@ -415,10 +415,24 @@ def test_bench_edit_fit_seeds_parse_and_bad_ones_are_clear_errors():
 
     assert fit_seeds("") is None and fit_seeds(" , ") is None
     assert fit_seeds("0, 2,1") == [0, 2, 1]
-    assert seed_overrides(2) == ["splat_rgb.train.seed=2"]
+    assert seed_overrides(2, []) == ["splat_rgb.train.seed=2"]
+    assert seed_overrides(None, []) == []
     for bad, word in (("0,x", "'x'"), ("-1", "'-1'"), ("1.5", "'1.5'"), ("1,1", "twice")):
         with pytest.raises(ValueError, match=word):
             fit_seeds(bad)
+
+
+def test_bench_edit_scene_overrides_come_before_the_fit_seed_and_bad_ones_are_clear_errors(monkeypatch):
+    from bench.edit import scene_overrides, seed_overrides
+
+    monkeypatch.setenv("ECONSG_BENCH_EDIT_SET", "scene.synthetic.seed=101, splat_rgb.train.iterations=50")
+    assert scene_overrides() == ["scene.synthetic.seed=101", "splat_rgb.train.iterations=50"]
+    assert seed_overrides(3) == ["scene.synthetic.seed=101", "splat_rgb.train.iterations=50", "splat_rgb.train.seed=3"]
+    assert seed_overrides(None) == ["scene.synthetic.seed=101", "splat_rgb.train.iterations=50"]
+    assert scene_overrides("") == [] and scene_overrides(" , ") == []
+    for bad in ("seed=1", "scene.synthetic.seed", "=1"):
+        with pytest.raises(ValueError, match="ECONSG_BENCH_EDIT_SET"):
+            scene_overrides(bad)
 
 
 def test_bench_edit_seed_rows_are_means_over_fits_and_the_worst_outside_of_any():

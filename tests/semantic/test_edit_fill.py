@@ -322,3 +322,29 @@ def test_robust_shading_continues_the_lit_gradient_under_a_shadowed_hole():
     err = np.abs(fit[hole, 0] - lit[hole]).mean()
     assert err < 0.05 * lit[hole].mean(), err
     assert err < 0.25 * np.abs(0.6 * lit[hole] - lit[hole]).mean()  # not the shadowed edge's level
+
+
+def test_light_check_keeps_a_real_shadow_and_refuses_a_light_fitted_to_noise():
+    """`check`: the light's two-fold cross-validated gain must reach min_r2. A real shadow explains
+    about as much on the held-out half; the best of ~300 lights on a few hundred noisy, unshadowed
+    points explains 2 % or more on the points searched, nothing on the others."""
+    from semantic.edit import estimate_light_shadow
+
+    plane = [(np.array([0.0, 0.0, 1.0]), 0.0)]
+    box = (np.array([-2.5, -2.5, 0.8]), np.array([2.5, 2.5, 2.6]))
+    light = np.array([0.6, -0.4, 2.0])
+    means, is_obj, lum, _, _ = _lit_floor(light)
+    notes = {}
+    ls = estimate_light_shadow(plane, means, is_obj, [~is_obj], lum, *box, 0.025, samples=1500,
+                               viewer=np.array([0.0, 0.0, 1.5]), check=True, notes=notes)
+    assert ls is not None and np.linalg.norm(ls.light - light) < 0.5
+    assert ls.r2_held is not None and ls.r2_held > 0.5 * ls.r2 > 0.1, (ls.r2, ls.r2_held)
+    assert not notes.get("refused")
+
+    means, is_obj, lum, _, _ = _lit_floor(light, shadowed=False, seed=0, n=250)
+    lum = lum.copy()
+    lum[~is_obj] *= 1 + 0.4 * np.random.default_rng(10).normal(size=250)
+    notes = {}
+    assert estimate_light_shadow(plane, means, is_obj, [~is_obj], lum, *box, 0.025, samples=1500,
+                                 viewer=np.array([0.0, 0.0, 1.5]), check=True, notes=notes) is None
+    assert notes["refused"] and notes["r2"] >= 0.02 > notes["r2_held"], notes
