@@ -212,6 +212,16 @@ class EditOptions:
     shading (`robust_shading`: a quadratic fitted to the seen texture, its shadows and highlights left
     out) instead of the per-view inpainting (which continues the hole's edge, the object's shadow
     there included); the lattice's motif or the offsets' detail is applied to it as before."""
+    shading_degree: int = 2
+    """With `shading_fit`: the degree of the polynomial in the plane's texel coordinates (1: a
+    plane's linear ramp, 2: quadratic)."""
+    shading_clip: bool = False
+    """With `shading_fit`: the shading is held, channel by channel, within the range its own fit
+    takes on the seen texels (a polynomial continued far past the seen part of a plane runs off)."""
+    exclusive_samples: bool = False
+    """With `plane_offsets`: a training pixel is a sample of a plane's texture (and shading) only
+    where no other plane lies within the match tolerance (4 %) of its depth: near the junction of
+    the floor and a wall a pixel of either matches both, and was taken for the nearer match."""
     residue_off: float = 2.0
     """With `residue`: a Gaussian in the object's cells is off the surface planes when farther from
     every one than this many plane tolerances (1 % of the scene's extent each)."""
@@ -231,6 +241,8 @@ def check_options(o: EditOptions) -> None:
         raise ValueError(f"--iterations: expected a count >= 0, got {o.iterations}")
     if not 0.0 < o.max_fraction <= 1.0:
         raise ValueError(f"max_fraction: expected a fraction in (0, 1], got {o.max_fraction}")
+    if o.shading_degree not in (1, 2):
+        raise ValueError(f"shading_degree: expected 1 or 2, got {o.shading_degree}")
 
 
 @dataclass
@@ -723,13 +735,18 @@ def _inpaint_by_surface(cv2, target: np.ndarray, hole: np.ndarray, surface: np.n
 
 
 def _plane_pixels(depths: np.ndarray, depth: np.ndarray, alpha: np.ndarray, tol: float, min_alpha: float,
-                  allowed: np.ndarray) -> np.ndarray:  # [H, W] i64: the plane each pixel lies on, -1 none
+                  allowed: np.ndarray, exclusive: bool = False) -> np.ndarray:  # [H, W] i64: the plane each pixel lies on, -1 none
     """The plane (of `depths` [P, H, W], each plane's depth along the pixel's ray) that each
     `allowed` pixel's rendered surface lies on: the rendered depth (`depth`, blended: divided by
-    `alpha` to be a distance) within `tol` of it, relative, where `alpha` >= `min_alpha`."""
+    `alpha` to be a distance) within `tol` of it, relative, where `alpha` >= `min_alpha`.
+    `exclusive`: and no other plane within `tol` (near two planes' junction a pixel of either
+    matches both)."""
     z = depth / np.maximum(alpha, 1e-6)
     rel = np.abs(depths - z[None]) / np.maximum(z[None], 1e-3)
-    return np.where((rel.min(0) < tol) & (alpha >= min_alpha) & allowed, rel.argmin(0), -1)
+    ok = (rel.min(0) < tol) & (alpha >= min_alpha) & allowed
+    if exclusive and len(depths) > 1:
+        ok &= np.sort(rel, 0)[1] >= tol
+    return np.where(ok, rel.argmin(0), -1)
 
 
 @dataclass
@@ -1133,7 +1150,8 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
         if options.sharp_texture and spots:
             tex = sharp_samples(np.concatenate(spots), np.concatenate(colours), known, options.sharp_sigma, tex)
         seen8 = (np.clip(tex, 0, 255) + 0.5).astype(np.uint8)  # what the views saw of the plane
-        shade = robust_shading(tex, known, rng=np.random.default_rng(options.seed)) if options.shading_fit else None
+        shade = robust_shading(tex, known, rng=np.random.default_rng(options.seed), degree=options.shading_degree,
+                               clip=options.shading_clip) if options.shading_fit else None
         # the seen texture's shading: what the offsets copy is finer than it, the motif modulates it
         low = (_masked_blur(cv2, tex, known, options.offset_detail if options.offset_detail > 0 else 3.0)
                if options.offset_detail > 0 or (options.lattice and spots) else None)
@@ -1191,11 +1209,13 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
 
 
 def robust_shading(tex: np.ndarray, known: np.ndarray, rounds: int = 4, low: float = 0.75, high: float = 1.35,
-                   samples: int = 20000, rng: np.random.Generator | None = None) -> np.ndarray:
-    """[h, w, C] a quadratic in the texel coordinates fitted per channel to the `known` texels of
-    `tex` [h, w, C], robustly: after each round the texels darker than `low` or brighter than `high`
-    times the fit (a shadow, a highlight, another surface) are left out of the next: the plane's
-    shading continued smoothly across a hole whose edge lies in the object's shadow."""
+                   samples: int = 20000, rng: np.random.Generator | None = None, degree: int = 2,
+                   clip: bool = False) -> np.ndarray:
+    """[h, w, C] a quadratic (`degree` 2; 1: linear) in the texel coordinates fitted per channel to
+    the `known` texels of `tex` [h, w, C], robustly: after each round the texels darker than `low`
+    or brighter than `high` times the fit (a shadow, a highlight, another surface) are left out of
+    the next: the plane's shading continued smoothly across a hole whose edge lies in the object's
+    shadow. `clip`: each channel held within the fit's range over the texels it kept."""
     h, w = known.shape
     ii, jj = np.nonzero(known)
     if len(ii) < 12:
@@ -1204,7 +1224,10 @@ def robust_shading(tex: np.ndarray, known: np.ndarray, rounds: int = 4, low: flo
     if len(ii) > samples:
         pick = rng.choice(len(ii), size=samples, replace=False)
         ii, jj = ii[pick], jj[pick]
-    design = lambda i, j: np.stack([np.ones_like(i, dtype=np.float64), i, j, i * i, i * j, j * j], -1)  # noqa: E731
+    if degree not in (1, 2):
+        raise ValueError(f"robust_shading: degree must be 1 or 2, got {degree}")
+    terms = 6 if degree == 2 else 3
+    design = lambda i, j: np.stack([np.ones_like(i, dtype=np.float64), i, j, i * i, i * j, j * j][:terms], -1)  # noqa: E731
     u, v = 2.0 * ii / max(h - 1, 1) - 1.0, 2.0 * jj / max(w - 1, 1) - 1.0
     X, Y = design(u, v), tex[ii, jj].astype(np.float64)
     lum = Y.mean(1)
@@ -1217,7 +1240,11 @@ def robust_shading(tex: np.ndarray, known: np.ndarray, rounds: int = 4, low: flo
         ratio = lum / np.maximum((X @ coef).mean(1), 1e-6)
         keep = (ratio > low) & (ratio < high)
     gi, gj = np.mgrid[0:h, 0:w].astype(np.float64)
-    return (design(2.0 * gi / max(h - 1, 1) - 1.0, 2.0 * gj / max(w - 1, 1) - 1.0) @ coef).astype(np.float32)
+    out = design(2.0 * gi / max(h - 1, 1) - 1.0, 2.0 * gj / max(w - 1, 1) - 1.0) @ coef
+    if clip:
+        fitted = X[keep] @ coef if keep.sum() >= 12 else X @ coef
+        out = np.clip(out, fitted.min(0), fitted.max(0))
+    return out.astype(np.float32)
 
 
 def _masked_blur(cv2, tex: np.ndarray, known: np.ndarray, sigma: float) -> np.ndarray:
@@ -1455,7 +1482,8 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                     if options.plane_offsets:
                         plane_views.append({"view": vi, "hole": hole, "surface": surface, "z": z, "footprint": footprint,
                                             "unbounded": unbounded,
-                                            "known": _plane_pixels(unbounded, depth, alpha, 0.04, 0.9, ~hole & ~footprint)})
+                                            "known": _plane_pixels(unbounded, depth, alpha, 0.04, 0.9, ~hole & ~footprint,
+                                                                   options.exclusive_samples)})
                 target = _inpaint_by_surface(cv2, target, hole, surface, known_surface, options.inpaint_radius,
                                              footprint if options.footprint_sources_off else None)
                 if textures:  # a hole pixel on a surface: that surface's one texture, the same in every view

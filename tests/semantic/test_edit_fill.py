@@ -2,6 +2,7 @@
 shadow zone's gain. Pure numpy / OpenCV, no scene."""
 
 import numpy as np
+import pytest
 
 from semantic.edit import (Lattice, dominant_offsets, fit_lattice, fold_r2, offset_fill, planes_behind, shadow_zones,
                            sharp_samples)
@@ -348,3 +349,36 @@ def test_light_check_keeps_a_real_shadow_and_refuses_a_light_fitted_to_noise():
     assert estimate_light_shadow(plane, means, is_obj, [~is_obj], lum, *box, 0.025, samples=1500,
                                  viewer=np.array([0.0, 0.0, 1.5]), check=True, notes=notes) is None
     assert notes["refused"] and notes["r2"] >= 0.02 > notes["r2_held"], notes
+
+
+def test_robust_shading_clip_holds_a_fit_continued_past_the_seen_part_within_its_range():
+    """Seen only on its left third, a plane whose shading curves: the quadratic continued to the right
+    runs past anything seen; `clip` holds it within the fit's range on what was seen; degree 1 is a ramp."""
+    from semantic.edit import robust_shading
+
+    h, w = 40, 120
+    i, j = np.mgrid[0:h, 0:w].astype(float)
+    tex = np.repeat((100.0 + 2.0 * j - 0.04 * j ** 2)[..., None], 3, -1)  # rises, then falls off
+    known = j < 40
+    free = robust_shading(tex, known)
+    held = robust_shading(tex, known, clip=True)
+    seen = tex[known]
+    assert free[~known].min() < seen.min() - 50  # the quadratic dives far below anything seen
+    assert held.min() >= seen.min() - 1e-3 and held.max() <= seen.max() + 1e-3
+    assert np.allclose(held[known], free[known], atol=1e-3)  # the seen part as fitted
+    ramp = robust_shading(tex, known, degree=1)
+    assert np.allclose(np.diff(ramp[0, :, 0]), np.diff(ramp[0, :, 0]).mean(), atol=1e-3)  # linear in j
+    with pytest.raises(ValueError, match="degree"):
+        robust_shading(tex, known, degree=3)
+
+
+def test_plane_pixels_exclusive_leaves_out_pixels_that_match_two_planes():
+    from semantic.edit import _plane_pixels
+
+    depth = np.array([[2.0, 2.0, 2.0]])
+    alpha = np.ones_like(depth)
+    planes = np.array([[[2.01, 2.02, 3.0]],   # plane 0: the pixels' surface in columns 0, 1
+                       [[2.05, 2.9, 2.03]]])  # plane 1: within 4 % in columns 0 and 2
+    allowed = np.ones(depth.shape, bool)
+    assert _plane_pixels(planes, depth, alpha, 0.04, 0.5, allowed).tolist() == [[0, 0, 1]]
+    assert _plane_pixels(planes, depth, alpha, 0.04, 0.5, allowed, exclusive=True).tolist() == [[-1, 0, 1]]
