@@ -207,21 +207,30 @@ class EditOptions:
     residue: bool = True
     """The fill also drops what is left in the object's cells off every surface plane (a part of it
     its masks missed); needs `cluster`."""
-    shading_fit: bool = False
+    shading_fit: bool = True
     """With `plane_offsets`: a hole pixel no view saw on a surface plane starts from the plane's
     shading (`robust_shading`: a quadratic fitted to the seen texture, its shadows and highlights left
     out) instead of the per-view inpainting (which continues the hole's edge, the object's shadow
-    there included); the lattice's motif or the offsets' detail is applied to it as before."""
+    there included); the lattice's motif or the offsets' detail is applied to it as before. On
+    since session 10, with `exclusive_samples` and `shading_clip` (without them it painted val seed
+    1's floor under the bed blue-white: 15.31 against 18.03 dB), by the rule on configs/val.yaml's
+    three fits, held on its seeds 3-5 and the six val-fixed rooms (README "Object removal")."""
     shading_degree: int = 2
     """With `shading_fit`: the degree of the polynomial in the plane's texel coordinates (1: a
     plane's linear ramp, 2: quadratic)."""
-    shading_clip: bool = False
-    """With `shading_fit`: the shading is held, channel by channel, within the range its own fit
-    takes on the seen texels (a polynomial continued far past the seen part of a plane runs off)."""
-    exclusive_samples: bool = False
+    shading_clip: bool = True
+    """With `shading_fit`: the shading is held, channel by channel, within 0.75..1.35 times the seen
+    texels' mean (the ratios its robust rounds keep as the plane's own shading): a polynomial
+    continued far past the seen part of a plane runs off. On by the rule (session 10)."""
+    shading_lum: bool = False
+    """With `shading_fit`: the polynomial is fitted to the seen texels' luminance only, and the
+    shading is the seen texels' mean colour scaled by it (a fit per channel, continued far past
+    the seen part, can drift in hue: a brown floor turning blue)."""
+    exclusive_samples: bool = True
     """With `plane_offsets`: a training pixel is a sample of a plane's texture (and shading) only
     where no other plane lies within the match tolerance (4 %) of its depth: near the junction of
-    the floor and a wall a pixel of either matches both, and was taken for the nearer match."""
+    the floor and a wall a pixel of either matches both, and was taken for the nearer match. On by
+    the rule (session 10)."""
     residue_off: float = 2.0
     """With `residue`: a Gaussian in the object's cells is off the surface planes when farther from
     every one than this many plane tolerances (1 % of the scene's extent each)."""
@@ -1151,7 +1160,7 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
             tex = sharp_samples(np.concatenate(spots), np.concatenate(colours), known, options.sharp_sigma, tex)
         seen8 = (np.clip(tex, 0, 255) + 0.5).astype(np.uint8)  # what the views saw of the plane
         shade = robust_shading(tex, known, rng=np.random.default_rng(options.seed), degree=options.shading_degree,
-                               clip=options.shading_clip) if options.shading_fit else None
+                               clip=options.shading_clip, luminance=options.shading_lum) if options.shading_fit else None
         # the seen texture's shading: what the offsets copy is finer than it, the motif modulates it
         low = (_masked_blur(cv2, tex, known, options.offset_detail if options.offset_detail > 0 else 3.0)
                if options.offset_detail > 0 or (options.lattice and spots) else None)
@@ -1210,12 +1219,15 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
 
 def robust_shading(tex: np.ndarray, known: np.ndarray, rounds: int = 4, low: float = 0.75, high: float = 1.35,
                    samples: int = 20000, rng: np.random.Generator | None = None, degree: int = 2,
-                   clip: bool = False) -> np.ndarray:
+                   clip: bool = False, luminance: bool = False) -> np.ndarray:
     """[h, w, C] a quadratic (`degree` 2; 1: linear) in the texel coordinates fitted per channel to
     the `known` texels of `tex` [h, w, C], robustly: after each round the texels darker than `low`
     or brighter than `high` times the fit (a shadow, a highlight, another surface) are left out of
     the next: the plane's shading continued smoothly across a hole whose edge lies in the object's
-    shadow. `clip`: each channel held within the fit's range over the texels it kept."""
+    shadow. `clip`: each channel held within `low`..`high` times the kept texels' mean (the
+    ratios the rounds keep as the plane's own shading, not a shadow or a highlight). `luminance`:
+    the polynomial fitted to the channels' mean, the result the kept texels' mean colour scaled
+    by it over their mean luminance."""
     h, w = known.shape
     ii, jj = np.nonzero(known)
     if len(ii) < 12:
@@ -1240,10 +1252,16 @@ def robust_shading(tex: np.ndarray, known: np.ndarray, rounds: int = 4, low: flo
         ratio = lum / np.maximum((X @ coef).mean(1), 1e-6)
         keep = (ratio > low) & (ratio < high)
     gi, gj = np.mgrid[0:h, 0:w].astype(np.float64)
+    kept = keep if keep.sum() >= 12 else np.ones_like(keep)
+    if luminance:  # one polynomial for the luminance, the kept texels' mean colour for the hue
+        coef = coef.mean(1, keepdims=True)
     out = design(2.0 * gi / max(h - 1, 1) - 1.0, 2.0 * gj / max(w - 1, 1) - 1.0) @ coef
-    if clip:
-        fitted = X[keep] @ coef if keep.sum() >= 12 else X @ coef
-        out = np.clip(out, fitted.min(0), fitted.max(0))
+    if clip:  # within the ratios the rounds take for the plane's own shading, of its kept texels' mean
+        level = (Y[kept].mean(1, keepdims=True) if luminance else Y[kept]).mean(0)
+        out = np.clip(out, low * level, high * level)
+    if luminance:
+        colour = Y[kept].mean(0)
+        out = out * (colour / max(float(colour.mean()), 1e-6))[None, None, :]
     return out.astype(np.float32)
 
 

@@ -353,7 +353,7 @@ def test_light_check_keeps_a_real_shadow_and_refuses_a_light_fitted_to_noise():
 
 def test_robust_shading_clip_holds_a_fit_continued_past_the_seen_part_within_its_range():
     """Seen only on its left third, a plane whose shading curves: the quadratic continued to the right
-    runs past anything seen; `clip` holds it within the fit's range on what was seen; degree 1 is a ramp."""
+    runs past anything seen; `clip` holds it within 0.75..1.35 of the seen mean; degree 1 is a ramp."""
     from semantic.edit import robust_shading
 
     h, w = 40, 120
@@ -364,8 +364,10 @@ def test_robust_shading_clip_holds_a_fit_continued_past_the_seen_part_within_its
     held = robust_shading(tex, known, clip=True)
     seen = tex[known]
     assert free[~known].min() < seen.min() - 50  # the quadratic dives far below anything seen
-    assert held.min() >= seen.min() - 1e-3 and held.max() <= seen.max() + 1e-3
-    assert np.allclose(held[known], free[known], atol=1e-3)  # the seen part as fitted
+    level = seen.mean()
+    assert held.min() >= 0.75 * level - 1e-3 and held.max() <= 1.35 * level + 1e-3
+    inside = (free >= 0.75 * level) & (free <= 1.35 * level)
+    assert np.allclose(held[inside], free[inside], atol=1e-3)  # within the bounds: as fitted
     ramp = robust_shading(tex, known, degree=1)
     assert np.allclose(np.diff(ramp[0, :, 0]), np.diff(ramp[0, :, 0]).mean(), atol=1e-3)  # linear in j
     with pytest.raises(ValueError, match="degree"):
