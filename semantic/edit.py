@@ -231,6 +231,15 @@ class EditOptions:
     where no other plane lies within the match tolerance (4 %) of its depth: near the junction of
     the floor and a wall a pixel of either matches both, and was taken for the nearer match. On by
     the rule (session 10)."""
+    one_side_planes: bool = False
+    """A plane RANSAC finds around the object is one of the surfaces it stood on or against only
+    where at most 10 % of the object's Gaussians lie beyond its tolerance on its minority side
+    (the floor, a wall); a plane that cuts through the object (the table top in front of the bed,
+    at the height of its headboard) is left out and the search goes on, so the wall behind takes
+    its place among the `max_planes`. False: the first `max_planes` planes found, whatever they
+    cut."""
+    max_planes: int = 3
+    """How many surface planes are searched for around the object."""
     residue_off: float = 2.0
     """With `residue`: a Gaussian in the object's cells is off the surface planes when farther from
     every one than this many plane tolerances (1 % of the scene's extent each)."""
@@ -250,6 +259,8 @@ def check_options(o: EditOptions) -> None:
         raise ValueError(f"--iterations: expected a count >= 0, got {o.iterations}")
     if not 0.0 < o.max_fraction <= 1.0:
         raise ValueError(f"max_fraction: expected a fraction in (0, 1], got {o.max_fraction}")
+    if o.max_planes < 1:
+        raise ValueError(f"max_planes: expected at least 1, got {o.max_planes}")
     if o.shading_degree not in (1, 2):
         raise ValueError(f"shading_degree: expected 1 or 2, got {o.shading_degree}")
 
@@ -332,14 +343,19 @@ class FillResult:
 
 
 def fit_planes(points: np.ndarray, tol: float, min_inliers: int, max_planes: int = 3,
-               rng: np.random.Generator | None = None, trials: int = 256) -> list[tuple[np.ndarray, float]]:
+               rng: np.random.Generator | None = None, trials: int = 256,
+               accept: Callable[[np.ndarray, float], bool] | None = None,
+               rejected: list | None = None) -> list[tuple[np.ndarray, float]]:
     """Up to `max_planes` planes (unit normal n, offset d: n.x + d = 0) found one after another by
     RANSAC in `points` [P, 3], each with at least `min_inliers` points within `tol`, refined by a
-    least-squares fit of its inliers."""
+    least-squares fit of its inliers. `accept(n, d)`: a plane it refuses is not kept (appended to
+    `rejected`), its inliers leave the search all the same and the search goes on (at most
+    `max_planes` refusals)."""
     rng = rng or np.random.default_rng(0)
     rest = np.asarray(points, np.float64)
     planes: list[tuple[np.ndarray, float]] = []
-    for _ in range(max_planes):
+    refused = 0
+    while len(planes) < max_planes and refused <= max_planes:
         if len(rest) < max(min_inliers, 3):
             break
         idx = rng.integers(0, len(rest), (trials, 3))
@@ -360,9 +376,22 @@ def fit_planes(points: np.ndarray, tol: float, min_inliers: int, max_planes: int
         centre = P.mean(0)
         normal = np.linalg.svd(P - centre, full_matrices=False)[2][2]
         offset = -float(normal @ centre)
-        planes.append((normal, offset))
+        if accept is None or accept(normal, offset):
+            planes.append((normal, offset))
+        else:
+            refused += 1
+            if rejected is not None:
+                rejected.append((normal, offset))
         rest = rest[np.abs(rest @ normal + offset) >= tol]
     return planes
+
+
+def one_sided(points: np.ndarray, n: np.ndarray, d: float, tol: float = 0.0, minority: float = 0.1) -> bool:
+    """Whether the object's `points` [M, 3] lie on one side of the plane n.x + d = 0: at most
+    `minority` of them farther than `tol` from it on the side fewer lie on (a floor or a wall the
+    object stood on or against; a table top at the height of its headboard cuts through it)."""
+    side = np.asarray(points, np.float64) @ n + d
+    return min(float((side > tol).mean()), float((side < -tol).mean())) <= minority
 
 
 def _rays(cam: Camera) -> tuple[np.ndarray, np.ndarray]:  # origin [3], directions [H, W, 3] (unit camera z)
@@ -1334,8 +1363,15 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
     # the surfaces the object stood on and against: planes through the seen Gaussians around it
     tol = 0.01 * extent
     ring = np.all((means >= lo - 2 * pad) & (means <= hi + 2 * pad), axis=1) & ~drop & seen
-    planes = fit_planes(means[ring], tol=tol, min_inliers=max(20, int(0.15 * ring.sum())), rng=rng)
+    refused: list = []
+    planes = fit_planes(means[ring], tol=tol, min_inliers=max(20, int(0.15 * ring.sum())), rng=rng,
+                        max_planes=options.max_planes, accept=(lambda n, d: one_sided(means[sel], n, d, tol)) if options.one_side_planes else None,
+                        rejected=refused)
     counts["planes"] = len(planes)
+    if refused:
+        counts["planes_through_object"] = len(refused)
+        log(f"planes: {len(refused)} left out that cut through the object (" + ", ".join(
+            f"n ({n[0]:+.2f}, {n[1]:+.2f}, {n[2]:+.2f}), d {d:+.3f}" for n, d in refused) + ")")
     residue = np.zeros_like(drop)
     cells = _cells(means, sel, options.cell_fraction)
     in_cells = np.isin(_flat(cells), _flat(np.unique(cells[sel], axis=0)))
@@ -1383,11 +1419,8 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         local = np.all((means >= blo) & (means <= bhi), axis=1)
         objm = sel | residue
 
-        def one_side(k):  # a plane the object reaches through (a desk top at its height) gets no shadow
-            side = np.sign(means[objm] @ planes[k][0] + planes[k][1])
-            return min((side > 0).mean(), (side < 0).mean()) <= 0.1
-
-        whole = [keep & (dist[k] < tol) & (dist.argmin(0) == k) if one_side(k) else np.zeros_like(keep)
+        # a plane the object reaches through (a desk top at its height) gets no shadow
+        whole = [keep & (dist[k] < tol) & (dist.argmin(0) == k) if one_sided(means[objm], *planes[k]) else np.zeros_like(keep)
                  for k in range(len(planes))]
         on_k = [m & local for m in whole]
         dc = t["sh"][:, 0].double().numpy() * C0 + 0.5

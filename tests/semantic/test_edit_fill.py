@@ -384,3 +384,54 @@ def test_plane_pixels_exclusive_leaves_out_pixels_that_match_two_planes():
     allowed = np.ones(depth.shape, bool)
     assert _plane_pixels(planes, depth, alpha, 0.04, 0.5, allowed).tolist() == [[0, 0, 1]]
     assert _plane_pixels(planes, depth, alpha, 0.04, 0.5, allowed, exclusive=True).tolist() == [[-1, 0, 1]]
+
+
+def _bed_corner(rng):
+    """A floor (z = 0), a back wall (y = 3) and a wide table top (z = 0.76) in front, around an
+    object standing on the floor against the wall whose headboard reaches 1.05 (through the table
+    top's plane); the table top has more points than the wall."""
+    floor = np.c_[rng.uniform(0, 3, (900, 2)), np.zeros(900)]
+    wall = np.c_[rng.uniform(0, 3, 300), np.full(300, 3.0), rng.uniform(1.05, 2.0, 300)]
+    table = np.c_[rng.uniform(0, 3, 500), rng.uniform(0, 1.2, 500), np.full(500, 0.76)]
+    bed = np.r_[np.c_[rng.uniform(1, 2, (400, 2)) + [0, 0.9], rng.uniform(0.05, 0.54, 400)],  # the mattress
+                np.c_[rng.uniform(1, 2, 120), np.full(120, 2.95), rng.uniform(0.05, 1.05, 120)]]  # the headboard
+    return np.r_[floor, wall, table], bed
+
+
+def test_one_sided_tells_a_surface_the_object_stood_on_from_a_plane_through_it():
+    from semantic.edit import one_sided
+
+    _, bed = _bed_corner(np.random.default_rng(0))
+    up = np.array([0.0, 0.0, 1.0])
+    assert one_sided(bed, up, 0.0, 0.02)  # the floor: all of it above
+    assert one_sided(bed, np.array([0.0, 1.0, 0.0]), -3.0, 0.02)  # the wall: all of it in front
+    assert not one_sided(bed, up, -0.45, 0.02)  # a plane through the mattress
+    # the table top's plane: only the headboard's upper part (~ 7 %) above it
+    assert one_sided(bed, up, -0.76, 0.02, minority=0.1)
+    assert not one_sided(bed, up, -0.76, 0.02, minority=0.05)
+
+
+def test_fit_planes_goes_on_past_a_refused_plane_to_the_wall_behind():
+    from semantic.edit import fit_planes, one_sided
+
+    rng = np.random.default_rng(1)
+    pts, bed = _bed_corner(rng)
+    bed = np.r_[bed, np.c_[rng.uniform(1, 2, 60), np.full(60, 2.95), rng.uniform(0.8, 1.05, 60)]]  # a taller headboard
+    normal_of = lambda planes: [tuple(np.round(np.abs(n), 1)) for n, _ in planes]  # noqa: E731
+    plain = fit_planes(pts, tol=0.02, min_inliers=100, max_planes=2, rng=np.random.default_rng(0))
+    assert normal_of(plain) == [(0.0, 0.0, 1.0), (0.0, 0.0, 1.0)]  # the floor, then the table top
+    refused = []
+    kept = fit_planes(pts, tol=0.02, min_inliers=100, max_planes=2, rng=np.random.default_rng(0),
+                      accept=lambda n, d: one_sided(bed, n, d, 0.02), rejected=refused)
+    assert normal_of(kept) == [(0.0, 0.0, 1.0), (0.0, 1.0, 0.0)]  # the floor, then the wall
+    assert len(refused) == 1 and abs(abs(refused[0][1]) - 0.76) < 0.01  # the table top, left out
+    assert abs(abs(kept[1][1]) - 3.0) < 0.01
+
+
+@pytest.mark.parametrize("field, value", [("max_planes", 0), ("shading_degree", 3), ("iterations", -1)])
+def test_check_options_names_the_field_it_refuses(field, value):
+    from semantic.edit import EditOptions, check_options
+
+    check_options(EditOptions())
+    with pytest.raises(ValueError, match=field.replace("iterations", "--iterations")):
+        check_options(EditOptions(**{field: value}))
