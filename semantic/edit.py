@@ -231,13 +231,14 @@ class EditOptions:
     where no other plane lies within the match tolerance (4 %) of its depth: near the junction of
     the floor and a wall a pixel of either matches both, and was taken for the nearer match. On by
     the rule (session 10)."""
-    one_side_planes: bool = False
+    one_side_planes: bool = True
     """A plane RANSAC finds around the object is one of the surfaces it stood on or against only
     where at most 10 % of the object's Gaussians lie beyond its tolerance on its minority side
     (the floor, a wall); a plane that cuts through the object (the table top in front of the bed,
     at the height of its headboard) is left out and the search goes on, so the wall behind takes
     its place among the `max_planes`. False: the first `max_planes` planes found, whatever they
-    cut."""
+    cut (the table top's plane was the bed's second surface, its band painted across the wall and
+    the wall behind never found). On by the rule (session 11, README "Object removal")."""
     max_planes: int = 3
     """How many surface planes are searched for around the object."""
     residue_off: float = 2.0
