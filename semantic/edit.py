@@ -244,6 +244,12 @@ class EditOptions:
     residue_off: float = 2.0
     """With `residue`: a Gaussian in the object's cells is off the surface planes when farther from
     every one than this many plane tolerances (1 % of the scene's extent each)."""
+    residue_grow: int = 0
+    """With `residue`: the object's cells are grown by this many cells (26-connected) before its
+    residue is sought in them: a part of the object its masks missed at its ends (a headboard's top,
+    a bed's foot the features called wall) lies in cells next to the selection's, not in them.
+    0: the selection's own cells (off by the rule, session 12: one cell lost val.yaml's three fits
+    0.9 dB and a bed's outside 1.8 dB on one of them, README "Object removal")."""
     seed: int = 0
     """Seed of the sampled hole pixels, the plane fits and the view order."""
 
@@ -260,6 +266,8 @@ def check_options(o: EditOptions) -> None:
         raise ValueError(f"--iterations: expected a count >= 0, got {o.iterations}")
     if not 0.0 < o.max_fraction <= 1.0:
         raise ValueError(f"max_fraction: expected a fraction in (0, 1], got {o.max_fraction}")
+    if o.residue_grow < 0:
+        raise ValueError(f"residue_grow: expected a number of cells >= 0, got {o.residue_grow}")
     if o.max_planes < 1:
         raise ValueError(f"max_planes: expected at least 1, got {o.max_planes}")
     if o.shading_degree not in (1, 2):
@@ -290,6 +298,17 @@ def _cells(means: np.ndarray, selected: np.ndarray, cell_fraction: float) -> np.
 
 def _flat(cells: np.ndarray) -> np.ndarray:  # [M, 3] i64 -> [M] one integer per cell
     return (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]  # cells are >= 0 (`_cells`)
+
+
+def grown_cells(cells: np.ndarray, selected: np.ndarray, grow: int) -> np.ndarray:  # [N] bool
+    """Which Gaussians lie in the cells of the selected ones grown by `grow` cells (26-connected:
+    every cell within `grow` steps along each axis)."""
+    occupied = np.unique(cells[selected], axis=0)
+    r = np.arange(-grow, grow + 1)
+    steps = np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
+    around = np.unique((occupied[:, None, :] + steps[None]).reshape(-1, 3), axis=0)
+    around = around[(around >= 0).all(1)]  # cells are >= 0 (`_cells`); none lies below
+    return np.isin(_flat(cells), _flat(around))
 
 
 def _largest_cluster(cells: np.ndarray, selected: np.ndarray) -> np.ndarray:  # [N] bool
@@ -1386,7 +1405,8 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         surface_classes = {int(np.bincount(labels[on & (dist.argmin(0) == k)]).argmax())
                            for k in range(len(planes)) if (on & (dist.argmin(0) == k)).any()}
         ok_label = np.isin(labels, sorted(surface_classes | ({int(object_class)} if object_class is not None else set())))
-        residue = in_cells & off_planes & ~drop & ok_label
+        res_cells = in_cells if options.residue_grow == 0 else grown_cells(cells, sel, options.residue_grow)
+        residue = res_cells & off_planes & ~drop & ok_label
         drop = drop | residue
     counts["residue_dropped"] = int(residue.sum())
     keep = ~drop

@@ -428,10 +428,24 @@ def test_fit_planes_goes_on_past_a_refused_plane_to_the_wall_behind():
     assert abs(abs(kept[1][1]) - 3.0) < 0.01
 
 
-@pytest.mark.parametrize("field, value", [("max_planes", 0), ("shading_degree", 3), ("iterations", -1)])
+@pytest.mark.parametrize("field, value", [("max_planes", 0), ("shading_degree", 3), ("iterations", -1), ("residue_grow", -1)])
 def test_check_options_names_the_field_it_refuses(field, value):
     from semantic.edit import EditOptions, check_options
 
     check_options(EditOptions())
     with pytest.raises(ValueError, match=field.replace("iterations", "--iterations")):
         check_options(EditOptions(**{field: value}))
+
+
+def test_grown_cells_reach_the_neighbouring_cells_and_no_farther():
+    from semantic.edit import grown_cells
+
+    # a row of cells 0..9 along x; the object occupies cells 3 and 4 (two Gaussians each)
+    cells = np.array([[x, 0, 0] for x in range(10) for _ in range(2)], np.int64)
+    selected = np.isin(cells[:, 0], [3, 4])
+    for grow, want in [(0, {3, 4}), (1, {2, 3, 4, 5}), (2, {1, 2, 3, 4, 5, 6})]:
+        got = set(cells[grown_cells(cells, selected, grow), 0].tolist())
+        assert got == want, (grow, got)
+    # the neighbourhood is 26-connected: a diagonal neighbour is one step, one two steps away is not
+    cells = np.array([[0, 0, 0], [1, 1, 1], [2, 2, 1], [0, 0, 2]], np.int64)
+    assert grown_cells(cells, np.array([True, False, False, False]), 1).tolist() == [True, True, False, False]
