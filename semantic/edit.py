@@ -369,8 +369,8 @@ def fit_planes(points: np.ndarray, tol: float, min_inliers: int, max_planes: int
     """Up to `max_planes` planes (unit normal n, offset d: n.x + d = 0) found one after another by
     RANSAC in `points` [P, 3], each with at least `min_inliers` points within `tol`, refined by a
     least-squares fit of its inliers. `accept(n, d)`: a plane it refuses is not kept (appended to
-    `rejected`), its inliers leave the search all the same and the search goes on (at most
-    `max_planes` refusals)."""
+    `rejected`), its inliers leave the search all the same and the search goes on (it stops at
+    the refusal after `max_planes` of them)."""
     rng = rng or np.random.default_rng(0)
     rest = np.asarray(points, np.float64)
     planes: list[tuple[np.ndarray, float]] = []
@@ -1394,7 +1394,7 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
             f"n ({n[0]:+.2f}, {n[1]:+.2f}, {n[2]:+.2f}), d {d:+.3f}" for n, d in refused) + ")")
     residue = np.zeros_like(drop)
     cells = _cells(means, sel, options.cell_fraction)
-    in_cells = np.isin(_flat(cells), _flat(np.unique(cells[sel], axis=0)))
+    in_cells = grown_cells(cells, sel, 0)
     if options.residue and options.cluster and planes and labels is not None:
         # what is left in the object's own cells off every surface plane, labelled the object or one
         # of those surfaces, is the object's (a part its masks missed, floaters of the wall it hid):
@@ -1405,8 +1405,8 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         surface_classes = {int(np.bincount(labels[on & (dist.argmin(0) == k)]).argmax())
                            for k in range(len(planes)) if (on & (dist.argmin(0) == k)).any()}
         ok_label = np.isin(labels, sorted(surface_classes | ({int(object_class)} if object_class is not None else set())))
-        res_cells = in_cells if options.residue_grow == 0 else grown_cells(cells, sel, options.residue_grow)
-        residue = res_cells & off_planes & ~drop & ok_label
+        grown = in_cells if options.residue_grow == 0 else grown_cells(cells, sel, options.residue_grow)
+        residue = grown & off_planes & ~drop & ok_label
         drop = drop | residue
     counts["residue_dropped"] = int(residue.sum())
     keep = ~drop
