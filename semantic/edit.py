@@ -239,6 +239,13 @@ class EditOptions:
     its place among the `max_planes`. False: the first `max_planes` planes found, whatever they
     cut (the table top's plane was the bed's second surface, its band painted across the wall and
     the wall behind never found). On by the rule (session 11, README "Object removal")."""
+    camera_side_planes: bool = False
+    """A plane RANSAC finds around the object is one of the surfaces it hid only where the object
+    stands on the side of it the training cameras look from (most of its Gaussians beyond the
+    tolerance on the side of most camera centres): what the object hid lies behind it as the views
+    see it. A plane the object stands behind or below (a table top beside a bed, above all but its
+    headboard, seen from above while the bed lies under its height) is left out like one that cuts
+    through it (`one_side_planes`), and the search goes on."""
     max_planes: int = 3
     """How many surface planes are searched for around the object."""
     residue_off: float = 2.0
@@ -412,6 +419,18 @@ def one_sided(points: np.ndarray, n: np.ndarray, d: float, tol: float = 0.0, min
     object stood on or against; a table top at the height of its headboard cuts through it)."""
     side = np.asarray(points, np.float64) @ n + d
     return min(float((side > tol).mean()), float((side < -tol).mean())) <= minority
+
+
+def camera_side(points: np.ndarray, n: np.ndarray, d: float, centres: np.ndarray, tol: float = 0.0) -> bool:
+    """Whether the object's `points` [M, 3] stand on the side of the plane n.x + d = 0 that most
+    camera `centres` [V, 3] are on (counting the points farther than `tol` from it; True when none
+    is): a floor or a wall the object hid from the views lies behind it, seen from there."""
+    side = np.asarray(points, np.float64) @ n + d
+    above, below = int((side > tol).sum()), int((side < -tol).sum())
+    if above == below:
+        return True
+    cams = np.asarray(centres, np.float64) @ n + d
+    return (above > below) == (int((cams > 0).sum()) >= int((cams < 0).sum()))
 
 
 def _rays(cam: Camera) -> tuple[np.ndarray, np.ndarray]:  # origin [3], directions [H, W, 3] (unit camera z)
@@ -1384,13 +1403,20 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
     tol = 0.01 * extent
     ring = np.all((means >= lo - 2 * pad) & (means <= hi + 2 * pad), axis=1) & ~drop & seen
     refused: list = []
+    centres = np.stack([c.center.double().numpy() for c in cameras]) if cameras else np.zeros((0, 3))
+
+    def surface(n: np.ndarray, d: float) -> bool:  # one of the surfaces the object stood on or against
+        return ((not options.one_side_planes or one_sided(means[sel], n, d, tol))
+                and (not options.camera_side_planes or camera_side(means[sel], n, d, centres, tol)))
+
     planes = fit_planes(means[ring], tol=tol, min_inliers=max(20, int(0.15 * ring.sum())), rng=rng,
-                        max_planes=options.max_planes, accept=(lambda n, d: one_sided(means[sel], n, d, tol)) if options.one_side_planes else None,
+                        max_planes=options.max_planes,
+                        accept=surface if options.one_side_planes or options.camera_side_planes else None,
                         rejected=refused)
     counts["planes"] = len(planes)
     if refused:
         counts["planes_through_object"] = len(refused)
-        log(f"planes: {len(refused)} left out that cut through the object (" + ", ".join(
+        log(f"planes: {len(refused)} left out that cut through the object or lie in front of it (" + ", ".join(
             f"n ({n[0]:+.2f}, {n[1]:+.2f}, {n[2]:+.2f}), d {d:+.3f}" for n, d in refused) + ")")
     residue = np.zeros_like(drop)
     cells = _cells(means, sel, options.cell_fraction)

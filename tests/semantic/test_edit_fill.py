@@ -411,6 +411,40 @@ def test_one_sided_tells_a_surface_the_object_stood_on_from_a_plane_through_it()
     assert not one_sided(bed, up, -0.76, 0.02, minority=0.05)
 
 
+def test_camera_side_keeps_the_surfaces_behind_the_object_and_refuses_a_table_top_above_it():
+    from semantic.edit import camera_side, one_sided
+
+    _, bed = _bed_corner(np.random.default_rng(0))
+    up, wall_n = np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])
+    cams = np.c_[np.linspace(0.5, 2.5, 8), np.full(8, 0.3), np.full(8, 1.5)]  # in the room, 1.5 m up
+    assert camera_side(bed, up, 0.0, cams, 0.02)  # the floor: the bed stands above it, the cameras too
+    assert camera_side(bed, wall_n, -3.0, cams, 0.02)  # the wall: the bed in front of it, on the room side
+    assert camera_side(bed, -wall_n, 3.0, cams, 0.02)  # the sign of the normal does not matter
+    # the table top's plane at 0.76 m: the headboard's top reaches above it, so one_sided keeps it,
+    # but the bed lies below it and the cameras look down on it from above
+    assert one_sided(bed, up, -0.76, 0.02)
+    assert not camera_side(bed, up, -0.76, cams, 0.02)
+    assert not camera_side(bed, -up, 0.76, cams, 0.02)
+    # cameras below that plane (looking up at its underside) would see the bed in front of it
+    assert camera_side(bed, up, -0.76, cams * [1, 1, 0.2], 0.02)
+    # a flat object lying on the plane is on neither side: kept
+    assert camera_side(np.c_[np.random.default_rng(1).uniform(0, 1, (50, 2)), np.zeros(50)], up, 0.0, cams, 0.02)
+
+
+def test_the_camera_side_rule_leaves_the_table_top_out_and_finds_the_wall():
+    from semantic.edit import camera_side, fit_planes
+
+    rng = np.random.default_rng(1)
+    pts, bed = _bed_corner(rng)
+    cams = np.c_[np.linspace(0.5, 2.5, 8), np.full(8, 0.3), np.full(8, 1.5)]
+    normal_of = lambda planes: [tuple(np.round(np.abs(n), 1)) for n, _ in planes]  # noqa: E731
+    refused = []
+    kept = fit_planes(pts, tol=0.02, min_inliers=100, max_planes=2, rng=np.random.default_rng(0),
+                      accept=lambda n, d: camera_side(bed, n, d, cams, 0.02), rejected=refused)
+    assert normal_of(kept) == [(0.0, 0.0, 1.0), (0.0, 1.0, 0.0)]  # the floor, then the wall
+    assert len(refused) == 1 and abs(abs(refused[0][1]) - 0.76) < 0.01
+
+
 def test_fit_planes_goes_on_past_a_refused_plane_to_the_wall_behind():
     from semantic.edit import fit_planes, one_sided
 
