@@ -239,13 +239,14 @@ class EditOptions:
     its place among the `max_planes`. False: the first `max_planes` planes found, whatever they
     cut (the table top's plane was the bed's second surface, its band painted across the wall and
     the wall behind never found). On by the rule (session 11, README "Object removal")."""
-    camera_side_planes: bool = False
+    camera_side_planes: bool = True
     """A plane RANSAC finds around the object is one of the surfaces it hid only where the object
     stands on the side of it the training cameras look from (most of its Gaussians beyond the
     tolerance on the side of most camera centres): what the object hid lies behind it as the views
     see it. A plane the object stands behind or below (a table top beside a bed, above all but its
     headboard, seen from above while the bed lies under its height) is left out like one that cuts
-    through it (`one_side_planes`), and the search goes on."""
+    through it (`one_side_planes`), and the search goes on. On by the rule (session 13: val.yaml's
+    three fits 20.272 -> 21.112 dB, README "Object removal")."""
     max_planes: int = 3
     """How many surface planes are searched for around the object."""
     residue_off: float = 2.0
