@@ -373,13 +373,16 @@ def register(app: typer.Typer) -> None:
         iterations: int = typer.Option(300, "--iterations", help="Fine-tune steps of the fill."),
         max_fraction: float = typer.Option(0.5, "--max-fraction", help="Refuse a selection of more than this fraction of the Gaussians."),
         set_: Optional[List[str]] = typer.Option(None, "--set", help="Override a param: stage.param=value."),
+        option: Optional[List[str]] = typer.Option(
+            None, "--option", help="Set one switch of the selection or the fill, name=value (repeatable), e.g. "
+            "camera_side_planes=false: an EditOptions field (semantic/edit.py; README, Object removal)."),
     ) -> None:
         """Remove or recolour what a text describes; write the edited PLY and renders."""
         from gaussians.ply import export_ply
         from pipeline.api import RunError
         from pipeline.graph import GraphError
         from pipeline.stage import StageError
-        from semantic.edit import EditOptions
+        from semantic.edit import EditOptions, check_options, parse_options
         from semantic.query import check_query, parse_color
 
         def bad(msg: str, code: int = 2) -> None:
@@ -406,8 +409,22 @@ def register(app: typer.Typer) -> None:
         except ValueError as exc:
             bad(str(exc))
         op = "remove" if remove is not None else "recolor"
+        flagged = {"threshold": "--threshold", "min_opacity": "--min-opacity", "negatives": "--negatives",
+                   "masks": "--masks", "fill": "--fill/--no-fill", "iterations": "--iterations",
+                   "max_fraction": "--max-fraction"}
+        try:
+            extra = parse_options(option or [], "--option")
+        except ValueError as exc:
+            bad(str(exc))
+        for name in extra:
+            if name in flagged:
+                bad(f"--option: {name} has its own flag, {flagged[name]}")
         options = EditOptions(threshold=threshold, min_opacity=min_opacity, negatives=negatives, masks=masks,
-                              fill=fill, iterations=iterations, max_fraction=max_fraction)
+                              fill=fill, iterations=iterations, max_fraction=max_fraction, **extra)
+        try:
+            check_options(options)
+        except ValueError as exc:
+            bad(str(exc))
         try:
             scene = load_scene(config, set_ or [])
         except (RunError, GraphError, StageError) as exc:

@@ -62,30 +62,12 @@ OBJECTS = ("sofa", "bed", "table")
 
 def option_overrides(text: str | None = None) -> dict:
     """`ECONSG_BENCH_EDIT_OPTIONS` ("name=value,...") as EditOptions fields of their types; a clear
-    error for an unknown name or a value of the wrong type."""
-    import dataclasses
-
-    from semantic.edit import EditOptions
+    error for an unknown name or a value of the wrong type (`semantic.edit.parse_options`, as
+    `econsg edit --option` reads them)."""
+    from semantic.edit import parse_options
 
     text = os.environ.get("ECONSG_BENCH_EDIT_OPTIONS", "") if text is None else text
-    fields = {f.name: f for f in dataclasses.fields(EditOptions)}
-    out: dict = {}
-    for item in filter(None, (t.strip() for t in text.split(","))):
-        name, sep, value = item.partition("=")
-        name, value = name.strip(), value.strip()
-        if not sep or name not in fields:
-            raise ValueError(f"ECONSG_BENCH_EDIT_OPTIONS: expected name=value with an EditOptions field, got {item!r}")
-        kind = type(getattr(EditOptions(), name))
-        if kind is bool:
-            if value.lower() not in ("true", "false", "1", "0"):
-                raise ValueError(f"ECONSG_BENCH_EDIT_OPTIONS: {name} expects true or false, got {value!r}")
-            out[name] = value.lower() in ("true", "1")
-        else:
-            try:
-                out[name] = kind(value)
-            except ValueError:
-                raise ValueError(f"ECONSG_BENCH_EDIT_OPTIONS: {name} expects a {kind.__name__}, got {value!r}") from None
-    return out
+    return parse_options(text.split(","), "ECONSG_BENCH_EDIT_OPTIONS")
 
 
 def fit_seeds(text: str | None = None) -> list[int] | None:

@@ -247,6 +247,11 @@ class EditOptions:
     headboard, seen from above while the bed lies under its height) is left out like one that cuts
     through it (`one_side_planes`), and the search goes on. On by the rule (session 13: val.yaml's
     three fits 20.272 -> 21.112 dB, README "Object removal")."""
+    diffuse_fill: bool = False
+    """The fine-tune fits only the hole's base colour (the SH DC band): the higher bands stay as
+    they are (a seed's at zero, its colour the same from every side), so the per-view guesses of
+    the hole's targets (each view inpainted on its own) are averaged, not fitted view by view.
+    False: the higher bands are fitted too, at 3DGS's rate."""
     max_planes: int = 3
     """How many surface planes are searched for around the object."""
     residue_off: float = 2.0
@@ -263,6 +268,32 @@ class EditOptions:
 
 
 MASK_SOURCES = ("field", "crr")
+
+
+def parse_options(items: Sequence[str], source: str = "--option") -> dict:
+    """`name=value` strings as EditOptions fields of their types (booleans as true / false / 1 / 0);
+    a ValueError naming `source` for an unknown name, a missing `=` or a value of the wrong type."""
+    import dataclasses
+
+    fields = {f.name for f in dataclasses.fields(EditOptions)}
+    defaults = EditOptions()
+    out: dict = {}
+    for item in filter(None, (t.strip() for t in items)):
+        name, sep, value = item.partition("=")
+        name, value = name.strip(), value.strip()
+        if not sep or name not in fields:
+            raise ValueError(f"{source}: expected name=value with an EditOptions field, got {item!r}")
+        kind = type(getattr(defaults, name))
+        if kind is bool:
+            if value.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(f"{source}: {name} expects true or false, got {value!r}")
+            out[name] = value.lower() in ("true", "1")
+        else:
+            try:
+                out[name] = kind(value)
+            except ValueError:
+                raise ValueError(f"{source}: {name} expects a {kind.__name__}, got {value!r}") from None
+    return out
 
 
 def check_options(o: EditOptions) -> None:
@@ -1663,6 +1694,7 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
 
         cfg = TrainConfig(iterations=options.iterations, lr_means_init=1.6e-4, lr_means_final=1.6e-5,
                           lr_sh_dc=1e-2, lr_scales=1e-2, sh_increase_frac=1e-9, densify_from_frac=1.0,
+                          **({"lr_sh_rest": 0.0} if options.diffuse_fill else {}),
                           densify_until_frac=0.0, opacity_reset_frac=0.0, seed=options.seed)
         viewmats = torch.stack([c.viewmat for c in cameras])
         Ks = torch.stack([c.K for c in cameras])

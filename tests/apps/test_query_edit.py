@@ -463,3 +463,29 @@ def test_bench_edit_seed_rows_are_means_over_fits_and_the_worst_outside_of_any()
     assert got["edit_fit_seeds"] == 2
     with pytest.raises(ValueError, match="different objects"):
         seed_figures({0: per_seed[0], 1: {"sofa": per_seed[1]["sofa"]}})
+
+
+def test_edit_option_sets_a_switch_of_the_removal(cli):
+    invoke, tmp, *_ = cli
+    plain = invoke("edit", "demo.yaml", "--remove", "lamp", "--iterations", "0", "--out", str(tmp / "o1"))
+    few = invoke("edit", "demo.yaml", "--remove", "lamp", "--iterations", "0", "--option", "max_new=8",
+                 "--option", "camera_side_planes=false", "--out", str(tmp / "o2"))
+    assert plain.exit_code == 0 and few.exit_code == 0, plain.output + few.output
+    seeded = [int(r.output.split(" Gaussians seeded")[0].rsplit(" ", 1)[1]) for r in (plain, few)]
+    assert seeded[0] > 8 >= seeded[1] > 0  # at most max_new seeds: 2 in each of the 4 training views
+
+
+
+@pytest.mark.parametrize("option, text", [
+    ("nope=1", "--option: expected name=value with an EditOptions field, got 'nope=1'"),
+    ("camera_side_planes", "expected name=value"),
+    ("residue=maybe", "residue expects true or false"),
+    ("max_planes=many", "max_planes expects a int"),
+    ("max_planes=0", "max_planes"),
+    ("threshold=0.2", "--option: threshold has its own flag, --threshold"),
+])
+def test_edit_bad_option_is_a_clear_error(cli, option, text):
+    invoke, tmp, *_ = cli
+    res = invoke("edit", "demo.yaml", "--remove", "lamp", "--option", option, "--out", str(tmp / "bad"))
+    assert res.exit_code == 2 and text in res.output, res.output
+    assert "Traceback" not in res.output and not (tmp / "bad").exists()
