@@ -356,6 +356,25 @@ def test_fill_inpaints_the_hole_and_freezes_the_rest(cli):
     assert np.abs(after[sofa].astype(int) - before[sofa].astype(int)).mean() < 12
 
 
+def test_diffuse_fill_leaves_the_seeds_view_independent(cli):
+    from semantic.edit import EditOptions
+    import dataclasses
+
+    scene = _loaded(cli)
+    sh = np.asarray(scene.arrays["sh"], np.float32)  # the toy scene's degree 0, given degree 1's bands at zero
+    sh1 = np.concatenate([sh[:, :1], np.zeros((len(sh), 3, sh.shape[2]), np.float32)], 1)
+    scene = dataclasses.replace(scene, arrays={**scene.arrays, "sh": sh1})
+    out = {}
+    for diffuse in (False, True):
+        res = edit_app.edit_scene(scene, "lamp", "remove", EditOptions(max_fraction=0.9, iterations=30, max_new=300,
+                                                                        diffuse_fill=diffuse))
+        seeds = slice(len(res.arrays["means"]) - res.counts["seeded"], None)
+        assert res.counts["seeded"] > 50
+        out[diffuse] = np.abs(res.arrays["sh"][seeds, 1:]).max(), np.abs(np.diff(res.arrays["sh"][seeds, 0], axis=0)).max()
+    assert out[True][0] == 0.0 and out[False][0] > 0  # the higher bands: fitted, or left at zero
+    assert out[True][1] > 0  # the base colour is fitted either way
+
+
 class _Planned:
     def __init__(self, key):
         self.key = key
