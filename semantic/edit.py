@@ -247,11 +247,12 @@ class EditOptions:
     headboard, seen from above while the bed lies under its height) is left out like one that cuts
     through it (`one_side_planes`), and the search goes on. On by the rule (session 13: val.yaml's
     three fits 20.272 -> 21.112 dB, README "Object removal")."""
-    diffuse_fill: bool = False
+    diffuse_fill: bool = True
     """The fine-tune fits only the hole's base colour (the SH DC band): the higher bands stay as
     they are (a seed's at zero, its colour the same from every side), so the per-view guesses of
     the hole's targets (each view inpainted on its own) are averaged, not fitted view by view.
-    False: the higher bands are fitted too, at 3DGS's rate."""
+    False: the higher bands are fitted too, at 3DGS's rate. On by the rule (session 13: val.yaml's
+    three fits 21.112 -> 21.150 dB, the tables gaining, README "Object removal")."""
     max_planes: int = 3
     """How many surface planes are searched for around the object."""
     residue_off: float = 2.0
