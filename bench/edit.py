@@ -24,6 +24,11 @@ Per object, the same figures with the object's name, and the pictures (scene | t
 filled | truth per test view) and their page (index.html, with the per-view PSNR table) in
 outputs/<scene>/edits/remove_<object>-<hash>/ (`apps.edit.edit_folder`).
 
+Run on the config's own fit with the default removal (no `ECONSG_BENCH_EDIT_OPTIONS`, `_SET` or
+`_SEEDS`), it also rewrites outputs/<scene>/report.html with an "Object removal" section: the
+figures and, per object, its test view of the largest region as scene | removed | filled | truth
+(`write_report`; the report stage's own page returns the next time that stage writes it).
+
 Environment: `ECONSG_BENCH_EDIT_CONFIG` (default configs/demo.yaml) picks the scene (its outputs go
 under outputs/<its name>/); `ECONSG_BENCH_EDIT_OPTIONS="name=value,..."` overrides fields of the
 removal's `EditOptions` (e.g. `residue=false,flat_seeds=false`: how the defaults are measured both
@@ -225,10 +230,11 @@ def truth_with_shadow(scene, obj: str, views: list[int]) -> dict:
 
 
 def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=print,
-            overrides: dict | None = None, fit_seed: int | None = None) -> dict[str, dict]:
+            overrides: dict | None = None, fit_seed: int | None = None, report: bool = False) -> dict[str, dict]:
     """object -> figures (before / after / unedited, inside / outside, seconds, counts); `overrides`:
     EditOptions fields of the removal with fill (default: none, the defaults); `fit_seed`: the
-    fit of the scene with this `splat_rgb.train.seed` (default: the config's own)."""
+    fit of the scene with this `splat_rgb.train.seed` (default: the config's own); `report` (with
+    `pictures`): rewrite the scene's report.html with the removals' section (`write_report`)."""
     import numpy as np
 
     from apps.edit import (edit_folder, edit_scene, removal_scores, render_scene_rgb, truth_without, view_scores,
@@ -246,6 +252,7 @@ def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=p
     if overrides:
         log(f"  EditOptions overrides: {overrides}")
     out = {}
+    cache = scene.session.store
     with tempfile.TemporaryDirectory() as tmp:
         scene.session.store = Store(Path(tmp), scene.session.scene)  # this run's edits, not the cache's
         for obj in objects:
@@ -292,7 +299,39 @@ def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=p
                                     "relevant, dropped); filled: edit_scene's default removal"],
                                    view_scores(renders, regions))
                 log(f"  pictures: {page}")
+                shown = max(views, key=lambda v: int(regions[v].sum()))  # the view where most of it was
+                row["report"] = {"object": obj, "view": shown, "hole_before_db": row["before_hole_db"],
+                                 "hole_after_db": row["after_hole_db"], "seconds": row["seconds"],
+                                 "outside_drop_db": row["unedited_outside_db"] - row["after_outside_db"],
+                                 "images": {k: renders[k][shown] for k in renders}}
+    scene.session.store = cache  # the scene's own artifacts again (the report reads them)
+    if report and pictures and out and all("report" in r for r in out.values()):
+        write_report(scene, [r["report"] for r in out.values()], log)
     return out
+
+
+def write_report(scene, removals: list[dict], log=print) -> Path | None:
+    """outputs/<scene>/report.html again, with the removals' section (`stages.report.removal_section`),
+    from the scene's latest artifacts, as the ablation driver adds its table; None (and a line
+    saying why) when the report's inputs have not all been made (`econsg run CONFIG` first)."""
+    from pipeline.stage import Inputs
+    from stages import report
+
+    session = scene.session
+    try:
+        opened = {n: session.open_latest(n) for n in report.INPUTS}
+    except Exception as exc:  # noqa: BLE001 — a stage not run yet: no report to extend
+        log(f"  report not rewritten: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
+        return None
+    arts = Inputs(opened, reader="report", provenance={n: a.attrs for n, a in opened.items()}, declared=report.INPUTS)
+    page = report.build_report(arts, session.params["report"], scene=session.scene, removals=removals)
+    path = Path(session.outputs_dir) / "report.html"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(page, encoding="utf-8")
+    tmp.replace(path)  # never a half-written page
+    log(f"  report with the removals: {path}")
+    return path
 
 
 def run() -> list[tuple[str, float, str]]:
@@ -305,7 +344,8 @@ def run() -> list[tuple[str, float, str]]:
             print(f"  bench.edit: skipped: {why}", file=sys.stderr)
             return []
         print(f"  bench.edit: {CONFIG} {' '.join(scene_overrides())}", file=sys.stderr)
-        return figures(measure(log=log, overrides=overrides))
+        # the default removal of the config's own fit: its pictures go into the scene's report too
+        return figures(measure(log=log, overrides=overrides, report=not overrides and not scene_overrides()))
     if not CONFIG.is_file():
         print(f"  bench.edit: skipped: {CONFIG} does not exist (run from the repository root)", file=sys.stderr)
         return []

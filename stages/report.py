@@ -6,7 +6,8 @@ metrics; per test view a strip GT image | rendering | GT labels | predicted labe
 one query, with a colour legend; per-class IoU; the training curves; a train-view strip raw VLM
 labels | CRR labels | GT; stage timings (cached or ran, where the runner says); and the ablation
 table when there is one. `build_report` is the whole page as a function of the artifacts, so the
-ablation driver can regenerate the page with its table without rerunning the stage.
+ablation driver can regenerate the page with its table, and the removal benchmark (`python -m
+bench edit`, in `make bench`) with its pictures, without rerunning the stage.
 """
 
 from __future__ import annotations
@@ -478,11 +479,37 @@ window.addEventListener('load', function () {
 """
 
 
+REMOVAL_PANELS = ("scene", "removed", "filled", "truth")
+
+
+def removal_section(removals: Sequence[Mapping[str, Any]], width: int) -> str:
+    """Object removal as `python -m bench edit` measured it: a table of the figures, then per object
+    one test view as scene | today's removal (the relevant Gaussians dropped) | the removal with
+    fill | the room rendered without the object. Each row: `object`, `view`, `hole_before_db`,
+    `hole_after_db`, `outside_drop_db`, `seconds`, `images` (REMOVAL_PANELS -> [H, W, 3] u8)."""
+    head = ("<p>Measured by <code>python -m bench edit</code> against the synthetic room rendered without "
+            "each object (ground truth, for these figures and pictures only): PSNR inside the object's "
+            "region of the test views, before (its relevant Gaussians dropped) and after the fill, and the "
+            "outside drop (unedited minus edited outside the region; the target is 0.1 dB at most).</p>")
+    rows = [(esc(r["object"]), f"{r['hole_before_db']:.2f}", f"<strong>{r['hole_after_db']:.2f}</strong>",
+             f"{r['outside_drop_db']:+.3f}", f"{r['seconds']:.1f}") for r in removals]
+    out = [head, table(("object", "hole PSNR before (dB)", "after (dB)", "outside drop (dB)", "seconds"), rows, raw=True)]
+    for r in removals:
+        panels = [img_tag(png_data_uri(fit_width(np.asarray(r["images"][k]), width)),
+                          f"{k}, remove {r['object']}, view {r['view']}", k)
+                  for k in REMOVAL_PANELS if k in r["images"]]
+        out.append(f'<div class="strip"><h3>remove “{esc(r["object"])}”, test view {r["view"]}</h3>'
+                   f'<div class="panels">{"".join(panels)}</div></div>')
+    return "".join(out)
+
+
 def build_report(inputs: Mapping[str, ArtifactView], params: Params = Params(),
-                 ablation_markdown: str | None = None, scene: str = "") -> str:
+                 ablation_markdown: str | None = None, scene: str = "",
+                 removals: Sequence[Mapping[str, Any]] | None = None) -> str:
     """The whole report page as HTML text, from the artifacts (any subset of INPUTS).
 
     ablation_markdown: the ablation table (markdown) to include, when the ablation driver has one.
+    removals: the removal benchmark's rows (`removal_section`), when it has run on this scene.
     """
     ingest = inputs.get("ingest")
     scene = scene or (ingest.attrs.get("scene", "") if ingest is not None else "")
@@ -505,6 +532,9 @@ def build_report(inputs: Mapping[str, ArtifactView], params: Params = Params(),
     ]
     if ablation_markdown:
         sections += ["<h2>Ablation</h2>", markdown_table_to_html(ablation_markdown)]
+    if removals:
+        sections += ["<h2>Object removal: scene | removed | filled | truth</h2>",
+                     removal_section(removals, params.panel_width)]
     sections.append('<p id="image-check">images not checked (scripts disabled)</p>')
     body = "\n".join(s for s in sections if s)
     return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>{esc(title)}</title>'

@@ -159,3 +159,48 @@ def test_time_line_draws_the_stages_of_the_latest_run_side_by_side():
     assert "3 stages of one run, 60.0 s" in svg
     assert "features: 0.5 s + 4.0 s" in svg and "autoencoder: 10.0 s + 20.0 s" in svg
     assert timeline_svg({"ingest": prov["ingest"]}) == ""  # one stage: nothing to draw
+
+
+def test_removal_section_shows_each_object_as_four_pictures_and_its_figures():
+    rng = np.random.default_rng(0)
+    removals = [{"object": obj, "view": v, "hole_before_db": 5.0 + i, "hole_after_db": 20.25 + i,
+                 "outside_drop_db": -0.125 + i, "seconds": 30.0,
+                 "images": {k: rng.integers(0, 255, (12, 16, 3), dtype=np.uint8) for k in report.REMOVAL_PANELS}}
+                for i, (obj, v) in enumerate((("sofa", 3), ("bed <b>", 7)))]
+    plain = report.build_report(full_inputs(), scene="demo")
+    page = report.build_report(full_inputs(), scene="demo", removals=removals)
+    assert "Object removal" not in plain and "Object removal" in page
+    assert len(img_srcs(page)) == len(img_srcs(plain)) + 2 * 4  # scene | removed | filled | truth per object
+    assert "<strong>20.25</strong>" in page and "+0.875" in page and "−0.125" not in page and "-0.125" in page
+    assert "remove “sofa”, test view 3" in page and "bed &lt;b&gt;" in page and "bed <b>" not in page
+    # each strip's panels in the order scene | removed | filled | truth
+    strip = page.split("remove “sofa”, test view 3")[1].split("</div></div>")[0]
+    assert [m for m in re.findall(r'alt="(\w+), remove', strip)] == list(report.REMOVAL_PANELS)
+
+
+def test_the_removal_benchmark_rewrites_the_report_whole_or_not_at_all(tmp_path):
+    from types import SimpleNamespace
+
+    from bench.edit import write_report
+
+    arts = scene.upstream()
+    arts["evaluate"] = memory_artifact("evaluate", evaluate.run(evaluate.Params(), Inputs(arts), Context()))
+
+    class Session:
+        def __init__(self, missing=()):
+            self.params, self.scene, self.outputs_dir, self.missing = {"report": report.Params()}, "demo", tmp_path, missing
+
+        def open_latest(self, stage):
+            if stage in self.missing:
+                raise RuntimeError(f"stage {stage} has not been run")
+            return arts[stage]
+
+    removals = [{"object": "sofa", "view": 3, "hole_before_db": 5.0, "hole_after_db": 20.0, "outside_drop_db": -0.1,
+                 "seconds": 1.0, "images": {k: np.zeros((8, 8, 3), np.uint8) for k in report.REMOVAL_PANELS}}]
+    said = []
+    assert write_report(SimpleNamespace(session=Session(missing=("render",))), removals, said.append) is None
+    assert not (tmp_path / "report.html").exists() and "render has not been run" in said[-1]
+    path = write_report(SimpleNamespace(session=Session()), removals, said.append)
+    page = path.read_text()
+    assert path == tmp_path / "report.html" and "Object removal" in page and "remove “sofa”, test view 3" in page
+    assert "Per-class IoU" in page and not list(tmp_path.glob("*.tmp"))
