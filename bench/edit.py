@@ -24,9 +24,10 @@ Per object, the same figures with the object's name, and the pictures (scene | t
 filled | truth per test view) and their page (index.html, with the per-view PSNR table) in
 outputs/<scene>/edits/remove_<object>-<hash>/ (`apps.edit.edit_folder`).
 
-Run on the config's own fit with the default removal (no `ECONSG_BENCH_EDIT_OPTIONS`, `_SET` or
-`_SEEDS`), it also rewrites outputs/<scene>/report.html with an "Object removal" section: the
-figures and, per object, its test view of the largest region as scene | removed | filled | truth
+With the default removal (no `ECONSG_BENCH_EDIT_OPTIONS` or `_SET`), a fit whose report inputs the
+cache holds (the config's own after `make scene`; the other seeds' fits stop at splat_semantic)
+also gets outputs/<scene>/report.html rewritten with an "Object removal" section: the figures
+and, per object, its test view of the largest region as scene | removed | filled | truth
 (`write_report`; the report stage's own page returns the next time that stage writes it).
 
 Environment: `ECONSG_BENCH_EDIT_CONFIG` (default configs/demo.yaml) picks the scene (its outputs go
@@ -321,7 +322,7 @@ def write_report(scene, removals: list[dict], log=print) -> Path | None:
     try:
         opened = {n: session.open_latest(n) for n in report.INPUTS}
     except Exception as exc:  # noqa: BLE001 — a stage not run yet: no report to extend
-        log(f"  report not rewritten: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
+        log(f"  report not rewritten for this fit: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
         return None
     arts = Inputs(opened, reader="report", provenance={n: a.attrs for n, a in opened.items()}, declared=report.INPUTS)
     page = report.build_report(arts, session.params["report"], scene=session.scene, removals=removals)
@@ -353,7 +354,9 @@ def run() -> list[tuple[str, float, str]]:
     for seed in seeds:
         print(f"  bench.edit: {CONFIG} {' '.join(scene_overrides())}, fit seed {seed}", file=sys.stderr)
         fit(CONFIG, seed, log=log)
-        per_seed[seed] = measure(log=log, overrides=overrides, fit_seed=seed)
+        # a fit whose report inputs exist (the config's own, after `make scene`) gets the pictures in its report
+        per_seed[seed] = measure(log=log, overrides=overrides, fit_seed=seed,
+                                 report=not overrides and not scene_overrides())
         log(f"  fit seed {seed}: hole {figures(per_seed[seed])[0][1]:.3f} dB")
     return seed_figures(per_seed)
 

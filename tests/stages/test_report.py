@@ -199,7 +199,7 @@ def test_the_removal_benchmark_rewrites_the_report_whole_or_not_at_all(tmp_path)
                  "seconds": 1.0, "images": {k: np.zeros((8, 8, 3), np.uint8) for k in report.REMOVAL_PANELS}}]
     said = []
     assert write_report(SimpleNamespace(session=Session(missing=("render",))), removals, said.append) is None
-    assert not (tmp_path / "report.html").exists() and "render has not been run" in said[-1]
+    assert not (tmp_path / "report.html").exists() and "render has not been run" in said[-1] and "for this fit" in said[-1]
     path = write_report(SimpleNamespace(session=Session()), removals, said.append)
     page = path.read_text()
     assert path == tmp_path / "report.html" and "Object removal" in page and "remove “sofa”, test view 3" in page
