@@ -306,7 +306,7 @@ def measure(config: Path = CONFIG, objects=OBJECTS, pictures: bool = True, log=p
                                  "outside_drop_db": row["unedited_outside_db"] - row["after_outside_db"],
                                  "images": {k: renders[k][shown] for k in renders}}
     scene.session.store = cache  # the scene's own artifacts again (the report reads them)
-    if report and pictures and out and all("report" in r for r in out.values()):
+    if report and out and all("report" in r for r in out.values()):  # the rows carry pictures only with `pictures`
         write_report(scene, [r["report"] for r in out.values()], log)
     return out
 
@@ -315,16 +315,14 @@ def write_report(scene, removals: list[dict], log=print) -> Path | None:
     """outputs/<scene>/report.html again, with the removals' section (`stages.report.removal_section`),
     from the scene's latest artifacts, as the ablation driver adds its table; None (and a line
     saying why) when the report's inputs have not all been made (`econsg run CONFIG` first)."""
-    from pipeline.stage import Inputs
     from stages import report
 
     session = scene.session
     try:
-        opened = {n: session.open_latest(n) for n in report.INPUTS}
+        arts = session.stage_inputs("report")  # as the runner gives them to the report stage
     except Exception as exc:  # noqa: BLE001 — a stage not run yet: no report to extend
         log(f"  report not rewritten for this fit: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
         return None
-    arts = Inputs(opened, reader="report", provenance={n: a.attrs for n, a in opened.items()}, declared=report.INPUTS)
     page = report.build_report(arts, session.params["report"], scene=session.scene, removals=removals)
     path = Path(session.outputs_dir) / "report.html"
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -617,6 +617,12 @@ class Session:
         art = self.store.open(name, key)
         self._publish({f: art.np(PUBLISHED_PREFIX + f).tobytes() for f in stale}, name, key)
 
+    def stage_inputs(self, name: str) -> Inputs:
+        """What stage `name` reads when it runs (its declared inputs, every ancestor's provenance),
+        from this config's cache: for a tool that rebuilds a stage's output beside the runner (the
+        removal benchmark's report); a RunError naming what to run when an input is missing."""
+        return self._open_inputs(name)
+
     def open_latest(self, stage: str) -> Any:
         """The artifact of `stage` for this config, or a clear error naming what to run."""
         self.graph[stage]

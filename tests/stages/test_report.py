@@ -190,10 +190,11 @@ def test_the_removal_benchmark_rewrites_the_report_whole_or_not_at_all(tmp_path)
         def __init__(self, missing=()):
             self.params, self.scene, self.outputs_dir, self.missing = {"report": report.Params()}, "demo", tmp_path, missing
 
-        def open_latest(self, stage):
-            if stage in self.missing:
-                raise RuntimeError(f"stage {stage} has not been run")
-            return arts[stage]
+        def stage_inputs(self, stage):  # pipeline.runner.Session's: the report stage's inputs
+            assert stage == "report"
+            if self.missing:
+                raise RuntimeError(f"stage {self.missing[0]} has not been run")
+            return Inputs(arts)
 
     removals = [{"object": "sofa", "view": 3, "hole_before_db": 5.0, "hole_after_db": 20.0, "outside_drop_db": -0.1,
                  "seconds": 1.0, "images": {k: np.zeros((8, 8, 3), np.uint8) for k in report.REMOVAL_PANELS}}]
