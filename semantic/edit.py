@@ -22,7 +22,10 @@ by their distance to the texel: `sharp_texture`), one no view saw
 keeps the per-view inpainting plus the texture's fine detail copied along its dominant offsets
 (the peaks of its masked autocorrelation: a wallpaper's period, the planks' direction), or, where
 the plane's texture repeats on a 2D lattice (`lattice`, default), times the motif folded from
-every seen sample at its phase (the hidden wallpaper in phase with the visible); a hole pixel lies
+every seen sample at its phase (the hidden wallpaper in phase with the visible); with `stripes`
+(default) a hole texel no view saw on a plane whose texture is made of stripes also takes its
+stripe's tone (the planks of a floor, each its own tone along its length: `plane_stripes`, the rows
+of the seen texture across the stripes, checked on held-out samples); a hole pixel lies
 only on a plane behind the object there (`behind_planes`, default); with `light_shadow` (default)
 the object's shadow is lifted where one point light, its position estimated from the planes'
 brightness around the object (Lambert shading and a hard shadow of the object's occupancy), casts
@@ -253,6 +256,20 @@ class EditOptions:
     the hole's targets (each view inpainted on its own) are averaged, not fitted view by view.
     False: the higher bands are fitted too, at 3DGS's rate. On by the rule (session 13: val.yaml's
     three fits 21.112 -> 21.150 dB, the tables gaining, README "Object removal")."""
+    stripes: bool = True
+    """With `shading_fit`: where a plane's texture is made of stripes (floor planks, each its own
+    tone along its length; wallpaper bands), a hole texel no view saw takes its stripe's tone: the
+    seen texture's shading-relative brightness (blurred by `offset_detail` texels) averaged along
+    rows of one texel across the stripe direction, the direction and the profile kept only where
+    the rows of one half of the plane's samples predict the other half's (`plane_stripes`,
+    `stripes_min_r2`). False: the shading alone, as before."""
+    stripes_sigma: float = 12.0
+    """With `stripes`: the scale (texels) of the blur whose brightness is left out before the rows
+    are averaged (a plane's slow shading and shadows), so a row's tone is relative to its
+    neighbours'."""
+    stripes_min_r2: float = 0.1
+    """With `stripes`: the held-out fraction of the shading-relative brightness the rows must
+    explain for a plane's stripes to be used."""
     max_planes: int = 3
     """How many surface planes are searched for around the object."""
     residue_off: float = 2.0
@@ -1206,6 +1223,72 @@ def _deshadow_view(cam: Camera, img: np.ndarray, depth: np.ndarray, alpha: np.nd
     return (np.clip(out, 0, 255) + 0.5).astype(np.uint8)
 
 
+@dataclass
+class Stripes:
+    """A plane texture's stripes: `normal` [2] the unit direction across them in texel (u, v)
+    coordinates, `profile` [R] the relative brightness of each row of one texel from `start` on
+    (0 where no sample was), `r2` the held-out fraction it explains."""
+
+    normal: np.ndarray
+    start: float
+    profile: np.ndarray
+    r2: float
+
+    def at(self, uv: np.ndarray) -> np.ndarray:  # [M, 2] texel coordinates -> [M] relative brightness
+        row = np.floor(uv @ self.normal - self.start).astype(np.int64)
+        ok = (row >= 0) & (row < len(self.profile))
+        return np.where(ok, self.profile[np.clip(row, 0, len(self.profile) - 1)], 0.0)
+
+
+def plane_stripes(uv: np.ndarray, rel: np.ndarray, min_r2: float = 0.1, directions: int = 64,
+                  prior: float = 5.0) -> Stripes | None:
+    """The stripes of a plane texture from its samples at texel coordinates `uv` [M, 2] with
+    shading-relative brightness `rel` [M] (0: the shading), or None: for each of `directions`
+    directions over 180 degrees the samples are binned in rows of one texel across it and each
+    row's mean (shrunk towards 0 by `prior` samples) predicts the samples of that row; the rows of
+    the half of the samples on one side along the direction predict the other half's, and the
+    direction whose lesser held-out explained fraction is largest is kept if it is at least
+    `min_r2` (a texture constant along its stripes: planks, bands; on a texture without them no
+    row predicts the other half); the best direction is then refined in sixteenths of the step."""
+    uv, rel = np.asarray(uv, np.float64), np.asarray(rel, np.float64)
+    if len(rel) < 200 or not np.isfinite(rel).all():
+        return None
+    best = None
+    step = np.pi / directions
+
+    def tried(a: float):  # (the lesser held-out fraction, across, start, the rows' profile) along angle a
+        along, across = np.array([np.cos(a), np.sin(a)]), np.array([-np.sin(a), np.cos(a)])
+        t = uv @ across
+        start = float(np.floor(t.min()))
+        row = np.floor(t - start).astype(np.int64)
+        n_rows = int(row.max()) + 1
+        pos = uv @ along
+        half = pos >= np.median(pos)
+        held = []
+        for fit_on in (half, ~half):
+            cnt = np.bincount(row[fit_on], minlength=n_rows)
+            prof = np.bincount(row[fit_on], rel[fit_on], minlength=n_rows) / (cnt + prior)
+            y = rel[~fit_on]
+            sst = float(((y - y.mean()) ** 2).sum())
+            held.append(1.0 - float(((y - prof[row[~fit_on]]) ** 2).sum()) / sst if sst > 0 else 0.0)
+        cnt = np.bincount(row, minlength=n_rows)
+        return min(held), across, start, np.bincount(row, rel, minlength=n_rows) / (cnt + prior), a
+
+    # the coarse directions, then finer ones around the best (long stripes need the angle to a
+    # degree or two: a row drifting across a plank over its length averages it with its neighbours)
+    for a in np.arange(directions) * step:
+        got = tried(float(a))
+        if best is None or got[0] > best[0]:
+            best = got
+    for a in best[4] + np.arange(-8, 9) * step / 16:
+        got = tried(float(a))
+        if got[0] > best[0]:
+            best = got
+    if best is None or best[0] < min_r2:
+        return None
+    return Stripes(best[1], best[2], best[3], best[0])
+
+
 def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_views, lo, hi,
                                   options: EditOptions, counts: dict | None = None,
                                   log: Callable[[str], None] = lambda msg: None) -> int:
@@ -1268,6 +1351,23 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
         lat = _plane_lattice(tex, known, low, spots, colours, options, k, log) if options.lattice and spots else None
         if lat is not None and counts is not None:
             counts["lattice_planes"] = counts.get("lattice_planes", 0) + 1
+        stripes = None
+        if options.stripes and shade is not None and spots:
+            from scipy.ndimage import map_coordinates
+
+            suv = np.concatenate(spots)
+            smooth = _masked_blur(cv2, tex, known, options.offset_detail if options.offset_detail > 0 else 3.0)
+            at = lambda img: np.stack([map_coordinates(img[..., c], [suv[:, 1], suv[:, 0]], order=1, mode="nearest")  # noqa: E731
+                                       for c in range(img.shape[-1])], 1).mean(1)
+            rel = np.repeat(np.where(known, (smooth / np.maximum(shade, 1.0)).mean(-1) - 1.0, 0.0)[..., None], 2, -1)
+            if options.stripes_sigma > 0:  # what varies slower than the stripes (shadows, shading) is not theirs
+                rel = rel - _masked_blur(cv2, rel, known, options.stripes_sigma)
+            stripes = plane_stripes(suv, at(rel), options.stripes_min_r2)
+            if stripes is not None:
+                log(f"stripes: plane {k}: across ({stripes.normal[0]:+.2f}, {stripes.normal[1]:+.2f}), "
+                    f"{len(stripes.profile)} rows, held-out fit {stripes.r2:.3f}")
+                if counts is not None:
+                    counts["stripe_planes"] = counts.get("stripe_planes", 0) + 1
         # seen on a lattice plane: the shading without its (blurred) detail, times the motif
         low_seen = low.astype(np.float32) if lat is not None and options.lattice_seen else None
         if options.offset_detail > 0:  # only what is finer than offset_detail texels is copied
@@ -1297,6 +1397,8 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
                 base_all = cv2.remap(shade, uv[:, 0].astype(np.float32)[:, None], uv[:, 1].astype(np.float32)[:, None],
                                      cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[:, 0]
                 unseen = in_tex & ~was_seen
+                if stripes is not None:  # and its stripe's tone
+                    base_all = base_all * (1.0 + stripes.at(uv))[:, None]
                 targets[pv["view"]][ys[unseen], xs[unseen]] = (np.clip(base_all[unseen], 0, 255) + 0.5).astype(np.uint8)
             if options.offset_detail > 0:  # unseen: the per-view inpainting plus the copied detail
                 base = targets[pv["view"]][ys, xs].astype(np.float32)

@@ -4,8 +4,8 @@ shadow zone's gain. Pure numpy / OpenCV, no scene."""
 import numpy as np
 import pytest
 
-from semantic.edit import (Lattice, dominant_offsets, fit_lattice, fold_r2, offset_fill, planes_behind, shadow_zones,
-                           sharp_samples)
+from semantic.edit import (Lattice, Stripes, dominant_offsets, fit_lattice, fold_r2, offset_fill, plane_stripes,
+                           planes_behind, shadow_zones, sharp_samples)
 
 
 def _wallpaper(h=60, w=80, period=9, seed=0):
@@ -483,3 +483,37 @@ def test_grown_cells_reach_the_neighbouring_cells_and_no_farther():
     # the neighbourhood is 26-connected: a diagonal neighbour is one step, one two steps away is not
     cells = np.array([[0, 0, 0], [1, 1, 1], [2, 2, 1], [0, 0, 2]], np.int64)
     assert grown_cells(cells, np.array([True, False, False, False]), 1).tolist() == [True, True, False, False]
+
+
+def _planks(uv, angle, width=8.0, seed=0):
+    """Planks of `width` texels running at `angle` (radians) in texel (u, v), each its own tone."""
+    tone = np.random.default_rng(seed).uniform(-0.25, 0.25, 400)
+    across = np.array([-np.sin(angle), np.cos(angle)])
+    return tone[(np.floor(uv @ across / width) + 200).astype(int)]
+
+
+@pytest.mark.parametrize("angle", [0.0, np.pi / 2, np.pi / 8, 0.3])
+def test_plane_stripes_find_the_planks_and_give_a_hidden_plank_its_tone(angle):
+    rng = np.random.default_rng(1)
+    uv = rng.uniform(0, 120, (6000, 2))
+    rel = _planks(uv, angle) + rng.normal(0, 0.05, len(uv))
+    hidden = np.linalg.norm(uv - 60.0, axis=1) < 20  # the object's footprint: no sample there
+    st = plane_stripes(uv[~hidden], rel[~hidden])
+    assert st is not None and st.r2 > 0.7, st
+    assert abs(st.normal @ np.array([-np.sin(angle), np.cos(angle)])) > np.cos(np.radians(1.0))  # across the planks
+    truth = _planks(uv[hidden], angle)
+    assert np.mean((st.at(uv[hidden]) - truth) ** 2) < 0.1 * np.var(truth)  # the hidden planks' own tones
+
+
+def test_plane_stripes_find_none_in_a_texture_without_stripes():
+    rng = np.random.default_rng(2)
+    uv = rng.uniform(0, 120, (6000, 2))
+    blobs = rng.normal(0, 0.2, (13, 13))  # a random 2D pattern of 10-texel cells: no direction repeats it
+    rel = blobs[(uv[:, 1] // 10).astype(int), (uv[:, 0] // 10).astype(int)] + rng.normal(0, 0.05, len(uv))
+    assert plane_stripes(uv, rel) is None
+
+
+def test_stripes_at_is_zero_off_the_profile():
+    st = Stripes(np.array([0.0, 1.0]), 10.0, np.array([0.1, -0.2, 0.3]), 0.5)
+    got = st.at(np.array([[5.0, 10.5], [7.0, 11.9], [0.0, 12.0], [0.0, 9.9], [0.0, 13.0]]))
+    assert np.allclose(got, [0.1, -0.2, 0.3, 0.0, 0.0])
