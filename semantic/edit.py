@@ -329,6 +329,10 @@ def check_options(o: EditOptions) -> None:
         raise ValueError(f"max_planes: expected at least 1, got {o.max_planes}")
     if o.shading_degree not in (1, 2):
         raise ValueError(f"shading_degree: expected 1 or 2, got {o.shading_degree}")
+    if o.stripes_sigma < 0:
+        raise ValueError(f"stripes_sigma: expected a blur in texels >= 0, got {o.stripes_sigma}")
+    if not o.stripes_min_r2 <= 1.0:
+        raise ValueError(f"stripes_min_r2: expected a fraction <= 1, got {o.stripes_min_r2}")
 
 
 @dataclass
@@ -1266,6 +1270,9 @@ def plane_stripes(uv: np.ndarray, rel: np.ndarray, min_r2: float = 0.1, directio
         half = pos >= np.median(pos)
         held = []
         for fit_on in (half, ~half):
+            if fit_on.all() or not fit_on.any():  # every sample at one spot along it: nothing held out
+                held.append(0.0)
+                continue
             cnt = np.bincount(row[fit_on], minlength=n_rows)
             prof = np.bincount(row[fit_on], rel[fit_on], minlength=n_rows) / (cnt + prior)
             y = rel[~fit_on]

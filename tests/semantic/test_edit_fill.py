@@ -462,7 +462,8 @@ def test_fit_planes_goes_on_past_a_refused_plane_to_the_wall_behind():
     assert abs(abs(kept[1][1]) - 3.0) < 0.01
 
 
-@pytest.mark.parametrize("field, value", [("max_planes", 0), ("shading_degree", 3), ("iterations", -1), ("residue_grow", -1)])
+@pytest.mark.parametrize("field, value", [("max_planes", 0), ("shading_degree", 3), ("iterations", -1), ("residue_grow", -1),
+                                          ("stripes_sigma", -1.0), ("stripes_min_r2", 1.5)])
 def test_check_options_names_the_field_it_refuses(field, value):
     from semantic.edit import EditOptions, check_options
 
@@ -517,3 +518,11 @@ def test_stripes_at_is_zero_off_the_profile():
     st = Stripes(np.array([0.0, 1.0]), 10.0, np.array([0.1, -0.2, 0.3]), 0.5)
     got = st.at(np.array([[5.0, 10.5], [7.0, 11.9], [0.0, 12.0], [0.0, 9.9], [0.0, 13.0]]))
     assert np.allclose(got, [0.1, -0.2, 0.3, 0.0, 0.0])
+
+
+def test_plane_stripes_need_samples_spread_along_the_stripes():
+    uv = np.stack([np.zeros(400), np.arange(400) / 4.0], 1)  # one column: every sample at one spot along u
+    rel = _planks(uv, 0.0)
+    assert plane_stripes(uv[:100], rel[:100]) is None  # too few samples
+    st = plane_stripes(uv, rel, min_r2=-1.0)  # the planks along u cannot be held out; another direction can
+    assert st is None or abs(st.normal[1]) < 0.99
