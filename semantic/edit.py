@@ -222,9 +222,16 @@ class EditOptions:
     """With `shading_fit`: the degree of the polynomial in the plane's texel coordinates (1: a
     plane's linear ramp, 2: quadratic)."""
     shading_clip: bool = True
-    """With `shading_fit`: the shading is held, channel by channel, within 0.75..1.35 times the seen
-    texels' mean (the ratios its robust rounds keep as the plane's own shading): a polynomial
+    """With `shading_fit`: the shading is held, channel by channel, within `shading_low`..`shading_high`
+    times the seen texels' mean (the ratios its robust rounds keep as the plane's own shading): a polynomial
     continued far past the seen part of a plane runs off. On by the rule (session 10)."""
+    shading_low: float = 0.85
+    """With `shading_fit`: a seen texel darker than this times the fitted shading is left out of
+    the next round of its fit (a shadow, the object's own near the hole), and with `shading_clip`
+    the shading is held above this times the kept texels' mean. 0.75 until session 14 (the object's
+    penumbra then kept the shading of a bed's hidden wall and floor 8 grey levels too dark)."""
+    shading_high: float = 1.2
+    """With `shading_fit`: the same above (a highlight, another surface); 1.35 until session 14."""
     shading_lum: bool = False
     """With `shading_fit`: the polynomial is fitted to the seen texels' luminance only, and the
     shading is the seen texels' mean colour scaled by it (a fit per channel, continued far past
@@ -329,6 +336,8 @@ def check_options(o: EditOptions) -> None:
         raise ValueError(f"max_planes: expected at least 1, got {o.max_planes}")
     if o.shading_degree not in (1, 2):
         raise ValueError(f"shading_degree: expected 1 or 2, got {o.shading_degree}")
+    if not 0.0 < o.shading_low < 1.0 < o.shading_high:
+        raise ValueError(f"shading_low, shading_high: expected 0 < low < 1 < high, got {o.shading_low}, {o.shading_high}")
     if o.stripes_sigma < 0:
         raise ValueError(f"stripes_sigma: expected a blur in texels >= 0, got {o.stripes_sigma}")
     if not o.stripes_min_r2 <= 1.0:
@@ -1351,7 +1360,8 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
             tex = sharp_samples(np.concatenate(spots), np.concatenate(colours), known, options.sharp_sigma, tex)
         seen8 = (np.clip(tex, 0, 255) + 0.5).astype(np.uint8)  # what the views saw of the plane
         shade = robust_shading(tex, known, rng=np.random.default_rng(options.seed), degree=options.shading_degree,
-                               clip=options.shading_clip, luminance=options.shading_lum) if options.shading_fit else None
+                               clip=options.shading_clip, luminance=options.shading_lum, low=options.shading_low,
+                               high=options.shading_high) if options.shading_fit else None
         # the seen texture's shading: what the offsets copy is finer than it, the motif modulates it
         low = (_masked_blur(cv2, tex, known, options.offset_detail if options.offset_detail > 0 else 3.0)
                if options.offset_detail > 0 or (options.lattice and spots) else None)

@@ -463,7 +463,8 @@ def test_fit_planes_goes_on_past_a_refused_plane_to_the_wall_behind():
 
 
 @pytest.mark.parametrize("field, value", [("max_planes", 0), ("shading_degree", 3), ("iterations", -1), ("residue_grow", -1),
-                                          ("stripes_sigma", -1.0), ("stripes_min_r2", 1.5)])
+                                          ("stripes_sigma", -1.0), ("stripes_min_r2", 1.5), ("shading_low", 1.0),
+                                          ("shading_high", 0.9)])
 def test_check_options_names_the_field_it_refuses(field, value):
     from semantic.edit import EditOptions, check_options
 
