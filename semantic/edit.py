@@ -225,13 +225,15 @@ class EditOptions:
     """With `shading_fit`: the shading is held, channel by channel, within `shading_low`..`shading_high`
     times the seen texels' mean (the ratios its robust rounds keep as the plane's own shading): a polynomial
     continued far past the seen part of a plane runs off. On by the rule (session 10)."""
-    shading_low: float = 0.85
+    shading_low: float = 0.75
     """With `shading_fit`: a seen texel darker than this times the fitted shading is left out of
     the next round of its fit (a shadow, the object's own near the hole), and with `shading_clip`
-    the shading is held above this times the kept texels' mean. 0.75 until session 14 (the object's
-    penumbra then kept the shading of a bed's hidden wall and floor 8 grey levels too dark)."""
-    shading_high: float = 1.2
-    """With `shading_fit`: the same above (a highlight, another surface); 1.35 until session 14."""
+    the shading is held above this times the kept texels' mean. 0.85 (with `shading_high` 1.2)
+    lifts val.yaml's beds (the object's penumbra keeps their hidden wall and floor too dark), but
+    was chosen on val.yaml and loses on the held-out rooms: kept at 0.75 (session 14, README
+    "Object removal")."""
+    shading_high: float = 1.35
+    """With `shading_fit`: the same above (a highlight, another surface)."""
     shading_lum: bool = False
     """With `shading_fit`: the polynomial is fitted to the seen texels' luminance only, and the
     shading is the seen texels' mean colour scaled by it (a fit per channel, continued far past
