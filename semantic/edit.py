@@ -1372,16 +1372,12 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
             counts["lattice_planes"] = counts.get("lattice_planes", 0) + 1
         stripes = None
         if options.stripes and shade is not None and spots:
-            from scipy.ndimage import map_coordinates
-
             suv = np.concatenate(spots)
-            smooth = _masked_blur(cv2, tex, known, options.offset_detail if options.offset_detail > 0 else 3.0)
-            at = lambda img: np.stack([map_coordinates(img[..., c], [suv[:, 1], suv[:, 0]], order=1, mode="nearest")  # noqa: E731
-                                       for c in range(img.shape[-1])], 1).mean(1)
-            rel = np.repeat(np.where(known, (smooth / np.maximum(shade, 1.0)).mean(-1) - 1.0, 0.0)[..., None], 2, -1)
+            smooth = low if low is not None else _masked_blur(cv2, tex, known, 3.0)
+            rel = np.where(known, (smooth / np.maximum(shade, 1.0)).mean(-1) - 1.0, 0.0)
             if options.stripes_sigma > 0:  # what varies slower than the stripes (shadows, shading) is not theirs
                 rel = rel - _masked_blur(cv2, rel, known, options.stripes_sigma)
-            stripes = plane_stripes(suv, at(rel), options.stripes_min_r2)
+            stripes = plane_stripes(suv, _bilinear(rel, suv), options.stripes_min_r2)
             if stripes is not None:
                 log(f"stripes: plane {k}: across ({stripes.normal[0]:+.2f}, {stripes.normal[1]:+.2f}), "
                     f"{len(stripes.profile)} rows, held-out fit {stripes.r2:.3f}")
@@ -1488,10 +1484,22 @@ def robust_shading(tex: np.ndarray, known: np.ndarray, rounds: int = 4, low: flo
 
 
 def _masked_blur(cv2, tex: np.ndarray, known: np.ndarray, sigma: float) -> np.ndarray:
-    """`tex` [h, w, C] blurred by `sigma` texels over its `known` texels only (normalised convolution)."""
+    """`tex` [h, w, C] or [h, w] blurred by `sigma` texels over its `known` texels only
+    (normalised convolution)."""
     m = known.astype(np.float64)
-    return cv2.GaussianBlur(tex * m[..., None], (0, 0), sigma) / np.maximum(
-        cv2.GaussianBlur(m, (0, 0), sigma), 1e-6)[..., None]
+    weight = np.maximum(cv2.GaussianBlur(m, (0, 0), sigma), 1e-6)
+    if tex.ndim == 2:
+        return cv2.GaussianBlur(tex * m, (0, 0), sigma) / weight
+    return cv2.GaussianBlur(tex * m[..., None], (0, 0), sigma) / weight[..., None]
+
+
+def _bilinear(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """`img` [h, w, C] or [h, w] at texel coordinates `uv` [M, 2] (column, row), bilinear, clamped
+    at the edges: [M, C] or [M]."""
+    from scipy.ndimage import map_coordinates
+
+    at = lambda a: map_coordinates(a, [uv[:, 1], uv[:, 0]], order=1, mode="nearest")  # noqa: E731
+    return at(img) if img.ndim == 2 else np.stack([at(img[..., c]) for c in range(img.shape[-1])], 1)
 
 
 def _plane_lattice(tex: np.ndarray, known: np.ndarray, low: np.ndarray, spots: list, colours: list,
@@ -1502,10 +1510,7 @@ def _plane_lattice(tex: np.ndarray, known: np.ndarray, low: np.ndarray, spots: l
     `options.lattice_min_r2` of the detail."""
     uv = np.concatenate(spots)
     col = np.concatenate(colours)
-    from scipy.ndimage import map_coordinates
-
-    at = np.stack([map_coordinates(low[..., c], [uv[:, 1], uv[:, 0]], order=1, mode="nearest")  # bilinear
-                   for c in range(low.shape[-1])], 1)
+    at = _bilinear(low, uv)
     rel = col / np.maximum(at, 1.0) - 1.0  # [M, 3] relative detail: the motif modulates the shading
     lum = col.mean(1) / np.maximum(at.mean(1), 1.0) - 1.0
     lat = fit_lattice(np.where(known, (tex - low).mean(-1), 0.0), known, uv, lum,
