@@ -109,6 +109,15 @@ class EditOptions:
     Gaussians that the field labels another object (neither the text's class nor a surface's) is
     kept as rendered: something else stood there (a chair under the table); False: every
     off-surface footprint pixel is inpainted as the surface behind it."""
+    others_min_size: float = 0.0
+    """With `keep_others`: a group of such Gaussians (26-connected cells of `light_cell`) counts as
+    another object only with at least this fraction of the object's selected Gaussians; a smaller
+    group (a few of the object's own Gaussians the field labels another class: a table leg's called
+    chair) is repainted with the rest. 0: every such Gaussian counts."""
+    others_outside: float = 0.0
+    """With `keep_others`: such a group counts as another object only where at least this fraction
+    of it lies outside the object's box (the 2nd to 98th percentiles of its selected Gaussians):
+    what is left of the object itself, labelled another class, lies inside it. 0: wherever it lies."""
     deshadow: bool = False
     """Lift the object's shadow off the surfaces it stood on and against: on each plane, the region
     the object covers along the plane's normal (its shadow under a light in front of the plane, an
@@ -279,6 +288,20 @@ class EditOptions:
     stripes_min_r2: float = 0.1
     """With `stripes`: the held-out fraction of the shading-relative brightness the rows must
     explain for a plane's stripes to be used."""
+    stripes_row: float = 0.0
+    """With `stripes`: > 0: the stripes' profile used in the hole is binned again in rows of this
+    many texels from the samples' own shading-relative brightness, each at its exact spot on the
+    plane (unblurred), and used where it predicts the held-out half of the samples better than the
+    one-texel rows do: a plank's dark seam, about a texel wide, continues under the object too.
+    0: the one-texel rows of the texture blurred by `offset_detail` texels."""
+    stripes_fine_min_r2: float = 0.05
+    """With `stripes_row`: the held-out fraction of the samples' own brightness the fine rows must
+    explain (lower than `stripes_min_r2`'s: a sample's brightness holds the texture's noise, which
+    the blurred texture's does not)."""
+    stripes_detail: bool = True
+    """With `stripes`: a hole texel no view saw on a plane with stripes gets the offsets' copied
+    detail on top of its stripe's tone; False: the tone alone (the fine profile, `stripes_row`,
+    carries what is finer along the stripes)."""
     max_planes: int = 3
     """How many surface planes are searched for around the object."""
     residue_off: float = 2.0
@@ -342,8 +365,10 @@ def check_options(o: EditOptions) -> None:
         raise ValueError(f"shading_low, shading_high: expected 0 < low < 1 < high, got {o.shading_low}, {o.shading_high}")
     if o.stripes_sigma < 0:
         raise ValueError(f"stripes_sigma: expected a blur in texels >= 0, got {o.stripes_sigma}")
-    if not o.stripes_min_r2 <= 1.0:
-        raise ValueError(f"stripes_min_r2: expected a fraction <= 1, got {o.stripes_min_r2}")
+    if o.stripes_row < 0:
+        raise ValueError(f"stripes_row: expected a row width in texels > 0, or 0 (one-texel rows of the blurred texture), got {o.stripes_row}")
+    if not o.stripes_min_r2 <= 1.0 or not o.stripes_fine_min_r2 <= 1.0:
+        raise ValueError(f"stripes_min_r2, stripes_fine_min_r2: expected fractions <= 1, got {o.stripes_min_r2}, {o.stripes_fine_min_r2}")
 
 
 @dataclass
@@ -381,6 +406,44 @@ def grown_cells(cells: np.ndarray, selected: np.ndarray, grow: int) -> np.ndarra
     around = np.unique((occupied[:, None, :] + steps[None]).reshape(-1, 3), axis=0)
     around = around[(around >= 0).all(1)]  # cells are >= 0 (`_cells`); none lies below
     return np.isin(_flat(cells), _flat(around))
+
+
+def _groups(cells: np.ndarray, members: np.ndarray) -> np.ndarray:  # [N] i64: -1 off `members`
+    """The 26-connected group of the cells the `members` occupy that each member lies in."""
+    from scipy import ndimage
+
+    out = np.full(len(cells), -1, np.int64)
+    if not members.any():
+        return out
+    ijk = cells[members]
+    ijk = ijk - ijk.min(0)
+    grid = np.zeros(tuple(ijk.max(0) + 1), bool)
+    grid[tuple(ijk.T)] = True
+    labels, _ = ndimage.label(grid, structure=np.ones((3, 3, 3), bool))
+    out[members] = labels[tuple(ijk.T)] - 1
+    return out
+
+
+def other_objects(means: np.ndarray, labels: np.ndarray, kept: np.ndarray, exclude: set, cell: float,
+                  min_count: float = 0.0, box: tuple[np.ndarray, np.ndarray] | None = None,
+                  min_outside: float = 0.0) -> np.ndarray:  # [N] bool
+    """The `kept` Gaussians the field labels none of the classes in `exclude` (the object's, its
+    surfaces'), in 26-connected groups of cells of side `cell` holding at least `min_count` of them
+    and with at least `min_outside` of them outside `box` (lo, hi): another object is a sizeable
+    group that reaches out of the object's box (a chair behind a table, its back beside it); a few
+    of the object's own Gaussians the field labels another class (a table leg's called chair) lie
+    in small groups, and what is left of the object in larger ones lies inside its box."""
+    other = kept & ~np.isin(labels, sorted(exclude))
+    if (min_count > 0 or (box is not None and min_outside > 0)) and other.any():
+        groups = _groups(np.floor((means - means.min(0)) / max(cell, 1e-9)).astype(np.int64), other)
+        g = np.maximum(groups, 0)
+        size = np.bincount(groups[other])
+        ok = size >= min_count
+        if box is not None and min_outside > 0:
+            out = ~np.all((means >= box[0]) & (means <= box[1]), axis=1)
+            ok &= np.bincount(groups[other], out[other].astype(np.float64), minlength=len(size)) >= min_outside * size
+        other &= ok[g]
+    return other
 
 
 def _largest_cluster(cells: np.ndarray, selected: np.ndarray) -> np.ndarray:  # [N] bool
@@ -1241,22 +1304,49 @@ def _deshadow_view(cam: Camera, img: np.ndarray, depth: np.ndarray, alpha: np.nd
 @dataclass
 class Stripes:
     """A plane texture's stripes: `normal` [2] the unit direction across them in texel (u, v)
-    coordinates, `profile` [R] the relative brightness of each row of one texel from `start` on
-    (0 where no sample was), `r2` the held-out fraction it explains."""
+    coordinates, `profile` [R] the relative brightness of each row of `row` texels from `start`
+    (texels along `normal`) on (0 where no sample was), `r2` the held-out fraction it explains."""
 
     normal: np.ndarray
     start: float
     profile: np.ndarray
     r2: float
+    row: float = 1.0
 
     def at(self, uv: np.ndarray) -> np.ndarray:  # [M, 2] texel coordinates -> [M] relative brightness
-        row = np.floor(uv @ self.normal - self.start).astype(np.int64)
+        row = np.floor((uv @ self.normal - self.start) / self.row).astype(np.int64)
         ok = (row >= 0) & (row < len(self.profile))
         return np.where(ok, self.profile[np.clip(row, 0, len(self.profile) - 1)], 0.0)
 
 
+def stripe_profile(uv: np.ndarray, rel: np.ndarray, across: np.ndarray, along: np.ndarray, row: float = 1.0,
+                   prior: float = 5.0) -> tuple[float, float, np.ndarray]:
+    """(the lesser held-out explained fraction, start, profile) of the samples `rel` [M] at texel
+    coordinates `uv` [M, 2] binned in rows of `row` texels across the unit direction `across`:
+    each row's mean, shrunk towards 0 by `prior` samples; the rows of the samples on one side of
+    their median along `along` predict the other side's, both ways."""
+    t = uv @ across
+    start = float(np.floor(t.min()))
+    idx = np.floor((t - start) / row).astype(np.int64)
+    n_rows = int(idx.max()) + 1
+    pos = uv @ along
+    half = pos >= np.median(pos)
+    held = []
+    for fit_on in (half, ~half):
+        if fit_on.all() or not fit_on.any():  # every sample at one spot along it: nothing held out
+            held.append(0.0)
+            continue
+        cnt = np.bincount(idx[fit_on], minlength=n_rows)
+        prof = np.bincount(idx[fit_on], rel[fit_on], minlength=n_rows) / (cnt + prior)
+        y = rel[~fit_on]
+        sst = float(((y - y.mean()) ** 2).sum())
+        held.append(1.0 - float(((y - prof[idx[~fit_on]]) ** 2).sum()) / sst if sst > 0 else 0.0)
+    cnt = np.bincount(idx, minlength=n_rows)
+    return min(held), start, np.bincount(idx, rel, minlength=n_rows) / (cnt + prior)
+
+
 def plane_stripes(uv: np.ndarray, rel: np.ndarray, min_r2: float = 0.1, directions: int = 64,
-                  prior: float = 5.0) -> Stripes | None:
+                  prior: float = 5.0, row: float = 1.0) -> Stripes | None:
     """The stripes of a plane texture from its samples at texel coordinates `uv` [M, 2] with
     shading-relative brightness `rel` [M] (0: the shading), or None: for each of `directions`
     directions over 180 degrees the samples are binned in rows of one texel across it and each
@@ -1271,26 +1361,10 @@ def plane_stripes(uv: np.ndarray, rel: np.ndarray, min_r2: float = 0.1, directio
     best = None
     step = np.pi / directions
 
-    def tried(a: float):  # (the lesser held-out fraction, across, start, the rows' profile) along angle a
+    def tried(a: float):  # (the lesser held-out fraction, across, start, the rows' profile, a) along angle a
         along, across = np.array([np.cos(a), np.sin(a)]), np.array([-np.sin(a), np.cos(a)])
-        t = uv @ across
-        start = float(np.floor(t.min()))
-        row = np.floor(t - start).astype(np.int64)
-        n_rows = int(row.max()) + 1
-        pos = uv @ along
-        half = pos >= np.median(pos)
-        held = []
-        for fit_on in (half, ~half):
-            if fit_on.all() or not fit_on.any():  # every sample at one spot along it: nothing held out
-                held.append(0.0)
-                continue
-            cnt = np.bincount(row[fit_on], minlength=n_rows)
-            prof = np.bincount(row[fit_on], rel[fit_on], minlength=n_rows) / (cnt + prior)
-            y = rel[~fit_on]
-            sst = float(((y - y.mean()) ** 2).sum())
-            held.append(1.0 - float(((y - prof[row[~fit_on]]) ** 2).sum()) / sst if sst > 0 else 0.0)
-        cnt = np.bincount(row, minlength=n_rows)
-        return min(held), across, start, np.bincount(row, rel, minlength=n_rows) / (cnt + prior), a
+        r2, start, prof = stripe_profile(uv, rel, across, along, row, prior)
+        return r2, across, start, prof, a
 
     # the coarse directions, then finer ones around the best (long stripes need the angle to a
     # degree or two: a row drifting across a plank over its length averages it with its neighbours)
@@ -1304,7 +1378,7 @@ def plane_stripes(uv: np.ndarray, rel: np.ndarray, min_r2: float = 0.1, directio
             best = got
     if best is None or best[0] < min_r2:
         return None
-    return Stripes(best[1], best[2], best[3], best[0])
+    return Stripes(best[1], best[2], best[3], best[0], row)
 
 
 def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_views, lo, hi,
@@ -1374,13 +1448,31 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
         if options.stripes and shade is not None and spots:
             suv = np.concatenate(spots)
             smooth = low if low is not None else _masked_blur(cv2, tex, known, 3.0)
-            rel = np.where(known, (smooth / np.maximum(shade, 1.0)).mean(-1) - 1.0, 0.0)
+            rel = rel0 = np.where(known, (smooth / np.maximum(shade, 1.0)).mean(-1) - 1.0, 0.0)
             if options.stripes_sigma > 0:  # what varies slower than the stripes (shadows, shading) is not theirs
                 rel = rel - _masked_blur(cv2, rel, known, options.stripes_sigma)
             stripes = plane_stripes(suv, _bilinear(rel, suv), options.stripes_min_r2)
+            if options.stripes_row > 0:
+                # the rows again from each sample's own shading-relative brightness at its exact spot on
+                # the plane, in rows of `stripes_row` texels (a plank's seam is about a texel wide: the
+                # blurred texture's rows lose it); where both find stripes, the one that predicts the
+                # held-out samples' own brightness better is kept
+                col = np.concatenate(colours)
+                rs = col.mean(1) / np.maximum(_bilinear(shade, suv).mean(1), 1.0) - 1.0
+                if options.stripes_sigma > 0:
+                    rs = rs - _bilinear(_masked_blur(cv2, rel0, known, options.stripes_sigma), suv)
+                fine = plane_stripes(suv, rs, options.stripes_fine_min_r2, row=options.stripes_row)
+                if fine is not None and stripes is not None:
+                    along = np.array([stripes.normal[1], -stripes.normal[0]])
+                    if stripe_profile(suv, rs, stripes.normal, along, 1.0)[0] >= fine.r2:
+                        fine = None
+                if fine is not None:
+                    stripes = fine
+                    if counts is not None:
+                        counts["fine_stripe_planes"] = counts.get("fine_stripe_planes", 0) + 1
             if stripes is not None:
                 log(f"stripes: plane {k}: across ({stripes.normal[0]:+.2f}, {stripes.normal[1]:+.2f}), "
-                    f"{len(stripes.profile)} rows, held-out fit {stripes.r2:.3f}")
+                    f"{len(stripes.profile)} rows of {stripes.row:g} texel, held-out fit {stripes.r2:.3f}")
                 if counts is not None:
                     counts["stripe_planes"] = counts.get("stripe_planes", 0) + 1
         # seen on a lattice plane: the shading without its (blurred) detail, times the motif
@@ -1408,6 +1500,8 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
             in_tex = ok.copy()
             periodic = ok & ~was_seen if lat is not None else np.zeros_like(ok)
             ok &= avail[i, j]
+            if stripes is not None and not options.stripes_detail:  # unseen on stripes: their tone alone
+                ok &= was_seen
             if shade is not None:  # unseen: the plane's shading continued, not the per-view inpainting's edge
                 base_all = cv2.remap(shade, uv[:, 0].astype(np.float32)[:, None], uv[:, 1].astype(np.float32)[:, None],
                                      cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[:, 0]
@@ -1682,7 +1776,9 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         on_k = ring & (dist_k.min(0) < tol)
         surf = {int(np.bincount(labels[on_k & (dist_k.argmin(0) == k)]).argmax())
                 for k in range(len(planes)) if (on_k & (dist_k.argmin(0) == k)).any()}
-        other = ~np.isin(labels, sorted(surf | ({int(object_class)} if object_class is not None else set())))
+        other = other_objects(means, labels, keep, surf | ({int(object_class)} if object_class is not None else set()),
+                              options.light_cell * extent, options.others_min_size * int(sel.sum()),
+                              (np.percentile(means[sel], 2, 0), np.percentile(means[sel], 98, 0)), options.others_outside)
         other_rest = torch.as_tensor(other[keep], dtype=torch.float32)[:, None]
         counts["others_kept"] = int((other & keep & in_cells).sum())
     picks: list[tuple[int, np.ndarray, np.ndarray]] = []  # (view, ys, xs) of the seeds

@@ -464,7 +464,7 @@ def test_fit_planes_goes_on_past_a_refused_plane_to_the_wall_behind():
 
 @pytest.mark.parametrize("field, value", [("max_planes", 0), ("shading_degree", 3), ("iterations", -1), ("residue_grow", -1),
                                           ("stripes_sigma", -1.0), ("stripes_min_r2", 1.5), ("shading_low", 1.0),
-                                          ("shading_high", 0.9)])
+                                          ("shading_high", 0.9), ("stripes_row", -0.5), ("stripes_fine_min_r2", 2.0)])
 def test_check_options_names_the_field_it_refuses(field, value):
     from semantic.edit import EditOptions, check_options
 
@@ -527,3 +527,77 @@ def test_plane_stripes_need_samples_spread_along_the_stripes():
     assert plane_stripes(uv[:100], rel[:100]) is None  # too few samples
     st = plane_stripes(uv, rel, min_r2=-1.0)  # the planks along u cannot be held out; another direction can
     assert st is None or abs(st.normal[1]) < 0.99
+
+
+def _seams(uv, width=10.0, seam=0.8):
+    """Planks of `width` texels across v, each its own tone, with a dark seam `seam` texels wide at each edge."""
+    tone = np.random.default_rng(3).uniform(-0.2, 0.2, 400)
+    t = uv[:, 1] / width
+    edge = np.abs(t - np.round(t)) * width < seam / 2
+    return tone[(np.floor(t) + 200).astype(int)] - 0.4 * edge
+
+
+def test_plane_stripes_in_half_texel_rows_keep_a_seam_narrower_than_a_texel():
+    rng = np.random.default_rng(4)
+    uv = rng.uniform(0, 120, (40000, 2)) + np.array([0.0, 0.3])  # the seams fall off the one-texel rows' edges
+    rel = _seams(uv) + rng.normal(0, 0.05, len(uv))
+    hidden = np.linalg.norm(uv - 60.0, axis=1) < 20
+    fine = plane_stripes(uv[~hidden], rel[~hidden], row=0.5)
+    coarse = plane_stripes(uv[~hidden], rel[~hidden], row=1.0)
+    assert fine is not None and coarse is not None and fine.row == 0.5 and coarse.row == 1.0
+    assert abs(fine.normal[1]) > np.cos(np.radians(1.0))
+    truth = _seams(uv[hidden])
+    err = lambda st: np.mean((st.at(uv[hidden]) - truth) ** 2)  # noqa: E731
+    assert err(fine) < 0.25 * np.var(truth) and err(fine) < 0.7 * err(coarse)
+    assert fine.r2 > coarse.r2
+
+
+def test_stripes_at_counts_rows_of_its_own_width():
+    st = Stripes(np.array([0.0, 1.0]), 10.0, np.array([0.1, -0.2, 0.3]), 0.5, row=0.5)
+    got = st.at(np.array([[0.0, 10.2], [0.0, 10.7], [0.0, 11.4], [0.0, 11.6], [0.0, 9.9]]))
+    assert np.allclose(got, [0.1, -0.2, 0.3, 0.0, 0.0])
+
+
+def test_groups_label_each_connected_group_of_cells_and_leave_the_rest():
+    from semantic.edit import _groups
+
+    cells = np.array([[0, 0, 0], [1, 1, 1], [1, 1, 1], [5, 5, 5], [6, 5, 5], [9, 9, 9], [2, 2, 2]])
+    members = np.array([True, True, True, True, True, True, False])
+    g = _groups(cells, members)
+    assert g[6] == -1  # not a member
+    assert g[0] == g[1] == g[2] and g[3] == g[4]  # 26-connected: diagonal neighbours join
+    assert len({g[0], g[3], g[5]}) == 3  # three groups apart
+    assert (_groups(cells, np.zeros(7, bool)) == -1).all()
+
+
+def test_other_objects_are_sizeable_groups_not_the_objects_own_mislabelled_bits():
+    from semantic.edit import other_objects
+
+    rng = np.random.default_rng(5)
+    chair = rng.uniform([1.0, 0.0, 0.0], [1.4, 0.4, 0.8], (400, 3))  # another object: one dense group
+    leg = rng.uniform([0.0, 0.0, 0.0], [0.03, 0.03, 0.7], (12, 3))  # the table's leg, labelled chair too
+    floor = rng.uniform([-1.0, -1.0, 0.0], [2.0, 2.0, 0.0], (300, 3))
+    means = np.concatenate([chair, leg, floor])
+    CHAIR, FLOOR = 4, 0
+    labels = np.array([CHAIR] * 412 + [FLOOR] * 300)
+    kept = np.ones(len(means), bool)
+    every = other_objects(means, labels, kept, {FLOOR}, 0.1)
+    assert every[:412].all() and not every[412:].any()  # no size asked: every chair-labelled one
+    sized = other_objects(means, labels, kept, {FLOOR}, 0.1, min_count=20)
+    assert sized[:400].all() and not sized[400:].any()  # the leg's few are repainted with the floor
+    assert not other_objects(means, labels, ~kept, {FLOOR}, 0.1, 20).any()  # only what is kept
+
+
+def test_other_objects_must_reach_out_of_the_objects_box():
+    from semantic.edit import other_objects
+
+    rng = np.random.default_rng(6)
+    chair = rng.uniform([0.8, 0.0, 0.0], [1.4, 0.4, 0.8], (400, 3))  # two thirds of it beside the table's box
+    residue = rng.uniform([0.1, 0.1, 0.3], [0.5, 0.5, 0.6], (400, 3))  # left of the object, labelled chair
+    means = np.concatenate([chair, residue])
+    labels = np.full(len(means), 4)
+    kept = np.ones(len(means), bool)
+    box = (np.array([0.0, 0.0, 0.0]), np.array([1.0, 1.0, 0.7]))  # the object's
+    got = other_objects(means, labels, kept, {0}, 0.1, 20, box, 0.5)
+    assert got[:400].all() and not got[400:].any()
+    assert other_objects(means, labels, kept, {0}, 0.1, 20, box, 0.0).all()  # no box asked: both
