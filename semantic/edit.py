@@ -104,20 +104,34 @@ class EditOptions:
     each view in 2D (Telea, per surface)."""
     texture_cell: float = 0.004
     """Texel of the plane textures, as a fraction of the scene's extent."""
-    keep_others: bool = False
+    keep_others: bool = True
     """A footprint pixel drawn off the surface planes mostly (blending weight > 0.5) by kept
     Gaussians that the field labels another object (neither the text's class nor a surface's) is
-    kept as rendered: something else stood there (a chair under the table); False: every
-    off-surface footprint pixel is inpainted as the surface behind it."""
-    others_min_size: float = 0.0
+    kept as rendered: something else stood there (a chair behind the table); False: every
+    off-surface footprint pixel is inpainted as the surface behind it. Such Gaussians count as
+    another object only in a sizeable group that reaches out of the object's box (`others_min_size`,
+    `others_outside`, `other_objects`): without those two (session 5) it kept a table's legs, a few
+    of whose Gaussians the field calls chair, and lost. On since session 15 by the rule on
+    configs/val.yaml's three fits, held on both val-fixed sets (README "Object removal")."""
+    repaint_surface: bool = True
+    """A footprint pixel on a surface plane that the remaining Gaussians cover is recoloured from
+    the plane's texture like the hole (what the views saw of the plane there, its shading, the
+    stripes' tone, the motif), not kept as they render it: the few large Gaussians of a wall or a
+    floor that reached behind the object draw a smear there (on val.yaml fit 0 the pixels of the
+    sofa kept that way were 6 % of its training views' pixels and 25 % of their fill error).
+    A pixel `keep_others` keeps is kept still. False: kept as rendered where they cover it
+    (`cover_alpha`). On since session 15 by the rule (README "Object removal")."""
+    others_min_size: float = 0.005
     """With `keep_others`: a group of such Gaussians (26-connected cells of `light_cell`) counts as
     another object only with at least this fraction of the object's selected Gaussians; a smaller
     group (a few of the object's own Gaussians the field labels another class: a table leg's called
-    chair) is repainted with the rest. 0: every such Gaussian counts."""
-    others_outside: float = 0.0
+    chair) is repainted with the rest. 0: every such Gaussian counts. 0.005 from val.yaml fit 0's
+    table (0.003 / 0.005 / 0.01: its fill targets 19.50 / 20.05 / 20.05 dB)."""
+    others_outside: float = 0.5
     """With `keep_others`: such a group counts as another object only where at least this fraction
     of it lies outside the object's box (the 2nd to 98th percentiles of its selected Gaussians):
-    what is left of the object itself, labelled another class, lies inside it. 0: wherever it lies."""
+    what is left of the object itself, labelled another class, lies inside it (a red sofa's residue
+    labelled bed in val-fixed room 100). 0: wherever it lies."""
     deshadow: bool = False
     """Lift the object's shadow off the surfaces it stood on and against: on each plane, the region
     the object covers along the plane's normal (its shadow under a light in front of the plane, an
@@ -435,15 +449,29 @@ def other_objects(means: np.ndarray, labels: np.ndarray, kept: np.ndarray, exclu
     in small groups, and what is left of the object in larger ones lies inside its box."""
     other = kept & ~np.isin(labels, sorted(exclude))
     if (min_count > 0 or (box is not None and min_outside > 0)) and other.any():
-        groups = _groups(np.floor((means - means.min(0)) / max(cell, 1e-9)).astype(np.int64), other)
-        g = np.maximum(groups, 0)
-        size = np.bincount(groups[other])
+        size, outside = group_reach(means, other, cell, box)
         ok = size >= min_count
         if box is not None and min_outside > 0:
-            out = ~np.all((means >= box[0]) & (means <= box[1]), axis=1)
-            ok &= np.bincount(groups[other], out[other].astype(np.float64), minlength=len(size)) >= min_outside * size
-        other &= ok[g]
+            ok &= outside >= min_outside
+        other &= ok
     return other
+
+
+def group_reach(means: np.ndarray, members: np.ndarray, cell: float,
+                box: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per Gaussian [N], the size of its group (the 26-connected cells of side `cell` the `members`
+    occupy; 0 off them) and the fraction of that group outside `box` (lo, hi; 0 without one)."""
+    groups = _groups(np.floor((means - means.min(0)) / max(cell, 1e-9)).astype(np.int64), members)
+    size, frac = np.zeros(len(means)), np.zeros(len(means))
+    if not members.any():
+        return size, frac
+    g = groups[members]
+    count = np.bincount(g).astype(np.float64)
+    size[members] = count[g]
+    if box is not None:
+        out = ~np.all((means[members] >= box[0]) & (means[members] <= box[1]), axis=1)
+        frac[members] = (np.bincount(g, out.astype(np.float64), minlength=len(count)) / np.maximum(count, 1.0))[g]
+    return size, frac
 
 
 def _largest_cluster(cells: np.ndarray, selected: np.ndarray) -> np.ndarray:  # [N] bool
@@ -1820,6 +1848,8 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                     # a footprint pixel the remaining Gaussians draw off the surface that should be
                     # there (a wall Gaussian hanging in front of the floor it hid) is part of the hole
                     off = footprint & on & (np.abs(depth - z) > 0.12 * z)
+                    if options.repaint_surface:  # drawn on the surface by what is left: from its texture too
+                        off = off | (footprint & on)
                     if other_rest is not None and off.any():
                         off &= render_channels(rest_geom, other_rest, cam, torch.zeros(1))[..., 0].numpy() < 0.5
                     if off.any():
