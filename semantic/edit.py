@@ -13,7 +13,11 @@ Filling (`fill_removed`): the training views are rendered without the object; th
 object's footprint that the remaining Gaussians do not cover (or cover only with Gaussians no
 training view ever saw, which are dropped, or with what is left in the object's cells off the
 surface planes and labelled the object or a surface: its residue, dropped too; or mostly with
-what else is left in the object's cells, pressed against a surface) are inpainted in
+what else is left in the object's cells, pressed against a surface; with `repaint_surface`,
+default, also those on a surface plane that they do cover, where a few large Gaussians of the wall
+or the floor that reached behind the object draw a smear; but not those drawn off the surfaces by
+another object behind it, `keep_others`, default: a sizeable group of Gaussians the field labels
+another class that reaches out of the object's box, `other_objects`) are inpainted in
 2D (colour and depth, OpenCV's Telea, each surface from its own pixels outside the footprint; or,
 with `plane_texture`, from one texture per plane in the plane's coordinates); with `plane_offsets`
 (default) a hole pixel on a surface plane whose spot some training view saw takes that colour (the
