@@ -453,44 +453,20 @@ def other_objects(means: np.ndarray, labels: np.ndarray, kept: np.ndarray, exclu
     in small groups, and what is left of the object in larger ones lies inside its box."""
     other = kept & ~np.isin(labels, sorted(exclude))
     if (min_count > 0 or (box is not None and min_outside > 0)) and other.any():
-        size, outside = group_reach(means, other, cell, box)
+        g = _groups(np.floor((means - means.min(0)) / max(cell, 1e-9)).astype(np.int64), other)[other]
+        size = np.bincount(g).astype(np.float64)
         ok = size >= min_count
         if box is not None and min_outside > 0:
-            ok &= outside >= min_outside
-        other &= ok
+            out = ~np.all((means[other] >= box[0]) & (means[other] <= box[1]), axis=1)
+            ok &= np.bincount(g, out.astype(np.float64), minlength=len(size)) >= min_outside * size
+        other[np.flatnonzero(other)[~ok[g]]] = False
     return other
-
-
-def group_reach(means: np.ndarray, members: np.ndarray, cell: float,
-                box: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Per Gaussian [N], the size of its group (the 26-connected cells of side `cell` the `members`
-    occupy; 0 off them) and the fraction of that group outside `box` (lo, hi; 0 without one)."""
-    groups = _groups(np.floor((means - means.min(0)) / max(cell, 1e-9)).astype(np.int64), members)
-    size, frac = np.zeros(len(means)), np.zeros(len(means))
-    if not members.any():
-        return size, frac
-    g = groups[members]
-    count = np.bincount(g).astype(np.float64)
-    size[members] = count[g]
-    if box is not None:
-        out = ~np.all((means[members] >= box[0]) & (means[members] <= box[1]), axis=1)
-        frac[members] = (np.bincount(g, out.astype(np.float64), minlength=len(count)) / np.maximum(count, 1.0))[g]
-    return size, frac
 
 
 def _largest_cluster(cells: np.ndarray, selected: np.ndarray) -> np.ndarray:  # [N] bool
     """The selected Gaussians of the largest 26-connected cluster of the cells they occupy."""
-    from scipy import ndimage
-
-    ijk = cells[selected]
-    ijk = ijk - ijk.min(0)
-    grid = np.zeros(tuple(ijk.max(0) + 1), bool)
-    grid[tuple(ijk.T)] = True
-    labels, _ = ndimage.label(grid, structure=np.ones((3, 3, 3), bool))
-    lab = labels[tuple(ijk.T)]
-    out = np.zeros(len(cells), bool)
-    out[np.flatnonzero(selected)[lab == np.bincount(lab).argmax()]] = True
-    return out
+    groups = _groups(cells, selected)
+    return selected & (groups == np.bincount(groups[selected]).argmax())
 
 
 def select_object(geom: Geometry, latent_sel: np.ndarray,  # [N] bool, rule 1
@@ -1851,9 +1827,10 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                     surface[on] = nearest[on]
                     # a footprint pixel the remaining Gaussians draw off the surface that should be
                     # there (a wall Gaussian hanging in front of the floor it hid) is part of the hole
-                    off = footprint & on & (np.abs(depth - z) > 0.12 * z)
-                    if options.repaint_surface:  # drawn on the surface by what is left: from its texture too
-                        off = off | (footprint & on)
+                    # (with `repaint_surface` also one they draw on it, a smear: from its texture too)
+                    off = footprint & on
+                    if not options.repaint_surface:
+                        off &= np.abs(depth - z) > 0.12 * z
                     if other_rest is not None and off.any():
                         off &= render_channels(rest_geom, other_rest, cam, torch.zeros(1))[..., 0].numpy() < 0.5
                     if off.any():
