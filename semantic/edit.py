@@ -33,7 +33,7 @@ of the seen texture across the stripes, checked on held-out samples); a hole pix
 only on a plane behind the object there (`behind_planes`, default); with `light_shadow` (default)
 the object's shadow is lifted where one point light, its position estimated from the planes'
 brightness around the object (Lambert shading and a hard shadow of the object's occupancy), casts
-it; with
+it, except where another thing near it shadows the same spot (`light_others`, default); with
 `deshadow` (off by default: on validation it costs the bed's outside 0.14 dB) the object's shadow
 is first lifted off the planes (with `shadow_from_data`, default when `deshadow` is on: on each plane the object lies on one side of, the dark connected parts that meet what the
 object covers along the plane's normal, brightened to the plane's brightness around them; no light
@@ -109,7 +109,7 @@ class EditOptions:
     texture_cell: float = 0.004
     """Texel of the plane textures, as a fraction of the scene's extent."""
     keep_others: bool = True
-    """A footprint pixel drawn off the surface planes mostly (blending weight > 0.5) by kept
+    """A footprint pixel drawn off the surface planes (blending weight >= `others_weight`) by kept
     Gaussians that the field labels another object (neither the text's class nor a surface's) is
     kept as rendered: something else stood there (a chair behind the table); False: every
     off-surface footprint pixel is inpainted as the surface behind it. Such Gaussians count as
@@ -136,6 +136,11 @@ class EditOptions:
     of it lies outside the object's box (the 2nd to 98th percentiles of its selected Gaussians):
     what is left of the object itself, labelled another class, lies inside it (a red sofa's residue
     labelled bed in val-fixed room 100). 0: wherever it lies."""
+    others_weight: float = 0.1
+    """With `keep_others`: a footprint pixel is kept as rendered, not repainted from its surface's
+    texture, where the other objects' Gaussians make at least this fraction of its rendered weight
+    (lower: more of a chair's edges and legs behind the table are kept, and more of the floor
+    they blur). 0.5 until session 16; 0.1 by val.yaml fit 0's table (README "Object removal")."""
     deshadow: bool = False
     """Lift the object's shadow off the surfaces it stood on and against: on each plane, the region
     the object covers along the plane's normal (its shadow under a light in front of the plane, an
@@ -218,6 +223,14 @@ class EditOptions:
     same figures, every table's light passes) and the six val-fixed rooms (one sofa light refused
     there, its removal nearer the truth inside and out; README "Object removal")."""
     light_cell: float = 0.006
+    light_others: bool = True
+    """With `light_shadow`: the other things near the object cast shadows too, and the removal leaves
+    them. The kept, seen, opaque Gaussians off the object's surface planes in the box around it
+    (another object, a chair at the table) are a second occupancy grid (`LightShadow.others`): a
+    point whose segment to the light passes through it is not lifted, and a hole pixel no view saw
+    that it shadows is darkened by the plane's shadowed-over-lit ratio. (In the light's search too,
+    they moved the table's light little and cost 20 s: left out of it.) On since session 16 by the
+    rule on configs/val.yaml's three fits, held on both val-fixed sets (README "Object removal")."""
     """With `light_shadow`: the object's occupancy cell, as a fraction of the scene's extent."""
     lattice_min_r2: float = 0.2
     """With `lattice`: the least fraction of the samples' detail variance (luminance, relative to a
@@ -377,6 +390,8 @@ def check_options(o: EditOptions) -> None:
         raise ValueError(f"residue_grow: expected a number of cells >= 0, got {o.residue_grow}")
     if o.max_planes < 1:
         raise ValueError(f"max_planes: expected at least 1, got {o.max_planes}")
+    if not 0.0 < o.others_weight <= 1.0:
+        raise ValueError(f"others_weight: expected a fraction in (0, 1], got {o.others_weight}")
     if o.shading_degree not in (1, 2):
         raise ValueError(f"shading_degree: expected 1 or 2, got {o.shading_degree}")
     if not 0.0 < o.shading_low < 1.0 < o.shading_high:
@@ -950,10 +965,16 @@ def _inpaint_by_surface(cv2, target: np.ndarray, hole: np.ndarray, surface: np.n
 def _plane_pixels(depths: np.ndarray, depth: np.ndarray, alpha: np.ndarray, tol: float, min_alpha: float,
                   allowed: np.ndarray, exclusive: bool = False) -> np.ndarray:  # [H, W] i64: the plane each pixel lies on, -1 none
     """The plane (of `depths` [P, H, W], each plane's depth along the pixel's ray) that each
-    `allowed` pixel's rendered surface lies on: the rendered depth (`depth`, blended: divided by
-    `alpha` to be a distance) within `tol` of it, relative, where `alpha` >= `min_alpha`.
-    `exclusive`: and no other plane within `tol` (near two planes' junction a pixel of either
-    matches both)."""
+    `allowed` pixel's rendered surface lies on: `depth` / `alpha` within `tol` of it, relative, where
+    `alpha` >= `min_alpha`. `exclusive`: and no other plane within `tol` (near two planes' junction a
+    pixel of either matches both).
+    The rasteriser's `depth` is already divided by alpha (this was written for an undivided one), so
+    the test holds where a pixel is nearly covered, or where its depth lies in front of the plane by
+    about its missing alpha (the blended depth of a surface's Gaussians sits a few per cent in front
+    of it). Found in session 16 and measured: the depth as it is, with `min_alpha` alone deciding
+    coverage, loses on val.yaml (the fill's targets in the training views: the sofa 23.06 -> 16.08
+    dB, its wall texture's shading off; README "Object removal"), so the plane textures' samples and
+    the lifted shadows keep this test."""
     z = depth / np.maximum(alpha, 1e-6)
     rel = np.abs(depths - z[None]) / np.maximum(z[None], 1e-3)
     ok = (rel.min(0) < tol) & (alpha >= min_alpha) & allowed
@@ -1073,6 +1094,7 @@ class LightShadow:
     r2: float = 0.0
     planes: list | None = None
     r2_held: float | None = None  # the same gain on points the search did not see (None: too few)
+    others: tuple | None = None  # (origin [3], occ) of the other things' (`light_others`): what they shadow is not lifted
 
     def gain(self, k: int, pts: np.ndarray) -> np.ndarray:  # [M] the lift of plane k's points in the shadow
         a, c, g = self.gains[k]
@@ -1080,7 +1102,10 @@ class LightShadow:
         return np.clip((a + c * lam) / np.maximum(a + g * lam, 1e-3), 1.0, 3.0)
 
     def blocked(self, pts: np.ndarray, chunk: int = 4096) -> np.ndarray:  # [M, 3] -> [M] bool
-        return shadow_blocked(pts, self.light, self.origin, self.cell, self.occ, chunk)
+        b = shadow_blocked(pts, self.light, self.origin, self.cell, self.occ, chunk)
+        if self.others is not None and b.any():
+            b[b] = ~shadow_blocked(pts[b], self.light, self.others[0], self.cell, self.others[1], chunk)
+        return b
 
 
 def occupancy(points: np.ndarray, cell: float, grow: int = 1) -> tuple[np.ndarray, np.ndarray]:
@@ -1391,7 +1416,8 @@ def plane_stripes(uv: np.ndarray, rel: np.ndarray, min_r2: float = 0.1, directio
 
 def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_views, lo, hi,
                                   options: EditOptions, counts: dict | None = None,
-                                  log: Callable[[str], None] = lambda msg: None) -> int:
+                                  log: Callable[[str], None] = lambda msg: None,
+                                  light: "LightShadow | None" = None) -> int:
     """Recolour, in place, the hole pixels of `targets` on each surface plane from one texture of
     that plane: the training views' seen pixels of the plane (outside the object's footprint)
     back-projected into its 2D coordinates and averaged, the texels no view saw filled along the
@@ -1516,6 +1542,13 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
                 unseen = in_tex & ~was_seen
                 if stripes is not None:  # and its stripe's tone
                     base_all = base_all * (1.0 + stripes.at(uv))[:, None]
+                if light is not None and light.others is not None and k in light.gains and unseen.any():
+                    # and another thing's shadow, which the removal leaves where it was
+                    o, d = _rays(cameras[pv["view"]])
+                    pts = o[None] + pv["z"][mine][unseen][:, None] * d[mine][unseen]
+                    dark = shadow_blocked(pts, light.light, light.others[0], light.cell, light.others[1])
+                    if dark.any():
+                        base_all[np.flatnonzero(unseen)[dark]] /= light.gain(k, pts[dark])[:, None]
                 targets[pv["view"]][ys[unseen], xs[unseen]] = (np.clip(base_all[unseen], 0, 255) + 0.5).astype(np.uint8)
             if options.offset_detail > 0:  # unseen: the per-view inpainting plus the copied detail
                 base = targets[pv["view"]][ys, xs].astype(np.float32)
@@ -1737,6 +1770,13 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                                       options.light_cell * extent, rng=np.random.default_rng(options.seed), local=local,
                                       check=options.light_check, notes=(found := {}),
                                       viewer=np.mean([c.center.double().numpy() for c in cameras], 0))
+        if light is not None and options.light_others:
+            # the other things that shadow the planes near it: kept, seen, opaque Gaussians off every
+            # surface plane in the box around it (a chair at the table); their shadow stays
+            opac = 1.0 / (1.0 + np.exp(-t["opacity_logits"].double().numpy()))
+            others = keep & seen & local & (opac > 0.5) & (dist.min(0) > 2 * tol)
+            if others.any():
+                light.others = occupancy(means[others], light.cell, grow=0)
         lifted = 0
         if light is None and found.get("refused"):
             held = "n/a" if found["r2_held"] is None else f"{found['r2_held']:.3f}"
@@ -1832,7 +1872,7 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                     if not options.repaint_surface:
                         off &= np.abs(depth - z) > 0.12 * z
                     if other_rest is not None and off.any():
-                        off &= render_channels(rest_geom, other_rest, cam, torch.zeros(1))[..., 0].numpy() < 0.5
+                        off &= render_channels(rest_geom, other_rest, cam, torch.zeros(1))[..., 0].numpy() < options.others_weight
                     if off.any():
                         hole = hole | off
                         hole8 = hole.astype(np.uint8)
@@ -1871,7 +1911,8 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
             holes.append(hole)
     if options.plane_offsets and plane_views:
         counts["offset_texels"] = _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_views,
-                                                                 lo - 2 * pad, hi + 2 * pad, options, counts, log)
+                                                                 lo - 2 * pad, hi + 2 * pad, options, counts, log,
+                                                                 light)
     new_rgb = [targets[vi][ys, xs] for vi, ys, xs in picks]
     counts["hole_pixels"] = int(sum(h.sum() for h in holes))
     new_pts_a = np.concatenate(new_pts) if new_pts else np.zeros((0, 3))

@@ -289,6 +289,40 @@ def test_light_shadow_finds_the_light_and_lifts_its_shadow_to_the_lit_floor():
     assert err_lifted < 0.25 * err_dark, (err_lifted, err_dark)
 
 
+def test_light_shadow_with_others_leaves_another_things_shadow_dark():
+    """`LightShadow.others` (`light_others`): a seat at the table casts its own shadow on the floor;
+    what it shadows is not lifted (the removal leaves the seat and its shadow)."""
+    from semantic.edit import estimate_light_shadow, occupancy
+
+    light = np.array([0.6, -0.4, 2.0])
+    means, is_obj, _, table_blocked, _ = _lit_floor(light)
+    rng = np.random.default_rng(5)
+    floor = means[~is_obj]
+    g = np.linspace(-0.25, 0.25, 11)
+    seat = np.array([[0.2 + x, 0.65 + y, z] for x in g for y in g for z in (0.43, 0.47)])
+    at_seat = floor + (0.45 / light[2]) * (light[None] - floor)
+    seat_blocked = np.all(np.abs(at_seat[:, :2] - [0.2, 0.65]) < 0.25, 1)
+    lam = (light[2] - floor[:, 2]) / np.linalg.norm(light[None] - floor, axis=1)
+    albedo = 0.6 * (1 + 0.1 * rng.normal(size=len(floor)))
+    lum = albedo * (0.38 + 0.85 * lam * np.where(table_blocked | seat_blocked, 0.35, 1.0))
+    all_means = np.concatenate([means, seat])
+    is_obj = np.r_[is_obj, np.zeros(len(seat), bool)]
+    on_floor = np.r_[np.ones(len(floor), bool), np.zeros(len(means) - len(floor) + len(seat), bool)]
+    lum_all = np.r_[lum, np.zeros(len(all_means) - len(floor))]
+    plane = [(np.array([0.0, 0.0, 1.0]), 0.0)]
+    ls = estimate_light_shadow(plane, all_means, is_obj, [on_floor], lum_all, np.array([-2.5, -2.5, 0.8]),
+                               np.array([2.5, 2.5, 2.6]), 0.025, samples=1500, viewer=np.array([0.0, 0.0, 1.5]))
+    assert ls is not None and 0 in ls.gains
+    assert np.linalg.norm(ls.light - light) < 0.5, ls.light
+    assert ls.blocked(floor)[table_blocked & seat_blocked].all()  # without the seat: lifted there too
+    ls.others = occupancy(seat, ls.cell, grow=0)
+    got = ls.blocked(floor)
+    want = table_blocked & ~seat_blocked
+    assert (table_blocked & seat_blocked).sum() > 10  # the two shadows overlap
+    assert (got == want).mean() > 0.97, (got == want).mean()
+    assert got[seat_blocked].mean() < 0.05, got[seat_blocked].mean()  # the seat's shadow stays dark
+
+
 def test_no_light_shadow_on_a_floor_without_a_shadow():
     from semantic.edit import estimate_light_shadow
 
@@ -464,7 +498,8 @@ def test_fit_planes_goes_on_past_a_refused_plane_to_the_wall_behind():
 
 @pytest.mark.parametrize("field, value", [("max_planes", 0), ("shading_degree", 3), ("iterations", -1), ("residue_grow", -1),
                                           ("stripes_sigma", -1.0), ("stripes_min_r2", 1.5), ("shading_low", 1.0),
-                                          ("shading_high", 0.9), ("stripes_row", -0.5), ("stripes_fine_min_r2", 2.0)])
+                                          ("shading_high", 0.9), ("stripes_row", -0.5), ("stripes_fine_min_r2", 2.0),
+                                          ("others_weight", 0.0), ("others_weight", 1.5)])
 def test_check_options_names_the_field_it_refuses(field, value):
     from semantic.edit import EditOptions, check_options
 
