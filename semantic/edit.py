@@ -1094,7 +1094,7 @@ class LightShadow:
     r2: float = 0.0
     planes: list | None = None
     r2_held: float | None = None  # the same gain on points the search did not see (None: too few)
-    others: tuple | None = None  # (origin [3], occ) of the other things' (`light_others`): what they shadow is not lifted
+    others: tuple | None = None  # (origin [3], occ [nx, ny, nz] bool) of the other things near it (`light_others`)
 
     def gain(self, k: int, pts: np.ndarray) -> np.ndarray:  # [M] the lift of plane k's points in the shadow
         a, c, g = self.gains[k]
@@ -1102,10 +1102,17 @@ class LightShadow:
         return np.clip((a + c * lam) / np.maximum(a + g * lam, 1e-3), 1.0, 3.0)
 
     def blocked(self, pts: np.ndarray, chunk: int = 4096) -> np.ndarray:  # [M, 3] -> [M] bool
+        """In the object's shadow, and (with `others`) not in another thing's, which stays."""
         b = shadow_blocked(pts, self.light, self.origin, self.cell, self.occ, chunk)
-        if self.others is not None and b.any():
-            b[b] = ~shadow_blocked(pts[b], self.light, self.others[0], self.cell, self.others[1], chunk)
+        if b.any():
+            b[b] = ~self.others_shadow(pts[b], chunk)
         return b
+
+    def others_shadow(self, pts: np.ndarray, chunk: int = 4096) -> np.ndarray:  # [M, 3] -> [M] bool
+        """In the shadow of the other things (`others`; none without them)."""
+        if self.others is None:
+            return np.zeros(len(pts), bool)
+        return shadow_blocked(pts, self.light, self.others[0], self.cell, self.others[1], chunk)
 
 
 def occupancy(points: np.ndarray, cell: float, grow: int = 1) -> tuple[np.ndarray, np.ndarray]:
@@ -1425,6 +1432,8 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
     view saw nor an offset reached keeps its per-view inpainting.
     With `lattice`, a plane whose texture repeats on a lattice gives its unseen hole pixels the
     lattice's motif at their phase instead (`fit_lattice`; `counts["lattice_planes"]`).
+    `light` (with `LightShadow.others`): an unseen hole pixel in another thing's shadow gets the
+    plane's shading darkened by that shadow.
     Returns how many texels were filled by offsets."""
     fx = float(np.median([float(c.K[0, 0]) for c in cameras]))
     filled_by_offsets = 0
@@ -1545,8 +1554,8 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
                 if light is not None and light.others is not None and k in light.gains and unseen.any():
                     # and another thing's shadow, which the removal leaves where it was
                     o, d = _rays(cameras[pv["view"]])
-                    pts = o[None] + pv["z"][mine][unseen][:, None] * d[mine][unseen]
-                    dark = shadow_blocked(pts, light.light, light.others[0], light.cell, light.others[1])
+                    pts = o + pv["z"][mine][unseen][:, None] * d[mine][unseen]
+                    dark = light.others_shadow(pts)
                     if dark.any():
                         base_all[np.flatnonzero(unseen)[dark]] /= light.gain(k, pts[dark])[:, None]
                 targets[pv["view"]][ys[unseen], xs[unseen]] = (np.clip(base_all[unseen], 0, 255) + 0.5).astype(np.uint8)
