@@ -223,6 +223,7 @@ class EditOptions:
     same figures, every table's light passes) and the six val-fixed rooms (one sofa light refused
     there, its removal nearer the truth inside and out; README "Object removal")."""
     light_cell: float = 0.006
+    """With `light_shadow`: the object's occupancy cell, as a fraction of the scene's extent."""
     light_others: bool = True
     """With `light_shadow`: the other things near the object cast shadows too, and the removal leaves
     them. The kept, seen, opaque Gaussians off the object's surface planes in the box around it
@@ -231,7 +232,6 @@ class EditOptions:
     that it shadows is darkened by the plane's shadowed-over-lit ratio. (In the light's search too,
     they moved the table's light little and cost 20 s: left out of it.) On since session 16 by the
     rule on configs/val.yaml's three fits, held on both val-fixed sets (README "Object removal")."""
-    """With `light_shadow`: the object's occupancy cell, as a fraction of the scene's extent."""
     lattice_min_r2: float = 0.2
     """With `lattice`: the least fraction of the samples' detail variance (luminance, relative to a
     blur of `offset_detail` texels) the folded motif must explain for the lattice to be used."""
