@@ -66,8 +66,9 @@ class EditResult:
                  f" ({c.get('strays_dropped', 0)} strays dropped)")
         fill = ""
         if "seeded" in c:
+            grown = f" ({c['residue_by_colour']} of them beside its cells, by colour)" if c.get("residue_by_colour") else ""
             fill = (f"; {c['hidden_dropped']} never-seen Gaussians behind it and {c.get('residue_dropped', 0)} left in "
-                    f"its cells off the surfaces dropped, {c['hole_pixels']} hole pixels "
+                    f"its cells off the surfaces{grown} dropped, {c['hole_pixels']} hole pixels "
                     f"inpainted, {c['seeded']} Gaussians seeded, {c['refitted']} refitted")
         how = "cached" if self.cached else f"{self.seconds:.1f} s"
         return f"{self.op} {self.text!r}: {int(self.selected.sum())} of {len(self.selected)} Gaussians ({rules}){fill} [{how}]"

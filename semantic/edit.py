@@ -12,7 +12,8 @@ Only the largest 26-connected cluster of rules 1-2 is kept (strays elsewhere are
 Filling (`fill_removed`): the training views are rendered without the object; the pixels of the
 object's footprint that the remaining Gaussians do not cover (or cover only with Gaussians no
 training view ever saw, which are dropped, or with what is left in the object's cells off the
-surface planes and labelled the object or a surface: its residue, dropped too; or mostly with
+surface planes and labelled the object or a surface: its residue, dropped too, with what continues
+it in place and colour just outside those cells, `residue_colour`, default; or mostly with
 what else is left in the object's cells, pressed against a surface; with `repaint_surface`,
 default, also those on a surface plane that they do cover, where a few large Gaussians of the wall
 or the floor that reached behind the object draw a smear; but not those drawn off the surfaces by
@@ -344,6 +345,18 @@ class EditOptions:
     a bed's foot the features called wall) lies in cells next to the selection's, not in them.
     0: the selection's own cells (off by the rule, session 12: one cell lost val.yaml's three fits
     0.9 dB and a bed's outside 1.8 dB on one of them, README "Object removal")."""
+    residue_colour: float = 0.2
+    """With `residue`: the residue grown by colour. A kept, seen Gaussian off the surface planes and
+    labelled the object or one of its surfaces, within `residue_reach` of a Gaussian the removal
+    takes (the selection, its residue, what this rule took in an earlier round), whose base colour
+    differs from that neighbour's by less than this on every channel (0..1), goes too; up to
+    `residue_rounds` rounds. The rest of a bed whose features called its foot wall, continuous
+    with the selected part in place and colour; a real wall Gaussian beside it differs in colour,
+    and another object is labelled another class. 0: off (as before session 17)."""
+    residue_rounds: int = 6
+    """With `residue_colour`: rounds of the growth (each from what the last one took)."""
+    residue_reach: float = 3.0
+    """With `residue_colour`: the reach, in median nearest-neighbour spacings of the selection."""
     seed: int = 0
     """Seed of the sampled hole pixels, the plane fits and the view order."""
 
@@ -388,6 +401,12 @@ def check_options(o: EditOptions) -> None:
         raise ValueError(f"max_fraction: expected a fraction in (0, 1], got {o.max_fraction}")
     if o.residue_grow < 0:
         raise ValueError(f"residue_grow: expected a number of cells >= 0, got {o.residue_grow}")
+    if not 0.0 <= o.residue_colour <= 1.0:
+        raise ValueError(f"residue_colour: expected a colour difference in [0, 1] (0: off), got {o.residue_colour}")
+    if o.residue_rounds < 0:
+        raise ValueError(f"residue_rounds: expected a number of rounds >= 0, got {o.residue_rounds}")
+    if not o.residue_reach > 0:
+        raise ValueError(f"residue_reach: expected a reach > 0 (in spacings of the selection), got {o.residue_reach}")
     if o.max_planes < 1:
         raise ValueError(f"max_planes: expected at least 1, got {o.max_planes}")
     if not 0.0 < o.others_weight <= 1.0:
@@ -439,6 +458,32 @@ def grown_cells(cells: np.ndarray, selected: np.ndarray, grow: int) -> np.ndarra
     around = np.unique((occupied[:, None, :] + steps[None]).reshape(-1, 3), axis=0)
     around = around[(around >= 0).all(1)]  # cells are >= 0 (`_cells`); none lies below
     return np.isin(_flat(cells), _flat(around))
+
+
+def colour_grown(means: np.ndarray, colours: np.ndarray, seeds: np.ndarray, candidates: np.ndarray,
+                 radius: float, tau: float, rounds: int) -> np.ndarray:  # [N] bool
+    """The `candidates` [N] bool reached from the `seeds` [N] bool in up to `rounds` steps, a step
+    from a Gaussian to a candidate within `radius` of its centre whose colour (`colours` [N, C])
+    differs from its own by less than `tau` on every channel; each round steps from what the last
+    one took. Neither a seed nor a non-candidate is returned."""
+    from scipy.spatial import cKDTree
+
+    cand = np.flatnonzero(candidates & ~seeds)
+    taken = np.zeros(len(means), bool)
+    front = np.flatnonzero(seeds)
+    if not len(cand) or not len(front) or rounds <= 0:
+        return taken
+    tree = cKDTree(means[cand])
+    for _ in range(rounds):
+        lists = tree.query_ball_point(means[front], radius)
+        src = np.repeat(front, [len(x) for x in lists])
+        dst = cand[np.concatenate([np.asarray(x, np.int64) for x in lists])] if len(src) else np.zeros(0, np.int64)
+        ok = ~taken[dst] & (np.abs(colours[dst] - colours[src]).max(1) < tau)
+        front = np.unique(dst[ok])
+        if not len(front):
+            break
+        taken[front] = True
+    return taken
 
 
 def _groups(cells: np.ndarray, members: np.ndarray) -> np.ndarray:  # [N] i64: -1 off `members`
@@ -1736,6 +1781,17 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         ok_label = np.isin(labels, sorted(surface_classes | ({int(object_class)} if object_class is not None else set())))
         grown = in_cells if options.residue_grow == 0 else grown_cells(cells, sel, options.residue_grow)
         residue = grown & off_planes & ~drop & ok_label
+        if options.residue_colour > 0 and sel.sum() > 1:
+            # and what continues it in place and colour outside those cells (a bed's foot the features called wall)
+            from gaussians.sh import C0
+
+            spacing, _ = cKDTree(means[sel]).query(means[sel], k=2)
+            rgb = t["sh"][:, 0].double().numpy() * C0 + 0.5
+            by_colour = colour_grown(means, rgb, sel | residue, off_planes & ~drop & ok_label & seen,
+                                     options.residue_reach * float(np.median(spacing[:, 1])), options.residue_colour,
+                                     options.residue_rounds)
+            counts["residue_by_colour"] = int(by_colour.sum())
+            residue = residue | by_colour
         drop = drop | residue
     counts["residue_dropped"] = int(residue.sum())
     keep = ~drop

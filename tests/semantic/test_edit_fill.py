@@ -499,13 +499,37 @@ def test_fit_planes_goes_on_past_a_refused_plane_to_the_wall_behind():
 @pytest.mark.parametrize("field, value", [("max_planes", 0), ("shading_degree", 3), ("iterations", -1), ("residue_grow", -1),
                                           ("stripes_sigma", -1.0), ("stripes_min_r2", 1.5), ("shading_low", 1.0),
                                           ("shading_high", 0.9), ("stripes_row", -0.5), ("stripes_fine_min_r2", 2.0),
-                                          ("others_weight", 0.0), ("others_weight", 1.5)])
+                                          ("others_weight", 0.0), ("others_weight", 1.5), ("residue_colour", -0.1),
+                                          ("residue_colour", 1.5), ("residue_rounds", -1), ("residue_reach", 0.0)])
 def test_check_options_names_the_field_it_refuses(field, value):
     from semantic.edit import EditOptions, check_options
 
     check_options(EditOptions())
     with pytest.raises(ValueError, match=field.replace("iterations", "--iterations")):
         check_options(EditOptions(**{field: value}))
+
+
+def test_colour_grown_follows_the_object_in_place_and_colour_and_stops_at_a_colour_change():
+    from semantic.edit import colour_grown
+
+    # a blue bed along x, Gaussians 0.05 apart: 0..19 selected (the seeds), its blue foot 20..29
+    # (candidates the features called wall), then white wall Gaussians touching it, 30..49 (candidates too)
+    i = np.arange(50)
+    means = np.stack([0.05 * i, np.zeros(50), np.full(50, 0.5)], 1)
+    blue, white = np.array([0.2, 0.3, 0.7]), np.array([0.9, 0.9, 0.85])
+    colours = np.where((i < 30)[:, None], blue, white) + 0.01 * np.sin(0.35 * i)[:, None]
+    seeds = i < 20
+    cand = ~seeds
+    took = colour_grown(means, colours, seeds, cand, radius=0.12, tau=0.2, rounds=20)
+    assert np.array_equal(took, (i >= 20) & (i < 30))  # the foot, not the wall, never a seed
+    # a round reaches `radius` (two spacings) beyond the last one's
+    assert np.array_equal(colour_grown(means, colours, seeds, cand, 0.12, 0.2, 2), (i >= 20) & (i < 24))
+    # what is no candidate (on a surface plane, another object's label) is neither taken nor stepped through
+    gap = cand & ~((i >= 24) & (i < 27))
+    assert np.array_equal(colour_grown(means, colours, seeds, gap, 0.12, 0.2, 20), (i >= 20) & (i < 24))
+    # nothing: no rounds, or no candidate within reach
+    assert not colour_grown(means, colours, seeds, cand, 0.12, 0.2, 0).any()
+    assert not colour_grown(means, colours, seeds, cand, 0.04, 0.2, 20).any()
 
 
 def test_grown_cells_reach_the_neighbouring_cells_and_no_farther():
