@@ -13,7 +13,7 @@ Filling (`fill_removed`): the training views are rendered without the object; th
 object's footprint that the remaining Gaussians do not cover (or cover only with Gaussians no
 training view ever saw, which are dropped, or with what is left in the object's cells off the
 surface planes and labelled the object or a surface: its residue, dropped too, with what continues
-it in place and colour just outside those cells, `residue_colour`, default; or mostly with
+it in place and colour just outside those cells and is no other object, `residue_colour`, default; or mostly with
 what else is left in the object's cells, pressed against a surface; with `repaint_surface`,
 default, also those on a surface plane that they do cover, where a few large Gaussians of the wall
 or the floor that reached behind the object draw a smear; but not those drawn off the surfaces by
@@ -346,13 +346,19 @@ class EditOptions:
     0: the selection's own cells (off by the rule, session 12: one cell lost val.yaml's three fits
     0.9 dB and a bed's outside 1.8 dB on one of them, README "Object removal")."""
     residue_colour: float = 0.2
-    """With `residue`: the residue grown by colour. A kept, seen Gaussian off the surface planes and
-    labelled the object or one of its surfaces, within `residue_reach` of a Gaussian the removal
-    takes (the selection, its residue, what this rule took in an earlier round), whose base colour
+    """With `residue`: the residue grown by colour. A kept, seen Gaussian off the surface planes (of
+    the labels `residue_any_label` allows) within `residue_reach` of a Gaussian the removal takes
+    (the selection, its residue, what this rule took in an earlier round), whose base colour
     differs from that neighbour's by less than this on every channel (0..1), goes too; up to
     `residue_rounds` rounds. The rest of a bed whose features called its foot wall, continuous
-    with the selected part in place and colour; a real wall Gaussian beside it differs in colour,
-    and another object is labelled another class. 0: off (as before session 17)."""
+    with the selected part in place and colour; a real wall Gaussian beside it differs in colour.
+    0: off (as before session 17). Set on the fill's targets in validation rooms (README "Object
+    removal")."""
+    residue_any_label: bool = True
+    """With `residue_colour`: what the growth takes may carry any label but another object's (the
+    groups `other_objects` finds, with `keep_others`' sizes: a chair at the table reaches out of the
+    table's box); a sofa's arm the features called bed goes with it. False: only the object's label
+    or its surfaces' (session 17's first version)."""
     residue_rounds: int = 6
     """With `residue_colour`: rounds of the growth (each from what the last one took)."""
     residue_reach: float = 3.0
@@ -1787,7 +1793,13 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
 
             spacing, _ = cKDTree(means[sel]).query(means[sel], k=2)
             rgb = t["sh"][:, 0].double().numpy() * C0 + 0.5
-            by_colour = colour_grown(means, rgb, sel | residue, off_planes & ~drop & ok_label & seen,
+            label_ok = ok_label
+            if options.residue_any_label:  # any label but another object's
+                label_ok = ~other_objects(means, labels, ~drop, surface_classes | ({int(object_class)} if object_class is not None else set()),
+                                          options.light_cell * extent, options.others_min_size * int(sel.sum()),
+                                          (np.percentile(means[sel], 2, 0), np.percentile(means[sel], 98, 0)),
+                                          options.others_outside)
+            by_colour = colour_grown(means, rgb, sel | residue, off_planes & ~drop & label_ok & seen,
                                      options.residue_reach * float(np.median(spacing[:, 1])), options.residue_colour,
                                      options.residue_rounds)
             counts["residue_by_colour"] = int(by_colour.sum())
