@@ -1788,18 +1788,18 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         grown = in_cells if options.residue_grow == 0 else grown_cells(cells, sel, options.residue_grow)
         residue = grown & off_planes & ~drop & ok_label
         if options.residue_colour > 0 and sel.sum() > 1:
-            # and what continues it in place and colour outside those cells (a bed's foot the features called wall)
+            # and what continues it in place and colour beyond those cells (a bed's foot the features called wall)
             from gaussians.sh import C0
 
             spacing, _ = cKDTree(means[sel]).query(means[sel], k=2)
             rgb = t["sh"][:, 0].double().numpy() * C0 + 0.5
-            label_ok = ok_label
-            if options.residue_any_label:  # any label but another object's
-                label_ok = ~other_objects(means, labels, ~drop, surface_classes | ({int(object_class)} if object_class is not None else set()),
+            may_take = ok_label  # the labels the growth may take
+            if options.residue_any_label:  # any but another object's
+                may_take = ~other_objects(means, labels, ~drop, surface_classes | ({int(object_class)} if object_class is not None else set()),
                                           options.light_cell * extent, options.others_min_size * int(sel.sum()),
                                           (np.percentile(means[sel], 2, 0), np.percentile(means[sel], 98, 0)),
                                           options.others_outside)
-            by_colour = colour_grown(means, rgb, sel | residue, off_planes & ~drop & label_ok & seen,
+            by_colour = colour_grown(means, rgb, sel | residue, off_planes & ~drop & may_take & seen,
                                      options.residue_reach * float(np.median(spacing[:, 1])), options.residue_colour,
                                      options.residue_rounds)
             counts["residue_by_colour"] = int(by_colour.sum())
