@@ -483,7 +483,7 @@ def colour_grown(means: np.ndarray, colours: np.ndarray, seeds: np.ndarray, cand
     for _ in range(rounds):
         lists = tree.query_ball_point(means[front], radius)
         src = np.repeat(front, [len(x) for x in lists])
-        dst = cand[np.concatenate([np.asarray(x, np.int64) for x in lists])] if len(src) else np.zeros(0, np.int64)
+        dst = cand[np.concatenate([np.asarray(x, np.int64) for x in lists])]
         ok = ~taken[dst] & (np.abs(colours[dst] - colours[src]).max(1) < tau)
         front = np.unique(dst[ok])
         if not len(front):
@@ -1784,7 +1784,8 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         on = ring & (dist.min(0) < tol)
         surface_classes = {int(np.bincount(labels[on & (dist.argmin(0) == k)]).argmax())
                            for k in range(len(planes)) if (on & (dist.argmin(0) == k)).any()}
-        ok_label = np.isin(labels, sorted(surface_classes | ({int(object_class)} if object_class is not None else set())))
+        own = surface_classes | ({int(object_class)} if object_class is not None else set())  # its class, its surfaces'
+        ok_label = np.isin(labels, sorted(own))
         grown = in_cells if options.residue_grow == 0 else grown_cells(cells, sel, options.residue_grow)
         residue = grown & off_planes & ~drop & ok_label
         if options.residue_colour > 0 and sel.sum() > 1:
@@ -1795,8 +1796,8 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
             rgb = t["sh"][:, 0].double().numpy() * C0 + 0.5
             may_take = ok_label  # the labels the growth may take
             if options.residue_any_label:  # any but another object's
-                may_take = ~other_objects(means, labels, ~drop, surface_classes | ({int(object_class)} if object_class is not None else set()),
-                                          options.light_cell * extent, options.others_min_size * int(sel.sum()),
+                may_take = ~other_objects(means, labels, ~drop, own, options.light_cell * extent,
+                                          options.others_min_size * int(sel.sum()),
                                           (np.percentile(means[sel], 2, 0), np.percentile(means[sel], 98, 0)),
                                           options.others_outside)
             by_colour = colour_grown(means, rgb, sel | residue, off_planes & ~drop & may_take & seen,
