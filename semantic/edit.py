@@ -34,7 +34,8 @@ of the seen texture across the stripes, checked on held-out samples); a hole pix
 only on a plane behind the object there (`behind_planes`, default); with `light_shadow` (default)
 the object's shadow is lifted where one point light, its position estimated from the planes'
 brightness around the object (Lambert shading and a hard shadow of the object's occupancy), casts
-it, except where another thing near it shadows the same spot (`light_others`, default); with
+it, except where another thing near it shadows the same spot (`light_others`, default; that shadow
+counted in the light's search too, `light_search_others`, default); with
 `deshadow` (off by default: on validation it costs the bed's outside 0.14 dB) the object's shadow
 is first lifted off the planes (with `shadow_from_data`, default when `deshadow` is on: on each plane the object lies on one side of, the dark connected parts that meet what the
 object covers along the plane's normal, brightened to the plane's brightness around them; no light
@@ -49,6 +50,7 @@ other Gaussian frozen (its gradient zeroed, so Adam never moves it).
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
@@ -231,8 +233,17 @@ class EditOptions:
     (another object, a chair at the table) are a second occupancy grid (`LightShadow.others`): a
     point whose segment to the light passes through it is not lifted, and a hole pixel no view saw
     that it shadows is darkened by the plane's shadowed-over-lit ratio. (In the light's search too,
-    they moved the table's light little and cost 20 s: left out of it.) On since session 16 by the
-    rule on configs/val.yaml's three fits, held on both val-fixed sets (README "Object removal")."""
+    they moved the table's light little and cost 20 s: left out of it until `light_search_others`.)
+    On since session 16 by the rule on configs/val.yaml's three fits, held on both val-fixed sets
+    (README "Object removal")."""
+    light_search_others: bool = True
+    """With `light_shadow`: the light's search and each plane's lit and shadowed brightness count
+    the shadows of those other things (the same Gaussians as `light_others`) beside the object's: a
+    plane point is shadowed where its segment to the light passes through either. Without them a
+    chair's shadow beside the table is unexplained darkening the search may fit with a wrong light
+    (val-fixed room 100's table: 2 m off, its fill's targets 18.27 dB; with them 0.2 m off, 20.38).
+    False: the object's shadow alone (session 17). Set on validation rooms (README "Object
+    removal")."""
     lattice_min_r2: float = 0.2
     """With `lattice`: the least fraction of the samples' detail variance (luminance, relative to a
     blur of `offset_detail` texels) the folded motif must explain for the lattice to be used."""
@@ -1183,12 +1194,17 @@ def occupancy(points: np.ndarray, cell: float, grow: int = 1) -> tuple[np.ndarra
 
 
 def shadow_blocked(pts: np.ndarray, light: np.ndarray, origin: np.ndarray, cell: float, occ: np.ndarray,
-                   chunk: int = 4096) -> np.ndarray:
+                   chunk: int = 4096, group: int = 128) -> np.ndarray:
     """[M] bool: the segment from each of `pts` [M, 3] to `light` [3] passes through an occupied
-    cell of `occ` (sampled every half cell inside the grid's box, from one cell off the point)."""
+    cell of `occ` (sampled every half cell inside the grid's box, from one cell off the point).
+    The segments are marched in `group`s of like length (each group only as far as its longest):
+    the same samples, so the same answer, as one march of them all."""
     pts = np.asarray(pts, np.float64)
     out = np.zeros(len(pts), bool)
-    lo, hi = origin, origin + np.array(occ.shape) * cell
+    shape = np.array(occ.shape)
+    lo, hi = origin, origin + shape * cell
+    flat_occ = occ.ravel()
+    strides = np.array([occ.shape[1] * occ.shape[2], occ.shape[2], 1], np.int64)
     for a in range(0, len(pts), chunk):
         p = pts[a:a + chunk]
         d = light[None] - p
@@ -1199,17 +1215,18 @@ def shadow_blocked(pts: np.ndarray, light: np.ndarray, origin: np.ndarray, cell:
         t_in = np.nanmax(np.where(np.isnan(t1), -np.inf, np.minimum(t1, t2)), 1)
         t_out = np.nanmin(np.where(np.isnan(t1), np.inf, np.maximum(t1, t2)), 1)
         t_in, t_out = np.maximum(t_in, cell), np.minimum(t_out, length)
-        live = t_out > t_in
-        if not live.any():
+        live = np.flatnonzero(t_out > t_in)
+        if not len(live):
             continue
-        steps = int(np.ceil(float((t_out - t_in)[live].max()) / (0.5 * cell))) + 1
-        s = t_in[live, None] + 0.5 * cell * np.arange(steps)[None]  # [L, S]
-        q = p[live, None] + s[..., None] * d[live, None]
-        ijk = np.floor((q - origin) / cell).astype(np.int64)
-        ok = (s <= t_out[live, None]) & np.all((ijk >= 0) & (ijk < np.array(occ.shape)), -1)
-        ijk = np.where(ok[..., None], ijk, 0)
-        hit = occ[ijk[..., 0], ijk[..., 1], ijk[..., 2]] & ok
-        out[np.flatnonzero(live) + a] = hit.any(1)
+        live = live[np.argsort(t_out[live] - t_in[live], kind="stable")]
+        for g in range(0, len(live), group):
+            r = live[g:g + group]
+            steps = int(np.ceil(float((t_out[r] - t_in[r]).max()) / (0.5 * cell))) + 1
+            s = t_in[r, None] + 0.5 * cell * np.arange(steps)[None]  # [L, S]
+            q = p[r, None] + s[..., None] * d[r, None]
+            ijk = np.floor((q - origin) / cell).astype(np.int64)
+            ok = (s <= t_out[r, None]) & np.all((ijk >= 0) & (ijk < shape), -1)
+            out[r + a] = (flat_occ[np.where(ok, ijk @ strides, 0)] & ok).any(1)
     return out
 
 
@@ -1223,7 +1240,7 @@ def estimate_light_shadow(planes, means: np.ndarray, obj: np.ndarray, on_plane: 
                           min_r2: float = 0.02, samples: int = 3000,
                           rng: np.random.Generator | None = None, local: np.ndarray | None = None,
                           viewer: np.ndarray | None = None, check: bool = False,
-                          notes: dict | None = None) -> LightShadow | None:
+                          notes: dict | None = None, occluders: np.ndarray | None = None) -> LightShadow | None:
     """The one point light whose shading and shadow of the object (`obj` [N] bool, its Gaussians'
     centres in an occupancy grid of `cell`) best explain the brightness `lum` of the kept Gaussians
     on the planes near it (`on_plane[k] & local` [N] bool): on each plane
@@ -1238,13 +1255,16 @@ def estimate_light_shadow(planes, means: np.ndarray, obj: np.ndarray, on_plane: 
     light is nearer to than the object is. `check`: None as well when the light's cross-validated
     gain (`LightShadow.r2_held`) is below `min_r2` or cannot be measured (fewer than 100 points).
     `notes` (a dict): gets the light the search found, its gain and cross-validated gain, even when
-    it is refused."""
+    it is refused. `occluders` ([N] bool, other things near it): their shadow counts as shadowed in
+    the search and in the planes' fit too (`light_search_others`); the gain still lifts only the
+    object's shadow."""
     rng = rng or np.random.default_rng(0)
     if viewer is not None:  # each plane's normal towards the side the views see it from (a light lights that side)
         planes = [(n, off) if float(viewer @ n + off) >= 0 else (-n, -off) for n, off in planes]
     origin, occ = occupancy(means[obj], cell, grow=0)
     e_cell = 2.0 * cell  # the search on a coarser grid
     e_origin, e_occ = occupancy(means[obj], e_cell, grow=0)
+    e_others = occupancy(means[occluders], e_cell, grow=0) if occluders is not None and occluders.any() else None
     masks = [m & local for m in on_plane] if local is not None else list(on_plane)
     idx = np.concatenate([np.flatnonzero(m) for m in masks]) if masks else np.zeros(0, np.int64)
     which = np.concatenate([np.full(int(m.sum()), k) for k, m in enumerate(masks)]) if masks else idx
@@ -1276,6 +1296,9 @@ def estimate_light_shadow(planes, means: np.ndarray, obj: np.ndarray, on_plane: 
 
     def in_shadow(light, smp):
         b = shadow_blocked(smp[0], light, e_origin, e_cell, e_occ)
+        if e_others is not None:  # another thing's shadow is a shadow too
+            rest = np.flatnonzero(~b)
+            b[rest] = shadow_blocked(smp[0][rest], light, e_others[0], e_cell, e_others[1])
         for k in beyond(light):
             b[smp[2] == k] = False
         return b
@@ -1290,23 +1313,29 @@ def estimate_light_shadow(planes, means: np.ndarray, obj: np.ndarray, on_plane: 
 
     box_lo, box_hi = np.asarray(box_lo, np.float64), np.asarray(box_hi, np.float64)
 
-    def search(smp):  # (the best light, its gain): a coarse grid over the box, then three finer ones
-        step = (box_hi - box_lo) / 5.0
-        best, best_s = None, -1.0
-        for c in (box_lo + step * np.array([i, j, k]) for i in range(6) for j in range(6) for k in range(6)):
-            s = score(c, smp)
+    from concurrent.futures import ThreadPoolExecutor
+
+    workers = min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+
+    def first_best(cands, smp, best, best_s):  # the first candidate scoring above best_s, as a loop finds it
+        with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:  # numpy's marches release the GIL
+            scores = list(pool.map(lambda c: score(c, smp), cands))
+        for c, s in zip(cands, scores):
             if s > best_s:
                 best, best_s = c, s
+        return best, best_s
+
+    def search(smp):  # (the best light, its gain): a coarse grid over the box, then three finer ones
+        step = (box_hi - box_lo) / 5.0
+        best, best_s = first_best([box_lo + step * np.array([i, j, k]) for i in range(6) for j in range(6)
+                                   for k in range(6)], smp, None, -1.0)
         for _ in range(3):
             if best is None:
                 return None, best_s
             step = step / 2.5
             centre = best
-            for c in (np.clip(centre + step * np.array([i, j, k]), box_lo, box_hi)
-                      for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)):
-                s = score(c, smp)
-                if s > best_s:
-                    best, best_s = c, s
+            best, best_s = first_best([np.clip(centre + step * np.array([i, j, k]), box_lo, box_hi)
+                                       for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)], smp, best, best_s)
         return best, best_s
 
     main = sample(pick)
@@ -1843,18 +1872,18 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                  for k in range(len(planes))]
         on_k = [m & local for m in whole]
         dc = t["sh"][:, 0].double().numpy() * C0 + 0.5
+        # the other things that shadow the planes near it: kept, seen, opaque Gaussians off every
+        # surface plane in the box around it (a chair at the table); their shadow stays
+        opac = 1.0 / (1.0 + np.exp(-t["opacity_logits"].double().numpy()))
+        others = keep & seen & local & (opac > 0.5) & (dist.min(0) > 2 * tol)
         light = estimate_light_shadow(planes, means, objm, [m & seen for m in whole], dc.mean(1),
                                       np.percentile(means, 2, 0), np.percentile(means, 98, 0),
                                       options.light_cell * extent, rng=np.random.default_rng(options.seed), local=local,
                                       check=options.light_check, notes=(found := {}),
-                                      viewer=np.mean([c.center.double().numpy() for c in cameras], 0))
-        if light is not None and options.light_others:
-            # the other things that shadow the planes near it: kept, seen, opaque Gaussians off every
-            # surface plane in the box around it (a chair at the table); their shadow stays
-            opac = 1.0 / (1.0 + np.exp(-t["opacity_logits"].double().numpy()))
-            others = keep & seen & local & (opac > 0.5) & (dist.min(0) > 2 * tol)
-            if others.any():
-                light.others = occupancy(means[others], light.cell, grow=0)
+                                      viewer=np.mean([c.center.double().numpy() for c in cameras], 0),
+                                      occluders=others if options.light_search_others else None)
+        if light is not None and options.light_others and others.any():
+            light.others = occupancy(means[others], light.cell, grow=0)
         lifted = 0
         if light is None and found.get("refused"):
             held = "n/a" if found["r2_held"] is None else f"{found['r2_held']:.3f}"

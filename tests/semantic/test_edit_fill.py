@@ -323,6 +323,47 @@ def test_light_shadow_with_others_leaves_another_things_shadow_dark():
     assert got[seat_blocked].mean() < 0.05, got[seat_blocked].mean()  # the seat's shadow stays dark
 
 
+def test_light_search_with_occluders_finds_the_light_another_things_shadow_misleads():
+    """`occluders` (`light_search_others`): a bench beside the table casts a large shadow of its own;
+    left out of the search, that shadow is darkening no light explains and the light found is far
+    off; counted as shadow, the light is found near its place and the table's shadow lifts nearer the
+    lit floor."""
+    from semantic.edit import estimate_light_shadow
+
+    light = np.array([0.6, -0.4, 2.0])
+    means, is_obj, _, table_blocked, lit = _lit_floor(light)
+    rng = np.random.default_rng(5)
+    floor = means[~is_obj]
+    g = np.linspace(-0.5, 0.5, 15)
+    bench = np.array([[x, 0.9 + y, z] for x in g for y in g for z in (0.48, 0.52)])
+    at_bench = floor + (0.5 / light[2]) * (light[None] - floor)
+    bench_blocked = np.all(np.abs(at_bench[:, :2] - [0.0, 0.9]) < 0.5, 1)
+    lam = (light[2] - floor[:, 2]) / np.linalg.norm(light[None] - floor, axis=1)
+    albedo = 0.6 * (1 + 0.1 * rng.normal(size=len(floor)))
+    lum = albedo * (0.38 + 0.85 * lam * np.where(table_blocked | bench_blocked, 0.35, 1.0))
+    lit = albedo * (0.38 + 0.85 * lam)
+    all_means = np.concatenate([means, bench])
+    is_table = np.r_[is_obj, np.zeros(len(bench), bool)]
+    on_floor = np.r_[np.ones(len(floor), bool), np.zeros(len(all_means) - len(floor), bool)]
+    lum_all = np.r_[lum, np.zeros(len(all_means) - len(floor))]
+    is_bench = np.r_[np.zeros(len(means), bool), np.ones(len(bench), bool)]
+    plane = [(np.array([0.0, 0.0, 1.0]), 0.0)]
+    found = {}
+    for name, occluders in (("alone", None), ("with the bench", is_bench)):
+        found[name] = estimate_light_shadow(plane, all_means, is_table, [on_floor], lum_all, np.array([-2.5, -2.5, 0.8]),
+                                            np.array([2.5, 2.5, 2.6]), 0.025, samples=1500,
+                                            viewer=np.array([0.0, 0.0, 1.5]), occluders=occluders)
+        assert found[name] is not None and 0 in found[name].gains
+    assert np.linalg.norm(found["alone"].light - light) > 0.5, found["alone"].light
+    assert np.linalg.norm(found["with the bench"].light - light) < 0.3, found["with the bench"].light
+    mine = table_blocked & ~bench_blocked  # the table's shadow the removal lifts
+
+    def err(ls):
+        return np.abs(lum[mine] * ls.gain(0, floor[mine]) - lit[mine]).mean()
+
+    assert err(found["with the bench"]) < 0.75 * err(found["alone"]), (err(found["with the bench"]), err(found["alone"]))
+
+
 def test_no_light_shadow_on_a_floor_without_a_shadow():
     from semantic.edit import estimate_light_shadow
 
@@ -340,6 +381,23 @@ def test_shadow_blocked_is_the_segment_through_the_occupied_cells():
     light = np.array([0.0, 0.0, 3.0])
     pts = np.array([[0.02, 0.01, 0.0], [1.0, 0.0, 0.0], [0.02, 0.01, 2.0]])  # under, beside, above the cells
     assert shadow_blocked(pts, light, origin, 0.05, occ).tolist() == [True, False, False]
+
+
+def test_shadow_blocked_marches_in_groups_as_in_one():
+    """The segments marched in groups of like length (`group`) give, sample for sample, the answer
+    of one march of them all, with segments of every length through a cloud's cells."""
+    from semantic.edit import occupancy, shadow_blocked
+
+    rng = np.random.default_rng(4)
+    cloud = rng.uniform(-0.5, 0.5, (2000, 3)) * [1.5, 0.6, 0.4] + [0.2, -0.3, 0.8]
+    origin, occ = occupancy(cloud, 0.03, grow=0)
+    pts = np.c_[rng.uniform(-3, 3, (3000, 2)), np.zeros(3000)]
+    light = np.array([0.3, -0.2, 2.2])
+    one = shadow_blocked(pts, light, origin, 0.03, occ, group=10 ** 9)
+    assert 100 < one.sum() < 2900  # a shadow with lit floor around it
+    for group in (1, 7, 128):
+        assert np.array_equal(shadow_blocked(pts, light, origin, 0.03, occ, group=group), one), group
+    assert np.array_equal(shadow_blocked(pts, light, origin, 0.03, occ, chunk=500), one)
 
 
 def test_robust_shading_continues_the_lit_gradient_under_a_shadowed_hole():
