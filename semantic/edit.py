@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import math
 import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
@@ -241,7 +242,7 @@ class EditOptions:
     the shadows of those other things (the same Gaussians as `light_others`) beside the object's: a
     plane point is shadowed where its segment to the light passes through either. Without them a
     chair's shadow beside the table is unexplained darkening the search may fit with a wrong light
-    (val-fixed room 100's table: 2 m off, its fill's targets 18.27 dB; with them 0.2 m off, 20.38).
+    (val-fixed room 100's table: 2 m off, its fill's targets 18.27 dB; with them 0.5 m off, 20.38).
     False: the object's shadow alone (session 17). Set on validation rooms (README "Object
     removal")."""
     lattice_min_r2: float = 0.2
@@ -1312,8 +1313,6 @@ def estimate_light_shadow(planes, means: np.ndarray, obj: np.ndarray, on_plane: 
         return fit(light, b, smp)[0] - fit(light, None, smp)[0]
 
     box_lo, box_hi = np.asarray(box_lo, np.float64), np.asarray(box_hi, np.float64)
-
-    from concurrent.futures import ThreadPoolExecutor
 
     workers = min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 
