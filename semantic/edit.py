@@ -233,18 +233,16 @@ class EditOptions:
     them. The kept, seen, opaque Gaussians off the object's surface planes in the box around it
     (another object, a chair at the table) are a second occupancy grid (`LightShadow.others`): a
     point whose segment to the light passes through it is not lifted, and a hole pixel no view saw
-    that it shadows is darkened by the plane's shadowed-over-lit ratio. (In the light's search too,
-    they moved the table's light little and cost 20 s: left out of it until `light_search_others`.)
-    On since session 16 by the rule on configs/val.yaml's three fits, held on both val-fixed sets
-    (README "Object removal")."""
+    that it shadows is darkened by the plane's shadowed-over-lit ratio (and, with
+    `light_search_others`, they count in the light's search too). On since session 16 by the rule on
+    configs/val.yaml's three fits, held on both val-fixed sets (README "Object removal")."""
     light_search_others: bool = True
     """With `light_shadow`: the light's search and each plane's lit and shadowed brightness count
     the shadows of those other things (the same Gaussians as `light_others`) beside the object's: a
     plane point is shadowed where its segment to the light passes through either. Without them a
-    chair's shadow beside the table is unexplained darkening the search may fit with a wrong light
-    (val-fixed room 100's table: 2 m off, its fill's targets 18.27 dB; with them 0.5 m off, 20.38).
-    False: the object's shadow alone (session 17). Set on validation rooms (README "Object
-    removal")."""
+    chair's shadow beside the table is unexplained darkening the search may fit with a wrong light.
+    False: the object's shadow alone (session 17). Set on validation rooms; what it measured there
+    is in README "Object removal"."""
     lattice_min_r2: float = 0.2
     """With `lattice`: the least fraction of the samples' detail variance (luminance, relative to a
     blur of `offset_detail` texels) the folded motif must explain for the lattice to be used."""
@@ -1317,7 +1315,7 @@ def estimate_light_shadow(planes, means: np.ndarray, obj: np.ndarray, on_plane: 
     workers = min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 
     def first_best(cands, smp, best, best_s):  # the first candidate scoring above best_s, as a loop finds it
-        with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:  # numpy's marches release the GIL
+        with ThreadPoolExecutor(max_workers=workers) as pool:  # numpy's marches release the GIL
             scores = list(pool.map(lambda c: score(c, smp), cands))
         for c, s in zip(cands, scores):
             if s > best_s:
