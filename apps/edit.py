@@ -67,6 +67,8 @@ class EditResult:
         fill = ""
         if "seeded" in c:
             grown = f" ({c['residue_by_colour']} of them beside its cells, by colour)" if c.get("residue_by_colour") else ""
+            if c.get("residue_kept_with_others"):
+                grown += f" ({c['residue_kept_with_others']} more left with another object they join)"
             fill = (f"; {c['hidden_dropped']} never-seen Gaussians behind it and {c.get('residue_dropped', 0)} left in "
                     f"its cells off the surfaces{grown} dropped, {c['hole_pixels']} hole pixels "
                     f"inpainted, {c['seeded']} Gaussians seeded, {c['refitted']} refitted")

@@ -13,7 +13,9 @@ Filling (`fill_removed`): the training views are rendered without the object; th
 object's footprint that the remaining Gaussians do not cover (or cover only with Gaussians no
 training view ever saw, which are dropped, or with what is left in the object's cells off the
 surface planes and labelled the object or a surface: its residue, dropped too, with what continues
-it in place and colour just outside those cells and is no other object, `residue_colour`, default; or mostly with
+it in place and colour just outside those cells and is no other object, `residue_colour`, default;
+but not what is joined to another object, such as a chair's legs at a table, `residue_keep_others`,
+default; or mostly with
 what else is left in the object's cells, pressed against a surface; with `repaint_surface`,
 default, also those on a surface plane that they do cover, where a few large Gaussians of the wall
 or the floor that reached behind the object draw a smear; but not those drawn off the surfaces by
@@ -369,6 +371,20 @@ class EditOptions:
     groups `other_objects` finds, with `keep_others`' sizes: a chair at the table reaches out of the
     table's box); a sofa's arm the features called bed goes with it. False: only the object's label
     or its surfaces' (session 17's first version)."""
+    residue_keep_others: bool = True
+    """With `residue`: what the residue rules would take stays where it is joined to another object
+    (`other_objects`, with `keep_others`' sizes) through kept Gaussians off the surface planes, in
+    26-connected cells of `light_cell`: the legs of a chair at a table, which lie in the table's
+    cells and which the field labels floor, belong to the chair's seat, not to the table. With
+    `keep_others` they count as that object too, drawn as they are rather than painted over as the
+    floor. False: the residue rules alone decide (session 18). Set on validation rooms (README
+    "Object removal")."""
+    residue_join_cell: float = 0.5
+    """With `residue_keep_others`: the side of the cells that join a Gaussian to another object, in
+    `light_cell`s. At a whole `light_cell` a table's leg that the field called chair next to a chair
+    joined the chair, and a bed's wall-labelled foot joined the room through the floaters off its
+    planes; at half of it the chair's legs, a row of Gaussians a centimetre apart, still join their
+    seat. Set on validation rooms (README "Object removal")."""
     residue_rounds: int = 6
     """With `residue_colour`: rounds of the growth (each from what the last one took)."""
     residue_reach: float = 3.0
@@ -421,6 +437,8 @@ def check_options(o: EditOptions) -> None:
         raise ValueError(f"residue_colour: expected a colour difference in [0, 1] (0: off), got {o.residue_colour}")
     if o.residue_rounds < 0:
         raise ValueError(f"residue_rounds: expected a number of rounds >= 0, got {o.residue_rounds}")
+    if not o.residue_join_cell > 0:
+        raise ValueError(f"residue_join_cell: expected a cell side > 0 (in light_cells), got {o.residue_join_cell}")
     if not o.residue_reach > 0:
         raise ValueError(f"residue_reach: expected a reach > 0 (in spacings of the selection), got {o.residue_reach}")
     if o.max_planes < 1:
@@ -537,6 +555,21 @@ def other_objects(means: np.ndarray, labels: np.ndarray, kept: np.ndarray, exclu
             ok &= np.bincount(g, out.astype(np.float64), minlength=len(size)) >= min_outside * size
         other[np.flatnonzero(other)[~ok[g]]] = False
     return other
+
+
+def joined_to_others(means: np.ndarray, labels: np.ndarray, drop: np.ndarray, off_planes: np.ndarray,
+                     exclude: set, cell: float, min_count: float = 0.0,
+                     box: tuple[np.ndarray, np.ndarray] | None = None, min_outside: float = 0.0) -> np.ndarray:
+    """[N] bool: the Gaussians off the surface planes and not dropped (`drop` [N] bool) that lie in
+    one 26-connected group of cells of side `cell` with another object (`other_objects` among them,
+    with `min_count`, `box`, `min_outside`): whatever label the field gave them, they are part of
+    that object (a chair's legs the field called floor)."""
+    pool = off_planes & ~drop
+    others = other_objects(means, labels, pool, exclude, cell, min_count, box, min_outside)
+    if not others.any():
+        return np.zeros(len(means), bool)
+    g = _groups(np.floor((means - means.min(0)) / max(cell, 1e-9)).astype(np.int64), pool)
+    return pool & np.isin(g, np.unique(g[others]))
 
 
 def _largest_cluster(cells: np.ndarray, selected: np.ndarray) -> np.ndarray:  # [N] bool
@@ -1799,6 +1832,7 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         log(f"planes: {len(refused)} left out that cut through the object or lie in front of it (" + ", ".join(
             f"n ({n[0]:+.2f}, {n[1]:+.2f}, {n[2]:+.2f}), d {d:+.3f}" for n, d in refused) + ")")
     residue = np.zeros_like(drop)
+    rescued = np.zeros_like(drop)  # what `residue_keep_others` left with another object
     cells = _cells(means, sel, options.cell_fraction)
     in_cells = grown_cells(cells, sel, 0)
     if options.residue and options.cluster and planes and labels is not None:
@@ -1831,6 +1865,14 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                                      options.residue_rounds)
             counts["residue_by_colour"] = int(by_colour.sum())
             residue = residue | by_colour
+        if options.residue_keep_others and residue.any():
+            joined = joined_to_others(means, labels, drop, off_planes, own, options.residue_join_cell * options.light_cell * extent,
+                                      options.others_min_size * int(sel.sum()),
+                                      (np.percentile(means[sel], 2, 0), np.percentile(means[sel], 98, 0)),
+                                      options.others_outside)
+            rescued = residue & joined
+            counts["residue_kept_with_others"] = int(rescued.sum())
+            residue = residue & ~joined
         drop = drop | residue
     counts["residue_dropped"] = int(residue.sum())
     keep = ~drop
@@ -1931,6 +1973,7 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         other = other_objects(means, labels, keep, surf | ({int(object_class)} if object_class is not None else set()),
                               options.light_cell * extent, options.others_min_size * int(sel.sum()),
                               (np.percentile(means[sel], 2, 0), np.percentile(means[sel], 98, 0)), options.others_outside)
+        other = other | rescued  # a chair's legs the field called floor: the chair's, drawn as they are
         other_rest = torch.as_tensor(other[keep], dtype=torch.float32)[:, None]
         counts["others_kept"] = int((other & keep & in_cells).sum())
     picks: list[tuple[int, np.ndarray, np.ndarray]] = []  # (view, ys, xs) of the seeds

@@ -558,7 +558,8 @@ def test_fit_planes_goes_on_past_a_refused_plane_to_the_wall_behind():
                                           ("stripes_sigma", -1.0), ("stripes_min_r2", 1.5), ("shading_low", 1.0),
                                           ("shading_high", 0.9), ("stripes_row", -0.5), ("stripes_fine_min_r2", 2.0),
                                           ("others_weight", 0.0), ("others_weight", 1.5), ("residue_colour", -0.1),
-                                          ("residue_colour", 1.5), ("residue_rounds", -1), ("residue_reach", 0.0)])
+                                          ("residue_colour", 1.5), ("residue_rounds", -1), ("residue_reach", 0.0),
+                                          ("residue_join_cell", 0.0)])
 def test_check_options_names_the_field_it_refuses(field, value):
     from semantic.edit import EditOptions, check_options
 
@@ -703,6 +704,31 @@ def test_other_objects_are_sizeable_groups_not_the_objects_own_mislabelled_bits(
     sized = other_objects(means, labels, kept, {FLOOR}, 0.1, min_count=20)
     assert sized[:400].all() and not sized[400:].any()  # the leg's few are repainted with the floor
     assert not other_objects(means, labels, ~kept, {FLOOR}, 0.1, 20).any()  # only what is kept
+
+
+def test_joined_to_others_keeps_a_chairs_legs_the_field_called_floor_not_a_floater():
+    from semantic.edit import joined_to_others
+
+    rng = np.random.default_rng(7)
+    seat = rng.uniform([1.0, 0.0, 0.4], [1.4, 0.4, 0.8], (400, 3))  # the chair beside the table's box
+    legs = np.concatenate([np.c_[np.full(40, x), np.full(40, y), np.linspace(0.05, 0.4, 40)]
+                           for x, y in [(1.0, 0.0), (1.0, 0.4), (1.4, 0.0), (1.4, 0.4)]])  # down to the floor
+    floater = rng.uniform([0.3, 0.3, 0.2], [0.35, 0.35, 0.25], (20, 3))  # the table's, under its top
+    table = rng.uniform([0.0, 0.0, 0.6], [0.9, 0.9, 0.7], (300, 3))  # dropped already
+    means = np.concatenate([seat, legs, floater, table])
+    CHAIR, FLOOR, TABLE = 4, 0, 3
+    labels = np.array([CHAIR] * 400 + [FLOOR] * 160 + [FLOOR] * 20 + [TABLE] * 300)
+    drop = np.zeros(len(means), bool)
+    drop[580:] = True
+    off = means[:, 2] > 0.02
+    box = (np.array([0.0, 0.0, 0.0]), np.array([0.9, 0.9, 0.7]))
+    got = joined_to_others(means, labels, drop, off, {FLOOR, TABLE}, 0.1, 20, box, 0.5)
+    assert got[:560].all()  # the seat and all four legs: one group
+    assert not got[560:].any()  # the floater joins nothing; the dropped table is not asked about
+    # with no other object (the seat dropped too) nothing is kept
+    drop2 = drop.copy()
+    drop2[:400] = True
+    assert not joined_to_others(means, labels, drop2, off, {FLOOR, TABLE}, 0.1, 20, box, 0.5).any()
 
 
 def test_other_objects_must_reach_out_of_the_objects_box():
