@@ -374,17 +374,16 @@ class EditOptions:
     residue_keep_others: bool = True
     """With `residue`: what the residue rules would take stays where it is joined to another object
     (`other_objects`, with `keep_others`' sizes) through kept Gaussians off the surface planes, in
-    26-connected cells of `light_cell`: the legs of a chair at a table, which lie in the table's
+    26-connected cells of `residue_join_cell`: the legs of a chair at a table, which lie in the table's
     cells and which the field labels floor, belong to the chair's seat, not to the table. With
     `keep_others` they count as that object too, drawn as they are rather than painted over as the
     floor. False: the residue rules alone decide (session 18). Set on validation rooms (README
     "Object removal")."""
     residue_join_cell: float = 0.5
     """With `residue_keep_others`: the side of the cells that join a Gaussian to another object, in
-    `light_cell`s. At a whole `light_cell` a table's leg that the field called chair next to a chair
-    joined the chair, and a bed's wall-labelled foot joined the room through the floaters off its
-    planes; at half of it the chair's legs, a row of Gaussians a centimetre apart, still join their
-    seat. Set on validation rooms (README "Object removal")."""
+    `light_cell`s. At a whole `light_cell` a table's leg that the field called chair, beside a chair,
+    joined the chair, and a bed's wall-labelled part joined the room through the floaters off its
+    planes; at half of it a chair's legs still join its seat. Set on validation rooms (README "Object removal")."""
     residue_rounds: int = 6
     """With `residue_colour`: rounds of the growth (each from what the last one took)."""
     residue_reach: float = 3.0
