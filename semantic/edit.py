@@ -1805,6 +1805,9 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
     lo, hi = means[sel].min(0), means[sel].max(0)
     extent = float((np.percentile(means, 99, 0) - np.percentile(means, 1, 0)).max())
     pad = 0.15 * float((hi - lo).max()) + 0.05 * extent
+    # what counts as another object (`other_objects`): `keep_others`' sizes and the object's box
+    others_sizes = (options.others_min_size * int(sel.sum()),
+                    (np.percentile(means[sel], 2, 0), np.percentile(means[sel], 98, 0)), options.others_outside)
     near = np.all((means >= lo - pad) & (means <= hi + pad), axis=1)
     seen = selection.seen_weight >= options.min_seen_weight
     hidden = near & ~sel & ~seen
@@ -1855,20 +1858,15 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
             rgb = t["sh"][:, 0].double().numpy() * C0 + 0.5
             may_take = ok_label  # the labels the growth may take
             if options.residue_any_label:  # any but another object's
-                may_take = ~other_objects(means, labels, ~drop, own, options.light_cell * extent,
-                                          options.others_min_size * int(sel.sum()),
-                                          (np.percentile(means[sel], 2, 0), np.percentile(means[sel], 98, 0)),
-                                          options.others_outside)
+                may_take = ~other_objects(means, labels, ~drop, own, options.light_cell * extent, *others_sizes)
             by_colour = colour_grown(means, rgb, sel | residue, off_planes & ~drop & may_take & seen,
                                      options.residue_reach * float(np.median(spacing[:, 1])), options.residue_colour,
                                      options.residue_rounds)
             counts["residue_by_colour"] = int(by_colour.sum())
             residue = residue | by_colour
         if options.residue_keep_others and residue.any():
-            joined = joined_to_others(means, labels, drop, off_planes, own, options.residue_join_cell * options.light_cell * extent,
-                                      options.others_min_size * int(sel.sum()),
-                                      (np.percentile(means[sel], 2, 0), np.percentile(means[sel], 98, 0)),
-                                      options.others_outside)
+            joined = joined_to_others(means, labels, drop, off_planes, own,
+                                      options.residue_join_cell * options.light_cell * extent, *others_sizes)
             rescued = residue & joined
             counts["residue_kept_with_others"] = int(rescued.sum())
             residue = residue & ~joined
@@ -1970,8 +1968,7 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         surf = {int(np.bincount(labels[on_k & (dist_k.argmin(0) == k)]).argmax())
                 for k in range(len(planes)) if (on_k & (dist_k.argmin(0) == k)).any()}
         other = other_objects(means, labels, keep, surf | ({int(object_class)} if object_class is not None else set()),
-                              options.light_cell * extent, options.others_min_size * int(sel.sum()),
-                              (np.percentile(means[sel], 2, 0), np.percentile(means[sel], 98, 0)), options.others_outside)
+                              options.light_cell * extent, *others_sizes)
         other = other | rescued  # a chair's legs the field called floor: the chair's, drawn as they are
         other_rest = torch.as_tensor(other[keep], dtype=torch.float32)[:, None]
         counts["others_kept"] = int((other & keep & in_cells).sum())
