@@ -348,9 +348,11 @@ class EditOptions:
     carries what is finer along the stripes)."""
     max_planes: int = 3
     """How many surface planes are searched for around the object."""
-    residue_off: float = 2.0
+    residue_off: float = 1.5
     """With `residue`: a Gaussian in the object's cells is off the surface planes when farther from
-    every one than this many plane tolerances (1 % of the scene's extent each)."""
+    every one than this many plane tolerances (1 % of the scene's extent each). 1.5 since session
+    20 (2.0 before: a bed's headboard standing 12 cm in front of the wall, which the field called
+    wall, was taken for the wall and drawn there; README "Object removal")."""
     residue_grow: int = 0
     """With `residue`: the object's cells are grown by this many cells (26-connected) before its
     residue is sought in them: a part of the object its masks missed at its ends (a headboard's top,
@@ -430,6 +432,8 @@ def check_options(o: EditOptions) -> None:
         raise ValueError(f"--iterations: expected a count >= 0, got {o.iterations}")
     if not 0.0 < o.max_fraction <= 1.0:
         raise ValueError(f"max_fraction: expected a fraction in (0, 1], got {o.max_fraction}")
+    if not o.residue_off > 0:
+        raise ValueError(f"residue_off: expected a distance > 0 (in plane tolerances), got {o.residue_off}")
     if o.residue_grow < 0:
         raise ValueError(f"residue_grow: expected a number of cells >= 0, got {o.residue_grow}")
     if not 0.0 <= o.residue_colour <= 1.0:
@@ -554,6 +558,15 @@ def other_objects(means: np.ndarray, labels: np.ndarray, kept: np.ndarray, exclu
             ok &= np.bincount(g, out.astype(np.float64), minlength=len(size)) >= min_outside * size
         other[np.flatnonzero(other)[~ok[g]]] = False
     return other
+
+
+def cell_residue(means: np.ndarray, planes, tol: float, off: float, in_cells: np.ndarray, drop: np.ndarray,
+                 ok_label: np.ndarray) -> np.ndarray:  # [N] bool
+    """The residue rule's first part: the Gaussians in the object's cells (`in_cells`) not already
+    dropped, farther than `off` plane tolerances `tol` from every surface plane (n, d) and with a
+    label the removal may take (`ok_label`: the object's class or one of its surfaces')."""
+    dist = np.abs(np.stack([means @ n + d for n, d in planes]))
+    return in_cells & (dist.min(0) > off * tol) & ~drop & ok_label
 
 
 def joined_to_others(means: np.ndarray, labels: np.ndarray, drop: np.ndarray, off_planes: np.ndarray,
@@ -1849,7 +1862,7 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         own = surface_classes | ({int(object_class)} if object_class is not None else set())  # its class, its surfaces'
         ok_label = np.isin(labels, sorted(own))
         grown = in_cells if options.residue_grow == 0 else grown_cells(cells, sel, options.residue_grow)
-        residue = grown & off_planes & ~drop & ok_label
+        residue = cell_residue(means, planes, tol, options.residue_off, grown, drop, ok_label)
         if options.residue_colour > 0 and sel.sum() > 1:
             # and what continues it in place and colour beyond those cells (a bed's foot the features called wall)
             from gaussians.sh import C0

@@ -559,7 +559,7 @@ def test_fit_planes_goes_on_past_a_refused_plane_to_the_wall_behind():
                                           ("shading_high", 0.9), ("stripes_row", -0.5), ("stripes_fine_min_r2", 2.0),
                                           ("others_weight", 0.0), ("others_weight", 1.5), ("residue_colour", -0.1),
                                           ("residue_colour", 1.5), ("residue_rounds", -1), ("residue_reach", 0.0),
-                                          ("residue_join_cell", 0.0)])
+                                          ("residue_join_cell", 0.0), ("residue_off", 0.0)])
 def test_check_options_names_the_field_it_refuses(field, value):
     from semantic.edit import EditOptions, check_options
 
@@ -744,3 +744,28 @@ def test_other_objects_must_reach_out_of_the_objects_box():
     got = other_objects(means, labels, kept, {0}, 0.1, 20, box, 0.5)
     assert got[:400].all() and not got[400:].any()
     assert other_objects(means, labels, kept, {0}, 0.1, 20, box, 0.0).all()  # no box asked: both
+
+
+def test_cell_residue_takes_a_headboard_the_field_called_wall_and_leaves_the_wall():
+    from semantic.edit import EditOptions, cell_residue
+
+    rng = np.random.default_rng(3)
+    wall = np.c_[rng.uniform(0.0, 1.5, 600), rng.normal(3.0, 0.015, 600), rng.uniform(0.0, 1.2, 600)]
+    headboard = np.c_[rng.uniform(0.1, 1.4, 200), rng.normal(2.875, 0.005, 200), rng.uniform(0.55, 1.05, 200)]
+    mattress = rng.uniform([0.1, 1.0, 0.3], [1.4, 2.85, 0.55], (400, 3))  # selected
+    means = np.concatenate([wall, headboard, mattress])
+    WALL, BED = 1, 6
+    labels = np.array([WALL] * 800 + [BED] * 400)  # the headboard's features said wall
+    drop = np.zeros(len(means), bool)
+    drop[800:] = True
+    in_cells = np.ones(len(means), bool)  # all of it in the bed's cells
+    ok_label = np.isin(labels, [WALL, BED])
+    planes = [(np.array([0.0, 1.0, 0.0]), -3.0)]
+    tol = 0.07  # 1 % of a 7 m room
+    got = cell_residue(means, planes, tol, EditOptions().residue_off, in_cells, drop, ok_label)
+    assert got[600:800].all()  # the headboard, 12.5 cm in front of the wall, goes with the bed
+    assert not got[:600].any() and not got[800:].any()  # the wall stays; the dropped are not asked about
+    # 14 cm (session 19's 2.0 tolerances) took the headboard for the wall it stands against
+    assert not cell_residue(means, planes, tol, 2.0, in_cells, drop, ok_label)[600:800].any()
+    # outside the object's cells nothing is residue
+    assert not cell_residue(means, planes, tol, EditOptions().residue_off, np.zeros_like(in_cells), drop, ok_label).any()
