@@ -560,13 +560,18 @@ def other_objects(means: np.ndarray, labels: np.ndarray, kept: np.ndarray, exclu
     return other
 
 
-def cell_residue(means: np.ndarray, planes, tol: float, off: float, in_cells: np.ndarray, drop: np.ndarray,
+def off_surfaces(dist: np.ndarray, tol: float, off: float) -> np.ndarray:  # [P, N] -> [N] bool
+    """Off every surface plane: farther than `off` plane tolerances `tol` from each (`dist` [P, N],
+    the Gaussians' distances to the P planes)."""
+    return dist.min(0) > off * tol
+
+
+def cell_residue(dist: np.ndarray, tol: float, off: float, in_cells: np.ndarray, drop: np.ndarray,
                  ok_label: np.ndarray) -> np.ndarray:  # [N] bool
     """The residue rule's first part: the Gaussians in the object's cells (`in_cells`) not already
-    dropped, farther than `off` plane tolerances `tol` from every surface plane (n, d) and with a
+    dropped, off the surface planes (`off_surfaces` of their distances `dist` [P, N]) and with a
     label the removal may take (`ok_label`: the object's class or one of its surfaces')."""
-    dist = np.abs(np.stack([means @ n + d for n, d in planes]))
-    return in_cells & (dist.min(0) > off * tol) & ~drop & ok_label
+    return in_cells & off_surfaces(dist, tol, off) & ~drop & ok_label
 
 
 def joined_to_others(means: np.ndarray, labels: np.ndarray, drop: np.ndarray, off_planes: np.ndarray,
@@ -1855,14 +1860,14 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         # of those surfaces, is the object's (a part its masks missed, floaters of the wall it hid):
         # it goes with it; another object standing beside it (a chair at the table) stays
         dist = np.abs(np.stack([means @ n + d for n, d in planes]))
-        off_planes = dist.min(0) > options.residue_off * tol
+        off_planes = off_surfaces(dist, tol, options.residue_off)
         on = ring & (dist.min(0) < tol)
         surface_classes = {int(np.bincount(labels[on & (dist.argmin(0) == k)]).argmax())
                            for k in range(len(planes)) if (on & (dist.argmin(0) == k)).any()}
         own = surface_classes | ({int(object_class)} if object_class is not None else set())  # its class, its surfaces'
         ok_label = np.isin(labels, sorted(own))
         grown = in_cells if options.residue_grow == 0 else grown_cells(cells, sel, options.residue_grow)
-        residue = cell_residue(means, planes, tol, options.residue_off, grown, drop, ok_label)
+        residue = cell_residue(dist, tol, options.residue_off, grown, drop, ok_label)
         if options.residue_colour > 0 and sel.sum() > 1:
             # and what continues it in place and colour beyond those cells (a bed's foot the features called wall)
             from gaussians.sh import C0

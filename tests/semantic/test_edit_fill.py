@@ -760,12 +760,12 @@ def test_cell_residue_takes_a_headboard_the_field_called_wall_and_leaves_the_wal
     drop[800:] = True
     in_cells = np.ones(len(means), bool)  # all of it in the bed's cells
     ok_label = np.isin(labels, [WALL, BED])
-    planes = [(np.array([0.0, 1.0, 0.0]), -3.0)]
+    dist = np.abs(means @ np.array([0.0, 1.0, 0.0]) - 3.0)[None]  # to the wall's plane, y = 3
     tol = 0.07  # 1 % of a 7 m room
-    got = cell_residue(means, planes, tol, EditOptions().residue_off, in_cells, drop, ok_label)
+    got = cell_residue(dist, tol, EditOptions().residue_off, in_cells, drop, ok_label)
     assert got[600:800].all()  # the headboard, 12.5 cm in front of the wall, goes with the bed
     assert not got[:600].any() and not got[800:].any()  # the wall stays; the dropped are not asked about
     # 14 cm (session 19's 2.0 tolerances) took the headboard for the wall it stands against
-    assert not cell_residue(means, planes, tol, 2.0, in_cells, drop, ok_label)[600:800].any()
+    assert not cell_residue(dist, tol, 2.0, in_cells, drop, ok_label)[600:800].any()
     # outside the object's cells nothing is residue
-    assert not cell_residue(means, planes, tol, EditOptions().residue_off, np.zeros_like(in_cells), drop, ok_label).any()
+    assert not cell_residue(dist, tol, EditOptions().residue_off, np.zeros_like(in_cells), drop, ok_label).any()
