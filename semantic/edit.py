@@ -348,6 +348,19 @@ class EditOptions:
     carries what is finer along the stripes)."""
     max_planes: int = 3
     """How many surface planes are searched for around the object."""
+    plane_min_share: float = 0.10
+    """A surface plane needs at least this share of the seen Gaussians around the object (the ring
+    of `fit_planes`) within its tolerance. 0.15 until session 21: a bed in a corner had the second
+    wall just under it, and the floor and the wall were painted over where it stood (README "Object
+    removal"). Lower, the search also takes the plane of a table's chair seats: `opaque_planes`."""
+    opaque_planes: bool = True
+    """A plane RANSAC finds around the object is one of its surfaces only where the views do not see
+    through it: at most `opaque_behind` times its inliers of the seen Gaussians around the object lie
+    behind it (farther than 2 tolerances on the side away from most training cameras, `opaque`). A
+    floor or a wall hides what is behind it; the plane through a row of chair seats beside a table
+    has the floor seen below it. On since session 21, with `plane_min_share` 0.10."""
+    opaque_behind: float = 0.25
+    """With `opaque_planes`: the most seen Gaussians behind a surface plane, as a share of its inliers."""
     residue_off: float = 1.5
     """With `residue`: a Gaussian in the object's cells is off the surface planes when farther from
     every one than this many plane tolerances (1 % of the scene's extent each). 1.5 since session
@@ -444,6 +457,10 @@ def check_options(o: EditOptions) -> None:
         raise ValueError(f"residue_join_cell: expected a cell side > 0 (in light_cells), got {o.residue_join_cell}")
     if not o.residue_reach > 0:
         raise ValueError(f"residue_reach: expected a reach > 0 (in spacings of the selection), got {o.residue_reach}")
+    if o.opaque_behind < 0:
+        raise ValueError(f"opaque_behind: expected a share of 0 or more, got {o.opaque_behind}")
+    if not 0.0 < o.plane_min_share <= 1.0:
+        raise ValueError(f"plane_min_share: expected a share in (0, 1], got {o.plane_min_share}")
     if o.max_planes < 1:
         raise ValueError(f"max_planes: expected at least 1, got {o.max_planes}")
     if not 0.0 < o.others_weight <= 1.0:
@@ -693,6 +710,17 @@ def camera_side(points: np.ndarray, n: np.ndarray, d: float, centres: np.ndarray
         return True
     cams = np.asarray(centres, np.float64) @ n + d
     return (above > below) == (int((cams > 0).sum()) >= int((cams < 0).sum()))
+
+
+def opaque(points: np.ndarray, n: np.ndarray, d: float, centres: np.ndarray, tol: float, behind: float) -> bool:
+    """Whether the plane n.x + d = 0 hides what lies behind it in the seen `points` [P, 3] around
+    the object: at most `behind` times its inliers (within `tol`) lie farther than 2 `tol` from it
+    on the side away from most camera `centres` [V, 3] (a floor, a wall; not a plane through chair
+    seats, with the floor seen below it)."""
+    side = np.asarray(points, np.float64) @ n + d
+    if len(centres) and int((np.asarray(centres, np.float64) @ n + d > 0).sum()) * 2 < len(centres):
+        side = -side
+    return int((side < -2 * tol).sum()) <= behind * int((np.abs(side) < tol).sum())
 
 
 def _rays(cam: Camera) -> tuple[np.ndarray, np.ndarray]:  # origin [3], directions [H, W, 3] (unit camera z)
@@ -1840,16 +1868,17 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
 
     def surface(n: np.ndarray, d: float) -> bool:  # one of the surfaces the object stood on or against
         return ((not options.one_side_planes or one_sided(means[sel], n, d, tol))
-                and (not options.camera_side_planes or camera_side(means[sel], n, d, centres, tol)))
+                and (not options.camera_side_planes or camera_side(means[sel], n, d, centres, tol))
+                and (not options.opaque_planes or opaque(means[ring], n, d, centres, tol, options.opaque_behind)))
 
-    planes = fit_planes(means[ring], tol=tol, min_inliers=max(20, int(0.15 * ring.sum())), rng=rng,
+    planes = fit_planes(means[ring], tol=tol, min_inliers=max(20, int(options.plane_min_share * ring.sum())), rng=rng,
                         max_planes=options.max_planes,
-                        accept=surface if options.one_side_planes or options.camera_side_planes else None,
+                        accept=surface if options.one_side_planes or options.camera_side_planes or options.opaque_planes else None,
                         rejected=refused)
     counts["planes"] = len(planes)
     if refused:
         counts["planes_through_object"] = len(refused)
-        log(f"planes: {len(refused)} left out that cut through the object or lie in front of it (" + ", ".join(
+        log(f"planes: {len(refused)} left out that cut through the object, lie in front of it or are seen through (" + ", ".join(
             f"n ({n[0]:+.2f}, {n[1]:+.2f}, {n[2]:+.2f}), d {d:+.3f}" for n, d in refused) + ")")
     residue = np.zeros_like(drop)
     rescued = np.zeros_like(drop)  # what `residue_keep_others` left with another object

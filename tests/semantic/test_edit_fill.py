@@ -554,12 +554,52 @@ def test_fit_planes_goes_on_past_a_refused_plane_to_the_wall_behind():
     assert abs(abs(kept[1][1]) - 3.0) < 0.01
 
 
+def test_opaque_refuses_a_plane_of_chair_seats_the_floor_is_seen_through_and_keeps_the_walls():
+    from semantic.edit import camera_side, fit_planes, one_sided, opaque
+
+    # a table (top at 0.75 m, four legs) with four chairs around it (seats at 0.48 m), on a floor
+    # seen all around and under it, in front of a wall; the cameras stand in the room, 1.5 m up
+    rng = np.random.default_rng(2)
+    floor = np.c_[rng.uniform(-1.5, 1.5, (1200, 2)), np.zeros(1200)]
+    wall = np.c_[rng.uniform(-1.5, 1.5, 300), np.full(300, 1.6), rng.uniform(0.0, 2.0, 300)]
+    seats = np.concatenate([np.c_[rng.uniform(-0.2, 0.2, (80, 2)) + c, np.full(80, 0.48)]
+                            for c in ([-0.9, 0.0], [0.9, 0.0], [0.0, -0.9], [0.0, 0.9])])
+    top = np.c_[rng.uniform(-0.5, 0.5, (300, 2)), np.full(300, 0.75)]
+    legs = np.concatenate([np.c_[np.full((10, 2), c), rng.uniform(0.0, 0.75, 10)]
+                           for c in ([-0.45, -0.45], [0.45, -0.45], [-0.45, 0.45], [0.45, 0.45])])
+    table = np.r_[top, legs]
+    around = np.r_[floor, wall, seats]
+    cams = np.c_[np.linspace(-1.2, 1.2, 8), np.full(8, -1.3), np.full(8, 1.5)]
+    up = np.array([0.0, 0.0, 1.0])
+    tol = 0.02
+    # the seats' plane: the table stands above it, on the cameras' side, with hardly a leg below:
+    # one_sided and camera_side take it for a surface the table stood on
+    assert one_sided(table, up, -0.48, tol) and camera_side(table, up, -0.48, cams, tol)
+    # but the floor is seen below it: more than a quarter of its inliers behind it
+    assert not opaque(around, up, -0.48, cams, tol, 0.25)
+    assert not opaque(around, -up, 0.48, cams, tol, 0.25)  # the sign of the normal does not matter
+    assert opaque(around, up, 0.0, cams, tol, 0.25)  # the floor hides what is under it
+    assert opaque(around, np.array([0.0, 1.0, 0.0]), -1.6, cams, tol, 0.25)  # the wall too
+    # in the search: the floor, the seats refused, then the wall (the seats first without the rule)
+    normal_of = lambda planes: [tuple(np.round(np.abs(n), 1)) for n, _ in planes]  # noqa: E731
+    plain = fit_planes(around, tol=tol, min_inliers=100, max_planes=2, rng=np.random.default_rng(0),
+                       accept=lambda n, d: one_sided(table, n, d, tol) and camera_side(table, n, d, cams, tol))
+    assert normal_of(plain) == [(0.0, 0.0, 1.0), (0.0, 0.0, 1.0)]
+    refused = []
+    kept = fit_planes(around, tol=tol, min_inliers=100, max_planes=2, rng=np.random.default_rng(0),
+                      accept=lambda n, d: (one_sided(table, n, d, tol) and camera_side(table, n, d, cams, tol)
+                                           and opaque(around, n, d, cams, tol, 0.25)), rejected=refused)
+    assert normal_of(kept) == [(0.0, 0.0, 1.0), (0.0, 1.0, 0.0)]
+    assert len(refused) == 1 and abs(abs(refused[0][1]) - 0.48) < 0.01
+
+
 @pytest.mark.parametrize("field, value", [("max_planes", 0), ("shading_degree", 3), ("iterations", -1), ("residue_grow", -1),
                                           ("stripes_sigma", -1.0), ("stripes_min_r2", 1.5), ("shading_low", 1.0),
                                           ("shading_high", 0.9), ("stripes_row", -0.5), ("stripes_fine_min_r2", 2.0),
                                           ("others_weight", 0.0), ("others_weight", 1.5), ("residue_colour", -0.1),
                                           ("residue_colour", 1.5), ("residue_rounds", -1), ("residue_reach", 0.0),
-                                          ("residue_join_cell", 0.0), ("residue_off", 0.0)])
+                                          ("residue_join_cell", 0.0), ("residue_off", 0.0),
+                                          ("plane_min_share", 0.0), ("plane_min_share", 1.5), ("opaque_behind", -0.1)])
 def test_check_options_names_the_field_it_refuses(field, value):
     from semantic.edit import EditOptions, check_options
 
