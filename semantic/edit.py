@@ -350,9 +350,10 @@ class EditOptions:
     """How many surface planes are searched for around the object."""
     plane_min_share: float = 0.10
     """A surface plane needs at least this share of the seen Gaussians around the object (the ring
-    of `fit_planes`) within its tolerance. 0.15 until session 21: a bed in a corner had the second
-    wall just under it, and the floor and the wall were painted over where it stood (README "Object
-    removal"). Lower, the search also takes the plane of a table's chair seats: `opaque_planes`."""
+    of `fit_planes`) within its tolerance. 0.15 until session 21: the second wall of the corner a
+    bed stood in had just under that share, went unfound, and the bed's floor and that wall were
+    painted wrong (README "Object removal"). Lower, the search would also take the plane of the chair
+    seats around a table, which `opaque_planes` refuses."""
     opaque_planes: bool = True
     """A plane RANSAC finds around the object is one of its surfaces only where the views do not see
     through it: at most `opaque_behind` times its inliers of the seen Gaussians around the object lie
@@ -1869,9 +1870,10 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
     def surface(n: np.ndarray, d: float) -> bool:  # one of the surfaces the object stood on or against
         return ((not options.one_side_planes or one_sided(means[sel], n, d, tol))
                 and (not options.camera_side_planes or camera_side(means[sel], n, d, centres, tol))
-                and (not options.opaque_planes or opaque(means[ring], n, d, centres, tol, options.opaque_behind)))
+                and (not options.opaque_planes or opaque(around, n, d, centres, tol, options.opaque_behind)))
 
-    planes = fit_planes(means[ring], tol=tol, min_inliers=max(20, int(options.plane_min_share * ring.sum())), rng=rng,
+    around = means[ring]
+    planes = fit_planes(around, tol=tol, min_inliers=max(20, int(options.plane_min_share * len(around))), rng=rng,
                         max_planes=options.max_planes,
                         accept=surface if options.one_side_planes or options.camera_side_planes or options.opaque_planes else None,
                         rejected=refused)

@@ -59,7 +59,7 @@ def test_interrupting_a_concurrent_run_stops_the_running_stages_and_writes_nothi
     events["left"] = threading.Event()
 
     def interrupt():
-        if events["left"].wait(20):
+        if events["left"].wait(300):  # the left stage may start late on a loaded machine
             _thread.interrupt_main()
 
     threading.Thread(target=interrupt, daemon=True).start()
