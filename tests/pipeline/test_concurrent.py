@@ -1,8 +1,9 @@
 """Stages side by side (`Session.run(jobs=N)`, `econsg run -j N`) and params that drop an edge
 (`inputs_for`), on a diamond ingest -> (left, right) -> join."""
 
-import _thread
 import builtins
+import os
+import signal
 import threading
 
 import numpy as np
@@ -58,13 +59,19 @@ def test_interrupting_a_concurrent_run_stops_the_running_stages_and_writes_nothi
     events = builtins.__dict__.setdefault("_toy_diamond_events", {})
     events["left"] = threading.Event()
 
-    def interrupt():
+    def interrupt():  # Ctrl-C as the terminal sends it: a real SIGINT to this process
         if events["left"].wait(300):  # the left stage may start late on a loaded machine
-            _thread.interrupt_main()
+            os.kill(os.getpid(), signal.SIGINT)
 
-    threading.Thread(target=interrupt, daemon=True).start()
-    with pytest.raises(KeyboardInterrupt):
-        Session(cfg).run(jobs=2)
+    # Python's own handler, whatever this process inherited (a suite started in the background
+    # of a non-interactive shell has SIGINT ignored)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        threading.Thread(target=interrupt, daemon=True).start()
+        with pytest.raises(KeyboardInterrupt):
+            Session(cfg).run(jobs=2)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     states = {st.name: st.state for st in Session(cfg).status()}
     # had the interruption not reached them, both would have run on to the end and been cached
     assert states == {"ingest": "fresh", "left": "missing", "right": "missing", "join": "missing"}
