@@ -63,8 +63,9 @@ def test_interrupting_a_concurrent_run_stops_the_running_stages_and_writes_nothi
         if events["left"].wait(300):  # the left stage may start late on a loaded machine
             os.kill(os.getpid(), signal.SIGINT)
 
-    # Python's own handler, whatever this process inherited (a suite started in the background
-    # of a non-interactive shell has SIGINT ignored)
+    # Python's own handler, whatever this process inherited or an earlier test left (the suite
+    # launched in the background by `.ci/run` failed this test twice with `_thread.interrupt_main`,
+    # which only simulates a signal; the cause was not pinned down)
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         threading.Thread(target=interrupt, daemon=True).start()
