@@ -1867,16 +1867,15 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
     refused: list = []
     centres = np.stack([c.center.double().numpy() for c in cameras]) if cameras else np.zeros((0, 3))
 
+    around = means[ring]
+
     def surface(n: np.ndarray, d: float) -> bool:  # one of the surfaces the object stood on or against
         return ((not options.one_side_planes or one_sided(means[sel], n, d, tol))
                 and (not options.camera_side_planes or camera_side(means[sel], n, d, centres, tol))
                 and (not options.opaque_planes or opaque(around, n, d, centres, tol, options.opaque_behind)))
 
-    around = means[ring]
     planes = fit_planes(around, tol=tol, min_inliers=max(20, int(options.plane_min_share * len(around))), rng=rng,
-                        max_planes=options.max_planes,
-                        accept=surface if options.one_side_planes or options.camera_side_planes or options.opaque_planes else None,
-                        rejected=refused)
+                        max_planes=options.max_planes, accept=surface, rejected=refused)
     counts["planes"] = len(planes)
     if refused:
         counts["planes_through_object"] = len(refused)

@@ -60,7 +60,7 @@ def test_interrupting_a_concurrent_run_stops_the_running_stages_and_writes_nothi
     events["left"] = threading.Event()
 
     def interrupt():  # Ctrl-C as the terminal sends it: a real SIGINT to this process
-        if events["left"].wait(300):  # the left stage may start late on a loaded machine
+        if events["left"].wait(300):  # a bound for a stage that never starts, not a timing of the test
             os.kill(os.getpid(), signal.SIGINT)
 
     # Python's own handler, whatever this process inherited or an earlier test left (the suite
