@@ -63,7 +63,8 @@ class EditResult:
             return f"{self.op} {self.text!r}: already removed, nothing to do"
         c = self.counts
         rules = (f"latent {c.get('latent', 0)} + footprint {c.get('footprint', 0)} + cluster {c.get('cluster', 0)}"
-                 f" ({c.get('strays_dropped', 0)} strays dropped)")
+                 f" ({c.get('strays_dropped', 0)} strays dropped"
+                 + (f"; {c['bridged']} joined through Gaussians the field labels it" if c.get("bridged") else "") + ")")
         fill = ""
         if "seeded" in c:
             grown = f" ({c['residue_by_colour']} of them beside its cells, by colour)" if c.get("residue_by_colour") else ""
@@ -72,6 +73,8 @@ class EditResult:
             fill = (f"; {c['hidden_dropped']} never-seen Gaussians behind it and {c.get('residue_dropped', 0)} left in "
                     f"its cells off the surfaces{grown} dropped, {c['hole_pixels']} hole pixels "
                     f"inpainted, {c['seeded']} Gaussians seeded, {c['refitted']} refitted")
+            if c.get("bridged_on_surfaces_kept"):
+                fill += f"; {c['bridged_on_surfaces_kept']} of those joined lie on a surface and stay"
         how = "cached" if self.cached else f"{self.seconds:.1f} s"
         return f"{self.op} {self.text!r}: {int(self.selected.sum())} of {len(self.selected)} Gaussians ({rules}){fill} [{how}]"
 
@@ -195,7 +198,11 @@ def edit_scene(scene: LoadedScene, text: str, op: str, options=None, color: tupl
             for cam in small:
                 masks.append((cam, relevancy_map(render_channels(geom, latents, cam), q, negs) > options.threshold))
     log(f"selecting: footprint vote over {len(train)} training views")
-    selection = select_object(geom, latent_sel, masks, options)
+    from semantic.relevancy import argmax_labels
+
+    labels = argmax_labels(latents, scene.vocabulary_field).numpy()
+    object_class = _nearest_class(scene, text)
+    selection = select_object(geom, latent_sel, masks, options, labelled=labels == object_class)
     n, count = len(latents), int(selection.selected.sum())
     if count == 0:
         raise EditError(f"--{op} {text!r}: selects 0 of {n} Gaussians; nothing in the scene matches it "
@@ -213,12 +220,9 @@ def edit_scene(scene: LoadedScene, text: str, op: str, options=None, color: tupl
         log(f"selected {count} Gaussians; filling the hole ({options.iterations}-step fine-tune)")
         bg = ingest.attrs.get("background")
         images = np.stack([np.asarray(ingest["images"][v]) for v in train])
-        from semantic.relevancy import argmax_labels
-
-        labels = argmax_labels(latents, scene.vocabulary_field).numpy()
         filled = fill_removed(arrays, selection, cameras, images,
                               torch.tensor(bg, dtype=torch.float32) if bg is not None else None, options, log,
-                              labels=labels, object_class=_nearest_class(scene, text))
+                              labels=labels, object_class=object_class)
         edited = filled.arrays
         counts.update(filled.counts)
     result = EditResult(op, text, edited, selection.selected, counts, key or "", seconds=time.perf_counter() - t0)

@@ -7,7 +7,10 @@ Selection (`select_object`), three rules, each counted:
    labels are voted), the masks being the rendered field's relevancy or the CRR labels;
 3. cluster: Gaussians never seen in any training view (no blending weight anywhere) whose centre
    lies in a cell of the object's 3D cluster (the inside of the object: no view can vote for it).
-Only the largest 26-connected cluster of rules 1-2 is kept (strays elsewhere are dropped).
+Only the largest 26-connected cluster of rules 1-2 is kept (strays elsewhere are dropped), its
+cells joined through the Gaussians the field labels the object's class that no rule selected
+(`cluster_bridges`, off by default: a bed's foot beyond its too faint side); a part so joined that
+lies on a surface plane the fill finds stays (`bridges_off_surfaces`: the floor under a table).
 
 Filling (`fill_removed`): the training views are rendered without the object; the pixels of the
 object's footprint that the remaining Gaussians do not cover (or cover only with Gaussians no
@@ -88,6 +91,18 @@ class EditOptions:
     """Cell of the 3D cluster grid, as a fraction of the scene's extent."""
     min_seen_weight: float = 0.05
     """A Gaussian whose blending weight summed over all training pixels is below this was never seen."""
+    cluster_bridges: bool = False
+    """The largest-cluster filter joins the selected Gaussians through the Gaussians the field
+    labels the object's class (its argmax over the vocabulary) that no rule selected: a part of the
+    object beyond a gap of such Gaussians (a bed's foot, its side between too faint for rules 1-2)
+    is kept, not dropped as a stray. The bridges themselves are not selected."""
+    bridges_off_surfaces: bool = False
+    """With `cluster_bridges`, a part kept only through the bridges goes with the object only off
+    the surface planes the fill finds (beyond `residue_off` plane tolerances of each): the floor
+    under a table or the wall at a bed's foot that the field called the object stays."""
+    bridge_reach: int = 0
+    """With `cluster_bridges`, only the bridges within this many cells of the largest cluster of
+    rules 1-2 join (0: any; the floor the field calls 'table' can chain a table to the far wall)."""
     fill: bool = True
     """Remove only (False, as before), or inpaint the revealed hole and fine-tune (True)."""
     iterations: int = 300
@@ -448,6 +463,8 @@ def check_options(o: EditOptions) -> None:
         raise ValueError(f"max_fraction: expected a fraction in (0, 1], got {o.max_fraction}")
     if not o.residue_off > 0:
         raise ValueError(f"residue_off: expected a distance > 0 (in plane tolerances), got {o.residue_off}")
+    if o.bridge_reach < 0:
+        raise ValueError(f"bridge_reach: expected a number of cells >= 0 (0: any), got {o.bridge_reach}")
     if o.residue_grow < 0:
         raise ValueError(f"residue_grow: expected a number of cells >= 0, got {o.residue_grow}")
     if not 0.0 <= o.residue_colour <= 1.0:
@@ -483,6 +500,7 @@ class Selection:
     selected: np.ndarray  # [N] bool, the object
     counts: dict[str, int]  # how many each rule added, and the strays dropped
     seen_weight: np.ndarray  # [N] blending weight summed over the training pixels
+    bridged: np.ndarray | None = None  # [N] bool: selected only because `cluster_bridges` joined their cluster
 
 
 def _cells(means: np.ndarray, selected: np.ndarray, cell_fraction: float) -> np.ndarray:  # [N, 3] i64
@@ -584,6 +602,12 @@ def off_surfaces(dist: np.ndarray, tol: float, off: float) -> np.ndarray:  # [P,
     return dist.min(0) > off * tol
 
 
+def bridged_on_surfaces(bridged: np.ndarray, dist: np.ndarray, tol: float, off: float) -> np.ndarray:  # [N] bool
+    """The Gaussians selected only through the bridges (`bridged` [N] bool) that lie on a surface
+    plane: not `off_surfaces` of their distances `dist` [P, N]. They stay with the surface."""
+    return bridged & ~off_surfaces(dist, tol, off)
+
+
 def cell_residue(dist: np.ndarray, tol: float, off: float, in_cells: np.ndarray, drop: np.ndarray,
                  ok_label: np.ndarray) -> np.ndarray:  # [N] bool
     """The residue rule's first part: the Gaussians in the object's cells (`in_cells`) not already
@@ -607,16 +631,19 @@ def joined_to_others(means: np.ndarray, labels: np.ndarray, drop: np.ndarray, of
     return pool & np.isin(g, np.unique(g[others]))
 
 
-def _largest_cluster(cells: np.ndarray, selected: np.ndarray) -> np.ndarray:  # [N] bool
-    """The selected Gaussians of the largest 26-connected cluster of the cells they occupy."""
-    groups = _groups(cells, selected)
+def _largest_cluster(cells: np.ndarray, selected: np.ndarray, bridges: np.ndarray | None = None) -> np.ndarray:
+    """[N] bool: the selected Gaussians of the largest 26-connected cluster of the cells they occupy
+    (with `bridges` [N] bool, the cells those occupy join clusters too; the cluster's size still
+    counts only the selected)."""
+    groups = _groups(cells, selected if bridges is None else selected | bridges)
     return selected & (groups == np.bincount(groups[selected]).argmax())
 
 
 def select_object(geom: Geometry, latent_sel: np.ndarray,  # [N] bool, rule 1
                   masks: Sequence[tuple[Camera, Tensor]],  # (camera, [H, W] bool) per training view
-                  options: EditOptions) -> Selection:
-    """The object's Gaussians by the three rules of the module docstring."""
+                  options: EditOptions, labelled: np.ndarray | None = None) -> Selection:
+    """The object's Gaussians by the three rules of the module docstring. `labelled` [N] bool: the
+    Gaussians the field labels the object's class (the bridges of `options.cluster_bridges`)."""
     latent_sel = np.asarray(latent_sel, bool)
     votes = blend_votes(geom, [(cam, m.long()) for cam, m in masks], 2).numpy()  # [N, (outside, inside)]
     seen = votes.sum(1)
@@ -628,7 +655,15 @@ def select_object(geom: Geometry, latent_sel: np.ndarray,  # [N] bool, rule 1
     means = geom.means.detach().double().numpy()
     if options.cluster and union.any():
         cells = _cells(means, union, options.cell_fraction)
-        kept = _largest_cluster(cells, union)
+        bridges = None
+        if options.cluster_bridges:
+            if labelled is None:
+                raise ValueError("select_object: cluster_bridges needs the Gaussians the field labels the object (labelled)")
+            bridges = np.asarray(labelled, bool) & ~union
+            if options.bridge_reach > 0:
+                bridges &= grown_cells(cells, _largest_cluster(cells, union), options.bridge_reach)
+        kept = _largest_cluster(cells, union, bridges)
+        bridged = kept & ~_largest_cluster(cells, union) if bridges is not None else None
         counts["strays_dropped"] = int((union & ~kept).sum())
         occupied = np.unique(cells[kept], axis=0)
         in_cells = np.isin(_flat(cells), _flat(occupied))
@@ -637,9 +672,11 @@ def select_object(geom: Geometry, latent_sel: np.ndarray,  # [N] bool, rule 1
         selected = kept | inside
     else:
         counts["strays_dropped"], counts["cluster"] = 0, 0
-        selected = union
+        selected, bridged = union, None
+    if bridged is not None:
+        counts["bridged"] = int(bridged.sum())
     counts["total"] = int(selected.sum())
-    return Selection(selected, counts, seen)
+    return Selection(selected, counts, seen, bridged)
 
 
 @dataclass
@@ -1877,6 +1914,15 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
     planes = fit_planes(around, tol=tol, min_inliers=max(20, int(options.plane_min_share * len(around))), rng=rng,
                         max_planes=options.max_planes, accept=surface, rejected=refused)
     counts["planes"] = len(planes)
+    if options.bridges_off_surfaces and selection.bridged is not None and selection.bridged.any() and planes:
+        # a part reached only through the bridges that lies on a surface (the floor under a table the
+        # field called table) is the surface's, not the object's: it stays
+        on_surface = bridged_on_surfaces(selection.bridged, np.abs(np.stack([means @ n + d for n, d in planes])), tol,
+                                         options.residue_off)
+        if on_surface.any():
+            sel = sel & ~on_surface
+            drop = sel | hidden
+            counts["bridged_on_surfaces_kept"] = int(on_surface.sum())
     if refused:
         counts["planes_through_object"] = len(refused)
         log(f"planes: {len(refused)} left out that cut through the object, lie in front of it or are seen through (" + ", ".join(

@@ -599,7 +599,8 @@ def test_opaque_refuses_a_plane_of_chair_seats_the_floor_is_seen_through_and_kee
                                           ("others_weight", 0.0), ("others_weight", 1.5), ("residue_colour", -0.1),
                                           ("residue_colour", 1.5), ("residue_rounds", -1), ("residue_reach", 0.0),
                                           ("residue_join_cell", 0.0), ("residue_off", 0.0),
-                                          ("plane_min_share", 0.0), ("plane_min_share", 1.5), ("opaque_behind", -0.1)])
+                                          ("plane_min_share", 0.0), ("plane_min_share", 1.5), ("opaque_behind", -0.1),
+                                          ("bridge_reach", -1)])
 def test_check_options_names_the_field_it_refuses(field, value):
     from semantic.edit import EditOptions, check_options
 
@@ -809,3 +810,31 @@ def test_cell_residue_takes_a_headboard_the_field_called_wall_and_leaves_the_wal
     assert not cell_residue(dist, tol, 2.0, in_cells, drop, ok_label)[600:800].any()
     # outside the object's cells nothing is residue
     assert not cell_residue(dist, tol, EditOptions().residue_off, np.zeros_like(in_cells), drop, ok_label).any()
+
+
+def test_cluster_bridges_keep_a_part_beyond_a_gap_of_the_objects_own_faint_gaussians_not_a_floater():
+    from semantic.edit import _largest_cluster
+
+    # a bed along x in cells 0..9, its foot in cells 12..13; cells 10..11 hold the bed's side, too
+    # faint for the selection rules but labelled bed by the field; a floater at cell 20, its gap
+    # (cells 15..19) labelled wall
+    cells = np.array([[x, 0, 0] for x in range(10)] + [[12, 0, 0], [13, 0, 0]] + [[10, 0, 0], [11, 0, 0]]
+                     + [[20, 0, 0]] + [[x, 0, 0] for x in range(15, 20)])
+    selected = np.array([True] * 12 + [False] * 2 + [True] + [False] * 5)
+    labelled = np.array([True] * 14 + [True] + [False] * 5)  # the floater itself is labelled bed too
+    plain = _largest_cluster(cells, selected)
+    assert plain[:10].all() and not plain[10:12].any()  # without bridges the foot is a stray
+    bridged = _largest_cluster(cells, selected, labelled & ~selected)
+    assert bridged[:12].all()  # the foot is kept, joined through the bed's faint side
+    assert not bridged[12:14].any()  # the bridges are not selected
+    assert not bridged[14]  # the floater beyond the wall-labelled gap stays dropped
+
+
+def test_bridged_on_surfaces_keeps_the_floor_under_a_table_and_takes_a_leg_above_it():
+    from semantic.edit import bridged_on_surfaces
+
+    z = np.array([0.002, 0.30, 0.001, 0.45])  # heights over the floor z = 0
+    bridged = np.array([True, True, False, False])  # a floor Gaussian and a leg's, joined through bridges
+    dist = np.stack([np.abs(z), np.abs(z - 3.0)])  # the floor and the ceiling, plane tolerance 0.01
+    stay = bridged_on_surfaces(bridged, dist, 0.01, 1.5)
+    assert stay.tolist() == [True, False, False, False]  # only what was bridged, and only on a plane
