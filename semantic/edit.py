@@ -659,11 +659,12 @@ def select_object(geom: Geometry, latent_sel: np.ndarray,  # [N] bool, rule 1
         if options.cluster_bridges:
             if labelled is None:
                 raise ValueError("select_object: cluster_bridges needs the Gaussians the field labels the object (labelled)")
+            plain = _largest_cluster(cells, union)
             bridges = np.asarray(labelled, bool) & ~union
             if options.bridge_reach > 0:
-                bridges &= grown_cells(cells, _largest_cluster(cells, union), options.bridge_reach)
+                bridges &= grown_cells(cells, plain, options.bridge_reach)
         kept = _largest_cluster(cells, union, bridges)
-        bridged = kept & ~_largest_cluster(cells, union) if bridges is not None else None
+        bridged = kept & ~plain if bridges is not None else None
         counts["strays_dropped"] = int((union & ~kept).sum())
         occupied = np.unique(cells[kept], axis=0)
         in_cells = np.isin(_flat(cells), _flat(occupied))
@@ -1914,11 +1915,11 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
     planes = fit_planes(around, tol=tol, min_inliers=max(20, int(options.plane_min_share * len(around))), rng=rng,
                         max_planes=options.max_planes, accept=surface, rejected=refused)
     counts["planes"] = len(planes)
+    dist = np.abs(np.stack([means @ n + d for n, d in planes])) if planes else None  # [P, N], read by every rule below
     if options.bridges_off_surfaces and selection.bridged is not None and selection.bridged.any() and planes:
         # a part reached only through the bridges that lies on a surface (the floor under a table the
         # field called table) is the surface's, not the object's: it stays
-        on_surface = bridged_on_surfaces(selection.bridged, np.abs(np.stack([means @ n + d for n, d in planes])), tol,
-                                         options.residue_off)
+        on_surface = bridged_on_surfaces(selection.bridged, dist, tol, options.residue_off)
         if on_surface.any():
             sel = sel & ~on_surface
             drop = sel | hidden
@@ -1935,7 +1936,6 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         # what is left in the object's own cells off every surface plane, labelled the object or one
         # of those surfaces, is the object's (a part its masks missed, floaters of the wall it hid):
         # it goes with it; another object standing beside it (a chair at the table) stays
-        dist = np.abs(np.stack([means @ n + d for n, d in planes]))
         off_planes = off_surfaces(dist, tol, options.residue_off)
         on = ring & (dist.min(0) < tol)
         surface_classes = {int(np.bincount(labels[on & (dist.argmin(0) == k)]).argmax())
@@ -1971,7 +1971,6 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
     if options.deshadow and planes:
         from gaussians.sh import C0
 
-        dist = np.abs(np.stack([means @ n + d for n, d in planes]))
         kept_on = [keep & seen & (dist[k] < tol) & (dist.argmin(0) == k) for k in range(len(planes))]
         dc = t["sh"][:, 0].double().numpy() * C0 + 0.5
         zones = shadow_zones(cv2, planes, means, drop, kept_on, dc.mean(1), lo - 2 * pad, hi + 2 * pad,
@@ -1992,7 +1991,6 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
     if options.light_shadow and planes:
         from gaussians.sh import C0
 
-        dist = np.abs(np.stack([means @ n + d for n, d in planes]))
         blo, bhi = lo - 3 * pad, hi + 3 * pad
         local = np.all((means >= blo) & (means <= bhi), axis=1)
         objm = sel | residue
@@ -2057,10 +2055,9 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
     if options.keep_others and planes and labels is not None:
         # kept Gaussians the field labels neither the object nor a surface it stood on: another
         # object (a chair pushed under the table), drawn as it is, not painted over as the floor
-        dist_k = np.abs(np.stack([means @ n + d for n, d in planes]))
-        on_k = ring & (dist_k.min(0) < tol)
-        surf = {int(np.bincount(labels[on_k & (dist_k.argmin(0) == k)]).argmax())
-                for k in range(len(planes)) if (on_k & (dist_k.argmin(0) == k)).any()}
+        on_k = ring & (dist.min(0) < tol)
+        surf = {int(np.bincount(labels[on_k & (dist.argmin(0) == k)]).argmax())
+                for k in range(len(planes)) if (on_k & (dist.argmin(0) == k)).any()}
         other = other_objects(means, labels, keep, surf | ({int(object_class)} if object_class is not None else set()),
                               options.light_cell * extent, *others_sizes)
         other = other | rescued  # a chair's legs the field called floor: the chair's, drawn as they are
