@@ -306,6 +306,20 @@ class EditOptions:
     """With `shading_fit`: the polynomial is fitted to the seen texels' luminance only, and the
     shading is the seen texels' mean colour scaled by it (a fit per channel, continued far past
     the seen part, can drift in hue: a brown floor turning blue)."""
+    shading_light: bool = True
+    """With `shading_fit`: a plane's shading is a colour times the shape of one point light's
+    ambient + Lambert shading (a + c cos(to the light)) instead of a polynomial in its texel
+    coordinates; the light and each plane's a : c are estimated from the brightness of the seen
+    Gaussians on the object's surface planes across the whole scene (`estimate_light_lambert`:
+    no truth read), the colour from the plane's seen texels. A floor darkens towards the walls, far
+    from the light, where a polynomial fitted to the seen part near the room's centre runs on flat
+    or bright. Where no light explains `light_min_gain` of the planes' brightness on held-out
+    points, the polynomial is kept. False: the polynomial everywhere (sessions 10-22). On since
+    session 23 by the held-out matrix (val-fixed rooms 100-105, both sizes; README "Object
+    removal")."""
+    light_min_gain: float = 0.05
+    """With `shading_light`: the least held-out explained fraction (of the capped variance) of the
+    planes' brightness for the light to be used."""
     exclusive_samples: bool = True
     """With `plane_offsets`: a training pixel is a sample of a plane's texture (and shading) only
     where no other plane lies within the match tolerance (4 %) of its depth: near the junction of
@@ -483,6 +497,8 @@ def check_options(o: EditOptions) -> None:
         raise ValueError(f"max_planes: expected at least 1, got {o.max_planes}")
     if not 0.0 < o.others_weight <= 1.0:
         raise ValueError(f"others_weight: expected a fraction in (0, 1], got {o.others_weight}")
+    if not 0.0 <= o.light_min_gain <= 1.0:
+        raise ValueError(f"light_min_gain: expected a fraction in 0..1, got {o.light_min_gain}")
     if o.shading_degree not in (1, 2):
         raise ValueError(f"shading_degree: expected 1 or 2, got {o.shading_degree}")
     if not 0.0 < o.shading_low < 1.0 < o.shading_high:
@@ -1496,6 +1512,116 @@ def estimate_light_shadow(planes, means: np.ndarray, obj: np.ndarray, on_plane: 
     return ls if ls.gains else None
 
 
+@dataclass
+class LambertLight:
+    """A point light at `light` [3] estimated from the planes' brightness (`estimate_light_lambert`):
+    plane k's brightness is about a + c cos(to the light), `shape[k]` = (a, c), its normal the one
+    towards the views (`normals[k]`); `gain` the held-out explained fraction."""
+
+    light: np.ndarray
+    shape: dict
+    normals: dict
+    gain: float
+
+    def shading(self, k: int, pts: np.ndarray) -> np.ndarray | None:  # [M]: plane k's relative shading there
+        if k not in self.shape:
+            return None
+        a, c = self.shape[k]
+        return a + c * _lambert([(self.normals[k], 0.0)], 0, pts, self.light)
+
+
+def estimate_light_lambert(planes, means: np.ndarray, on_plane: list[np.ndarray], lum: np.ndarray,
+                           box_lo: np.ndarray, box_hi: np.ndarray, viewer: np.ndarray, min_gain: float = 0.05,
+                           samples: int = 4000, cap: float = 0.2, rng: np.random.Generator | None = None,
+                           notes: dict | None = None) -> LambertLight | None:
+    """One point light whose Lambert shading best explains the brightness `lum` [N] of the Gaussians
+    on each plane (`on_plane[k]` [N] bool), or None. On each plane lum = a + c cos(to the light)
+    (ambient plus Lambert; a plane darker towards the light gets its median, c = 0), fitted
+    robustly: two rounds of least squares on the points within `cap` times the plane's median
+    brightness of the fit, the score the explained fraction of the residuals capped there (a
+    shadow, a dark plank, another thing on the plane costs the same however dark: the table's
+    shadow under the light does not pull the light away). The light is searched over the box
+    `box_lo`..`box_hi` (a coarse grid, then three finer ones around the best); no shadow is
+    modelled (`estimate_light_shadow` does that, near one object). None when the light, searched
+    on one half of the points, explains less than `min_gain` of the other half's (capped)
+    variance, either way round, or with fewer than 200 points. `viewer`: each plane's normal is
+    taken towards it (a light lights the side the views see), and a light behind a plane is not
+    tried. `notes` (a dict) gets the light and its held-out gain even when it is refused."""
+    rng = rng or np.random.default_rng(0)
+    planes = [(n, off) if float(viewer @ n + off) >= 0 else (-n, -off) for n, off in planes]
+    idx = np.concatenate([np.flatnonzero(m) for m in on_plane]) if on_plane else np.zeros(0, np.int64)
+    which = np.concatenate([np.full(int(m.sum()), k) for k, m in enumerate(on_plane)]) if on_plane else idx
+    if len(idx) < 200:
+        return None
+    pick = rng.choice(len(idx), size=min(samples, len(idx)), replace=False)
+    pts, ys, ks = means[idx[pick]], lum[idx[pick]], which[pick]
+
+    def fit(light, sel):  # (capped explained fraction, {plane: (a, c)}) on the points `sel`
+        ssr, sst, coef = 0.0, 0.0, {}
+        for k in np.unique(ks[sel]):
+            m = sel & (ks == k)
+            if m.sum() < 10:
+                continue
+            y = ys[m]
+            X = np.stack([np.ones(m.sum()), _lambert(planes, int(k), pts[m], light)], 1)
+            tau = cap * float(np.median(y))
+            sol = np.array([float(np.median(y)), 0.0])
+            for _ in range(2):  # least squares on the points near the last fit
+                near = np.abs(X @ sol - y) < tau if _ else np.ones(len(y), bool)
+                if near.sum() < 10:
+                    break
+                sol, *_r = np.linalg.lstsq(X[near], y[near], rcond=None)
+                if sol[1] < 0:
+                    sol = np.array([float(np.median(y)), 0.0])
+            ssr += float(np.minimum((X @ sol - y) ** 2, tau ** 2).sum())
+            sst += float(np.minimum((y - np.median(y)) ** 2, tau ** 2).sum())
+            coef[int(k)] = (float(sol[0]), float(sol[1]))
+        return (1.0 - ssr / sst if sst > 0 else -1.0), coef
+
+    def score(light, sel):
+        if any(float(light @ n + off) <= 0 for n, off in planes):
+            return -1.0
+        return fit(light, sel)[0]
+
+    def search(sel):
+        step = (box_hi - box_lo) / 5.0
+        best, best_s = None, -1.0
+        for c in [box_lo + step * np.array([i, j, k]) for i in range(6) for j in range(6) for k in range(6)]:
+            sc = score(c, sel)
+            if sc > best_s:
+                best, best_s = c, sc
+        for _ in range(3):
+            if best is None:
+                return None
+            step = step / 2.5
+            centre = best
+            for c in [np.clip(centre + step * np.array([i, j, k]), box_lo, box_hi)
+                      for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)]:
+                sc = score(c, sel)
+                if sc > best_s:
+                    best, best_s = c, sc
+        return best
+
+    box_lo, box_hi = np.asarray(box_lo, np.float64), np.asarray(box_hi, np.float64)
+    every = np.ones(len(ys), bool)
+    best = search(every)
+    if best is None:
+        return None
+    half = rng.random(len(ys)) < 0.5
+    gains = []
+    for a, b in ((half, ~half), (~half, half)):
+        la = search(a)
+        gains.append(fit(la, b)[0] if la is not None else 0.0)
+    gain = float(min(gains))
+    if notes is not None:
+        notes.update(light=best, gain=gain)
+    if gain < min_gain:
+        return None
+    _, coef = fit(best, every)
+    shape = {k: (a / (a + c), c / (a + c)) for k, (a, c) in coef.items() if c > 0 and a + c > 0}
+    return LambertLight(best, shape, {k: planes[k][0] for k in shape}, gain)
+
+
 def _light_deshadow_view(cam: Camera, img: np.ndarray, depth: np.ndarray, alpha: np.ndarray, planes,
                          ls: LightShadow, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """`img` with its pixels on a plane with a gain, inside the box lo..hi and in the light's shadow of
@@ -1618,7 +1744,8 @@ def plane_stripes(uv: np.ndarray, rel: np.ndarray, min_r2: float = 0.1, directio
 def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_views, lo, hi,
                                   options: EditOptions, counts: dict | None = None,
                                   log: Callable[[str], None] = lambda msg: None,
-                                  light: "LightShadow | None" = None) -> int:
+                                  light: "LightShadow | None" = None,
+                                  shade_light: "LambertLight | None" = None) -> int:
     """Recolour, in place, the hole pixels of `targets` on each surface plane from one texture of
     that plane: the training views' seen pixels of the plane (outside the object's footprint)
     back-projected into its 2D coordinates and averaged, the texels no view saw filled along the
@@ -1628,6 +1755,9 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
     lattice's motif at their phase instead (`fit_lattice`; `counts["lattice_planes"]`).
     `light` (with `LightShadow.others`): an unseen hole pixel in another thing's shadow gets the
     plane's shading darkened by that shadow.
+    `shade_light` (`shading_light`): a plane it has a shading shape for gets that shape (ambient +
+    Lambert across the whole scene) times a colour fitted to the seen texels (`robust_shading`'s
+    `basis`), not a polynomial.
     Returns how many texels were filled by offsets."""
     fx = float(np.median([float(c.K[0, 0]) for c in cameras]))
     filled_by_offsets = 0
@@ -1672,9 +1802,14 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
         if options.sharp_texture and spots:
             tex = sharp_samples(np.concatenate(spots), np.concatenate(colours), known, options.sharp_sigma, tex)
         seen8 = (np.clip(tex, 0, 255) + 0.5).astype(np.uint8)  # what the views saw of the plane
+        basis = None
+        if shade_light is not None and k in shade_light.shape:  # the plane's shading shape at each texel
+            ti, tj = np.mgrid[0:h, 0:w].astype(np.float64)
+            pts = origin[None] + cell * (tj.reshape(-1, 1) * axes[0][None] + ti.reshape(-1, 1) * axes[1][None])
+            basis = shade_light.shading(k, pts).reshape(h, w)
         shade = robust_shading(tex, known, rng=np.random.default_rng(options.seed), degree=options.shading_degree,
                                clip=options.shading_clip, luminance=options.shading_lum, low=options.shading_low,
-                               high=options.shading_high) if options.shading_fit else None
+                               high=options.shading_high, basis=basis) if options.shading_fit else None
         # the seen texture's shading: what the offsets copy is finer than it, the motif modulates it
         low = (_masked_blur(cv2, tex, known, options.offset_detail if options.offset_detail > 0 else 3.0)
                if options.offset_detail > 0 or (options.lattice and spots) else None)
@@ -1775,7 +1910,7 @@ def _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_v
 
 def robust_shading(tex: np.ndarray, known: np.ndarray, rounds: int = 4, low: float = 0.75, high: float = 1.35,
                    samples: int = 20000, rng: np.random.Generator | None = None, degree: int = 2,
-                   clip: bool = False, luminance: bool = False) -> np.ndarray:
+                   clip: bool = False, luminance: bool = False, basis: np.ndarray | None = None) -> np.ndarray:
     """[h, w, C] a quadratic (`degree` 2; 1: linear) in the texel coordinates fitted per channel to
     the `known` texels of `tex` [h, w, C], robustly: after each round the texels darker than `low`
     or brighter than `high` times the fit (a shadow, a highlight, another surface) are left out of
@@ -1783,7 +1918,8 @@ def robust_shading(tex: np.ndarray, known: np.ndarray, rounds: int = 4, low: flo
     shadow. `clip`: each channel held within `low`..`high` times the kept texels' mean (the
     ratios the rounds keep as the plane's own shading, not a shadow or a highlight). `luminance`:
     the polynomial fitted to the channels' mean, the result the kept texels' mean colour scaled
-    by it over their mean luminance."""
+    by it over their mean luminance. `basis` [h, w] (a light's shading shape at each texel,
+    `LambertLight.shading`): the fit is a colour times it instead of the polynomial."""
     h, w = known.shape
     ii, jj = np.nonzero(known)
     if len(ii) < 12:
@@ -1797,6 +1933,9 @@ def robust_shading(tex: np.ndarray, known: np.ndarray, rounds: int = 4, low: flo
     terms = 6 if degree == 2 else 3
     design = lambda i, j: np.stack([np.ones_like(i, dtype=np.float64), i, j, i * i, i * j, j * j][:terms], -1)  # noqa: E731
     u, v = 2.0 * ii / max(h - 1, 1) - 1.0, 2.0 * jj / max(w - 1, 1) - 1.0
+    if basis is not None:  # a colour times the shading's shape at the texel
+        design = lambda i, j: i[..., None]  # noqa: E731
+        u = basis[ii, jj].astype(np.float64)
     X, Y = design(u, v), tex[ii, jj].astype(np.float64)
     lum = Y.mean(1)
     keep = np.ones(len(ii), bool)
@@ -1811,7 +1950,8 @@ def robust_shading(tex: np.ndarray, known: np.ndarray, rounds: int = 4, low: flo
     kept = keep if keep.sum() >= 12 else np.ones_like(keep)
     if luminance:  # one polynomial for the luminance, the kept texels' mean colour for the hue
         coef = coef.mean(1, keepdims=True)
-    out = design(2.0 * gi / max(h - 1, 1) - 1.0, 2.0 * gj / max(w - 1, 1) - 1.0) @ coef
+    out = (design(basis.astype(np.float64), None) if basis is not None
+           else design(2.0 * gi / max(h - 1, 1) - 1.0, 2.0 * gj / max(w - 1, 1) - 1.0)) @ coef
     if clip:  # within the ratios the rounds take for the plane's own shading, of its kept texels' mean
         level = (Y[kept].mean(1, keepdims=True) if luminance else Y[kept]).mean(0)
         out = np.clip(out, low * level, high * level)
@@ -2033,6 +2173,22 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
             log(f"light shadow: light at ({light.light[0]:.2f}, {light.light[1]:.2f}, {light.light[2]:.2f}), split "
                 f"explains {light.r2:.3f} more ({held} on held-out points), planes {sorted(light.gains)}")
         counts["light_lifted"] = lifted
+    shade_light = None
+    viewer = np.mean([c.center.double().numpy() for c in cameras], 0) if cameras else None
+    if options.shading_fit and options.shading_light and options.plane_offsets and planes and viewer is not None:
+        from gaussians.sh import C0
+
+        # the light from the surfaces' brightness over the whole scene (the falloff towards the walls)
+        on_planes = [keep & seen & (dist[k] < tol) & (dist.argmin(0) == k) for k in range(len(planes))]
+        bright = (t["sh"][:, 0].double().numpy() * C0 + 0.5).mean(1)
+        shade_light = estimate_light_lambert(planes, means, on_planes, bright, np.percentile(means, 2, 0),
+                                             np.percentile(means, 98, 0), viewer, options.light_min_gain,
+                                             rng=np.random.default_rng(options.seed), notes=(lam_notes := {}))
+        if "light" in lam_notes:
+            at = lam_notes["light"]
+            log(f"shading light: at ({at[0]:.2f}, {at[1]:.2f}, {at[2]:.2f}), explains {lam_notes['gain']:.3f} of the "
+                f"planes' brightness on held-out points" + ("" if shade_light is not None else ": refused"))
+        counts["shading_light"] = int(shade_light is not None)
     rest = {n: a[keep] for n, a in t.items()}
     rest_geom = full.subset(torch.as_tensor(keep))
     textures = []
@@ -2146,7 +2302,7 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
     if options.plane_offsets and plane_views:
         counts["offset_texels"] = _recolour_from_plane_textures(cv2, planes, cameras, images, targets, plane_views,
                                                                  lo - 2 * pad, hi + 2 * pad, options, counts, log,
-                                                                 light)
+                                                                 light, shade_light)
     new_rgb = [targets[vi][ys, xs] for vi, ys, xs in picks]
     counts["hole_pixels"] = int(sum(h.sum() for h in holes))
     new_pts_a = np.concatenate(new_pts) if new_pts else np.zeros((0, 3))

@@ -466,6 +466,77 @@ def test_robust_shading_clip_holds_a_fit_continued_past_the_seen_part_within_its
         robust_shading(tex, known, degree=3)
 
 
+def _lit_room(light, seed=0, n=4000, noise=0.15):
+    """A floor (z = 0) and a wall (y = 2.5) of noisy albedo, lit by a point light at `light` (ambient +
+    Lambert, no shadow) -> (means, on_plane masks, brightness, planes)."""
+    rng = np.random.default_rng(seed)
+    floor = np.c_[rng.uniform(-2.5, 2.5, (n, 2)), np.zeros(n)]
+    wall = np.c_[rng.uniform(-2.5, 2.5, n), np.full(n, 2.5), rng.uniform(0.0, 2.5, n)]
+    means = np.concatenate([floor, wall])
+    normals = np.r_[np.tile([0.0, 0.0, 1.0], (n, 1)), np.tile([0.0, -1.0, 0.0], (n, 1))]
+    d = light[None] - means
+    lam = np.maximum((d * normals).sum(1), 0) / np.linalg.norm(d, axis=1)
+    lum = 0.6 * (1 + noise * rng.normal(size=2 * n)) * (0.38 + 0.85 * lam)
+    on = [np.r_[np.ones(n, bool), np.zeros(n, bool)], np.r_[np.zeros(n, bool), np.ones(n, bool)]]
+    planes = [(np.array([0.0, 0.0, 1.0]), 0.0), (np.array([0.0, 1.0, 0.0]), -2.5)]
+    return means, on, lum, planes
+
+
+def test_light_lambert_finds_the_light_from_the_falloff_and_refuses_flat_brightness():
+    """`estimate_light_lambert` (`shading_light`): the floor and the wall darken away from the light;
+    the light is found near its place from their brightness alone. Where the brightness does not
+    depend on the place (a flat shading under noise) no light explains anything on held-out points."""
+    from semantic.edit import estimate_light_lambert
+
+    light = np.array([0.3, -0.2, 2.0])
+    means, on, lum, planes = _lit_room(light)
+    box = (np.array([-2.5, -2.5, 0.5]), np.array([2.5, 2.5, 2.5]))
+    viewer = np.array([0.0, -1.0, 1.5])
+    notes = {}
+    got = estimate_light_lambert(planes, means, on, lum, *box, viewer, notes=notes)
+    assert got is not None and np.linalg.norm(got.light - light) < 0.5, got.light
+    assert notes["gain"] > 0.1, notes
+    # each plane's shading shape: 0.38 + 0.85 cos, relative to its value at cos = 1
+    for k in (0, 1):
+        a, c = got.shape[k]
+        assert abs(a - 0.38 / 1.23) < 0.08 and abs(a + c - 1.0) < 1e-9, got.shape
+    # a shadow (darker by 0.35 on a patch of the floor) is left out by the robust rounds
+    shadowed = lum.copy()
+    patch = on[0] & (np.abs(means[:, 0] - 1.0) < 0.5) & (np.abs(means[:, 1] + 1.0) < 0.5)
+    shadowed[patch] *= 0.45
+    got = estimate_light_lambert(planes, means, on, shadowed, *box, viewer)
+    assert got is not None and np.linalg.norm(got.light - light) < 0.5, got.light
+    flat = 0.6 * (1 + 0.15 * np.random.default_rng(2).normal(size=len(lum)))
+    notes = {}
+    assert estimate_light_lambert(planes, means, on, flat, *box, viewer, notes=notes) is None
+    assert notes["gain"] < 0.05, notes
+    assert estimate_light_lambert(planes, means[:100], [m[:100] for m in on], lum[:100], *box, viewer) is None
+
+
+def test_robust_shading_with_a_light_continues_the_falloff_past_the_seen_part():
+    """Seen only near the light's foot, a floor whose shading falls off towards the far wall: a colour
+    times the light's shading shape continues the falloff there; the quadratic, fitted to the seen
+    part, does not."""
+    from semantic.edit import _lambert, robust_shading
+
+    light = np.array([0.0, 0.0, 2.0])
+    h, w = 50, 150  # texels of 4 cm from (-1, -1) to (5, 1)
+    i, j = np.mgrid[0:h, 0:w].astype(float)
+    pts = np.c_[-1.0 + 0.04 * j.ravel(), -1.0 + 0.04 * i.ravel(), np.zeros(h * w)]
+    lam = _lambert([(np.array([0.0, 0.0, 1.0]), 0.0)], 0, pts, light).reshape(h, w)
+    lit = 200.0 * (0.38 + 0.85 * lam)
+    rng = np.random.default_rng(1)
+    tex = np.repeat((lit * (1 + 0.05 * rng.normal(size=(h, w))))[..., None], 3, -1)
+    known = j < 50  # x < 1
+    far = j >= 110  # x > 3.4: far from the light
+    poly = robust_shading(tex, known)
+    by_light = robust_shading(tex, known, basis=0.38 + 0.85 * lam)
+    err_light = np.abs(by_light[far, 0] - lit[far]).mean()
+    err_poly = np.abs(poly[far, 0] - lit[far]).mean()
+    assert err_light < 0.03 * lit[far].mean(), err_light
+    assert err_light < 0.5 * err_poly, (err_light, err_poly)
+
+
 def test_plane_pixels_exclusive_leaves_out_pixels_that_match_two_planes():
     from semantic.edit import _plane_pixels
 
@@ -600,7 +671,7 @@ def test_opaque_refuses_a_plane_of_chair_seats_the_floor_is_seen_through_and_kee
                                           ("residue_colour", 1.5), ("residue_rounds", -1), ("residue_reach", 0.0),
                                           ("residue_join_cell", 0.0), ("residue_off", 0.0),
                                           ("plane_min_share", 0.0), ("plane_min_share", 1.5), ("opaque_behind", -0.1),
-                                          ("bridge_reach", -1)])
+                                          ("bridge_reach", -1), ("light_min_gain", -0.1), ("light_min_gain", 1.5)])
 def test_check_options_names_the_field_it_refuses(field, value):
     from semantic.edit import EditOptions, check_options
 
