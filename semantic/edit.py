@@ -1515,8 +1515,10 @@ def estimate_light_shadow(planes, means: np.ndarray, obj: np.ndarray, on_plane: 
 @dataclass
 class LambertLight:
     """A point light at `light` [3] estimated from the planes' brightness (`estimate_light_lambert`):
-    plane k's brightness is about a + c cos(to the light), `shape[k]` = (a, c), its normal the one
-    towards the views (`normals[k]`); `gain` the held-out explained fraction."""
+    plane k's brightness is about a + c cos(to the light), `shape[k]` = (a, c) scaled so a + c = 1
+    (its brightness where the light falls square on it), its normal the one towards the views
+    (`normals[k]`); a plane the light does not explain (c = 0) has no shape. `gain`: the held-out
+    explained fraction."""
 
     light: np.ndarray
     shape: dict
@@ -1566,11 +1568,11 @@ def estimate_light_lambert(planes, means: np.ndarray, on_plane: list[np.ndarray]
             X = np.stack([np.ones(m.sum()), _lambert(planes, int(k), pts[m], light)], 1)
             tau = cap * float(np.median(y))
             sol = np.array([float(np.median(y)), 0.0])
-            for _ in range(2):  # least squares on the points near the last fit
-                near = np.abs(X @ sol - y) < tau if _ else np.ones(len(y), bool)
+            for rnd in range(2):  # least squares on every point, then on those near the first fit
+                near = np.abs(X @ sol - y) < tau if rnd else np.ones(len(y), bool)
                 if near.sum() < 10:
                     break
-                sol, *_r = np.linalg.lstsq(X[near], y[near], rcond=None)
+                sol = np.linalg.lstsq(X[near], y[near], rcond=None)[0]
                 if sol[1] < 0:
                     sol = np.array([float(np.median(y)), 0.0])
             ssr += float(np.minimum((X @ sol - y) ** 2, tau ** 2).sum())
