@@ -1367,6 +1367,30 @@ def _lambert(planes, k: int, pts: np.ndarray, light: np.ndarray) -> np.ndarray: 
     return np.maximum(d @ planes[k][0], 0.0) / np.maximum(np.linalg.norm(d, axis=1), 1e-9)
 
 
+def _search_light(scores: Callable[[list], list], box_lo: np.ndarray, box_hi: np.ndarray):
+    """(the best light position, its score) over the box `box_lo`..`box_hi`: a coarse 6 x 6 x 6 grid,
+    then three finer 3 x 3 x 3 ones around the best (each step 2.5 times finer); `scores` maps a list
+    of candidates to their scores, and the first candidate above the best so far wins, as a loop
+    finds it. (None, -1) when no candidate scores above -1."""
+    def first_best(cands, best, best_s):
+        for c, sc in zip(cands, scores(cands)):
+            if sc > best_s:
+                best, best_s = c, sc
+        return best, best_s
+
+    step = (box_hi - box_lo) / 5.0
+    best, best_s = first_best([box_lo + step * np.array([i, j, k]) for i in range(6) for j in range(6)
+                               for k in range(6)], None, -1.0)
+    for _ in range(3):
+        if best is None:
+            return None, best_s
+        step = step / 2.5
+        centre = best
+        best, best_s = first_best([np.clip(centre + step * np.array([i, j, k]), box_lo, box_hi)
+                                   for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)], best, best_s)
+    return best, best_s
+
+
 def estimate_light_shadow(planes, means: np.ndarray, obj: np.ndarray, on_plane: list[np.ndarray], lum: np.ndarray,
                           box_lo: np.ndarray, box_hi: np.ndarray, cell: float, min_gain: float = 1.1,
                           min_r2: float = 0.02, samples: int = 3000,
@@ -1447,26 +1471,11 @@ def estimate_light_shadow(planes, means: np.ndarray, obj: np.ndarray, on_plane: 
 
     workers = min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 
-    def first_best(cands, smp, best, best_s):  # the first candidate scoring above best_s, as a loop finds it
-        with ThreadPoolExecutor(max_workers=workers) as pool:  # numpy's marches release the GIL
-            scores = list(pool.map(lambda c: score(c, smp), cands))
-        for c, s in zip(cands, scores):
-            if s > best_s:
-                best, best_s = c, s
-        return best, best_s
-
-    def search(smp):  # (the best light, its gain): a coarse grid over the box, then three finer ones
-        step = (box_hi - box_lo) / 5.0
-        best, best_s = first_best([box_lo + step * np.array([i, j, k]) for i in range(6) for j in range(6)
-                                   for k in range(6)], smp, None, -1.0)
-        for _ in range(3):
-            if best is None:
-                return None, best_s
-            step = step / 2.5
-            centre = best
-            best, best_s = first_best([np.clip(centre + step * np.array([i, j, k]), box_lo, box_hi)
-                                       for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)], smp, best, best_s)
-        return best, best_s
+    def search(smp):  # (the best light, its gain)
+        def scores(cands):
+            with ThreadPoolExecutor(max_workers=workers) as pool:  # numpy's marches release the GIL
+                return list(pool.map(lambda c: score(c, smp), cands))
+        return _search_light(scores, box_lo, box_hi)
 
     main = sample(pick)
     if main[3] <= 0:
@@ -1585,24 +1594,8 @@ def estimate_light_lambert(planes, means: np.ndarray, on_plane: list[np.ndarray]
             return -1.0
         return fit(light, sel)[0]
 
-    def search(sel):
-        step = (box_hi - box_lo) / 5.0
-        best, best_s = None, -1.0
-        for c in [box_lo + step * np.array([i, j, k]) for i in range(6) for j in range(6) for k in range(6)]:
-            sc = score(c, sel)
-            if sc > best_s:
-                best, best_s = c, sc
-        for _ in range(3):
-            if best is None:
-                return None
-            step = step / 2.5
-            centre = best
-            for c in [np.clip(centre + step * np.array([i, j, k]), box_lo, box_hi)
-                      for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)]:
-                sc = score(c, sel)
-                if sc > best_s:
-                    best, best_s = c, sc
-        return best
+    def search(sel):  # the best light (`_search_light`, one thread: each fit is a few small lstsq)
+        return _search_light(lambda cands: [score(c, sel) for c in cands], box_lo, box_hi)[0]
 
     box_lo, box_hi = np.asarray(box_lo, np.float64), np.asarray(box_hi, np.float64)
     every = np.ones(len(ys), bool)
@@ -2129,6 +2122,7 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                 sh_all[m, 1:] = sh_all[m, 1:] * z.gain
         t["sh"] = sh_all
         counts["deshadowed_planes"] = len(zones)
+    viewer = np.mean([c.center.double().numpy() for c in cameras], 0) if cameras else None  # the side the views see from
     light = None
     if options.light_shadow and planes:
         from gaussians.sh import C0
@@ -2150,7 +2144,7 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                                       np.percentile(means, 2, 0), np.percentile(means, 98, 0),
                                       options.light_cell * extent, rng=np.random.default_rng(options.seed), local=local,
                                       check=options.light_check, notes=(found := {}),
-                                      viewer=np.mean([c.center.double().numpy() for c in cameras], 0),
+                                      viewer=viewer,
                                       occluders=others if options.light_search_others else None)
         if light is not None and options.light_others and others.any():
             light.others = occupancy(means[others], light.cell, grow=0)
@@ -2176,7 +2170,6 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                 f"explains {light.r2:.3f} more ({held} on held-out points), planes {sorted(light.gains)}")
         counts["light_lifted"] = lifted
     shade_light = None
-    viewer = np.mean([c.center.double().numpy() for c in cameras], 0) if cameras else None
     if options.shading_fit and options.shading_light and options.plane_offsets and planes and viewer is not None:
         from gaussians.sh import C0
 
