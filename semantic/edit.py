@@ -320,6 +320,25 @@ class EditOptions:
     light_min_gain: float = 0.05
     """With `shading_light`: the least held-out explained fraction (of the capped variance) of the
     planes' brightness for the light to be used."""
+    scene_light: bool = False
+    """With `shading_light`: the light is searched on the scene's large planes (up to `scene_planes`
+    planes through all the kept, seen Gaussians, each holding at least `scene_plane_share` of them:
+    the floor, the walls, the ceiling), then each of the object's planes gets its a : c with that
+    light; where the scene's planes give no light (`light_min_gain`), the object's planes are
+    searched as before. A sofa's floor and its one wall place the light poorly (1.2-2.1 m off in
+    validation rooms, refused); the scene's planes place it in 17 of 18 (0.06-0.38 m off), yet the
+    held-out matrix does not move (21.960 -> 21.958 dB at the demo's size, session 24): off, the
+    object's planes only (session 23)."""
+    shared_shape: bool = False
+    """With `scene_light`: one ambient : Lambert ratio for every plane (one point light and one
+    ambient light the same everywhere give every surface the same a : c, only its colour differs),
+    fitted over the scene's planes with that light (`shared_lambert_shape`); False: each of the
+    object's planes its own a : c. Off: on the held-out matrix the beds gain (+0.03 to +0.77 dB)
+    and the sofas and tables lose (to -0.54), 21.960 -> 21.960 dB at the demo's size (session 24)."""
+    scene_planes: int = 6
+    """With `scene_light`: how many of the scene's planes are searched for."""
+    scene_plane_share: float = 0.05
+    """With `scene_light`: the least share of the kept, seen Gaussians on one of the scene's planes."""
     exclusive_samples: bool = True
     """With `plane_offsets`: a training pixel is a sample of a plane's texture (and shading) only
     where no other plane lies within the match tolerance (4 %) of its depth: near the junction of
@@ -499,6 +518,10 @@ def check_options(o: EditOptions) -> None:
         raise ValueError(f"others_weight: expected a fraction in (0, 1], got {o.others_weight}")
     if not 0.0 <= o.light_min_gain <= 1.0:
         raise ValueError(f"light_min_gain: expected a fraction in 0..1, got {o.light_min_gain}")
+    if o.scene_planes < 1:
+        raise ValueError(f"scene_planes: expected at least 1, got {o.scene_planes}")
+    if not 0.0 < o.scene_plane_share <= 1.0:
+        raise ValueError(f"scene_plane_share: expected a share in (0, 1], got {o.scene_plane_share}")
     if o.shading_degree not in (1, 2):
         raise ValueError(f"shading_degree: expected 1 or 2, got {o.shading_degree}")
     if not 0.0 < o.shading_low < 1.0 < o.shading_high:
@@ -1544,7 +1567,7 @@ class LambertLight:
 def estimate_light_lambert(planes, means: np.ndarray, on_plane: list[np.ndarray], lum: np.ndarray,
                            box_lo: np.ndarray, box_hi: np.ndarray, viewer: np.ndarray, min_gain: float = 0.05,
                            samples: int = 4000, cap: float = 0.2, rng: np.random.Generator | None = None,
-                           notes: dict | None = None) -> LambertLight | None:
+                           notes: dict | None = None, light: np.ndarray | None = None) -> LambertLight | None:
     """One point light whose Lambert shading best explains the brightness `lum` [N] of the Gaussians
     on each plane (`on_plane[k]` [N] bool), or None. On each plane lum = a + c cos(to the light)
     (ambient plus Lambert; a plane darker towards the light gets its median, c = 0), fitted
@@ -1557,7 +1580,9 @@ def estimate_light_lambert(planes, means: np.ndarray, on_plane: list[np.ndarray]
     on one half of the points, explains less than `min_gain` of the other half's (capped)
     variance, either way round, or with fewer than 200 points. `viewer`: each plane's normal is
     taken towards it (a light lights the side the views see), and a light behind a plane is not
-    tried. `notes` (a dict) gets the light and its held-out gain even when it is refused."""
+    tried. `notes` (a dict) gets the light and its held-out gain even when it is refused. `light`
+    given (found on other planes: `scene_light`): no search and no check, only each plane's a : c
+    fitted with it (the gain reads nan)."""
     rng = rng or np.random.default_rng(0)
     planes = [(n, off) if float(viewer @ n + off) >= 0 else (-n, -off) for n, off in planes]
     idx = np.concatenate([np.flatnonzero(m) for m in on_plane]) if on_plane else np.zeros(0, np.int64)
@@ -1599,22 +1624,64 @@ def estimate_light_lambert(planes, means: np.ndarray, on_plane: list[np.ndarray]
 
     box_lo, box_hi = np.asarray(box_lo, np.float64), np.asarray(box_hi, np.float64)
     every = np.ones(len(ys), bool)
-    best = search(every)
-    if best is None:
-        return None
-    half = rng.random(len(ys)) < 0.5
-    gains = []
-    for a, b in ((half, ~half), (~half, half)):
-        la = search(a)
-        gains.append(fit(la, b)[0] if la is not None else 0.0)
-    gain = float(min(gains))
-    if notes is not None:
-        notes.update(light=best, gain=gain)
-    if gain < min_gain:
-        return None
+    if light is not None:
+        best, gain = np.asarray(light, np.float64), float("nan")  # a plane it is behind fits c = 0: no shape
+    else:
+        best = search(every)
+        if best is None:
+            return None
+        half = rng.random(len(ys)) < 0.5
+        gains = []
+        for a, b in ((half, ~half), (~half, half)):
+            la = search(a)
+            gains.append(fit(la, b)[0] if la is not None else 0.0)
+        gain = float(min(gains))
+        if notes is not None:
+            notes.update(light=best, gain=gain)
+        if gain < min_gain:
+            return None
     _, coef = fit(best, every)
     shape = {k: (a / (a + c), c / (a + c)) for k, (a, c) in coef.items() if c > 0 and a + c > 0}
     return LambertLight(best, shape, {k: planes[k][0] for k in shape}, gain)
+
+
+def shared_lambert_shape(planes, means: np.ndarray, on_plane: list[np.ndarray], lum: np.ndarray, light: np.ndarray,
+                         viewer: np.ndarray, samples: int = 1500, cap: float = 0.2,
+                         rng: np.random.Generator | None = None) -> tuple[float, float] | None:
+    """(a, c), a + c = 1: the one ambient + Lambert shape a + c cos(to `light`) that best explains the
+    brightness `lum` of the Gaussians on every plane (`on_plane[k]`), each plane with its own scale
+    (its colour), fitted robustly as in `estimate_light_lambert` (two rounds of least squares for
+    each plane's scale on the points within `cap` of its median, the residuals capped there); the
+    ratio a / c is searched over 0.05..20 (log-spaced). None with no plane of 10 points the light
+    falls on."""
+    rng = rng or np.random.default_rng(0)
+    planes = [(n, off) if float(viewer @ n + off) >= 0 else (-n, -off) for n, off in planes]
+    data = []
+    for k, m in enumerate(on_plane):
+        idx = np.flatnonzero(m)
+        if len(idx) > samples:
+            idx = rng.choice(idx, size=samples, replace=False)
+        cos = _lambert(planes, k, means[idx], light)
+        if len(idx) >= 10 and (cos > 0).any():
+            data.append((lum[idx], cos))
+    if not data:
+        return None
+    best_r, best_ssr = None, np.inf
+    for r in np.geomspace(0.05, 20.0, 121):
+        ssr = 0.0
+        for y, cos in data:
+            x = r + cos
+            tau = cap * float(np.median(y))
+            s = float(np.median(y / x))
+            for rnd in range(2):
+                near = np.abs(s * x - y) < tau
+                if near.sum() < 10:
+                    break
+                s = float(x[near] @ y[near]) / float(x[near] @ x[near])
+            ssr += float(np.minimum((s * x - y) ** 2, tau ** 2).sum())
+        if ssr < best_ssr:
+            best_r, best_ssr = float(r), ssr
+    return best_r / (1.0 + best_r), 1.0 / (1.0 + best_r)
 
 
 def _light_deshadow_view(cam: Camera, img: np.ndarray, depth: np.ndarray, alpha: np.ndarray, planes,
@@ -2176,13 +2243,43 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         # the light from the surfaces' brightness over the whole scene (the falloff towards the walls)
         on_planes = [keep & seen & (dist[k] < tol) & (dist.argmin(0) == k) for k in range(len(planes))]
         bright = (t["sh"][:, 0].double().numpy() * C0 + 0.5).mean(1)
-        shade_light = estimate_light_lambert(planes, means, on_planes, bright, np.percentile(means, 2, 0),
-                                             np.percentile(means, 98, 0), viewer, options.light_min_gain,
-                                             rng=np.random.default_rng(options.seed), notes=(lam_notes := {}))
-        if "light" in lam_notes:
-            at = lam_notes["light"]
-            log(f"shading light: at ({at[0]:.2f}, {at[1]:.2f}, {at[2]:.2f}), explains {lam_notes['gain']:.3f} of the "
-                f"planes' brightness on held-out points" + ("" if shade_light is not None else ": refused"))
+        box = np.percentile(means, 2, 0), np.percentile(means, 98, 0)
+
+        def told(notes: dict, what: str, used: bool) -> None:
+            if "light" in notes:
+                at = notes["light"]
+                log(f"shading light: at ({at[0]:.2f}, {at[1]:.2f}, {at[2]:.2f}), explains {notes['gain']:.3f} of "
+                    f"{what}' brightness on held-out points" + ("" if used else ": refused"))
+
+        if options.scene_light:
+            # searched on the scene's large planes (the floor, the walls, the ceiling): a sofa's own
+            # floor and one wall place the light poorly
+            pool = keep & seen
+            big = fit_planes(means[pool], tol, max(200, int(options.scene_plane_share * pool.sum())),
+                             options.scene_planes, rng=np.random.default_rng(options.seed))
+            if big:
+                bd = np.abs(np.stack([means @ n + d for n, d in big]))
+                on_big = [pool & (bd[k] < tol) & (bd.argmin(0) == k) for k in range(len(big))]
+                scene = estimate_light_lambert(big, means, on_big, bright, *box, viewer, options.light_min_gain,
+                                               rng=np.random.default_rng(options.seed), notes=(scene_notes := {}))
+                told(scene_notes, f"the scene's {len(big)} planes", scene is not None)
+                if scene is not None:
+                    shade_light = estimate_light_lambert(planes, means, on_planes, bright, *box, viewer,
+                                                         rng=np.random.default_rng(options.seed), light=scene.light)
+                    if shade_light is not None:
+                        shade_light.gain = scene.gain
+                        counts["shading_light_scene"] = 1
+                        if options.shared_shape and (ac := shared_lambert_shape(big, means, on_big, bright, scene.light,
+                                                                                 viewer, rng=np.random.default_rng(options.seed))):
+                            oriented = [(n, o) if float(viewer @ n + o) >= 0 else (-n, -o) for n, o in planes]
+                            lit = [k for k, (n, o) in enumerate(oriented) if float(scene.light @ n + o) > 0]
+                            shade_light.shape = {k: ac for k in lit}
+                            shade_light.normals = {k: oriented[k][0] for k in lit}
+                            log(f"shading light: one shape for every plane, a {ac[0]:.3f} + c {ac[1]:.3f} cos")
+        if shade_light is None:
+            shade_light = estimate_light_lambert(planes, means, on_planes, bright, *box, viewer, options.light_min_gain,
+                                                 rng=np.random.default_rng(options.seed), notes=(lam_notes := {}))
+            told(lam_notes, "the object's planes", shade_light is not None)
         counts["shading_light"] = int(shade_light is not None)
     rest = {n: a[keep] for n, a in t.items()}
     rest_geom = full.subset(torch.as_tensor(keep))

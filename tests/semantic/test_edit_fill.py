@@ -513,6 +513,46 @@ def test_light_lambert_finds_the_light_from_the_falloff_and_refuses_flat_brightn
     assert estimate_light_lambert(planes, means[:100], [m[:100] for m in on], lum[:100], *box, viewer) is None
 
 
+def test_light_lambert_with_a_given_light_fits_each_planes_shape_and_none_behind_it():
+    """`light=` (`scene_light`: the light found on the scene's large planes): no search and no check,
+    each plane's a : c fitted with that light; a plane the light stands behind (as the views see it)
+    gets no shape, so its polynomial is kept."""
+    from semantic.edit import estimate_light_lambert
+
+    light = np.array([0.3, -0.2, 2.0])
+    means, on, lum, planes = _lit_room(light)
+    rng = np.random.default_rng(3)
+    screen = np.c_[rng.uniform(-2, 2, 800), np.full(800, -0.5), rng.uniform(0, 2, 800)]  # y = -0.5; light at y -0.2
+    means = np.r_[means, screen]
+    lum = np.r_[lum, 0.6 * (1 + 0.15 * rng.normal(size=800))]
+    on = [np.r_[m, np.zeros(800, bool)] for m in on] + [np.r_[np.zeros(len(on[0]), bool), np.ones(800, bool)]]
+    planes = planes + [(np.array([0.0, 1.0, 0.0]), 0.5)]
+    box = (np.array([-2.5, -2.5, 0.5]), np.array([2.5, 2.5, 2.5]))
+    viewer = np.array([0.0, -1.0, 1.5])
+    got = estimate_light_lambert(planes, means, on, lum, *box, viewer, light=light)
+    assert got is not None and np.array_equal(got.light, light) and np.isnan(got.gain)
+    assert sorted(got.shape) == [0, 1], got.shape  # the screen faces the views, the light is behind it
+    for k in (0, 1):
+        a, c = got.shape[k]
+        assert abs(a - 0.38 / 1.23) < 0.08 and abs(a + c - 1.0) < 1e-9, got.shape
+
+
+def test_shared_lambert_shape_is_one_ratio_for_planes_of_different_colours():
+    """`shared_lambert_shape` (`shared_shape`): a floor and a wall of different colours under one
+    light share its ambient : Lambert ratio (0.38 : 0.85): the fit finds it, each plane's colour its
+    own. A light behind every plane gives none."""
+    from semantic.edit import shared_lambert_shape
+
+    light = np.array([0.3, -0.2, 2.0])
+    means, on, lum, planes = _lit_room(light, noise=0.1)
+    lum = np.where(on[1], 1.7 * lum, lum)  # the wall brighter than the floor
+    viewer = np.array([0.0, -1.0, 1.5])
+    a, c = shared_lambert_shape(planes, means, on, lum, light, viewer)
+    assert abs(a - 0.38 / 1.23) < 0.04 and abs(a + c - 1.0) < 1e-9, (a, c)
+    below = np.array([0.3, -0.2, -1.0])  # under the floor, and the wall faces the views: it lights neither
+    assert shared_lambert_shape(planes[:1], means, on[:1], lum, below, viewer) is None
+
+
 def test_robust_shading_with_a_light_continues_the_falloff_past_the_seen_part():
     """Seen only near the light's foot, a floor whose shading falls off towards the far wall: a colour
     times the light's shading shape continues the falloff there; the quadratic, fitted to the seen
@@ -671,7 +711,8 @@ def test_opaque_refuses_a_plane_of_chair_seats_the_floor_is_seen_through_and_kee
                                           ("residue_colour", 1.5), ("residue_rounds", -1), ("residue_reach", 0.0),
                                           ("residue_join_cell", 0.0), ("residue_off", 0.0),
                                           ("plane_min_share", 0.0), ("plane_min_share", 1.5), ("opaque_behind", -0.1),
-                                          ("bridge_reach", -1), ("light_min_gain", -0.1), ("light_min_gain", 1.5)])
+                                          ("bridge_reach", -1), ("light_min_gain", -0.1), ("light_min_gain", 1.5),
+                                          ("scene_planes", 0), ("scene_plane_share", 0.0), ("scene_plane_share", 1.5)])
 def test_check_options_names_the_field_it_refuses(field, value):
     from semantic.edit import EditOptions, check_options
 
