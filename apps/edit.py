@@ -68,6 +68,8 @@ class EditResult:
         fill = ""
         if "seeded" in c:
             grown = f" ({c['residue_by_colour']} of them beside its cells, by colour)" if c.get("residue_by_colour") else ""
+            if c.get("residue_box"):
+                grown += f" ({c['residue_box']} of them in its box beyond its cells)"
             if c.get("residue_kept_with_others"):
                 grown += f" ({c['residue_kept_with_others']} more left with another object they join)"
             fill = (f"; {c['hidden_dropped']} never-seen Gaussians behind it and {c.get('residue_dropped', 0)} left in "

@@ -435,6 +435,15 @@ class EditOptions:
     groups `other_objects` finds, with `keep_others`' sizes: a chair at the table reaches out of the
     table's box); a sofa's arm the features called bed goes with it. False: only the object's label
     or its surfaces' (session 17's first version)."""
+    residue_box: bool = False
+    """With `residue`: what is left in the object's box (its selected Gaussians' bounds) off every
+    surface plane, labelled the object or one of its surfaces, goes too, unless it joins another
+    object (`residue_keep_others`): a part its masks missed beyond its cells (a bed's dark frame
+    along its foot that the field called wall, 0.15-0.2 m from the selected mattress, left a dark
+    blob on the filled floor). False: its cells only. Off: the held-out matrix gains (20.194 ->
+    20.426 dB at 128x96, 21.960 -> 22.028 at the demo's size, one room's bed most of it) but the
+    tables lose (to -1.36 dB: it takes the faint Gaussians under their tops), and so does
+    configs/val.yaml's three fits (22.667 -> 22.33; session 24, README "Object removal")."""
     residue_keep_others: bool = True
     """With `residue`: what the residue rules would take stays where it is joined to another object
     (`other_objects`, with `keep_others`' sizes) through kept Gaussians off the surface planes, in
@@ -653,6 +662,14 @@ def cell_residue(dist: np.ndarray, tol: float, off: float, in_cells: np.ndarray,
     dropped, off the surface planes (`off_surfaces` of their distances `dist` [P, N]) and with a
     label the removal may take (`ok_label`: the object's class or one of its surfaces')."""
     return in_cells & off_surfaces(dist, tol, off) & ~drop & ok_label
+
+
+def box_residue(means: np.ndarray, lo: np.ndarray, hi: np.ndarray, taken: np.ndarray, off_planes: np.ndarray,
+                ok_label: np.ndarray) -> np.ndarray:  # [N] bool
+    """`residue_box`: the Gaussians not `taken` inside the object's box `lo`..`hi` (its selected
+    Gaussians' bounds), off every surface plane (`off_planes`) and of a label it may take
+    (`ok_label`: the object's, its surfaces')."""
+    return np.all((means >= lo) & (means <= hi), axis=1) & ~taken & off_planes & ok_label
 
 
 def joined_to_others(means: np.ndarray, labels: np.ndarray, drop: np.ndarray, off_planes: np.ndarray,
@@ -2160,6 +2177,12 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                                      options.residue_rounds)
             counts["residue_by_colour"] = int(by_colour.sum())
             residue = residue | by_colour
+        if options.residue_box:
+            # and what is left in its box off every surface, labelled it or one of its surfaces:
+            # a part its masks missed beyond its cells (a bed's dark frame along its foot)
+            boxed = box_residue(means, lo, hi, drop | residue, off_planes, ok_label)
+            counts["residue_box"] = int(boxed.sum())
+            residue = residue | boxed
         if options.residue_keep_others and residue.any():
             joined = joined_to_others(means, labels, drop, off_planes, own,
                                       options.residue_join_cell * options.light_cell * extent, *others_sizes)

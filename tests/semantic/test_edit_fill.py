@@ -899,6 +899,30 @@ def test_other_objects_must_reach_out_of_the_objects_box():
     assert other_objects(means, labels, kept, {0}, 0.1, 20, box, 0.0).all()  # no box asked: both
 
 
+def test_box_residue_takes_a_frame_the_field_called_wall_beyond_the_cells():
+    """`box_residue` (`residue_box`): in a bed's box, its frame along the foot that the field called
+    wall, off the floor, goes; the floor's Gaussians in the box, a chair's inside it and the wall's
+    outside it stay."""
+    from semantic.edit import box_residue, off_surfaces
+
+    WALL, CHAIR, BED = 1, 4, 5
+    rng = np.random.default_rng(8)
+    frame = np.c_[rng.uniform(1.0, 2.0, 40), rng.uniform(1.0, 1.05, 40), rng.uniform(0.1, 0.3, 40)]
+    floor = np.c_[rng.uniform(1.0, 2.0, (60, 2)) + [0, 0.5], np.full(60, 0.001)]
+    chair = rng.uniform([1.7, 1.0, 0.1], [2.0, 1.3, 0.5], (30, 3))
+    wall = np.c_[rng.uniform(1.0, 2.0, 50), np.full(50, 3.0), rng.uniform(0.1, 2.0, 50)]
+    means = np.concatenate([frame, floor, chair, wall])
+    labels = np.r_[np.full(40, WALL), np.full(60, WALL), np.full(30, CHAIR), np.full(50, WALL)]
+    lo, hi = np.array([1.0, 1.0, 0.0]), np.array([2.0, 2.9, 0.6])  # the bed's selected Gaussians' bounds
+    off = off_surfaces(np.abs(means[:, 2])[None], 0.02, 1.5)  # the floor, z = 0 (the wall at y = 3 is no plane here)
+    ok_label = np.isin(labels, [BED, WALL])
+    taken = np.zeros(len(means), bool)
+    got = box_residue(means, lo, hi, taken, off, ok_label)
+    assert got[:40].all() and not got[40:].any(), (got[:40].sum(), np.flatnonzero(got[40:])[:10])
+    taken[:20] = True  # what another rule took is not taken again
+    assert box_residue(means, lo, hi, taken, off, ok_label).sum() == 20
+
+
 def test_cell_residue_takes_a_headboard_the_field_called_wall_and_leaves_the_wall():
     from semantic.edit import EditOptions, cell_residue
 
