@@ -325,8 +325,8 @@ class EditOptions:
     planes through all the kept, seen Gaussians, each holding at least `scene_plane_share` of them:
     the floor, the walls, the ceiling), then each of the object's planes gets its a : c with that
     light; where the scene's planes give no light (`light_min_gain`), the object's planes are
-    searched as before. A sofa's floor and its one wall place the light poorly (1.2-2.1 m off in
-    validation rooms, refused); the scene's planes place it in 17 of 18 (0.06-0.38 m off), yet the
+    searched as before. A sofa's floor and its one wall place the light poorly (six of the seven
+    refused in validation rooms were 1.2-2.5 m off); the scene's planes place it in 17 of 18 (0.06-0.38 m off), yet the
     held-out matrix does not move (21.960 -> 21.958 dB at the demo's size, session 24): off, the
     object's planes only (session 23)."""
     shared_shape: bool = False
@@ -1402,6 +1402,10 @@ def shadow_blocked(pts: np.ndarray, light: np.ndarray, origin: np.ndarray, cell:
     return out
 
 
+def _facing(planes, viewer: np.ndarray) -> list:  # each plane (n, d) with n towards `viewer`
+    return [(n, off) if float(viewer @ n + off) >= 0 else (-n, -off) for n, off in planes]
+
+
 def _lambert(planes, k: int, pts: np.ndarray, light: np.ndarray) -> np.ndarray:  # [M]: cos to the light
     d = light[None] - pts
     return np.maximum(d @ planes[k][0], 0.0) / np.maximum(np.linalg.norm(d, axis=1), 1e-9)
@@ -1456,7 +1460,7 @@ def estimate_light_shadow(planes, means: np.ndarray, obj: np.ndarray, on_plane: 
     object's shadow."""
     rng = rng or np.random.default_rng(0)
     if viewer is not None:  # each plane's normal towards the side the views see it from (a light lights that side)
-        planes = [(n, off) if float(viewer @ n + off) >= 0 else (-n, -off) for n, off in planes]
+        planes = _facing(planes, viewer)
     origin, occ = occupancy(means[obj], cell, grow=0)
     e_cell = 2.0 * cell  # the search on a coarser grid
     e_origin, e_occ = occupancy(means[obj], e_cell, grow=0)
@@ -1601,7 +1605,7 @@ def estimate_light_lambert(planes, means: np.ndarray, on_plane: list[np.ndarray]
     given (found on other planes: `scene_light`): no search and no check, only each plane's a : c
     fitted with it (the gain reads nan)."""
     rng = rng or np.random.default_rng(0)
-    planes = [(n, off) if float(viewer @ n + off) >= 0 else (-n, -off) for n, off in planes]
+    planes = _facing(planes, viewer)
     idx = np.concatenate([np.flatnonzero(m) for m in on_plane]) if on_plane else np.zeros(0, np.int64)
     which = np.concatenate([np.full(int(m.sum()), k) for k, m in enumerate(on_plane)]) if on_plane else idx
     if len(idx) < 200:
@@ -1672,7 +1676,7 @@ def shared_lambert_shape(planes, means: np.ndarray, on_plane: list[np.ndarray], 
     ratio a / c is searched over 0.05..20 (log-spaced). None with no plane of 10 points the light
     falls on."""
     rng = rng or np.random.default_rng(0)
-    planes = [(n, off) if float(viewer @ n + off) >= 0 else (-n, -off) for n, off in planes]
+    planes = _facing(planes, viewer)
     data = []
     for k, m in enumerate(on_plane):
         idx = np.flatnonzero(m)
@@ -2294,7 +2298,7 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
                         counts["shading_light_scene"] = 1
                         if options.shared_shape and (ac := shared_lambert_shape(big, means, on_big, bright, scene.light,
                                                                                  viewer, rng=np.random.default_rng(options.seed))):
-                            oriented = [(n, o) if float(viewer @ n + o) >= 0 else (-n, -o) for n, o in planes]
+                            oriented = _facing(planes, viewer)
                             lit = [k for k, (n, o) in enumerate(oriented) if float(scene.light @ n + o) > 0]
                             shade_light.shape = {k: ac for k in lit}
                             shade_light.normals = {k: oriented[k][0] for k in lit}
