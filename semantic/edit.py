@@ -325,16 +325,15 @@ class EditOptions:
     planes through all the kept, seen Gaussians, each holding at least `scene_plane_share` of them:
     the floor, the walls, the ceiling), then each of the object's planes gets its a : c with that
     light; where the scene's planes give no light (`light_min_gain`), the object's planes are
-    searched as before. A sofa's floor and its one wall place the light poorly (six of the seven
-    refused in validation rooms were 1.2-2.5 m off); the scene's planes place it in 17 of 18 (0.06-0.38 m off), yet the
-    held-out matrix does not move (21.960 -> 21.958 dB at the demo's size, session 24): off, the
-    object's planes only (session 23)."""
+    searched as before (a sofa's floor and its one wall place the light poorly). False: the
+    object's planes only (session 23); off by the held-out matrix (session 24, README "Object
+    removal")."""
     shared_shape: bool = False
     """With `scene_light`: one ambient : Lambert ratio for every plane (one point light and one
     ambient light the same everywhere give every surface the same a : c, only its colour differs),
     fitted over the scene's planes with that light (`shared_lambert_shape`); False: each of the
-    object's planes its own a : c. Off: on the held-out matrix the beds gain (+0.03 to +0.77 dB)
-    and the sofas and tables lose (to -0.54), 21.960 -> 21.960 dB at the demo's size (session 24)."""
+    object's planes its own a : c. Off by the held-out matrix: the beds gain, the sofas and tables
+    lose (session 24, README "Object removal")."""
     scene_planes: int = 6
     """With `scene_light`: how many of the scene's planes are searched for."""
     scene_plane_share: float = 0.05
@@ -439,11 +438,10 @@ class EditOptions:
     """With `residue`: what is left in the object's box (its selected Gaussians' bounds) off every
     surface plane, labelled the object or one of its surfaces, goes too, unless it joins another
     object (`residue_keep_others`): a part its masks missed beyond its cells (a bed's dark frame
-    along its foot that the field called wall, 0.15-0.2 m from the selected mattress, left a dark
-    blob on the filled floor). False: its cells only. Off: the held-out matrix gains (20.194 ->
-    20.426 dB at 128x96, 21.960 -> 22.028 at the demo's size, one room's bed most of it) but the
-    tables lose (to -1.36 dB: it takes the faint Gaussians under their tops), and so does
-    configs/val.yaml's three fits (22.667 -> 22.33; session 24, README "Object removal")."""
+    along its foot that the field called wall, beyond the selection's cells, left a dark blob on
+    the filled floor). False: its cells only. Off: it takes the faint Gaussians under a table's
+    top too, and the tables lose on the held-out matrix and on configs/val.yaml (session 24,
+    README "Object removal")."""
     residue_keep_others: bool = True
     """With `residue`: what the residue rules would take stays where it is joined to another object
     (`other_objects`, with `keep_others`' sizes) through kept Gaussians off the surface planes, in
@@ -1406,6 +1404,12 @@ def _facing(planes, viewer: np.ndarray) -> list:  # each plane (n, d) with n tow
     return [(n, off) if float(viewer @ n + off) >= 0 else (-n, -off) for n, off in planes]
 
 
+def _on_each(mask: np.ndarray, dist: np.ndarray, tol: float) -> list[np.ndarray]:
+    """Per plane k, the Gaussians of `mask` within `tol` of it and nearest to it (`dist` [P, N])."""
+    nearest = dist.argmin(0)
+    return [mask & (dist[k] < tol) & (nearest == k) for k in range(len(dist))]
+
+
 def _lambert(planes, k: int, pts: np.ndarray, light: np.ndarray) -> np.ndarray:  # [M]: cos to the light
     d = light[None] - pts
     return np.maximum(d @ planes[k][0], 0.0) / np.maximum(np.linalg.norm(d, axis=1), 1e-9)
@@ -1703,6 +1707,41 @@ def shared_lambert_shape(planes, means: np.ndarray, on_plane: list[np.ndarray], 
         if ssr < best_ssr:
             best_r, best_ssr = float(r), ssr
     return best_r / (1.0 + best_r), 1.0 / (1.0 + best_r)
+
+
+def scene_lambert_light(planes, means: np.ndarray, pool: np.ndarray, on_planes: list[np.ndarray],
+                        lum: np.ndarray, box: tuple[np.ndarray, np.ndarray], viewer: np.ndarray, tol: float,
+                        options: "EditOptions", log: Callable[[str], None] = lambda msg: None) -> LambertLight | None:
+    """`scene_light`: the light searched on the scene's large planes (up to `options.scene_planes`
+    through the Gaussians of `pool`, each holding `scene_plane_share` of them: the floor, the walls,
+    the ceiling), then the object's `planes` (their Gaussians `on_planes`) fitted with it
+    (`estimate_light_lambert(light=)`); with `shared_shape` one a : c for every plane the light
+    is in front of (`shared_lambert_shape`). None when the scene's planes give no light."""
+    rng = lambda: np.random.default_rng(options.seed)  # noqa: E731  (a fresh generator for each step)
+    big = fit_planes(means[pool], tol, max(200, int(options.scene_plane_share * pool.sum())),
+                     options.scene_planes, rng=rng())
+    if not big:
+        return None
+    on_big = _on_each(pool, np.abs(np.stack([means @ n + d for n, d in big])), tol)
+    scene = estimate_light_lambert(big, means, on_big, lum, *box, viewer, options.light_min_gain, rng=rng(),
+                                   notes=(notes := {}))
+    if "light" in notes:
+        at = notes["light"]
+        log(f"shading light: at ({at[0]:.2f}, {at[1]:.2f}, {at[2]:.2f}), explains {notes['gain']:.3f} of the "
+            f"scene's {len(big)} planes' brightness on held-out points" + ("" if scene is not None else ": refused"))
+    if scene is None:
+        return None
+    light = estimate_light_lambert(planes, means, on_planes, lum, *box, viewer, rng=rng(), light=scene.light)
+    if light is None:
+        return None
+    light.gain = scene.gain
+    if options.shared_shape and (ac := shared_lambert_shape(big, means, on_big, lum, scene.light, viewer, rng=rng())):
+        facing = _facing(planes, viewer)
+        lit = [k for k, (n, o) in enumerate(facing) if float(scene.light @ n + o) > 0]
+        light.shape = {k: ac for k in lit}
+        light.normals = {k: facing[k][0] for k in lit}
+        log(f"shading light: one shape for every plane, a {ac[0]:.3f} + c {ac[1]:.3f} cos")
+    return light
 
 
 def _light_deshadow_view(cam: Camera, img: np.ndarray, depth: np.ndarray, alpha: np.ndarray, planes,
@@ -2200,7 +2239,7 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
     if options.deshadow and planes:
         from gaussians.sh import C0
 
-        kept_on = [keep & seen & (dist[k] < tol) & (dist.argmin(0) == k) for k in range(len(planes))]
+        kept_on = _on_each(keep & seen, dist, tol)
         dc = t["sh"][:, 0].double().numpy() * C0 + 0.5
         zones = shadow_zones(cv2, planes, means, drop, kept_on, dc.mean(1), lo - 2 * pad, hi + 2 * pad,
                              0.01 * extent, max(1, int(round(options.deshadow_margin / 0.01))), options.deshadow_split,
@@ -2268,45 +2307,20 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         from gaussians.sh import C0
 
         # the light from the surfaces' brightness over the whole scene (the falloff towards the walls)
-        on_planes = [keep & seen & (dist[k] < tol) & (dist.argmin(0) == k) for k in range(len(planes))]
+        on_planes = _on_each(keep & seen, dist, tol)
         bright = (t["sh"][:, 0].double().numpy() * C0 + 0.5).mean(1)
         box = np.percentile(means, 2, 0), np.percentile(means, 98, 0)
-
-        def told(notes: dict, what: str, used: bool) -> None:
-            if "light" in notes:
-                at = notes["light"]
-                log(f"shading light: at ({at[0]:.2f}, {at[1]:.2f}, {at[2]:.2f}), explains {notes['gain']:.3f} of "
-                    f"{what}' brightness on held-out points" + ("" if used else ": refused"))
-
-        if options.scene_light:
-            # searched on the scene's large planes (the floor, the walls, the ceiling): a sofa's own
-            # floor and one wall place the light poorly
-            pool = keep & seen
-            big = fit_planes(means[pool], tol, max(200, int(options.scene_plane_share * pool.sum())),
-                             options.scene_planes, rng=np.random.default_rng(options.seed))
-            if big:
-                bd = np.abs(np.stack([means @ n + d for n, d in big]))
-                on_big = [pool & (bd[k] < tol) & (bd.argmin(0) == k) for k in range(len(big))]
-                scene = estimate_light_lambert(big, means, on_big, bright, *box, viewer, options.light_min_gain,
-                                               rng=np.random.default_rng(options.seed), notes=(scene_notes := {}))
-                told(scene_notes, f"the scene's {len(big)} planes", scene is not None)
-                if scene is not None:
-                    shade_light = estimate_light_lambert(planes, means, on_planes, bright, *box, viewer,
-                                                         rng=np.random.default_rng(options.seed), light=scene.light)
-                    if shade_light is not None:
-                        shade_light.gain = scene.gain
-                        counts["shading_light_scene"] = 1
-                        if options.shared_shape and (ac := shared_lambert_shape(big, means, on_big, bright, scene.light,
-                                                                                 viewer, rng=np.random.default_rng(options.seed))):
-                            oriented = _facing(planes, viewer)
-                            lit = [k for k, (n, o) in enumerate(oriented) if float(scene.light @ n + o) > 0]
-                            shade_light.shape = {k: ac for k in lit}
-                            shade_light.normals = {k: oriented[k][0] for k in lit}
-                            log(f"shading light: one shape for every plane, a {ac[0]:.3f} + c {ac[1]:.3f} cos")
+        if options.scene_light:  # a sofa's own floor and one wall place the light poorly
+            shade_light = scene_lambert_light(planes, means, keep & seen, on_planes, bright, box, viewer, tol, options, log)
+            if shade_light is not None:
+                counts["shading_light_scene"] = 1
         if shade_light is None:
             shade_light = estimate_light_lambert(planes, means, on_planes, bright, *box, viewer, options.light_min_gain,
                                                  rng=np.random.default_rng(options.seed), notes=(lam_notes := {}))
-            told(lam_notes, "the object's planes", shade_light is not None)
+            if "light" in lam_notes:
+                at = lam_notes["light"]
+                log(f"shading light: at ({at[0]:.2f}, {at[1]:.2f}, {at[2]:.2f}), explains {lam_notes['gain']:.3f} of "
+                    f"the object's planes' brightness on held-out points" + ("" if shade_light is not None else ": refused"))
         counts["shading_light"] = int(shade_light is not None)
     rest = {n: a[keep] for n, a in t.items()}
     rest_geom = full.subset(torch.as_tensor(keep))
