@@ -272,11 +272,24 @@ void reach_boxes(const T* conics, const T* means2d, const T* opac, const int64_t
   }
 }
 
+// The tiles of a Gaussian's list entries: those of its projected rect (`rect`, from its radius)
+// that its reach box (`b`) touches. A tile outside the reach box would have every pixel skipped by
+// the box test of both kernels (the forward's `continue`, the backward's zero slot, which adds +0
+// to a sum that starts at +0), so leaving it out changes no result; on a fitted scene the opacity
+// makes the reach box smaller than the radius's rect for a quarter of the entries.
+inline void entry_tiles(const int32_t* r, const int32_t* b, int& tx0, int& tx1, int& ty0, int& ty1) {
+  auto tile_of = [](int32_t v) { return v >= 0 ? v / TILE : -((-v + TILE - 1) / TILE); };  // floor(v / TILE)
+  tx0 = std::max(r[0], tile_of(b[0]));
+  tx1 = std::min(r[1], tile_of(b[1]));
+  ty0 = std::max(r[2], tile_of(b[2]));
+  ty1 = std::min(r[3], tile_of(b[3]));
+}
+
 // Per-tile lists: Gaussians visited in depth order, so every list comes out sorted. On nt threads,
-// each counting and then filling the tile entries of its own contiguous part of `order`: a tile's
-// list is part 0's entries, then part 1's, ..., the same list as one thread builds. Each thread
-// also computes the reach boxes of its range of Gaussian indices. One parallel region: count,
-// prefix sums (thread 0), fill.
+// each first computing the reach boxes of its range of Gaussian indices, then counting and filling
+// the tile entries of its own contiguous part of `order`: a tile's list is part 0's entries, then
+// part 1's, ..., the same list as one thread builds. One parallel region: boxes, counts, prefix
+// sums and the allocation of the lists (thread 0, the caller), fill.
 template <typename T>
 void build_lists(const int32_t* rect, const int64_t* order, int64_t M, int n_tx, int n_ty, const T* conics,
                  const T* means2d, const T* opac, int64_t N, int32_t* boxes, int64_t* offsets /* [n_tiles + 1] */,
@@ -288,31 +301,26 @@ void build_lists(const int32_t* rect, const int64_t* order, int64_t M, int n_tx,
     lo = M * t / nt;
     hi = M * (t + 1) / nt;
   };
-  // the list length in total first (one cheap pass), so that ids is allocated before the threads
-  // start and counting, prefix sums and filling run in one parallel region
-  int64_t total = 0;
-  for (int64_t k = 0; k < M; ++k) {
-    const int32_t* r = rect + 4 * order[k];
-    total += int64_t(std::max(0, r[3] - r[2] + 1)) * std::max(0, r[1] - r[0] + 1);
-  }
-  ids_t = at::empty({total}, at::kInt);
-  int32_t* ids = ids_t.data_ptr<int32_t>();
+  int32_t* ids = nullptr;
   std::barrier sync(nt);
   run_threads(nt, [&](int t) {
     int64_t lo, hi;
     part(t, lo, hi);
-    int64_t* cnt = cursor.data() + size_t(t) * n_tiles;
-    for (int64_t k = lo; k < hi; ++k) {
-      const int32_t* r = rect + 4 * order[k];
-      for (int ty = r[2]; ty <= r[3]; ++ty)
-        for (int tx = r[0]; tx <= r[1]; ++tx) cnt[ty * n_tx + tx]++;
-    }
     // boxes by Gaussian index range, not by depth-order part: rows written in random order by
     // both threads would share cache lines (20-byte rows), and that ping-pong cost 1-4 CPU-ms
     // a call when both threads ran at once
     reach_boxes(conics, means2d, opac, order, M, boxes, N * t / nt, N * (t + 1) / nt);
+    sync.arrive_and_wait();  // every box written: the entries' tiles read them
+    int64_t* cnt = cursor.data() + size_t(t) * n_tiles;
+    int tx0, tx1, ty0, ty1;
+    for (int64_t k = lo; k < hi; ++k) {
+      const int64_t g = order[k];
+      entry_tiles(rect + 4 * g, boxes + BOX * g, tx0, tx1, ty0, ty1);
+      for (int ty = ty0; ty <= ty1; ++ty)
+        for (int tx = tx0; tx <= tx1; ++tx) cnt[ty * n_tx + tx]++;
+    }
     sync.arrive_and_wait();
-    if (t == 0) {  // counts -> each part's first position in each tile's list
+    if (t == 0) {  // counts -> each part's first position in each tile's list; the lists' storage
       offsets[0] = 0;
       for (int tile = 0; tile < n_tiles; ++tile) {
         int64_t pos = offsets[tile];
@@ -323,14 +331,16 @@ void build_lists(const int32_t* rect, const int64_t* order, int64_t M, int n_tx,
         }
         offsets[tile + 1] = pos;
       }
+      ids_t = at::empty({offsets[n_tiles]}, at::kInt);
+      ids = ids_t.data_ptr<int32_t>();
     }
     sync.arrive_and_wait();
     int64_t* fill = cnt;
     for (int64_t k = lo; k < hi; ++k) {
       const int64_t g = order[k];
-      const int32_t* r = rect + 4 * g;
-      for (int ty = r[2]; ty <= r[3]; ++ty)
-        for (int tx = r[0]; tx <= r[1]; ++tx) ids[fill[ty * n_tx + tx]++] = int32_t(g);
+      entry_tiles(rect + 4 * g, boxes + BOX * g, tx0, tx1, ty0, ty1);
+      for (int ty = ty0; ty <= ty1; ++ty)
+        for (int tx = tx0; tx <= tx1; ++tx) ids[fill[ty * n_tx + tx]++] = int32_t(g);
     }
   });
 }
