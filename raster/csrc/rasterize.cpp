@@ -273,16 +273,41 @@ void reach_boxes(const T* conics, const T* means2d, const T* opac, const int64_t
 }
 
 // The tiles of a Gaussian's list entries: those of its projected rect (`rect`, from its radius)
-// that its reach box (`b`) touches. A tile outside the reach box would have every pixel skipped by
-// the box test of both kernels (the forward's `continue`, the backward's zero slot, which adds +0
-// to a sum that starts at +0), so leaving it out changes no result; on a fitted scene the opacity
-// makes the reach box smaller than the radius's rect for a quarter of the entries.
+// that its reach box (`b`) touches and where its ellipse of the power bound reaches some point of
+// the tile. A tile left out would have every pixel skipped by the kernels anyway (the forward's
+// box test or its row pre-test, the backward's zero slot, which adds +0 to a sum that starts at
+// +0), so leaving it out changes no result; on a fitted scene a third of the radius's tiles go.
 inline void entry_tiles(const int32_t* r, const int32_t* b, int& tx0, int& tx1, int& ty0, int& ty1) {
   auto tile_of = [](int32_t v) { return v >= 0 ? v / TILE : -((-v + TILE - 1) / TILE); };  // floor(v / TILE)
   tx0 = std::max(r[0], tile_of(b[0]));
   tx1 = std::min(r[1], tile_of(b[1]));
   ty0 = std::max(r[2], tile_of(b[2]));
   ty1 = std::min(r[3], tile_of(b[3]));
+}
+
+// Whether the Gaussian's power -0.5 (a dx^2 + c dy^2) - b dx dy can reach its bound `pmin` (the
+// reach box's column 4) anywhere on the square of tile (tx, ty)'s pixel centres: the largest power
+// there, in double, from the corner-clamped minimum of the positive definite quadratic along each
+// edge (the square holds the mean, or its minimum lies on an edge). The kernels' powers round in
+// float, far less than the extra 1e-3 of margin; a conic that is not positive definite, or an
+// infinite bound, keeps every tile. Only a box two tiles wide and high is tested: in a box one tile
+// wide (or high) the ellipse spans the box's rows (columns) less the box's one-pixel margin, so
+// every tile of it but a margin's holds some. Out of line: the count and the fill must take the same
+// decision, so both call the one compiled copy (inlined, each could be contracted differently).
+template <typename T>
+__attribute__((noinline)) bool tile_reached(const T* means2d, const T* conics, const int32_t* b, int64_t g, int tx, int ty) {
+  const double pmin = double(box_power_min(b));
+  const double ca = conics[3 * g], cb = conics[3 * g + 1], cc = conics[3 * g + 2];
+  if (!(pmin > -std::numeric_limits<double>::infinity()) || !(ca > 0) || !(cc > 0) || !(ca * cc - cb * cb > 0))
+    return true;
+  const double x0 = double(tx * TILE) - double(means2d[2 * g]), x1 = x0 + (TILE - 1);
+  const double y0 = double(ty * TILE) - double(means2d[2 * g + 1]), y1 = y0 + (TILE - 1);
+  if (x0 <= 0 && x1 >= 0 && y0 <= 0 && y1 >= 0) return true;
+  auto q = [&](double x, double y) { return ca * x * x + 2.0 * cb * x * y + cc * y * y; };
+  double best = std::numeric_limits<double>::infinity();
+  for (double x : {x0, x1}) best = std::min(best, q(x, std::clamp(-cb * x / cc, y0, y1)));
+  for (double y : {y0, y1}) best = std::min(best, q(std::clamp(-cb * y / ca, x0, x1), y));
+  return -0.5 * best >= pmin - 1e-3;
 }
 
 // Per-tile lists: Gaussians visited in depth order, so every list comes out sorted. On nt threads,
@@ -316,8 +341,10 @@ void build_lists(const int32_t* rect, const int64_t* order, int64_t M, int n_tx,
     for (int64_t k = lo; k < hi; ++k) {
       const int64_t g = order[k];
       entry_tiles(rect + 4 * g, boxes + BOX * g, tx0, tx1, ty0, ty1);
+      const bool test = tx1 > tx0 && ty1 > ty0;  // a box one tile wide or high: every tile kept
       for (int ty = ty0; ty <= ty1; ++ty)
-        for (int tx = tx0; tx <= tx1; ++tx) cnt[ty * n_tx + tx]++;
+        for (int tx = tx0; tx <= tx1; ++tx)
+          if (!test || tile_reached(means2d, conics, boxes + BOX * g, g, tx, ty)) cnt[ty * n_tx + tx]++;
     }
     sync.arrive_and_wait();
     if (t == 0) {  // counts -> each part's first position in each tile's list; the lists' storage
@@ -339,8 +366,10 @@ void build_lists(const int32_t* rect, const int64_t* order, int64_t M, int n_tx,
     for (int64_t k = lo; k < hi; ++k) {
       const int64_t g = order[k];
       entry_tiles(rect + 4 * g, boxes + BOX * g, tx0, tx1, ty0, ty1);
+      const bool test = tx1 > tx0 && ty1 > ty0;
       for (int ty = ty0; ty <= ty1; ++ty)
-        for (int tx = tx0; tx <= tx1; ++tx) ids[fill[ty * n_tx + tx]++] = int32_t(g);
+        for (int tx = tx0; tx <= tx1; ++tx)
+          if (!test || tile_reached(means2d, conics, boxes + BOX * g, g, tx, ty)) ids[fill[ty * n_tx + tx]++] = int32_t(g);
     }
   });
 }

@@ -117,30 +117,32 @@ def test_binning_is_the_same_on_any_thread_count():
         assert bool((r[1:] > r[:-1]).all())
 
 
-def test_lists_hold_only_the_tiles_a_reach_box_touches():
-    """A faint Gaussian's reach box (where its alpha can reach 1/255) is far smaller than its radius's
-    rect: its list entries are the rect's tiles that the box touches, no more (the others would only
-    be skipped by the kernels' box test), and every Gaussian's entries lie in its rect."""
-    W, H = 160, 120
-    m2d, conics, opac, _, _, rect, order = _projected(3000, 3, W, H, 4, torch.float32)
-    faint = order[:50]
+def test_lists_hold_every_tile_a_gaussian_draws_in_and_not_every_tile_of_its_rect():
+    """A Gaussian's list entries are the tiles of its radius's rect where it may draw: every tile
+    with a pixel of alpha >= 1/255 (checked pixel by pixel), but not the tiles its reach box misses
+    (a faint Gaussian's box is far smaller than its 3-sigma rect) nor those its elongated ellipse
+    passes by; and the renders and gradients stay the kernels' (the other tests here)."""
+    W, H = 64, 48
+    m2d, conics, opac, _, _, rect, order = _projected(600, 3, W, H, 4, torch.float64)
     opac = opac.clone()
-    opac[faint] = 0.005  # log(255 o) ~ 0.24: a reach box ~0.7 sigma wide against the rect's 3 sigma
+    opac[order[:60]] = 0.005  # log(255 o) ~ 0.24: a reach box ~0.7 sigma wide against the rect's 3 sigma
     ext = _ext.module()
     offsets, ids, boxes = ext.bin(m2d, conics, opac, rect, order, W, H)
     n_tx = (W + 15) // 16
-    tile_of = torch.arange(offsets.numel() - 1).repeat_interleave(offsets[1:] - offsets[:-1])
-    tx, ty = tile_of % n_tx, tile_of // n_tx
-    g = ids.long()
-    b, r = boxes[g], rect[g]
-    inside_rect = (tx >= r[:, 0]) & (tx <= r[:, 1]) & (ty >= r[:, 2]) & (ty <= r[:, 3])
-    touches = (b[:, 0] <= 16 * tx + 15) & (b[:, 1] >= 16 * tx) & (b[:, 2] <= 16 * ty + 15) & (b[:, 3] >= 16 * ty)
-    assert bool(inside_rect.all()) and bool(touches.all())
-    # and no tile is missing: per Gaussian, the count is the rect's tiles the box touches
-    bx = torch.div(boxes[order.long()], 16, rounding_mode="floor")
-    ro = rect[order.long()]
-    nx = (torch.minimum(ro[:, 1], bx[:, 1]) - torch.maximum(ro[:, 0], bx[:, 0]) + 1).clamp(min=0)
-    ny = (torch.minimum(ro[:, 3], bx[:, 3]) - torch.maximum(ro[:, 2], bx[:, 2]) + 1).clamp(min=0)
-    assert int(offsets[-1]) == int((nx * ny).sum())
-    full = int(((ro[:, 1] - ro[:, 0] + 1).clamp(min=0) * (ro[:, 3] - ro[:, 2] + 1).clamp(min=0)).sum())
-    assert int(offsets[-1]) < full  # the faint Gaussians' rects hold tiles their boxes miss
+    entries = set()
+    for t in range(offsets.numel() - 1):
+        entries.update((int(g), t) for g in ids[offsets[t]:offsets[t + 1]])
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    tile = (ys.long() // 16) * n_tx + xs.long() // 16
+    needed, in_rects = set(), 0
+    for g in order.tolist():
+        r = rect[g].tolist()
+        in_rects += max(0, r[1] - r[0] + 1) * max(0, r[3] - r[2] + 1)
+        dx, dy = m2d[g, 0] - xs, m2d[g, 1] - ys
+        a, b, c = conics[g].tolist()
+        power = -0.5 * (a * dx * dx + c * dy * dy) - b * dx * dy
+        draws = (power <= 0) & (opac[g] * torch.exp(power) >= 1.0 / 255.0)
+        needed.update((g, int(t)) for t in torch.unique(tile[draws]))
+    assert needed <= entries  # no tile a Gaussian draws in is missing
+    assert len(entries) < 0.85 * in_rects  # and far from every tile of the rects
+    assert len(needed) > 100
