@@ -292,22 +292,32 @@ inline void entry_tiles(const int32_t* r, const int32_t* b, int& tx0, int& tx1, 
 // float, far less than the extra 1e-3 of margin; a conic that is not positive definite, or an
 // infinite bound, keeps every tile. Only a box two tiles wide and high is tested: in a box one tile
 // wide (or high) the ellipse spans the box's rows (columns) less the box's one-pixel margin, so
-// every tile of it but a margin's holds some. Out of line: the count and the fill must take the same
-// decision, so both call the one compiled copy (inlined, each could be contracted differently).
+// every tile of it but a margin's holds some.
+struct TileTest {
+  double mx, my, ca, cb, cc, lim;
+  bool all;  // every tile of the box
+};
 template <typename T>
-__attribute__((noinline)) bool tile_reached(const T* means2d, const T* conics, const int32_t* b, int64_t g, int tx, int ty) {
+inline TileTest tile_test(const T* means2d, const T* conics, const int32_t* b, int64_t g, bool wide) {
+  TileTest e;
+  e.ca = conics[3 * g], e.cb = conics[3 * g + 1], e.cc = conics[3 * g + 2];
+  e.mx = means2d[2 * g], e.my = means2d[2 * g + 1];
   const double pmin = double(box_power_min(b));
-  const double ca = conics[3 * g], cb = conics[3 * g + 1], cc = conics[3 * g + 2];
-  if (!(pmin > -std::numeric_limits<double>::infinity()) || !(ca > 0) || !(cc > 0) || !(ca * cc - cb * cb > 0))
-    return true;
-  const double x0 = double(tx * TILE) - double(means2d[2 * g]), x1 = x0 + (TILE - 1);
-  const double y0 = double(ty * TILE) - double(means2d[2 * g + 1]), y1 = y0 + (TILE - 1);
+  e.lim = -2.0 * (pmin - 1e-3);  // q <= lim: the power reaches pmin less the margin
+  e.all = !wide || !(pmin > -std::numeric_limits<double>::infinity()) || !(e.ca > 0) || !(e.cc > 0) ||
+          !(e.ca * e.cc - e.cb * e.cb > 0);
+  return e;
+}
+inline bool tile_reached(const TileTest& e, int tx, int ty) {
+  if (e.all) return true;
+  const double x0 = double(tx * TILE) - e.mx, x1 = x0 + (TILE - 1);
+  const double y0 = double(ty * TILE) - e.my, y1 = y0 + (TILE - 1);
   if (x0 <= 0 && x1 >= 0 && y0 <= 0 && y1 >= 0) return true;
-  auto q = [&](double x, double y) { return ca * x * x + 2.0 * cb * x * y + cc * y * y; };
+  auto q = [&](double x, double y) { return e.ca * x * x + 2.0 * e.cb * x * y + e.cc * y * y; };
   double best = std::numeric_limits<double>::infinity();
-  for (double x : {x0, x1}) best = std::min(best, q(x, std::clamp(-cb * x / cc, y0, y1)));
-  for (double y : {y0, y1}) best = std::min(best, q(std::clamp(-cb * y / ca, x0, x1), y));
-  return -0.5 * best >= pmin - 1e-3;
+  for (double x : {x0, x1}) best = std::min(best, q(x, std::clamp(-e.cb * x / e.cc, y0, y1)));
+  for (double y : {y0, y1}) best = std::min(best, q(std::clamp(-e.cb * y / e.ca, x0, x1), y));
+  return best <= e.lim;
 }
 
 // Per-tile lists: Gaussians visited in depth order, so every list comes out sorted. On nt threads,
@@ -336,15 +346,23 @@ void build_lists(const int32_t* rect, const int64_t* order, int64_t M, int n_tx,
     // a call when both threads ran at once
     reach_boxes(conics, means2d, opac, order, M, boxes, N * t / nt, N * (t + 1) / nt);
     sync.arrive_and_wait();  // every box written: the entries' tiles read them
+    // each entry's (tile, Gaussian) once, in order: the fill replays these, so it writes exactly the
+    // entries counted (no second pass over the boxes and no second decision to agree with the first)
     int64_t* cnt = cursor.data() + size_t(t) * n_tiles;
+    std::vector<std::pair<int32_t, int32_t>> mine;
+    mine.reserve(size_t(3 * (hi - lo)));
     int tx0, tx1, ty0, ty1;
     for (int64_t k = lo; k < hi; ++k) {
       const int64_t g = order[k];
-      entry_tiles(rect + 4 * g, boxes + BOX * g, tx0, tx1, ty0, ty1);
-      const bool test = tx1 > tx0 && ty1 > ty0;  // a box one tile wide or high: every tile kept
+      const int32_t* b = boxes + BOX * g;
+      entry_tiles(rect + 4 * g, b, tx0, tx1, ty0, ty1);
+      const TileTest e = tile_test(means2d, conics, b, g, tx1 > tx0 && ty1 > ty0);
       for (int ty = ty0; ty <= ty1; ++ty)
         for (int tx = tx0; tx <= tx1; ++tx)
-          if (!test || tile_reached(means2d, conics, boxes + BOX * g, g, tx, ty)) cnt[ty * n_tx + tx]++;
+          if (tile_reached(e, tx, ty)) {
+            cnt[ty * n_tx + tx]++;
+            mine.emplace_back(ty * n_tx + tx, int32_t(g));
+          }
     }
     sync.arrive_and_wait();
     if (t == 0) {  // counts -> each part's first position in each tile's list; the lists' storage
@@ -363,14 +381,7 @@ void build_lists(const int32_t* rect, const int64_t* order, int64_t M, int n_tx,
     }
     sync.arrive_and_wait();
     int64_t* fill = cnt;
-    for (int64_t k = lo; k < hi; ++k) {
-      const int64_t g = order[k];
-      entry_tiles(rect + 4 * g, boxes + BOX * g, tx0, tx1, ty0, ty1);
-      const bool test = tx1 > tx0 && ty1 > ty0;
-      for (int ty = ty0; ty <= ty1; ++ty)
-        for (int tx = tx0; tx <= tx1; ++tx)
-          if (!test || tile_reached(means2d, conics, boxes + BOX * g, g, tx, ty)) ids[fill[ty * n_tx + tx]++] = int32_t(g);
-    }
+    for (const auto& [tile, g] : mine) ids[fill[tile]++] = g;
   });
 }
 
