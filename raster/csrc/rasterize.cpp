@@ -276,7 +276,7 @@ void reach_boxes(const T* conics, const T* means2d, const T* opac, const int64_t
 // that its reach box (`b`) touches and where its ellipse of the power bound reaches some point of
 // the tile. A tile left out would have every pixel skipped by the kernels anyway (the forward's
 // box test or its row pre-test, the backward's zero slot, which adds +0 to a sum that starts at
-// +0), so leaving it out changes no result; on a fitted scene a third of the radius's tiles go.
+// +0), so leaving it out changes no result.
 inline void entry_tiles(const int32_t* r, const int32_t* b, int& tx0, int& tx1, int& ty0, int& ty1) {
   auto tile_of = [](int32_t v) { return v >= 0 ? v / TILE : -((-v + TILE - 1) / TILE); };  // floor(v / TILE)
   tx0 = std::max(r[0], tile_of(b[0]));
