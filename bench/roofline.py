@@ -4,6 +4,9 @@ measured peak.
 Work is counted from raster/csrc/rasterize.cpp: the kernels process one tile row against one
 Gaussian at a time and count (`torch.ops.econsg_raster.stats`) the rows inside the Gaussian's
 1/255 box, each 16 pixel lanes: the nominal work, the same whatever the kernel does with a row.
+Since session 25 a Gaussian's list holds only the tiles where its ellipse of that bound reaches, so
+the rows of the tiles left out, which the kernels visited and counted before, are no longer counted:
+the same scene has less nominal work than in earlier sessions' figures (README).
 `raster_roofline_fraction` divides that work by the time, as in sessions 3 and 4. Since session 5
 a row of a Gaussian narrower than 8 columns in the tile runs on an 8-lane window, and a row whose
 powers all fall below the Gaussian's 1/255 bound skips its exp; the kernels also count the lanes
