@@ -1709,6 +1709,15 @@ def shared_lambert_shape(planes, means: np.ndarray, on_plane: list[np.ndarray], 
     return best_r / (1.0 + best_r), 1.0 / (1.0 + best_r)
 
 
+def _log_light(log: Callable[[str], None], notes: dict, what: str, used: bool) -> None:
+    """The shading light's line in the removal's log: where `estimate_light_lambert` put it (its
+    `notes`), how much of `what`'s brightness it explains, and whether it was refused."""
+    if "light" in notes:
+        at = notes["light"]
+        log(f"shading light: at ({at[0]:.2f}, {at[1]:.2f}, {at[2]:.2f}), explains {notes['gain']:.3f} of {what}' "
+            f"brightness on held-out points" + ("" if used else ": refused"))
+
+
 def scene_lambert_light(planes, means: np.ndarray, pool: np.ndarray, on_planes: list[np.ndarray],
                         lum: np.ndarray, box: tuple[np.ndarray, np.ndarray], viewer: np.ndarray, tol: float,
                         options: "EditOptions", log: Callable[[str], None] = lambda msg: None) -> LambertLight | None:
@@ -1725,10 +1734,7 @@ def scene_lambert_light(planes, means: np.ndarray, pool: np.ndarray, on_planes: 
     on_big = _on_each(pool, np.abs(np.stack([means @ n + d for n, d in big])), tol)
     scene = estimate_light_lambert(big, means, on_big, lum, *box, viewer, options.light_min_gain, rng=rng(),
                                    notes=(notes := {}))
-    if "light" in notes:
-        at = notes["light"]
-        log(f"shading light: at ({at[0]:.2f}, {at[1]:.2f}, {at[2]:.2f}), explains {notes['gain']:.3f} of the "
-            f"scene's {len(big)} planes' brightness on held-out points" + ("" if scene is not None else ": refused"))
+    _log_light(log, notes, f"the scene's {len(big)} planes", scene is not None)
     if scene is None:
         return None
     light = estimate_light_lambert(planes, means, on_planes, lum, *box, viewer, rng=rng(), light=scene.light)
@@ -2317,10 +2323,7 @@ def fill_removed(arrays: dict[str, np.ndarray],  # GEOMETRY + latents of the ful
         if shade_light is None:
             shade_light = estimate_light_lambert(planes, means, on_planes, bright, *box, viewer, options.light_min_gain,
                                                  rng=np.random.default_rng(options.seed), notes=(lam_notes := {}))
-            if "light" in lam_notes:
-                at = lam_notes["light"]
-                log(f"shading light: at ({at[0]:.2f}, {at[1]:.2f}, {at[2]:.2f}), explains {lam_notes['gain']:.3f} of "
-                    f"the object's planes' brightness on held-out points" + ("" if shade_light is not None else ": refused"))
+            _log_light(log, lam_notes, "the object's planes", shade_light is not None)
         counts["shading_light"] = int(shade_light is not None)
     rest = {n: a[keep] for n, a in t.items()}
     rest_geom = full.subset(torch.as_tensor(keep))
