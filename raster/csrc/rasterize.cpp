@@ -729,17 +729,14 @@ inline bool bwd_entry(const BwdTile<T>& st, int s, int ry0, int ry1, int x0, int
   const V qx = ca * dx * dx;
   V gmx{}, gmy{}, ga{}, gb{}, gc{}, go{};
   bool touched = false;
-  for (int r = ry0; r <= ry1; ++r) {
+  auto step = [&](int r, const V& power, const I& maybe) __attribute__((always_inline)) {
     const int at = r * TILE + s;
     const T dy = my - T(y0 + r);
-    const V power = T(-0.5) * (qx + cc * dy * dy) - cb * dx * dy;
-    const I maybe = (load_v<I>(st.last + at) > pos) & (power >= pmin);
-    if (!any_lane(maybe)) continue;
     const V gauss = exp_nonpos<T, NL>(power < T(0) ? power : V{});
     const V raw = o * gauss;
     const V alpha = raw < T(0.99) ? raw : V{} + T(0.99);
     const I ok = maybe & (power <= T(0)) & (alpha >= alpha_min);
-    if (!any_lane(ok)) continue;
+    if (!any_lane(ok)) return;
     if (!touched) {
       touched = true;
       if constexpr (DC == 0) std::fill(st.gf, st.gf + size_t(D) * NL, T(0));
@@ -771,6 +768,30 @@ inline bool bwd_entry(const BwdTile<T>& st, int s, int ry0, int ry1, int x0, int
     ga -= T(0.5) * g_power * dx * dx;
     gb -= g_power * dx * dy;
     gc -= T(0.5) * g_power * dy * dy;
+  };
+  auto power_at = [&](int r) __attribute__((always_inline)) {
+    const T dy = my - T(y0 + r);
+    return V(T(-0.5) * (qx + cc * dy * dy) - cb * dx * dy);
+  };
+  auto maybe_at = [&](int r, const V& power) __attribute__((always_inline)) {
+    return I((load_v<I>(st.last + r * TILE + s) > pos) & (power >= pmin));
+  };
+  // Rows in pairs: one branch on whether either row may draw, then each row's own test (fours, as
+  // in the forward, ran slower here: a backward row step is heavier, and a row that cannot draw
+  // would pay its exp). The rows run in the same order with the same expressions as one at a time,
+  // so every sum adds the same terms in the same order: the results are the same bit for bit.
+  int r = ry0;
+  for (; r < ry1; r += 2) {
+    const V power0 = power_at(r), power1 = power_at(r + 1);
+    const I maybe0 = maybe_at(r, power0), maybe1 = maybe_at(r + 1, power1);
+    if (!any_lane(maybe0 | maybe1)) continue;
+    if (any_lane(maybe0)) step(r, power0, maybe0);
+    if (any_lane(maybe1)) step(r + 1, power1, maybe1);
+  }
+  if (r == ry1) {
+    const V power = power_at(r);
+    const I maybe = maybe_at(r, power);
+    if (any_lane(maybe)) step(r, power, maybe);
   }
   if (!touched) return false;
   if (lanes_out) {  // the per-lane sums, 6 + D vectors of NL lanes, for the caller to add
