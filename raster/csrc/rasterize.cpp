@@ -325,6 +325,7 @@ inline bool tile_reached(const TileTest& e, int tx, int ty) {
 // the tile entries of its own contiguous part of `order`: a tile's list is part 0's entries, then
 // part 1's, ..., the same list as one thread builds. One parallel region: boxes, counts, prefix
 // sums and the allocation of the lists (thread 0, the caller), fill.
+constexpr int LIST_PREFETCH = 8;  // Gaussians ahead in the count pass
 template <typename T>
 void build_lists(const int32_t* rect, const int64_t* order, int64_t M, int n_tx, int n_ty, const T* conics,
                  const T* means2d, const T* opac, int64_t N, int32_t* boxes, int64_t* offsets /* [n_tiles + 1] */,
@@ -353,6 +354,13 @@ void build_lists(const int32_t* rect, const int64_t* order, int64_t M, int n_tx,
     mine.reserve(size_t(3 * (hi - lo)));
     int tx0, tx1, ty0, ty1;
     for (int64_t k = lo; k < hi; ++k) {
+      if (k + LIST_PREFETCH < hi) {  // depth order visits the Gaussians' rows at random places
+        const int64_t gn = order[k + LIST_PREFETCH];
+        __builtin_prefetch(rect + 4 * gn);
+        __builtin_prefetch(boxes + BOX * gn);
+        __builtin_prefetch(means2d + 2 * gn);
+        __builtin_prefetch(conics + 3 * gn);
+      }
       const int64_t g = order[k];
       const int32_t* b = boxes + BOX * g;
       entry_tiles(rect + 4 * g, b, tx0, tx1, ty0, ty1);
