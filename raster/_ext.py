@@ -120,6 +120,12 @@ class _RasterizeTiles(torch.autograd.Function):
         ext = module()
         means2d, conics, opacities, features, tile_offsets, tile_ids, boxes, t_final, n_contrib = ctx.saved_tensors
         width, height = ctx.size
+        if not any(ctx.needs_input_grad[:3]):  # fixed geometry: the feature gradient alone, the same bits
+            g_features = ext.backward_features(
+                means2d, conics, opacities, features, tile_offsets, tile_ids, boxes, t_final, n_contrib,
+                grad_out.contiguous(), width, height,
+            )
+            return None, None, None, g_features, None, None, None, None, None
         g_means2d, g_conics, g_opacities, g_features = ext.backward(
             means2d, conics, opacities, features, tile_offsets, tile_ids, boxes, t_final, n_contrib,
             grad_out.contiguous(), grad_t_final.contiguous(), width, height,

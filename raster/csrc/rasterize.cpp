@@ -608,7 +608,7 @@ __attribute__((noinline, optimize("fp-contract=off"))) int load_bwd_tile(
       last[at] = n_contrib[q];
       max_last = std::max(max_last, int(n_contrib[q]));
       if (!head) {
-        gt_tfin[at] = g_t[q] * tf;
+        gt_tfin[at] = g_t ? g_t[q] * tf : T(0);  // no g_t: the feature gradients alone
         for (int d = 0; d < D; ++d) gout[size_t(d) * TILE_PIX + at] = g_out[q * D + d];
         continue;
       }
@@ -720,7 +720,9 @@ struct BwdTile {
 // the channel count D as a constant, and the entry's feature gradients stay in registers across
 // its rows (else in st.gf). Unrolled, GCC would fuse the first g_alpha sum's other product
 // (-dL/dT_final * inv) instead of gdd * (...), as the loop does, so that product is kept rounded.
-template <typename T, int NL, int DC = 0>
+// GEOM false: the feature gradients alone (D slots), for fixed geometry; they are the same
+// expressions as with GEOM, so the same bits, without dL/dalpha and the colour behind each pixel.
+template <typename T, int NL, int DC = 0, bool GEOM = true>
 inline bool bwd_entry(const BwdTile<T>& st, int s, int ry0, int ry1, int x0, int y0, T mx, T my, T ca, T cb,
                       T cc, T o, T pmin, const T* f, typename Lanes<T>::L pos, T* slot,
                       T* lanes_out = nullptr) {
@@ -754,9 +756,19 @@ inline bool bwd_entry(const BwdTile<T>& st, int s, int ry0, int ry1, int x0, int
     const V t_before = tr * inv;
     store_v(st.trans + at, ok ? t_before : tr);
     const V w = alpha * t_before;  // 0 where not ok
+    const T* gd = st.gout + at;
+    if constexpr (!GEOM) {
+      for (int d = 0; d < D; ++d) {
+        const V gdd = load_v<V>(gd + d * TILE_PIX);
+        if constexpr (DC > 0)
+          gfr[d] = gfr[d] + w * gdd;
+        else
+          store_v(st.gf + d * NL, load_v<V>(st.gf + d * NL) + w * gdd);
+      }
+      return;
+    }
     V g_alpha = econsg::rounded(V(-load_v<V>(st.gt_tfin + at) * inv));
     T* bh = st.behind + at;
-    const T* gd = st.gout + at;
     for (int d = 0; d < D; ++d) {
       const V gdd = load_v<V>(gd + d * TILE_PIX);
       const V bhd = load_v<V>(bh + d * TILE_PIX);
@@ -802,6 +814,14 @@ inline bool bwd_entry(const BwdTile<T>& st, int s, int ry0, int ry1, int x0, int
     if (any_lane(maybe)) step(r, power, maybe);
   }
   if (!touched) return false;
+  if constexpr (!GEOM) {
+    if (lanes_out) {
+      for (int d = 0; d < D; ++d) store_v(lanes_out + d * NL, DC > 0 ? gfr[d] : load_v<V>(st.gf + d * NL));
+      return true;
+    }
+    for (int d = 0; d < D; ++d) slot[d] = sum_window<T, NL>(DC > 0 ? gfr[d] : load_v<V>(st.gf + d * NL), s);
+    return true;
+  }
   if (lanes_out) {  // the per-lane sums, 6 + D vectors of NL lanes, for the caller to add
     store_v(lanes_out, gmx);
     store_v(lanes_out + NL, gmy);
@@ -826,7 +846,7 @@ inline bool bwd_entry(const BwdTile<T>& st, int s, int ry0, int ry1, int x0, int
 // Gaussian's slots in tile order: the result is the same bit for bit whatever the thread count and
 // whichever thread took which tile (per-thread accumulators summed afterwards are not: the tiles a
 // thread takes vary from run to run, and float addition is not associative).
-template <typename T>
+template <typename T, bool GEOM = true>
 void backward_impl(const T* means2d, const T* conics, const T* opac, const T* feat, int D, int64_t N,
                    const int64_t* offsets, const int32_t* ids, const int32_t* boxes, const T* t_final,
                    const int32_t* n_contrib, const T* g_out, const T* g_t, int W, int H, int n_tx, int n_ty,
@@ -835,7 +855,7 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
   typedef typename Lanes<T>::I I;
   typedef typename Lanes<T>::L L;
   const int n_tiles = n_tx * n_ty;
-  const int S = 6 + D;  // per-entry gradient slots: mx, my, a, b, c, o, features
+  const int S = GEOM ? 6 + D : D;  // per-entry gradient slots: mx, my, a, b, c, o, features (GEOM)
   const int nt = num_threads_();
   const int64_t n_entries = offsets[n_tiles];
   std::unique_ptr<T[]> slots(new T[size_t(std::max<int64_t>(n_entries, 1)) * S]);  // every slot is written
@@ -858,7 +878,7 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
       const int tx = tile % n_tx, ty = tile / n_tx;
       const int x0 = tx * TILE, y0 = ty * TILE;
       const int x1 = std::min(W, x0 + TILE) - 1, y1 = std::min(H, y0 + TILE) - 1;
-      std::fill(behind.begin(), behind.end(), V{});
+      if constexpr (GEOM) std::fill(behind.begin(), behind.end(), V{});  // dL/dalpha's colour behind
       std::fill(gout.begin(), gout.end(), V{});
       for (int r = 0; r < TILE; ++r) {
         trans[r] = V{} + T(1);
@@ -892,14 +912,14 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
         lanes_done += int64_t(nl) * std::max(0, ry1 - ry0 + 1);
         bool touched;
         if (nl == 8) {
-          touched = bwd_entry<T, 8, DC>(st, w0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s);
+          touched = bwd_entry<T, 8, DC, GEOM>(st, w0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s);
         } else if (split) {
           // two 8-lane windows; the 16-lane sum is the 8-lane tree of lane i + lane i + 8
           typedef typename LanesN<T, 8>::V V8;
           T* lo = halves.data();
           T* hi = lo + size_t(S) * 8;
-          const bool t_lo = bwd_entry<T, 8, DC>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s, lo);
-          const bool t_hi = bwd_entry<T, 8, DC>(st, 8, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s, hi);
+          const bool t_lo = bwd_entry<T, 8, DC, GEOM>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s, lo);
+          const bool t_hi = bwd_entry<T, 8, DC, GEOM>(st, 8, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s, hi);
           touched = t_lo || t_hi;
           if (touched) {
             if (!t_lo) std::fill(lo, lo + size_t(S) * 8, T(0));
@@ -908,7 +928,7 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
               s[j] = sum_window<T, 8>(V8(load_v<V8>(lo + j * 8) + load_v<V8>(hi + j * 8)), 0);
           }
         } else {
-          touched = bwd_entry<T, 16, DC>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s);
+          touched = bwd_entry<T, 16, DC, GEOM>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s);
         }
         if (!touched) std::fill(s, s + S, T(0));
       }
@@ -920,6 +940,17 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
     // tile), added one after the other to +0, whichever thread wrote them.
     tiles_done.arrive_and_wait();
     const int64_t lo = N * thread / nt, hi = N * (thread + 1) / nt;
+    if constexpr (!GEOM) {  // features only, [N, D]
+      std::fill(g_feat + lo * D, g_feat + hi * D, T(0));
+      for (int64_t k = 0; k < n_entries; ++k) {
+        const int64_t g = ids[k];
+        if (g < lo || g >= hi) continue;
+        const T* sl = slots.get() + k * S;
+        T* gf = g_feat + g * D;
+        for (int d = 0; d < D; ++d) gf[d] += sl[d];
+      }
+      return;
+    }
     std::fill(g_means2d + 2 * lo, g_means2d + 2 * hi, T(0));
     std::fill(g_conics + 3 * lo, g_conics + 3 * hi, T(0));
     std::fill(g_opac + lo, g_opac + hi, T(0));
@@ -1028,6 +1059,26 @@ std::vector<at::Tensor> backward(at::Tensor means2d, at::Tensor conics, at::Tens
                             g_feat.data_ptr<scalar_t>());
   });
   return {g_means2d, g_conics, g_opac, g_feat};
+}
+
+// The feature gradient alone (fixed geometry: semantic/rendering.py FrozenRenderer) -> g_features,
+// the same bits as `backward`'s.
+at::Tensor backward_features(at::Tensor means2d, at::Tensor conics, at::Tensor opac, at::Tensor feat,
+                             at::Tensor offsets, at::Tensor ids, at::Tensor boxes, at::Tensor t_final,
+                             at::Tensor n_contrib, at::Tensor g_out, int64_t W, int64_t H) {
+  const int n_tx = int((W + TILE - 1) / TILE), n_ty = int((H + TILE - 1) / TILE);
+  const int64_t N = means2d.size(0);
+  const int D = int(feat.size(1));
+  auto g_feat = at::empty_like(feat);
+  AT_DISPATCH_FLOATING_TYPES(feat.scalar_type(), "raster_backward_features", [&] {
+    backward_impl<scalar_t, false>(means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(),
+                                   opac.data_ptr<scalar_t>(), feat.data_ptr<scalar_t>(), D, N,
+                                   offsets.data_ptr<int64_t>(), ids.data_ptr<int32_t>(), boxes.data_ptr<int32_t>(),
+                                   t_final.data_ptr<scalar_t>(), n_contrib.data_ptr<int32_t>(),
+                                   g_out.to(feat.scalar_type()).contiguous().data_ptr<scalar_t>(), nullptr, int(W),
+                                   int(H), n_tx, n_ty, nullptr, nullptr, nullptr, g_feat.data_ptr<scalar_t>());
+  });
+  return g_feat;
 }
 
 // raster.render's whole compositing head (raster/_ext.py `_CompositeTiles`): features' last channel
@@ -1269,6 +1320,7 @@ TORCH_LIBRARY(econsg_raster, m) {
   m.def("bin", &bin);
   m.def("forward_binned", &forward_binned);
   m.def("backward", &backward);
+  m.def("backward_features", &backward_features);
   m.def("composite_forward", &composite_forward);
   m.def("composite_backward", &composite_backward);
   m.def("stats", &stats);

@@ -80,3 +80,46 @@ def test_peak_probes_measure_positive_rates():
     ext = _ext.module()
     assert ext.fma_probe(200_000, 1) > 0.1  # GFLOP per CPU second
     assert ext.read_probe(1 << 20, 2, 1) > 0.01  # GB/s
+
+
+@pytest.mark.parametrize("channels", [3, 6, 7, 10])
+def test_feature_backward_gives_the_bits_of_the_full_backward(channels):
+    """`backward_features` (fixed geometry: the semantic field's FrozenRenderer) returns the feature
+    gradient the full backward returns, bit for bit and with the same zero signs: float32 with and
+    without row windows, float64, on 1 and 2 threads; the unrolled channel counts (6, 10) and the
+    loop (3, 7). The autograd node takes it when no geometry input needs a gradient."""
+    ext = _ext.module()
+    from raster._ext import _RasterizeTiles, depth_order
+    from raster.project import project
+
+    for dtype in (torch.float32, torch.float64):
+        scene = {k: (v.to(dtype) if torch.is_tensor(v) else v)
+                 for k, v in mixed_scene(4000, channels, 96, 80, seed=11).items()}
+        with torch.no_grad():
+            p = project(scene["means"], scene["quats"], scene["scales"], scene["viewmat"], scene["K"], 96, 80)
+        args = [p.means2d.contiguous(), p.conics.contiguous(), scene["opacities"].contiguous(),
+                scene["colors"].contiguous()]
+        rect, order = p.tile_rect.to(torch.int32).contiguous(), depth_order(p.radii, p.depths).contiguous()
+        out, t_final, n_contrib, offsets, ids, boxes = ext.forward(*args, rect, order, 96, 80)
+        g = torch.Generator().manual_seed(channels)
+        g_out = torch.randn(out.shape, generator=g, dtype=dtype)
+        g_t = torch.randn(t_final.shape, generator=g, dtype=dtype)
+        before, old = ext.row_windows(), torch.get_num_threads()
+        try:
+            for windows in ((True, False) if dtype == torch.float32 else (before,)):
+                ext.set_row_windows(windows)
+                for threads in (1, 2):
+                    torch.set_num_threads(threads)
+                    full = ext.backward(*args, offsets, ids, boxes, t_final, n_contrib, g_out, g_t, 96, 80)[3]
+                    only = ext.backward_features(*args, offsets, ids, boxes, t_final, n_contrib, g_out, 96, 80)
+                    assert full.abs().sum() > 0
+                    assert torch.equal(full, only) and torch.equal(full.signbit(), only.signbit())
+        finally:
+            torch.set_num_threads(old)
+            ext.set_row_windows(before)
+        # through autograd: features alone need a gradient, so the node takes the feature backward
+        feats = args[3].clone().requires_grad_(True)
+        res, t_fin = _RasterizeTiles.apply(*args[:3], feats, rect, order, 96, 80)
+        (res * g_out).sum().backward()
+        assert torch.equal(feats.grad, ext.backward(*args, offsets, ids, boxes, t_final, n_contrib, g_out,
+                                                    torch.zeros_like(t_final), 96, 80)[3])
