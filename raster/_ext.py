@@ -207,10 +207,12 @@ class _CompositeTiles(torch.autograd.Function):
             g_t_bg = (g_image * background).sum(-1)  # d image / d t_final, summed as torch sums it
             if ctx.needs_input_grad[5]:
                 g_bg = (g_image * t_final[..., None]).sum((0, 1))
-        g_means2d, g_conics, g_opacities, g_colors, g_depths = ext.composite_backward(
-            means2d, conics, opacities, features, tile_offsets, tile_ids, boxes, t_final, n_contrib, depth,
-            g_image, g_alpha, g_depth, grad(g_t_bg), width, height,
-        )
+        args = (means2d, conics, opacities, features, tile_offsets, tile_ids, boxes, t_final, n_contrib, depth,
+                g_image, g_alpha, g_depth, grad(g_t_bg), width, height)
+        if not any(ctx.needs_input_grad[:3]) and not ctx.needs_input_grad[4]:  # fixed geometry: colours alone
+            (g_colors,) = ext.composite_backward_features(*args)
+            return (None, None, None, g_colors, None, g_bg, None, None, None, None)
+        g_means2d, g_conics, g_opacities, g_colors, g_depths = ext.composite_backward(*args)
         return (g_means2d, g_conics, g_opacities, g_colors, g_depths, g_bg, None, None, None, None)
 
 

@@ -940,14 +940,16 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
     // tile), added one after the other to +0, whichever thread wrote them.
     tiles_done.arrive_and_wait();
     const int64_t lo = N * thread / nt, hi = N * (thread + 1) / nt;
-    if constexpr (!GEOM) {  // features only, [N, D]
-      std::fill(g_feat + lo * D, g_feat + hi * D, T(0));
+    if constexpr (!GEOM) {  // features only: g_feat [N, D], or with the head g_colors [N, D - 1] (no depth)
+      const int C = head ? D - 1 : D;
+      T* const g_cols = head ? head->g_colors : g_feat;
+      std::fill(g_cols + lo * C, g_cols + hi * C, T(0));
       for (int64_t k = 0; k < n_entries; ++k) {
         const int64_t g = ids[k];
         if (g < lo || g >= hi) continue;
         const T* sl = slots.get() + k * S;
-        T* gf = g_feat + g * D;
-        for (int d = 0; d < D; ++d) gf[d] += sl[d];
+        T* gf = g_cols + g * C;
+        for (int d = 0; d < C; ++d) gf[d] += sl[d];
       }
       return;
     }
@@ -1119,11 +1121,12 @@ std::vector<at::Tensor> composite_forward(at::Tensor means2d, at::Tensor conics,
 // The backward of composite_forward from the head's output gradients (each optional; g_t_bg is
 // dL/dimage . background, summed by the caller) -> (g_means2d, g_conics, g_opac, g_colors [N, C],
 // g_depths [N]).
-std::vector<at::Tensor> composite_backward(at::Tensor means2d, at::Tensor conics, at::Tensor opac, at::Tensor feat,
-                                           at::Tensor offsets, at::Tensor ids, at::Tensor boxes, at::Tensor t_final,
-                                           at::Tensor n_contrib, at::Tensor depth, std::optional<at::Tensor> g_image,
-                                           std::optional<at::Tensor> g_alpha, std::optional<at::Tensor> g_depth,
-                                           std::optional<at::Tensor> g_t_bg, int64_t W, int64_t H) {
+template <bool GEOM>
+std::vector<at::Tensor> composite_backward_impl(at::Tensor means2d, at::Tensor conics, at::Tensor opac, at::Tensor feat,
+                                                at::Tensor offsets, at::Tensor ids, at::Tensor boxes, at::Tensor t_final,
+                                                at::Tensor n_contrib, at::Tensor depth, std::optional<at::Tensor> g_image,
+                                                std::optional<at::Tensor> g_alpha, std::optional<at::Tensor> g_depth,
+                                                std::optional<at::Tensor> g_t_bg, int64_t W, int64_t H) {
   for (auto* t : {&means2d, &conics, &opac, &feat, &offsets, &ids, &boxes, &t_final, &n_contrib, &depth})
     check_cpu(*t, "input");
   const int n_tx = int((W + TILE - 1) / TILE), n_ty = int((H + TILE - 1) / TILE);
@@ -1142,11 +1145,14 @@ std::vector<at::Tensor> composite_backward(at::Tensor means2d, at::Tensor conics
   check_grad(g_alpha, W * H, "g_alpha");
   check_grad(g_depth, W * H, "g_depth");
   check_grad(g_t_bg, W * H, "g_t_bg");
-  auto g_means2d = at::empty_like(means2d);
-  auto g_conics = at::empty_like(conics);
-  auto g_opac = at::empty_like(opac);
+  at::Tensor g_means2d, g_conics, g_opac, g_depths;
+  if (GEOM) {
+    g_means2d = at::empty_like(means2d);
+    g_conics = at::empty_like(conics);
+    g_opac = at::empty_like(opac);
+    g_depths = at::empty({N}, feat.options());
+  }
   auto g_colors = at::empty({N, D - 1}, feat.options());
-  auto g_depths = at::empty({N}, feat.options());
   AT_DISPATCH_FLOATING_TYPES(feat.scalar_type(), "raster_composite_backward", [&] {
     auto ptr = [](const std::optional<at::Tensor>& g) -> const scalar_t* {
       return g ? g->data_ptr<scalar_t>() : nullptr;
@@ -1158,14 +1164,35 @@ std::vector<at::Tensor> composite_backward(at::Tensor means2d, at::Tensor conics
     head.g_t_bg = ptr(g_t_bg);
     head.depth = depth.data_ptr<scalar_t>();
     head.g_colors = g_colors.data_ptr<scalar_t>();
-    head.g_depths = g_depths.data_ptr<scalar_t>();
-    backward_impl<scalar_t>(means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(), opac.data_ptr<scalar_t>(),
-                            feat.data_ptr<scalar_t>(), D, N, offsets.data_ptr<int64_t>(), ids.data_ptr<int32_t>(),
-                            boxes.data_ptr<int32_t>(), t_final.data_ptr<scalar_t>(), n_contrib.data_ptr<int32_t>(),
-                            nullptr, nullptr, int(W), int(H), n_tx, n_ty, g_means2d.data_ptr<scalar_t>(),
-                            g_conics.data_ptr<scalar_t>(), g_opac.data_ptr<scalar_t>(), nullptr, &head);
+    auto out = [&](at::Tensor& t) { return GEOM ? t.data_ptr<scalar_t>() : nullptr; };
+    head.g_depths = out(g_depths);
+    backward_impl<scalar_t, GEOM>(means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(),
+                                  opac.data_ptr<scalar_t>(), feat.data_ptr<scalar_t>(), D, N,
+                                  offsets.data_ptr<int64_t>(), ids.data_ptr<int32_t>(), boxes.data_ptr<int32_t>(),
+                                  t_final.data_ptr<scalar_t>(), n_contrib.data_ptr<int32_t>(), nullptr, nullptr,
+                                  int(W), int(H), n_tx, n_ty, out(g_means2d), out(g_conics), out(g_opac), nullptr,
+                                  &head);
   });
+  if (!GEOM) return {g_colors};
   return {g_means2d, g_conics, g_opac, g_colors, g_depths};
+}
+std::vector<at::Tensor> composite_backward(at::Tensor means2d, at::Tensor conics, at::Tensor opac, at::Tensor feat,
+                                           at::Tensor offsets, at::Tensor ids, at::Tensor boxes, at::Tensor t_final,
+                                           at::Tensor n_contrib, at::Tensor depth, std::optional<at::Tensor> g_image,
+                                           std::optional<at::Tensor> g_alpha, std::optional<at::Tensor> g_depth,
+                                           std::optional<at::Tensor> g_t_bg, int64_t W, int64_t H) {
+  return composite_backward_impl<true>(means2d, conics, opac, feat, offsets, ids, boxes, t_final, n_contrib, depth,
+                                       g_image, g_alpha, g_depth, g_t_bg, W, H);
+}
+// The colour gradient alone (fixed geometry: no mean, conic, opacity or depth gradients) ->
+// [g_colors], the same bits as `composite_backward`'s.
+std::vector<at::Tensor> composite_backward_features(
+    at::Tensor means2d, at::Tensor conics, at::Tensor opac, at::Tensor feat, at::Tensor offsets, at::Tensor ids,
+    at::Tensor boxes, at::Tensor t_final, at::Tensor n_contrib, at::Tensor depth, std::optional<at::Tensor> g_image,
+    std::optional<at::Tensor> g_alpha, std::optional<at::Tensor> g_depth, std::optional<at::Tensor> g_t_bg,
+    int64_t W, int64_t H) {
+  return composite_backward_impl<false>(means2d, conics, opac, feat, offsets, ids, boxes, t_final, n_contrib, depth,
+                                        g_image, g_alpha, g_depth, g_t_bg, W, H);
 }
 
 // [box rows of forward, of backward, forward calls, backward calls, lanes evaluated by forward, by
@@ -1323,6 +1350,7 @@ TORCH_LIBRARY(econsg_raster, m) {
   m.def("backward_features", &backward_features);
   m.def("composite_forward", &composite_forward);
   m.def("composite_backward", &composite_backward);
+  m.def("composite_backward_features", &composite_backward_features);
   m.def("stats", &stats);
   m.def("depth_order", &depth_order);
   m.def("fma_probe", &fma_probe);

@@ -123,3 +123,30 @@ def test_feature_backward_gives_the_bits_of_the_full_backward(channels):
         (res * g_out).sum().backward()
         assert torch.equal(feats.grad, ext.backward(*args, offsets, ids, boxes, t_final, n_contrib, g_out,
                                                     torch.zeros_like(t_final), 96, 80)[3])
+
+
+@pytest.mark.parametrize("channels", [3, 5, 6])
+def test_colour_backward_of_fixed_geometry_gives_the_bits_of_the_full_backward(channels):
+    """`render` with only the colours needing a gradient (the geometry fixed) takes
+    `composite_backward_features`: the colour gradient of the full backward, bit for bit, with and
+    without a background, on 1 and 2 threads."""
+    scene = {k: (v.float() if torch.is_tensor(v) else v) for k, v in mixed_scene(4000, channels, 96, 80, seed=13).items()}
+    g = torch.Generator().manual_seed(3)
+    w_img, w_a, w_d = (torch.randn(s, generator=g) for s in ((80, 96, channels), (80, 96), (80, 96)))
+    old = torch.get_num_threads()
+    try:
+        for background in (None, torch.linspace(0.1, 0.9, channels)):
+            for threads in (1, 2):
+                torch.set_num_threads(threads)
+                grads = []
+                for geometry in (True, False):
+                    leaves = with_grad(scene) if geometry else dict(scene)
+                    colors = scene["colors"].clone().requires_grad_(True)
+                    leaves["colors"] = colors
+                    res = render(**leaves, background=background, backend="cpu")
+                    ((res.image * w_img).sum() + (res.alpha * w_a).sum() + (res.depth * w_d).sum()).backward()
+                    grads.append(colors.grad)
+                assert grads[0].abs().sum() > 0
+                assert torch.equal(grads[0], grads[1]) and torch.equal(grads[0].signbit(), grads[1].signbit())
+    finally:
+        torch.set_num_threads(old)
