@@ -1068,9 +1068,13 @@ std::vector<at::Tensor> backward(at::Tensor means2d, at::Tensor conics, at::Tens
 at::Tensor backward_features(at::Tensor means2d, at::Tensor conics, at::Tensor opac, at::Tensor feat,
                              at::Tensor offsets, at::Tensor ids, at::Tensor boxes, at::Tensor t_final,
                              at::Tensor n_contrib, at::Tensor g_out, int64_t W, int64_t H) {
+  for (auto* t : {&means2d, &conics, &opac, &feat, &offsets, &ids, &boxes, &t_final, &n_contrib}) check_cpu(*t, "input");
   const int n_tx = int((W + TILE - 1) / TILE), n_ty = int((H + TILE - 1) / TILE);
   const int64_t N = means2d.size(0);
   const int D = int(feat.size(1));
+  TORCH_CHECK(offsets.numel() == int64_t(n_tx) * n_ty + 1 && boxes.numel() == N * BOX && t_final.numel() == W * H &&
+                  n_contrib.numel() == W * H && g_out.numel() == W * H * D,
+              "raster ext: backward_features' inputs do not fit these Gaussians and this image size");
   auto g_feat = at::empty_like(feat);
   AT_DISPATCH_FLOATING_TYPES(feat.scalar_type(), "raster_backward_features", [&] {
     backward_impl<scalar_t, false>(means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(),
@@ -1146,7 +1150,7 @@ std::vector<at::Tensor> composite_backward_impl(at::Tensor means2d, at::Tensor c
   check_grad(g_depth, W * H, "g_depth");
   check_grad(g_t_bg, W * H, "g_t_bg");
   at::Tensor g_means2d, g_conics, g_opac, g_depths;
-  if (GEOM) {
+  if constexpr (GEOM) {
     g_means2d = at::empty_like(means2d);
     g_conics = at::empty_like(conics);
     g_opac = at::empty_like(opac);

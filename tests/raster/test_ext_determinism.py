@@ -150,3 +150,18 @@ def test_colour_backward_of_fixed_geometry_gives_the_bits_of_the_full_backward(c
                 assert torch.equal(grads[0], grads[1]) and torch.equal(grads[0].signbit(), grads[1].signbit())
     finally:
         torch.set_num_threads(old)
+
+
+def test_feature_backward_refuses_inputs_of_another_size():
+    ext = _ext.module()
+    from raster._ext import depth_order
+    from raster.project import project
+
+    scene = {k: (v.float() if torch.is_tensor(v) else v) for k, v in mixed_scene(500, 3, 48, 32, seed=2).items()}
+    with torch.no_grad():
+        p = project(scene["means"], scene["quats"], scene["scales"], scene["viewmat"], scene["K"], 48, 32)
+    args = [p.means2d.contiguous(), p.conics.contiguous(), scene["opacities"].contiguous(), scene["colors"].contiguous()]
+    out, t_final, n_contrib, offsets, ids, boxes = ext.forward(
+        *args, p.tile_rect.to(torch.int32).contiguous(), depth_order(p.radii, p.depths).contiguous(), 48, 32)
+    with pytest.raises(RuntimeError, match="backward_features' inputs do not fit"):
+        ext.backward_features(*args, offsets, ids, boxes, t_final, n_contrib, torch.ones_like(out), 64, 32)
