@@ -26,8 +26,10 @@ box, mean, conic, opacity and D features (44 + 4 D bytes), plus per pixel the ou
 the incoming grads (backward), plus the backward's per-entry gradient slots (written and read).
 
 The peak is measured here by a probe in the same extension: 10 independent FMA chains on the
-vectors the kernels' float rows run on (`fma_probe`: 16 floats with AVX-512, 8 with AVX2), and a streaming read of a 128 MB buffer
-(`read_probe`). Kernel and FMA probe are timed in CPU seconds (the threads' own run time), so the
+vectors the kernels' float rows run on (`fma_probe`: 16 floats with AVX-512, 8 with AVX2), three
+times before the kernels are timed and three times after, the peak the largest of the six
+(`cpu_fma_probe_min_over_max` is the smallest over the largest: near 1 on a steady host), and a
+streaming read of a 128 MB buffer (`read_probe`). Kernel and FMA probe are timed in CPU seconds (the threads' own run time), so the
 fraction does not depend on how busy the shared machine is; `raster_fwd_bwd_cpu_ms` is that CPU
 time per fwd + bwd call, summed over the threads.
 
@@ -87,7 +89,10 @@ def measure(reps: int = 15) -> list[tuple[str, float, str]]:
     if ext is None:
         raise RuntimeError("the C++ rasteriser extension is unavailable")
     torch.set_num_threads(THREADS)
-    peak = max(ext.fma_probe(20_000_000, THREADS) for _ in range(3))  # GFLOP per CPU second
+    # GFLOP per CPU second: three probes before the kernels and three after (below), the peak their
+    # largest. On a shared host a burst of other work lowers a probe, and a peak read low would
+    # flatter the fraction; the spread is reported so that a reader can judge the run.
+    probes = [ext.fma_probe(20_000_000, THREADS) for _ in range(3)]
     bandwidth = max(ext.read_probe(32 * 2**20, 4, THREADS) for _ in range(3))  # GB/s, wall
 
     means2d, conics, opac, feats, rect, order, W, H = _inputs()
@@ -103,6 +108,8 @@ def measure(reps: int = 15) -> list[tuple[str, float, str]]:
     bwd_wall, bwd_cpu = _time(lambda: ext.backward(means2d, conics, opac, feats, offsets, ids, boxes, t_final,
                                                    n_contrib, g_out, g_t, W, H), reps)
     _, rows_b, _, calls_b, _, lanes_b = ext.stats().tolist()
+    probes += [ext.fma_probe(20_000_000, THREADS) for _ in range(3)]
+    peak = max(probes)
     rows_f, rows_b, lanes_f, lanes_b = rows_f / calls_f, rows_b / calls_b, lanes_f / calls_f, lanes_b / calls_b
     flops_f, flops_b = 16 * rows_f * FWD_OPS(D), 16 * rows_b * BWD_OPS(D)
     eval_flops = lanes_f * FWD_OPS(D) + lanes_b * BWD_OPS(D)
@@ -116,6 +123,7 @@ def measure(reps: int = 15) -> list[tuple[str, float, str]]:
     bound = min(THREADS * peak, flops / nbytes * bandwidth)
     return [
         ("cpu_fma_peak_gflops_per_core", peak, "GF/s"),
+        ("cpu_fma_probe_min_over_max", min(probes) / peak, ""),
         ("cpu_read_bandwidth_gbps", bandwidth, "GB/s"),
         ("raster_pair_flops_fwd", FWD_OPS(D), "flop"),
         ("raster_pair_flops_bwd", BWD_OPS(D), "flop"),
