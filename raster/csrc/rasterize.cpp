@@ -757,28 +757,22 @@ inline bool bwd_entry(const BwdTile<T>& st, int s, int ry0, int ry1, int x0, int
     store_v(st.trans + at, ok ? t_before : tr);
     const V w = alpha * t_before;  // 0 where not ok
     const T* gd = st.gout + at;
-    if constexpr (!GEOM) {
-      for (int d = 0; d < D; ++d) {
-        const V gdd = load_v<V>(gd + d * TILE_PIX);
-        if constexpr (DC > 0)
-          gfr[d] = gfr[d] + w * gdd;
-        else
-          store_v(st.gf + d * NL, load_v<V>(st.gf + d * NL) + w * gdd);
-      }
-      return;
-    }
-    V g_alpha = econsg::rounded(V(-load_v<V>(st.gt_tfin + at) * inv));
+    V g_alpha{};  // GEOM: dL/dalpha, from dL/dT_final and each channel's colour behind
+    if constexpr (GEOM) g_alpha = econsg::rounded(V(-load_v<V>(st.gt_tfin + at) * inv));
     T* bh = st.behind + at;
     for (int d = 0; d < D; ++d) {
       const V gdd = load_v<V>(gd + d * TILE_PIX);
-      const V bhd = load_v<V>(bh + d * TILE_PIX);
       if constexpr (DC > 0)
         gfr[d] = gfr[d] + w * gdd;
       else
         store_v(st.gf + d * NL, load_v<V>(st.gf + d * NL) + w * gdd);
-      g_alpha += gdd * (f[d] * t_before - bhd * inv);
-      store_v(bh + d * TILE_PIX, bhd + w * f[d]);
+      if constexpr (GEOM) {
+        const V bhd = load_v<V>(bh + d * TILE_PIX);
+        g_alpha += gdd * (f[d] * t_before - bhd * inv);
+        store_v(bh + d * TILE_PIX, bhd + w * f[d]);
+      }
     }
+    if constexpr (!GEOM) return;
     // where alpha was clamped to 0.99 it does not depend on o or the shape
     const V ga_i = (ok & (raw <= T(0.99))) ? g_alpha : V{};
     const V g_power = raw * ga_i;
@@ -814,31 +808,28 @@ inline bool bwd_entry(const BwdTile<T>& st, int s, int ry0, int ry1, int x0, int
     if (any_lane(maybe)) step(r, power, maybe);
   }
   if (!touched) return false;
-  if constexpr (!GEOM) {
-    if (lanes_out) {
-      for (int d = 0; d < D; ++d) store_v(lanes_out + d * NL, DC > 0 ? gfr[d] : load_v<V>(st.gf + d * NL));
-      return true;
+  constexpr int FB = GEOM ? 6 : 0;  // the first feature slot
+  if (lanes_out) {  // the per-lane sums, FB + D vectors of NL lanes, for the caller to add
+    if constexpr (GEOM) {
+      store_v(lanes_out, gmx);
+      store_v(lanes_out + NL, gmy);
+      store_v(lanes_out + 2 * NL, ga);
+      store_v(lanes_out + 3 * NL, gb);
+      store_v(lanes_out + 4 * NL, gc);
+      store_v(lanes_out + 5 * NL, go);
     }
-    for (int d = 0; d < D; ++d) slot[d] = sum_window<T, NL>(DC > 0 ? gfr[d] : load_v<V>(st.gf + d * NL), s);
+    for (int d = 0; d < D; ++d) store_v(lanes_out + (FB + d) * NL, DC > 0 ? gfr[d] : load_v<V>(st.gf + d * NL));
     return true;
   }
-  if (lanes_out) {  // the per-lane sums, 6 + D vectors of NL lanes, for the caller to add
-    store_v(lanes_out, gmx);
-    store_v(lanes_out + NL, gmy);
-    store_v(lanes_out + 2 * NL, ga);
-    store_v(lanes_out + 3 * NL, gb);
-    store_v(lanes_out + 4 * NL, gc);
-    store_v(lanes_out + 5 * NL, go);
-    for (int d = 0; d < D; ++d) store_v(lanes_out + (6 + d) * NL, DC > 0 ? gfr[d] : load_v<V>(st.gf + d * NL));
-    return true;
+  if constexpr (GEOM) {
+    slot[0] = sum_window<T, NL>(gmx, s);
+    slot[1] = sum_window<T, NL>(gmy, s);
+    slot[2] = sum_window<T, NL>(ga, s);
+    slot[3] = sum_window<T, NL>(gb, s);
+    slot[4] = sum_window<T, NL>(gc, s);
+    slot[5] = sum_window<T, NL>(go, s);
   }
-  slot[0] = sum_window<T, NL>(gmx, s);
-  slot[1] = sum_window<T, NL>(gmy, s);
-  slot[2] = sum_window<T, NL>(ga, s);
-  slot[3] = sum_window<T, NL>(gb, s);
-  slot[4] = sum_window<T, NL>(gc, s);
-  slot[5] = sum_window<T, NL>(go, s);
-  for (int d = 0; d < D; ++d) slot[6 + d] = sum_window<T, NL>(DC > 0 ? gfr[d] : load_v<V>(st.gf + d * NL), s);
+  for (int d = 0; d < D; ++d) slot[FB + d] = sum_window<T, NL>(DC > 0 ? gfr[d] : load_v<V>(st.gf + d * NL), s);
   return true;
 }
 
@@ -940,38 +931,32 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
     // tile), added one after the other to +0, whichever thread wrote them.
     tiles_done.arrive_and_wait();
     const int64_t lo = N * thread / nt, hi = N * (thread + 1) / nt;
-    if constexpr (!GEOM) {  // features only: g_feat [N, D], or with the head g_colors [N, D - 1] (no depth)
-      const int C = head ? D - 1 : D;
-      T* const g_cols = head ? head->g_colors : g_feat;
-      std::fill(g_cols + lo * C, g_cols + hi * C, T(0));
-      for (int64_t k = 0; k < n_entries; ++k) {
-        const int64_t g = ids[k];
-        if (g < lo || g >= hi) continue;
-        const T* sl = slots.get() + k * S;
-        T* gf = g_cols + g * C;
-        for (int d = 0; d < C; ++d) gf[d] += sl[d];
-      }
-      return;
-    }
-    std::fill(g_means2d + 2 * lo, g_means2d + 2 * hi, T(0));
-    std::fill(g_conics + 3 * lo, g_conics + 3 * hi, T(0));
-    std::fill(g_opac + lo, g_opac + hi, T(0));
     // without the head features go to g_feat [N, D]; with it to g_colors [N, D - 1], g_depths [N]
+    // (GEOM; without GEOM the slots hold the features alone and there is no depth gradient)
+    constexpr int FB = GEOM ? 6 : 0;  // the first feature slot
     const int C = head ? D - 1 : D;
     T* const g_cols = head ? head->g_colors : g_feat;
-    if (head) std::fill(head->g_depths + lo, head->g_depths + hi, T(0));
+    const bool depths = GEOM && head;
+    if constexpr (GEOM) {
+      std::fill(g_means2d + 2 * lo, g_means2d + 2 * hi, T(0));
+      std::fill(g_conics + 3 * lo, g_conics + 3 * hi, T(0));
+      std::fill(g_opac + lo, g_opac + hi, T(0));
+    }
+    if (depths) std::fill(head->g_depths + lo, head->g_depths + hi, T(0));
     std::fill(g_cols + lo * C, g_cols + hi * C, T(0));
     for (int64_t k = 0; k < n_entries; ++k) {
       const int64_t g = ids[k];
       if (g < lo || g >= hi) continue;
       const T* sl = slots.get() + k * S;
-      g_means2d[2 * g] += sl[0];
-      g_means2d[2 * g + 1] += sl[1];
-      for (int j = 0; j < 3; ++j) g_conics[3 * g + j] += sl[2 + j];
-      g_opac[g] += sl[5];
+      if constexpr (GEOM) {
+        g_means2d[2 * g] += sl[0];
+        g_means2d[2 * g + 1] += sl[1];
+        for (int j = 0; j < 3; ++j) g_conics[3 * g + j] += sl[2 + j];
+        g_opac[g] += sl[5];
+      }
       T* gf = g_cols + g * C;
-      for (int d = 0; d < C; ++d) gf[d] += sl[6 + d];
-      if (head) head->g_depths[g] += sl[6 + C];
+      for (int d = 0; d < C; ++d) gf[d] += sl[FB + d];
+      if (depths) head->g_depths[g] += sl[FB + C];
     }
   });
   });
