@@ -57,6 +57,19 @@ def test_training_is_seeded():
     assert torch.equal(a.encode(torch.from_numpy(f)), b.encode(torch.from_numpy(f)))
 
 
+def test_foreach_adam_gives_the_per_tensor_adams_weights(monkeypatch):
+    """train_autoencoder's foreach Adam is torch's per-tensor CPU Adam, bit for bit (the stage's
+    arrays did not change when it switched)."""
+    f, y, T = toy_clusters(per_class=30)
+    fast, h_fast = train_autoencoder(f, y, T, epochs=6, batch_size=32, seed=2)
+    adam = torch.optim.Adam
+    monkeypatch.setattr(torch.optim, "Adam", lambda params, lr, foreach=None: adam(params, lr=lr, foreach=False))
+    slow, h_slow = train_autoencoder(f, y, T, epochs=6, batch_size=32, seed=2)
+    assert h_fast == h_slow
+    for name, a in fast.to_arrays().items():
+        assert np.array_equal(a, slow.to_arrays()[name]), name
+
+
 def test_unlabelled_rows_only_feed_the_reconstruction():
     f, y, T = toy_clusters(per_class=5)
     m = LatentAutoencoder(f.shape[1], 6)
