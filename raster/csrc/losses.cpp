@@ -35,9 +35,9 @@ constexpr int RAD = WIN / 2;
 constexpr double SIGMA = 1.5;
 constexpr double C1 = 0.01 * 0.01;
 constexpr double C2 = 0.03 * 0.03;
-// Elements per thread below which extra threads cost more (start, join, a busy second core) than
-// they save: a 160x120x3 image (0.4 ms fwd+bwd on one thread) runs on one.
-constexpr int64_t MIN_ELEMS_PER_THREAD = 131072;
+// Elements per thread below which extra threads cost more (start, join) than they save; a
+// 160x120x3 image runs on two (sh.cpp's MIN_PER_THREAD, the same trade).
+constexpr int64_t MIN_ELEMS_PER_THREAD = 16384;
 
 // Plain threads, not OpenMP (idle OpenMP workers spin on a shared CPU): threads.h.
 using econsg::run_threads;

@@ -39,9 +39,9 @@ using econsg::parallel_chunks;
 using econsg::Lanes;
 using econsg::LANE_BYTES;
 using econsg::rounded;
-// Gaussians per thread before a batched call splits: a batch costs 10-40 ns a Gaussian, so below
-// this a second std::thread (started per call) costs more than it saves.
-constexpr int64_t MIN_PER_THREAD = 1 << 16;
+// Gaussians per thread before a batched call splits: below this a second std::thread (started
+// per call) costs about what it saves (sh.cpp's MIN_PER_THREAD, the same trade).
+constexpr int64_t MIN_PER_THREAD = 1 << 13;
 
 struct Camera {
   double R[3][3], t[3], fx, fy, cx, cy, lim_x_pos, lim_x_neg, lim_y_pos, lim_y_neg, near;

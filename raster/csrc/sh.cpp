@@ -35,11 +35,11 @@ using econsg::parallel_chunks;
 using econsg::Lanes;
 using econsg::LANE_BYTES;
 using econsg::rounded;
-// Gaussians per thread before a call splits: a batch costs 10-40 ns a Gaussian, so below this a
-// second std::thread (started per call) costs more than it saves; measured on 20k Gaussians, two
-// threads were no faster than one even on the best tenth of the calls, and up to 2.5x slower
-// when the cores are shared.
-constexpr int64_t MIN_PER_THREAD = 1 << 16;
+// Gaussians per thread before a call splits: below this a second std::thread (started per call)
+// costs about what it saves. With both cores free a demo-size call (40k Gaussians) is faster on
+// two; with the other core busy it is slightly slower than on one (README, "Where a training
+// step goes").
+constexpr int64_t MIN_PER_THREAD = 1 << 13;
 
 // Gaussians go through the direction and the basis (and its derivatives) in batches of one vector
 // register of lanes (AVX-512: 16 float, 8 double; AVX2: 8, 4), each lane the same operations, in

@@ -109,6 +109,28 @@ def test_fused_photometric_loss_matches_torch(hw, lam, dtype):
         assert float(losses.photometric_loss(pred, target, lam)) == float(got.detach())
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fused_photometric_loss_is_the_same_on_any_thread_count(dtype):
+    """A training view (160x120x3) splits its rows over the threads; the per-row sums are added in
+    one fixed order, so the loss and its gradient are the same bits on 1, 2 and 3 threads."""
+    losses = _fused_or_skip()
+    pred, target = _pair(120, 160, dtype, seed=11)
+    before = torch.get_num_threads()
+    got = []
+    try:
+        for threads in (1, 2, 3):
+            torch.set_num_threads(threads)
+            p = pred.clone().requires_grad_()
+            loss = losses.photometric_loss(p, target, 0.2)
+            assert "Fused" in type(loss.grad_fn).__name__
+            loss.backward()
+            got.append((loss.detach(), p.grad))
+    finally:
+        torch.set_num_threads(before)
+    for loss, grad in got[1:]:
+        assert torch.equal(loss, got[0][0]) and torch.equal(grad, got[0][1])
+
+
 @pytest.mark.usefixtures("one_thread")
 def test_fused_photometric_loss_batch_of_one_channels_and_grad_scale():
     losses = _fused_or_skip()

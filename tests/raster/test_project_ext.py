@@ -124,3 +124,23 @@ def test_the_batched_kernel_equals_the_per_gaussian_one_under_rotated_cameras(dt
         ref = ops.backward_single(*ins, viewmat, K, W, H, 0.01, *grads)
         for name, a, b in zip(("means", "quats", "scales"), bwd, ref):
             assert torch.equal(a, b), f"the gradient of {name} differs (seed {seed})"
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_same_bits_on_any_thread_count(dtype):
+    """40k Gaussians (the demo's count) split over the threads: every output and gradient is the
+    same on 1, 2 and 3 threads (each Gaussian is computed on its own)."""
+    W, H = 160, 120
+    s = mixed_scene(40000, 3, W, H, seed=4, dtype=dtype)
+    before = torch.get_num_threads()
+    runs = []
+    try:
+        for threads in (1, 2, 3):
+            torch.set_num_threads(threads)
+            p, grads = _grads(project, s, W, H, seed=4)
+            runs.append([p.means2d, p.conics, p.depths, p.radii, p.tile_rect, *grads])
+    finally:
+        torch.set_num_threads(before)
+    for run in runs[1:]:
+        for a, b in zip(run, runs[0]):
+            assert torch.equal(a, b)
