@@ -118,8 +118,9 @@ def train_autoencoder(features: np.ndarray,  # [n, D] f32
     y = torch.as_tensor(np.asarray(labels, dtype=np.int64))
     t = torch.as_tensor(np.asarray(text, dtype=np.float32))
     model = LatentAutoencoder(f.shape[1], latent_dim)
-    # foreach: one op per step over all 24 weight tensors instead of torch's per-tensor loop on the
-    # CPU (its default there); the same update, bit for bit (tests/semantic/test_autoencoder.py)
+    # foreach: the update's ops called once a step for all 24 weight tensors (from C++, which on
+    # the CPU still runs them tensor by tensor) instead of torch's default there, a Python loop
+    # over the tensors; the same update, bit for bit (tests/semantic/test_autoencoder.py)
     opt = torch.optim.Adam(model.parameters(), lr=lr, foreach=True)
     history: list[float] = []
     n = f.shape[0]
