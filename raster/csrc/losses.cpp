@@ -36,7 +36,7 @@ constexpr double SIGMA = 1.5;
 constexpr double C1 = 0.01 * 0.01;
 constexpr double C2 = 0.03 * 0.03;
 // Elements per thread below which extra threads cost more (start, join) than they save; a
-// 160x120x3 image runs on two (sh.cpp's MIN_PER_THREAD, the same trade).
+// 160x120x3 image runs on two (threads.h's parallel_chunks, the same trade).
 constexpr int64_t MIN_ELEMS_PER_THREAD = 16384;
 
 // Plain threads, not OpenMP (idle OpenMP workers spin on a shared CPU): threads.h.

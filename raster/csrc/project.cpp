@@ -39,9 +39,6 @@ using econsg::parallel_chunks;
 using econsg::Lanes;
 using econsg::LANE_BYTES;
 using econsg::rounded;
-// Gaussians per thread before a batched call splits: below this a second std::thread (started
-// per call) costs about what it saves (sh.cpp's MIN_PER_THREAD, the same trade).
-constexpr int64_t MIN_PER_THREAD = 1 << 13;
 
 struct Camera {
   double R[3][3], t[3], fx, fy, cx, cy, lim_x_pos, lim_x_neg, lim_y_pos, lim_y_neg, near;
@@ -456,7 +453,7 @@ void forward_batched(const Camera& cam, const T* means, const T* quats, const T*
         radii[i] = int32_t(radius[l]);
       }
     }
-  }, MIN_PER_THREAD);
+  });
 }
 
 template <typename T>
@@ -547,7 +544,7 @@ void backward_batched(const Camera& cam, const T* means, const T* quats, const T
       scatter<4>(g_quats, i0, n, gq);
       scatter<3>(g_scales, i0, n, gs);
     }
-  }, MIN_PER_THREAD);
+  });
 }
 
 void check_input(const at::Tensor& t, const char* name, int64_t N, int64_t cols) {

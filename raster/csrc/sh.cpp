@@ -35,11 +35,6 @@ using econsg::parallel_chunks;
 using econsg::Lanes;
 using econsg::LANE_BYTES;
 using econsg::rounded;
-// Gaussians per thread before a call splits: below this a second std::thread (started per call)
-// costs about what it saves. With both cores free a demo-size call (40k Gaussians) is faster on
-// two; with the other core busy it is slightly slower than on one (README, "Where a training
-// step goes").
-constexpr int64_t MIN_PER_THREAD = 1 << 13;
 
 // Gaussians go through the direction and the basis (and its derivatives) in batches of one vector
 // register of lanes (AVX-512: 16 float, 8 double; AVX2: 8, 4), each lane the same operations, in
@@ -223,7 +218,7 @@ void forward_impl(const T* means, const T* campos, const T* dc, const T* rest, i
         }
       }
     }
-  }, MIN_PER_THREAD);
+  });
 }
 
 template <int DEGREE, int CC, typename T>
@@ -282,7 +277,7 @@ void backward_impl(const T* means, const T* campos, const T* dc, const T* rest, 
       for (int l = 0; l < n; ++l)
         for (int j = 0; j < 3; ++j) g_means[3 * (i0 + l) + j] = gm[j][l];
     }
-  }, MIN_PER_THREAD);
+  });
 }
 
 // the kernel for (degree, C): compiled for every degree, with C = 3 unrolled and any other C at run time

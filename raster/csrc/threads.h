@@ -23,7 +23,10 @@ void run_threads(int nt, F&& worker) {
 }
 
 // body(lo, hi) over [0, n) split in contiguous chunks, one per thread (torch.get_num_threads(),
-// at most 8); inputs smaller than min_per_thread stay on the calling thread.
+// at most 8); inputs smaller than min_per_thread stay on the calling thread. Below the default a
+// second std::thread (started per call) costs about what it saves: with both cores free a
+// demo-size projection or SH call (40k Gaussians) is faster on two, with the other core busy
+// slightly slower than on one (README, "Where a training step goes").
 template <typename F>
 void parallel_chunks(int64_t n, F&& body, int64_t min_per_thread = 8192) {
   const int64_t by_size = std::max<int64_t>(1, n / std::max<int64_t>(1, min_per_thread));
