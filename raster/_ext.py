@@ -133,6 +133,37 @@ class _RasterizeTiles(torch.autograd.Function):
         return g_means2d, g_conics, g_opacities, g_features, None, None, None, None, None
 
 
+REPLAY_MAX_CHANNELS = 32
+"""The most channels `ext.replay_forward` / `replay_backward` take (REPLAY_MAX_BLOCKS blocks of 8)."""
+
+
+class _ReplayTiles(torch.autograd.Function):
+    """Features [N, D] composited over one view's recorded pair weights (`ext.record` over
+    `binning`: fixed geometry, float32): the bits of `_RasterizeTiles`' output and of its
+    feature-only gradient, without recomputing any alpha or transmittance."""
+
+    @staticmethod
+    def forward(ctx, features, binning, record, width, height):
+        ext = module()
+        tile_offsets, tile_ids, boxes = binning
+        out = ext.replay_forward(features.detach().contiguous(), tile_offsets, tile_ids, record[0], record[1],
+                                 record[2], width, height)
+        ctx.args = (features.shape[0], binning, record, width, height)  # constants of the view, never written
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        n, (tile_offsets, tile_ids, _boxes), record, width, height = ctx.args
+        g_features = module().replay_backward(grad_out.contiguous(), n, tile_offsets, tile_ids, record[3], record[4],
+                                              record[5], width, height)
+        return g_features, None, None, None, None
+
+
+def record_bytes(record) -> int:
+    """Memory held by one `ext.record` result."""
+    return sum(t.numel() * t.element_size() for t in record)
+
+
 def rasterize_tiles(
     means2d: Tensor,  # [N, 2]
     conics: Tensor,  # [N, 3]

@@ -93,17 +93,29 @@ def render_rgb(geom: Geometry, sh: Tensor,  # [N, coeff, 3]
     return render_channels(geom, view_colors(sh, geom.means, cam.center), cam, bg).clamp(0, 1)
 
 
+REPLAY_BUDGET = 2 * 2**30
+"""Bytes of recorded pair weights a FrozenRenderer keeps over all its cameras (a camera past it is
+composited by the kernels each time, the same bits)."""
+
+
 class FrozenRenderer:
     """`render_channels` for fixed geometry and background zero, many times over the same cameras:
     each camera's projection, depth order, visibility and tile binning are computed once and kept,
     and only the channels are rasterised (no depth channel), through the C++ rasteriser. Same pixels and same
     channel gradients as `render_channels` (the rasteriser treats every channel independently).
+    With `replay` (the default) each camera's blending weights are recorded on its first call
+    (`econsg_raster::record`, up to `replay_budget` bytes in all) and the channels are composited
+    from them (`_ext._ReplayTiles`): the same bits again, without the exp and the row tests.
     Falls back to `render_channels` where that C++ path is not what `render_channels` would use
     (another RENDER_BACKEND, CUDA tensors, no extension)."""
 
-    def __init__(self, geom: Geometry):
+    def __init__(self, geom: Geometry, replay: bool = True, replay_budget: int | None = None):
         self.geom = geom
         self._cache: dict[int, tuple] = {}
+        self.replay = replay
+        self.replay_budget = int(REPLAY_BUDGET if replay_budget is None else replay_budget)
+        self.recorded_bytes = 0
+        self._records: dict[int, tuple] = {}  # id(cam) -> (cam, record)
 
     def _direct(self) -> bool:
         if RENDER_BACKEND not in ("auto", "cpu") or self.geom.means.is_cuda:
@@ -131,6 +143,29 @@ class FrozenRenderer:
                 hit = hit + (tuple(_ext.module().bin(*hit[1:], cam.width, cam.height)),)
             self._cache[id(cam)] = hit
         _, means2d, conics, opac, rect, order, binning = hit
+        record = self._record(cam, means2d, conics, opac, binning) if colors.shape[1] <= _ext.REPLAY_MAX_CHANNELS else None
+        if record is not None:
+            return _ext._ReplayTiles.apply(colors.float(), binning, record, cam.width, cam.height)
         out, _ = _ext._RasterizeTiles.apply(means2d, conics, opac, colors.float(), rect, order, cam.width, cam.height,
                                             binning)
         return out
+
+    def _record(self, cam: Camera, means2d: Tensor, conics: Tensor, opac: Tensor, binning: tuple):
+        """The camera's recorded pair weights, recorded now if the budget has room, or None."""
+        if not self.replay:
+            return None
+        hit = self._records.get(id(cam))
+        if hit is not None and hit[0] is cam:
+            return hit[1]
+        if self.recorded_bytes >= self.replay_budget:
+            return None
+        from raster import _ext
+
+        record = tuple(_ext.module().record(means2d, conics, opac, *binning, cam.width, cam.height))
+        size = _ext.record_bytes(record)
+        if self.recorded_bytes + size > self.replay_budget:
+            self.recorded_bytes = self.replay_budget  # full: no more recording
+            return None
+        self.recorded_bytes += size
+        self._records[id(cam)] = (cam, record)
+        return record

@@ -425,6 +425,30 @@ inline void with_channels(int D, F&& fn) {
   }
 }
 
+// A thread's record of the blending weights one walk over a view's lists computes (`record`): per
+// drawn (pixel, list entry) pair the pixel's place in its tile (row * 16 + column) and the weight,
+// entry by entry as the walk meets them.
+template <typename T>
+struct Rec {
+  std::vector<uint8_t> pix;
+  std::vector<T> w;
+  template <int NL, typename I, typename V>
+  inline void add(int at, const I& ok, const V& wv) {
+    for (int i = 0; i < NL; ++i)
+      if (ok[i]) {
+        pix.push_back(uint8_t(at + i));
+        w.push_back(wv[i]);
+      }
+  }
+};
+
+// Where each list entry's pairs lie in the threads' records (filled by the recording walks).
+struct RecIndex {
+  int64_t* start;
+  int64_t* count;
+  int32_t* thread;
+};
+
 template <typename T>
 struct FwdTile {
   T* trans;
@@ -432,6 +456,7 @@ struct FwdTile {
   typename Lanes<T>::L* done;
   T* acc;
   int D;
+  Rec<T>* rec = nullptr;
 };
 
 // One list entry (Gaussian g at position pos1 - 1 of the tile's list) over rows ry0..ry1 of the
@@ -444,7 +469,7 @@ struct FwdTile {
 // draws writes back what it read: its weights are +0, and acc + (+-0) * f is acc, because acc
 // starts at +0 and a sum of them never becomes -0. Every lane runs the expressions it ran one row
 // at a time, so the results are the same bit for bit.
-template <typename T, int NL, int DC = 0>
+template <typename T, int NL, int DC = 0, bool REC = false>
 inline void fwd_entry(const FwdTile<T>& st, int s, int ry0, int ry1, int x0, int y0, T mx, T my, T ca, T cb,
                       T cc, T o, T pmin, const T* f, typename Lanes<T>::L pos1, int& alive) {
   typedef typename LanesN<T, NL>::V V;
@@ -468,6 +493,7 @@ inline void fwd_entry(const FwdTile<T>& st, int s, int ry0, int ry1, int x0, int
       for (int i = 0; i < NL; ++i) alive -= stop[i] != 0;
     }
     const V w = ok ? alpha * tr : V{};
+    if constexpr (REC) st.rec->template add<NL>(at, ok, w);
     store_v(st.trans + at, ok ? next_t : tr);
     store_v(st.last + at, ok ? I{} + pos1 : load_v<I>(st.last + at));
     T* a = st.acc + at;
@@ -633,11 +659,13 @@ __attribute__((noinline, optimize("fp-contract=off"))) int load_bwd_tile(
   return max_last;
 }
 
-template <typename T>
+// REC: also record every drawn pair's weight (`recs`, one per thread; `ri` says where each entry's
+// pairs went), the same walk with the same expressions.
+template <typename T, bool REC = false>
 void forward_impl(const T* means2d, const T* conics, const T* opac, const T* feat, int D,
                   const int64_t* offsets, const int32_t* ids, const int32_t* boxes, int W, int H,
                   int n_tx, int n_ty, T* out, T* t_final, int32_t* n_contrib, const Head<T>* head = nullptr,
-                  T* alpha = nullptr, T* depth = nullptr) {
+                  T* alpha = nullptr, T* depth = nullptr, Rec<T>* recs = nullptr, const RecIndex* ri = nullptr) {
   typedef typename Lanes<T>::V V;
   typedef typename Lanes<T>::I I;
   typedef typename Lanes<T>::L L;
@@ -649,12 +677,13 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* fea
   const bool split = split_rows<T>();
   with_channels(D, [&](auto dc) {  // the channel count as a constant once a call, not per entry
   constexpr int DC = decltype(dc)::value;
-  run_threads(num_threads_(), [&](int) {
+  run_threads(num_threads_(), [&](int thread) {
     int64_t lanes_done = 0, rows_done = 0;
     std::vector<V> acc(size_t(TILE) * D), trans(TILE);  // V-typed storage: aligned rows
     std::vector<I> last(TILE), done(TILE);
     const FwdTile<T> st{reinterpret_cast<T*>(trans.data()), reinterpret_cast<L*>(last.data()),
-                        reinterpret_cast<L*>(done.data()), reinterpret_cast<T*>(acc.data()), D};
+                        reinterpret_cast<L*>(done.data()), reinterpret_cast<T*>(acc.data()), D,
+                        REC ? recs + thread : nullptr};
     for (int next; (next = next_tile.fetch_add(1)) < n_tiles;) {
       const int tile = schedule[next];
       const int tx = tile % n_tx, ty = tile / n_tx;
@@ -685,13 +714,19 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* fea
         const int nl = entry_window(b, x0, x1, s);
         rows_done += std::max(0, ry1 - ry0 + 1);
         lanes_done += int64_t(nl) * std::max(0, ry1 - ry0 + 1);
+        const size_t rec0 = REC ? st.rec->pix.size() : 0;
         if (nl == 8) {
-          fwd_entry<T, 8, DC>(st, s, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
+          fwd_entry<T, 8, DC, REC>(st, s, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
         } else if (split) {
-          fwd_entry<T, 8, DC>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
-          fwd_entry<T, 8, DC>(st, 8, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
+          fwd_entry<T, 8, DC, REC>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
+          fwd_entry<T, 8, DC, REC>(st, 8, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
         } else {
-          fwd_entry<T, 16, DC>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
+          fwd_entry<T, 16, DC, REC>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
+        }
+        if constexpr (REC) {
+          ri->start[k] = int64_t(rec0);
+          ri->count[k] = int64_t(st.rec->pix.size() - rec0);
+          ri->thread[k] = thread;
         }
       }
       store_fwd_tile<T, L>(st.acc, st.trans, st.last, D, x0, x1, y0, y1, W, head, out, t_final, n_contrib, alpha,
@@ -713,6 +748,7 @@ struct BwdTile {
   T* gout;
   T* gf;  // [D][NL] this entry's feature gradients
   int D;
+  Rec<T>* rec = nullptr;
 };
 
 // One list entry over rows ry0..ry1 of the NL-lane window at column s, back to front: writes the
@@ -722,7 +758,7 @@ struct BwdTile {
 // (-dL/dT_final * inv) instead of gdd * (...), as the loop does, so that product is kept rounded.
 // GEOM false: the feature gradients alone (D slots), for fixed geometry; they are the same
 // expressions as with GEOM, so the same bits, without dL/dalpha and the colour behind each pixel.
-template <typename T, int NL, int DC = 0, bool GEOM = true>
+template <typename T, int NL, int DC = 0, bool GEOM = true, bool REC = false>
 inline bool bwd_entry(const BwdTile<T>& st, int s, int ry0, int ry1, int x0, int y0, T mx, T my, T ca, T cb,
                       T cc, T o, T pmin, const T* f, typename Lanes<T>::L pos, T* slot,
                       T* lanes_out = nullptr) {
@@ -756,6 +792,7 @@ inline bool bwd_entry(const BwdTile<T>& st, int s, int ry0, int ry1, int x0, int
     const V t_before = tr * inv;
     store_v(st.trans + at, ok ? t_before : tr);
     const V w = alpha * t_before;  // 0 where not ok
+    if constexpr (REC) st.rec->template add<NL>(at, ok, w);
     const T* gd = st.gout + at;
     V g_alpha{};  // GEOM: dL/dalpha, from dL/dT_final and each channel's colour behind
     if constexpr (GEOM) g_alpha = econsg::rounded(V(-load_v<V>(st.gt_tfin + at) * inv));
@@ -837,11 +874,14 @@ inline bool bwd_entry(const BwdTile<T>& st, int s, int ry0, int ry1, int x0, int
 // Gaussian's slots in tile order: the result is the same bit for bit whatever the thread count and
 // whichever thread took which tile (per-thread accumulators summed afterwards are not: the tiles a
 // thread takes vary from run to run, and float addition is not associative).
-template <typename T, bool GEOM = true>
+// REC (with GEOM false): also record every pair's weight as this walk recovers it (`recs`, `ri` as
+// in forward_impl).
+template <typename T, bool GEOM = true, bool REC = false>
 void backward_impl(const T* means2d, const T* conics, const T* opac, const T* feat, int D, int64_t N,
                    const int64_t* offsets, const int32_t* ids, const int32_t* boxes, const T* t_final,
                    const int32_t* n_contrib, const T* g_out, const T* g_t, int W, int H, int n_tx, int n_ty,
-                   T* g_means2d, T* g_conics, T* g_opac, T* g_feat, const Head<T>* head = nullptr) {
+                   T* g_means2d, T* g_conics, T* g_opac, T* g_feat, const Head<T>* head = nullptr,
+                   Rec<T>* recs = nullptr, const RecIndex* ri = nullptr) {
   typedef typename Lanes<T>::V V;
   typedef typename Lanes<T>::I I;
   typedef typename Lanes<T>::L L;
@@ -863,7 +903,8 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
     std::vector<T> halves(split ? size_t(2) * S * 8 : 0);  // the two windows' per-lane sums
     const BwdTile<T> st{reinterpret_cast<T*>(trans.data()), reinterpret_cast<T*>(gt_tfin.data()),
                         reinterpret_cast<L*>(last.data()), reinterpret_cast<T*>(behind.data()),
-                        reinterpret_cast<T*>(gout.data()), reinterpret_cast<T*>(gf.data()), D};
+                        reinterpret_cast<T*>(gout.data()), reinterpret_cast<T*>(gf.data()), D,
+                        REC ? recs + thread : nullptr};
     for (int next; (next = next_tile.fetch_add(1)) < n_tiles;) {
       const int tile = schedule[next];
       const int tx = tile % n_tx, ty = tile / n_tx;
@@ -902,15 +943,16 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
         rows_done += std::max(0, ry1 - ry0 + 1);
         lanes_done += int64_t(nl) * std::max(0, ry1 - ry0 + 1);
         bool touched;
+        const size_t rec0 = REC ? st.rec->pix.size() : 0;
         if (nl == 8) {
-          touched = bwd_entry<T, 8, DC, GEOM>(st, w0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s);
+          touched = bwd_entry<T, 8, DC, GEOM, REC>(st, w0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s);
         } else if (split) {
           // two 8-lane windows; the 16-lane sum is the 8-lane tree of lane i + lane i + 8
           typedef typename LanesN<T, 8>::V V8;
           T* lo = halves.data();
           T* hi = lo + size_t(S) * 8;
-          const bool t_lo = bwd_entry<T, 8, DC, GEOM>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s, lo);
-          const bool t_hi = bwd_entry<T, 8, DC, GEOM>(st, 8, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s, hi);
+          const bool t_lo = bwd_entry<T, 8, DC, GEOM, REC>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s, lo);
+          const bool t_hi = bwd_entry<T, 8, DC, GEOM, REC>(st, 8, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s, hi);
           touched = t_lo || t_hi;
           if (touched) {
             if (!t_lo) std::fill(lo, lo + size_t(S) * 8, T(0));
@@ -919,7 +961,12 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
               s[j] = sum_window<T, 8>(V8(load_v<V8>(lo + j * 8) + load_v<V8>(hi + j * 8)), 0);
           }
         } else {
-          touched = bwd_entry<T, 16, DC, GEOM>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s);
+          touched = bwd_entry<T, 16, DC, GEOM, REC>(st, 0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s);
+        }
+        if constexpr (REC) {
+          ri->start[k] = int64_t(rec0);
+          ri->count[k] = int64_t(st.rec->pix.size() - rec0);
+          ri->thread[k] = thread;
         }
         if (!touched) std::fill(s, s + S, T(0));
       }
@@ -1068,6 +1115,285 @@ at::Tensor backward_features(at::Tensor means2d, at::Tensor conics, at::Tensor o
                                    t_final.data_ptr<scalar_t>(), n_contrib.data_ptr<int32_t>(),
                                    g_out.to(feat.scalar_type()).contiguous().data_ptr<scalar_t>(), nullptr, int(W),
                                    int(H), n_tx, n_ty, nullptr, nullptr, nullptr, g_feat.data_ptr<scalar_t>());
+  });
+  return g_feat;
+}
+
+// ---- Record and replay: compositing fixed geometry many times (semantic/rendering.py FrozenRenderer)
+//
+// With the geometry fixed, the blending weight w = alpha T of every (pixel, list entry) pair is the
+// same at every step; only the features change. `record` walks a view's lists once as the forward
+// does and once as the feature-only backward does (no channels), keeping each drawn pair's weight as
+// that walk computes it: the forward's alpha T, and the backward's alpha T recovered by division
+// (they may differ in the last bit, so both are kept). `replay_forward` then composites features as
+// acc + w f, entry by entry in list order, and `replay_backward` sums w dL/dout per entry lane by lane
+// in the backward's row order, adds the lanes in its window's tree, and every Gaussian's entries in
+// tile order: the same expressions in the same order as the kernels, so the same bits (tests hold
+// them to torch.equal), without the exp, the powers and the row tests. Float only.
+
+namespace {
+
+// The threads' records -> (offsets [E + 1], pixels [P], weights [P]) in entry order.
+template <typename T>
+std::vector<at::Tensor> gather_records(const std::vector<Rec<T>>& recs, const std::vector<int64_t>& start,
+                                       const std::vector<int64_t>& count, const std::vector<int32_t>& thread,
+                                       at::ScalarType dtype) {
+  const int64_t E = int64_t(count.size());
+  auto off_t = at::empty({E + 1}, at::kLong);
+  int64_t* off = off_t.data_ptr<int64_t>();
+  off[0] = 0;
+  for (int64_t k = 0; k < E; ++k) off[k + 1] = off[k] + count[k];
+  auto pix_t = at::empty({off[E]}, at::kByte);
+  auto w_t = at::empty({off[E]}, at::TensorOptions().dtype(dtype));
+  uint8_t* pix = pix_t.data_ptr<uint8_t>();
+  T* w = w_t.data_ptr<T>();
+  for (int64_t k = 0; k < E; ++k) {
+    if (!count[k]) continue;
+    const Rec<T>& r = recs[size_t(thread[k])];
+    std::memcpy(pix + off[k], r.pix.data() + start[k], size_t(count[k]));
+    std::memcpy(w + off[k], r.w.data() + start[k], size_t(count[k]) * sizeof(T));
+  }
+  return {off_t, pix_t, w_t};
+}
+
+// c + a b as the kernels' contracted `c + a * b` computes it: one fused multiply-add where the
+// build has FMA. Written out because GCC does not contract it in every loop (it left a lane sum kept
+// in a register as a multiply and an add, a different rounding).
+inline LanesN<float, 8>::V fmadd8(float a, LanesN<float, 8>::V b, LanesN<float, 8>::V c) {
+#if defined(__FMA__)
+  __m256 bv, cv;
+  std::memcpy(&bv, &b, sizeof(bv));
+  std::memcpy(&cv, &c, sizeof(cv));
+  const __m256 r = _mm256_fmadd_ps(_mm256_set1_ps(a), bv, cv);
+  LanesN<float, 8>::V out;
+  std::memcpy(&out, &r, sizeof(out));
+  return out;
+#else
+  return c + a * b;
+#endif
+}
+
+// Channels run in blocks of 8 floats (rows padded with zeros to 8 nb), one 8-lane vector op a block
+// and a pair: every lane the same product and sum as alone, the padding lanes dropped. NB > 0: the
+// block count as a constant (the channel counts with_channels unrolls), else `nb` at run time.
+constexpr int REPLAY_MAX_BLOCKS = 4;  // up to 32 channels (raster/_ext.py REPLAY_MAX_CHANNELS)
+
+template <int DC>
+constexpr int replay_blocks() {
+  return DC > 0 ? (DC + 7) / 8 : 0;
+}
+
+// rows [n][D] -> [n][8 nb] with zero padding
+template <typename T>
+std::unique_ptr<T[]> padded_rows(const T* rows, int64_t n, int D, int stride) {
+  std::unique_ptr<T[]> out(new T[size_t(std::max<int64_t>(n, 1)) * stride]);
+  T* o = out.get();
+  for (int64_t i = 0; i < n; ++i) {
+    for (int d = 0; d < D; ++d) o[i * stride + d] = rows[i * D + d];
+    for (int d = D; d < stride; ++d) o[i * stride + d] = T(0);
+  }
+  return out;
+}
+
+template <int DC>
+void replay_forward_impl(const float* feat, int D, int64_t N, const int64_t* offsets, const int32_t* ids,
+                         const int64_t* off, const uint8_t* pix, const float* w, int W, int H, int n_tx, int n_ty,
+                         float* out) {
+  typedef LanesN<float, 8>::V V8;
+  constexpr int NB = replay_blocks<DC>();
+  const int nb = NB > 0 ? NB : (D + 7) / 8, stride = 8 * nb;
+  const std::unique_ptr<float[]> fpad = padded_rows(feat, N, D, stride);
+  const float* const fp = fpad.get();
+  const int n_tiles = n_tx * n_ty;
+  const int nt = std::max(1, std::min(num_threads_(), n_tiles));
+  std::atomic<int> next_tile{0};
+  run_threads(nt, [&](int) {
+    std::vector<float> acc(size_t(TILE_PIX) * stride);  // [pixel][8 nb]
+    float* const a0 = acc.data();
+    for (int tile; (tile = next_tile.fetch_add(1)) < n_tiles;) {
+      const int tx = tile % n_tx, ty = tile / n_tx;
+      const int x0 = tx * TILE, y0 = ty * TILE;
+      const int x1 = std::min(W, x0 + TILE) - 1, y1 = std::min(H, y0 + TILE) - 1;
+      std::fill(acc.begin(), acc.end(), 0.0f);
+      for (int64_t k = offsets[tile]; k < offsets[tile + 1]; ++k) {
+        // locals: store_v writes through memcpy, which may alias anything, so a bound or a base read
+        // through a reference or a pointer would be reloaded after every store
+        const float* const f = fp + int64_t(ids[k]) * stride;
+        const int64_t p0 = off[k], p1 = off[k + 1];
+        V8 fv[REPLAY_MAX_BLOCKS];
+        for (int j = 0; j < (NB > 0 ? NB : nb); ++j) fv[j] = load_v<V8>(f + 8 * j);
+        for (int64_t p = p0; p < p1; ++p) {
+          float* a = a0 + size_t(pix[p]) * stride;
+          const float wp = w[p];
+          for (int j = 0; j < (NB > 0 ? NB : nb); ++j) store_v(a + 8 * j, fmadd8(wp, fv[j], load_v<V8>(a + 8 * j)));
+        }
+      }
+      for (int py = y0; py <= y1; ++py)
+        for (int px_ = x0; px_ <= x1; ++px_) {
+          const int at = (py - y0) * TILE + px_ - x0;
+          std::memcpy(out + (int64_t(py) * W + px_) * D, a0 + size_t(at) * stride, sizeof(float) * size_t(D));
+        }
+    }
+  });
+}
+
+template <int DC>
+void replay_backward_impl(const float* g_out, int D, int64_t N, const int64_t* offsets, const int32_t* ids,
+                          const int64_t* off, const uint8_t* pix, const float* w, int W, int H, int n_tx, int n_ty,
+                          float* g_feat) {
+  typedef LanesN<float, 8>::V V8;
+  constexpr int NB = replay_blocks<DC>();
+  const int nb = NB > 0 ? NB : (D + 7) / 8, stride = 8 * nb;
+  const std::unique_ptr<float[]> gpad = padded_rows(g_out, int64_t(H) * W, D, stride);
+  const float* const gp = gpad.get();
+  const int n_tiles = n_tx * n_ty;
+  const int64_t n_entries = offsets[n_tiles];
+  std::unique_ptr<float[]> slots(new float[size_t(std::max<int64_t>(n_entries, 1)) * D]);
+  const int nt = num_threads_();
+  std::atomic<int> next_tile{0};
+  std::barrier tiles_done(nt);
+  run_threads(nt, [&](int thread) {
+    // [2][16][8 nb]: an entry's per-lane sums, one lane per tile column; entries alternate between
+    // the two halves so that one entry's zeroing does not wait on the last one's reads
+    std::vector<float> lanes(size_t(2) * 16 * stride);
+    for (int tile; (tile = next_tile.fetch_add(1)) < n_tiles;) {
+      const int tx = tile % n_tx, ty = tile / n_tx;
+      const int x0 = tx * TILE, y0 = ty * TILE;
+      for (int64_t k = offsets[tile]; k < offsets[tile + 1]; ++k) {
+        float* sl = slots.get() + k * D;
+        const int64_t p0 = off[k], p1 = off[k + 1];  // locals: see replay_forward_impl
+        if (p0 == p1) {
+          std::fill(sl, sl + D, 0.0f);
+          continue;
+        }
+        float* const lb = lanes.data() + size_t(k & 1) * 16 * stride;
+        std::fill(lb, lb + size_t(16) * stride, 0.0f);
+        const int64_t row_step = int64_t(W) * stride;
+        const float* const g0 = gp + (int64_t(y0) * W + x0) * stride;
+        for (int64_t p = p0; p < p1; ++p) {
+          const int at = pix[p], col = at & (TILE - 1), row = at >> 4;
+          const float wp = w[p];
+          const float* g = g0 + row * row_step + col * stride;
+          float* l = lb + size_t(col) * stride;
+          for (int j = 0; j < (NB > 0 ? NB : nb); ++j) store_v(l + 8 * j, fmadd8(wp, load_v<V8>(g + 8 * j), load_v<V8>(l + 8 * j)));
+        }
+        // The kernels' lane tree (sum_lanes, sum_window; either window of the split path):
+        // ((m0 + m4) + (m2 + m6)) + ((m1 + m5) + (m3 + m7)) with m_i = column i + column i + 8. An
+        // 8-lane window holds one column of each such pair and its rotation by s puts column c at
+        // place c mod 8, so its sum is this one with a +0 added to each m_i: the same value (a
+        // zero's sign aside, which the per-Gaussian sums from +0 drop). a + b == b + a, so the
+        // operands' order does not matter either.
+        for (int j = 0; j < (NB > 0 ? NB : nb); ++j) {
+          auto m = [&](int i) {
+            return V8(load_v<V8>(lb + size_t(i) * stride + 8 * j) + load_v<V8>(lb + size_t(i + 8) * stride + 8 * j));
+          };
+          const V8 sum = V8(V8(m(0) + m(4)) + V8(m(2) + m(6))) + V8(V8(m(1) + m(5)) + V8(m(3) + m(7)));
+          for (int d = 8 * j; d < std::min(D, 8 * j + 8); ++d) sl[d] = sum[d - 8 * j];
+        }
+      }
+    }
+    tiles_done.arrive_and_wait();
+    const int64_t lo = N * thread / nt, hi = N * (thread + 1) / nt;  // as backward_impl sums them
+    std::fill(g_feat + lo * D, g_feat + hi * D, 0.0f);
+    for (int64_t k = 0; k < n_entries; ++k) {
+      const int64_t g = ids[k];
+      if (g < lo || g >= hi) continue;
+      const float* sl = slots.get() + k * D;
+      float* gf = g_feat + g * D;
+      for (int d = 0; d < D; ++d) gf[d] += sl[d];
+    }
+  });
+}
+
+}  // namespace
+
+// The pair weights of one view over a binning from `bin` -> (forward offsets [E + 1], pixels [P],
+// weights [P], backward offsets [E + 1], pixels [Q], weights [Q]); offsets index list entries.
+std::vector<at::Tensor> record(at::Tensor means2d, at::Tensor conics, at::Tensor opac, at::Tensor offsets,
+                               at::Tensor ids, at::Tensor boxes, int64_t W, int64_t H) {
+  for (auto* t : {&means2d, &conics, &opac, &offsets, &ids, &boxes}) check_cpu(*t, "input");
+  TORCH_CHECK(means2d.scalar_type() == at::kFloat && conics.scalar_type() == at::kFloat &&
+                  opac.scalar_type() == at::kFloat,
+              "raster ext: record takes float32 Gaussians");
+  const int n_tx = int((W + TILE - 1) / TILE), n_ty = int((H + TILE - 1) / TILE);
+  const int64_t N = means2d.size(0);
+  TORCH_CHECK(offsets.scalar_type() == at::kLong && offsets.numel() == int64_t(n_tx) * n_ty + 1 &&
+                  ids.scalar_type() == at::kInt && boxes.scalar_type() == at::kInt && boxes.numel() == N * BOX,
+              "raster ext: the binning does not fit these Gaussians and this image size");
+  const int64_t E = offsets.data_ptr<int64_t>()[int64_t(n_tx) * n_ty];
+  const int nt = num_threads_();
+  auto t_final = at::empty({H, W}, means2d.options());
+  auto n_contrib = at::empty({H, W}, means2d.options().dtype(at::kInt));
+  const float* no_feat = nullptr;
+  std::vector<at::Tensor> out;
+  for (int pass = 0; pass < 2; ++pass) {
+    std::vector<Rec<float>> recs;
+    recs.resize(size_t(nt));
+    std::vector<int64_t> start(size_t(E), 0), count(size_t(E), 0);
+    std::vector<int32_t> thread(size_t(E), 0);
+    const RecIndex ri{start.data(), count.data(), thread.data()};
+    if (pass == 0) {
+      forward_impl<float, true>(means2d.data_ptr<float>(), conics.data_ptr<float>(), opac.data_ptr<float>(), no_feat,
+                                0, offsets.data_ptr<int64_t>(), ids.data_ptr<int32_t>(), boxes.data_ptr<int32_t>(),
+                                int(W), int(H), n_tx, n_ty, nullptr, t_final.data_ptr<float>(),
+                                n_contrib.data_ptr<int32_t>(), nullptr, nullptr, nullptr, recs.data(), &ri);
+    } else {
+      backward_impl<float, false, true>(means2d.data_ptr<float>(), conics.data_ptr<float>(), opac.data_ptr<float>(),
+                                        no_feat, 0, N, offsets.data_ptr<int64_t>(), ids.data_ptr<int32_t>(),
+                                        boxes.data_ptr<int32_t>(), t_final.data_ptr<float>(),
+                                        n_contrib.data_ptr<int32_t>(), nullptr, nullptr, int(W), int(H), n_tx, n_ty,
+                                        nullptr, nullptr, nullptr, nullptr, nullptr, recs.data(), &ri);
+    }
+    auto got = gather_records<float>(recs, start, count, thread, at::kFloat);
+    out.insert(out.end(), got.begin(), got.end());
+  }
+  return out;
+}
+
+// Features [N, D] composited over a `record`ed view -> [H, W, D], the bits of forward_binned's out.
+at::Tensor replay_forward(at::Tensor feat, at::Tensor offsets, at::Tensor ids, at::Tensor off, at::Tensor pix,
+                          at::Tensor w, int64_t W, int64_t H) {
+  for (auto* t : {&feat, &offsets, &ids, &off, &pix, &w}) check_cpu(*t, "input");
+  const int n_tx = int((W + TILE - 1) / TILE), n_ty = int((H + TILE - 1) / TILE);
+  TORCH_CHECK(feat.scalar_type() == at::kFloat && feat.dim() == 2 && w.scalar_type() == at::kFloat &&
+                  pix.scalar_type() == at::kByte && off.scalar_type() == at::kLong &&
+                  offsets.numel() == int64_t(n_tx) * n_ty + 1 && off.numel() == ids.numel() + 1 &&
+                  pix.numel() == w.numel(),
+              "raster ext: replay_forward's inputs do not fit one record of this image size");
+  const int D = int(feat.size(1));
+  TORCH_CHECK(D >= 1 && D <= 8 * REPLAY_MAX_BLOCKS, "raster ext: replay_forward takes 1 to ", 8 * REPLAY_MAX_BLOCKS,
+              " channels, got ", D);
+  auto out = at::empty({H, W, D}, feat.options());
+  with_channels(D, [&](auto dc) {
+    replay_forward_impl<decltype(dc)::value>(feat.data_ptr<float>(), D, feat.size(0), offsets.data_ptr<int64_t>(),
+                                                    ids.data_ptr<int32_t>(), off.data_ptr<int64_t>(),
+                                                    pix.data_ptr<uint8_t>(), w.data_ptr<float>(), int(W), int(H), n_tx,
+                                                    n_ty, out.data_ptr<float>());
+  });
+  return out;
+}
+
+// dL/dout [H, W, D] over a `record`ed view -> dL/dfeatures [N, D], the bits of backward_features'.
+at::Tensor replay_backward(at::Tensor g_out, int64_t N, at::Tensor offsets, at::Tensor ids, at::Tensor off,
+                           at::Tensor pix, at::Tensor w, int64_t W, int64_t H) {
+  g_out = g_out.contiguous();
+  for (auto* t : {&g_out, &offsets, &ids, &off, &pix, &w}) check_cpu(*t, "input");
+  const int n_tx = int((W + TILE - 1) / TILE), n_ty = int((H + TILE - 1) / TILE);
+  TORCH_CHECK(g_out.scalar_type() == at::kFloat && g_out.dim() == 3 && g_out.size(0) == H && g_out.size(1) == W &&
+                  w.scalar_type() == at::kFloat && pix.scalar_type() == at::kByte && off.scalar_type() == at::kLong &&
+                  offsets.numel() == int64_t(n_tx) * n_ty + 1 && off.numel() == ids.numel() + 1 &&
+                  pix.numel() == w.numel(),
+              "raster ext: replay_backward's inputs do not fit one record of this image size");
+  const int D = int(g_out.size(2));
+  TORCH_CHECK(D >= 1 && D <= 8 * REPLAY_MAX_BLOCKS, "raster ext: replay_backward takes 1 to ", 8 * REPLAY_MAX_BLOCKS,
+              " channels, got ", D);
+  auto g_feat = at::empty({N, D}, g_out.options());
+  with_channels(D, [&](auto dc) {
+    replay_backward_impl<decltype(dc)::value>(g_out.data_ptr<float>(), D, N, offsets.data_ptr<int64_t>(),
+                                                     ids.data_ptr<int32_t>(), off.data_ptr<int64_t>(),
+                                                     pix.data_ptr<uint8_t>(),
+                                                     w.data_ptr<float>(), int(W), int(H), n_tx, n_ty,
+                                                     g_feat.data_ptr<float>());
   });
   return g_feat;
 }
@@ -1337,6 +1663,9 @@ TORCH_LIBRARY(econsg_raster, m) {
   m.def("forward_binned", &forward_binned);
   m.def("backward", &backward);
   m.def("backward_features", &backward_features);
+  m.def("record", &record);
+  m.def("replay_forward", &replay_forward);
+  m.def("replay_backward", &replay_backward);
   m.def("composite_forward", &composite_forward);
   m.def("composite_backward", &composite_backward);
   m.def("composite_backward_features", &composite_backward_features);
