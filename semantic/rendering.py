@@ -13,7 +13,7 @@ from torch import Tensor
 
 import raster
 from gaussians.sh import sh_colors
-from pipeline.stage import ArtifactView
+from pipeline.stage import ArtifactView, StageError
 
 # Which `raster.render` backend draws the field ("auto": gsplat on CUDA, else the C++ CPU tiles).
 # Tests set "reference" (dense, exact, small scenes).
@@ -95,7 +95,27 @@ def render_rgb(geom: Geometry, sh: Tensor,  # [N, coeff, 3]
 
 REPLAY_BUDGET = 2 * 2**30
 """Bytes of recorded pair weights a FrozenRenderer keeps over all its cameras (a camera past it is
-composited by the kernels each time, the same bits)."""
+composited by the kernels each time, the same bits); ECONSG_FIELD_REPLAY_MB overrides it (0: no
+recording)."""
+
+REPLAY_ENV = "ECONSG_FIELD_REPLAY_MB"
+
+
+def default_replay_budget() -> int:
+    """REPLAY_BUDGET, or ECONSG_FIELD_REPLAY_MB MiB when that is set; a value that is not a
+    non-negative number is a StageError naming the variable."""
+    import os
+
+    text = os.environ.get(REPLAY_ENV, "").strip()
+    if not text:
+        return REPLAY_BUDGET
+    try:
+        mib = float(text)
+    except ValueError:
+        mib = -1.0
+    if not mib >= 0 or math.isinf(mib):
+        raise StageError(f"{REPLAY_ENV}: expected a non-negative number of MiB, got {text!r}")
+    return int(mib * 2**20)
 
 
 class FrozenRenderer:
@@ -104,7 +124,7 @@ class FrozenRenderer:
     and only the channels are rasterised (no depth channel), through the C++ rasteriser. Same pixels and same
     channel gradients as `render_channels` (the rasteriser treats every channel independently).
     With `replay` (the default) each camera's blending weights are recorded on its first call
-    (`econsg_raster::record`, up to `replay_budget` bytes in all) and the channels are composited
+    (`econsg_raster::record`, up to `replay_budget` bytes in all: `default_replay_budget()`) and the channels are composited
     from them (`_ext._ReplayTiles`): the same bits again, without the exp and the row tests.
     Falls back to `render_channels` where that C++ path is not what `render_channels` would use
     (another RENDER_BACKEND, CUDA tensors, no extension)."""
@@ -113,7 +133,7 @@ class FrozenRenderer:
         self.geom = geom
         self._cache: dict[int, tuple] = {}
         self.replay = replay
-        self.replay_budget = int(REPLAY_BUDGET if replay_budget is None else replay_budget)
+        self.replay_budget = int(default_replay_budget() if replay_budget is None else replay_budget)
         self.recorded_bytes = 0
         self._records: dict[int, tuple] = {}  # id(cam) -> (cam, record)
 

@@ -6,6 +6,7 @@ import math
 import pytest
 import torch
 
+from pipeline.stage import StageError
 from raster import _ext
 from semantic.rendering import Camera, FrozenRenderer, Geometry
 
@@ -122,3 +123,21 @@ def test_replay_takes_at_most_its_channel_blocks():
     record = frozen._records[id(cams[0])][1]
     with pytest.raises(RuntimeError, match="1 to 32 channels"):
         _ext.module().replay_forward(wide, binning[0], binning[1], record[0], record[1], record[2], 32, 24)
+
+
+def test_the_budget_comes_from_the_environment(monkeypatch):
+    from semantic import rendering
+
+    geom, cams = _scene(600, 32, 24, seed=9)
+    monkeypatch.setenv(rendering.REPLAY_ENV, "0")
+    frozen = FrozenRenderer(geom)
+    frozen(torch.randn(600, 6), cams[0])
+    assert frozen.replay_budget == 0 and not frozen._records
+    monkeypatch.setenv(rendering.REPLAY_ENV, "1.5")
+    assert FrozenRenderer(geom).replay_budget == int(1.5 * 2**20)
+    monkeypatch.delenv(rendering.REPLAY_ENV)
+    assert FrozenRenderer(geom).replay_budget == rendering.REPLAY_BUDGET
+    for bad in ("-1", "lots", "inf", "nan"):
+        monkeypatch.setenv(rendering.REPLAY_ENV, bad)
+        with pytest.raises(StageError, match="ECONSG_FIELD_REPLAY_MB"):
+            FrozenRenderer(geom)
