@@ -1253,36 +1253,29 @@ void replay_backward_impl(const float* g_out, int D, int64_t N, const int64_t* o
   std::atomic<int> next_tile{0};
   std::barrier tiles_done(nt);
   run_threads(nt, [&](int thread) {
-    // [2][16][8 nb]: an entry's per-lane sums, one lane per tile column; entries alternate between
-    // the two halves so that one entry's zeroing does not wait on the last one's reads
+    // [2][16][8 nb]: two entries' per-lane sums, one lane per tile column
     std::vector<float> lanes(size_t(2) * 16 * stride);
     for (int tile; (tile = next_tile.fetch_add(1)) < n_tiles;) {
       const int tx = tile % n_tx, ty = tile / n_tx;
       const int x0 = tx * TILE, y0 = ty * TILE;
-      for (int64_t k = offsets[tile]; k < offsets[tile + 1]; ++k) {
-        float* sl = slots.get() + k * D;
-        const int64_t p0 = off[k], p1 = off[k + 1];  // locals: see replay_forward_impl
-        if (p0 == p1) {
-          std::fill(sl, sl + D, 0.0f);
-          continue;
-        }
-        float* const lb = lanes.data() + size_t(k & 1) * 16 * stride;
-        std::fill(lb, lb + size_t(16) * stride, 0.0f);
-        const int64_t row_step = int64_t(W) * stride;
-        const float* const g0 = gp + (int64_t(y0) * W + x0) * stride;
-        for (int64_t p = p0; p < p1; ++p) {
-          const int at = pix[p], col = at & (TILE - 1), row = at >> 4;
-          const float wp = w[p];
-          const float* g = g0 + row * row_step + col * stride;
-          float* l = lb + size_t(col) * stride;
-          for (int j = 0; j < (NB > 0 ? NB : nb); ++j) store_v(l + 8 * j, fmadd8(wp, load_v<V8>(g + 8 * j), load_v<V8>(l + 8 * j)));
-        }
-        // The kernels' lane tree (sum_lanes, sum_window; either window of the split path):
-        // ((m0 + m4) + (m2 + m6)) + ((m1 + m5) + (m3 + m7)) with m_i = column i + column i + 8. An
-        // 8-lane window holds one column of each such pair and its rotation by s puts column c at
-        // place c mod 8, so its sum is this one with a +0 added to each m_i: the same value (a
-        // zero's sign aside, which the per-Gaussian sums from +0 drop). a + b == b + a, so the
-        // operands' order does not matter either.
+      const int64_t row_step = int64_t(W) * stride;
+      const float* const g0 = gp + (int64_t(y0) * W + x0) * stride;
+      // one pair: its lane (tile column) += w dL/dout, as a multiply-add per block
+      auto pair_step = [&](float* lb, int64_t p) __attribute__((always_inline)) {
+        const int at = pix[p], col = at & (TILE - 1), row = at >> 4;
+        const float wp = w[p];
+        const float* g = g0 + row * row_step + col * stride;
+        float* l = lb + size_t(col) * stride;
+        for (int j = 0; j < (NB > 0 ? NB : nb); ++j)
+          store_v(l + 8 * j, fmadd8(wp, load_v<V8>(g + 8 * j), load_v<V8>(l + 8 * j)));
+      };
+      // The kernels' lane tree (sum_lanes, sum_window; either window of the split path):
+      // ((m0 + m4) + (m2 + m6)) + ((m1 + m5) + (m3 + m7)) with m_i = column i + column i + 8. An
+      // 8-lane window holds one column of each such pair and its rotation by s puts column c at
+      // place c mod 8, so its sum is this one with a +0 added to each m_i: the same value (a
+      // zero's sign aside, which the per-Gaussian sums from +0 drop). a + b == b + a, so the
+      // operands' order does not matter either.
+      auto tree = [&](const float* lb, float* sl) __attribute__((always_inline)) {
         for (int j = 0; j < (NB > 0 ? NB : nb); ++j) {
           auto m = [&](int i) {
             return V8(load_v<V8>(lb + size_t(i) * stride + 8 * j) + load_v<V8>(lb + size_t(i + 8) * stride + 8 * j));
@@ -1290,6 +1283,26 @@ void replay_backward_impl(const float* g_out, int D, int64_t N, const int64_t* o
           const V8 sum = V8(V8(m(0) + m(4)) + V8(m(2) + m(6))) + V8(V8(m(1) + m(5)) + V8(m(3) + m(7)));
           for (int d = 8 * j; d < std::min(D, 8 * j + 8); ++d) sl[d] = sum[d - 8 * j];
         }
+      };
+      // Entries two at a time, their pairs interleaved: one lane's sum is a chain of dependent
+      // multiply-adds (through memory), and the other entry's chain runs beside it.
+      const int64_t beg = offsets[tile], end = offsets[tile + 1];
+      for (int64_t k = beg; k < end; k += 2) {
+        const int64_t k2 = std::min(k + 1, end - 1);  // the second entry, or the first again
+        const int64_t a0 = off[k], a1 = off[k + 1];  // locals: see replay_forward_impl
+        const int64_t b0 = k2 > k ? off[k2] : 0, b1 = k2 > k ? off[k2 + 1] : 0;
+        float* const la = lanes.data();
+        float* const lb2 = lanes.data() + size_t(16) * stride;
+        std::fill(la, la + size_t(32) * stride, 0.0f);
+        const int64_t common = std::min(a1 - a0, b1 - b0);
+        for (int64_t i = 0; i < common; ++i) {
+          pair_step(la, a0 + i);
+          pair_step(lb2, b0 + i);
+        }
+        for (int64_t p = a0 + common; p < a1; ++p) pair_step(la, p);
+        for (int64_t p = b0 + common; p < b1; ++p) pair_step(lb2, p);
+        tree(la, slots.get() + k * D);  // an entry with no pair gets +0 from its zero lanes
+        if (k2 > k) tree(lb2, slots.get() + k2 * D);
       }
     }
     tiles_done.arrive_and_wait();
