@@ -134,7 +134,8 @@ class _RasterizeTiles(torch.autograd.Function):
 
 
 REPLAY_MAX_CHANNELS = 32
-"""The most channels `ext.replay_forward` / `replay_backward` take (REPLAY_MAX_BLOCKS blocks of 8)."""
+"""The most channels `ext.replay_forward` / `replay_backward` take (rasterize.cpp's REPLAY_MAX_BLOCKS
+blocks of 8)."""
 
 
 class _ReplayTiles(torch.autograd.Function):
@@ -145,7 +146,7 @@ class _ReplayTiles(torch.autograd.Function):
     @staticmethod
     def forward(ctx, features, binning, record, width, height):
         ext = module()
-        tile_offsets, tile_ids, boxes = binning
+        tile_offsets, tile_ids, _boxes = binning
         out = ext.replay_forward(features.detach().contiguous(), tile_offsets, tile_ids, record[0], record[1],
                                  record[2], width, height)
         ctx.args = (features.shape[0], binning, record, width, height)  # constants of the view, never written

@@ -124,8 +124,9 @@ class FrozenRenderer:
     and only the channels are rasterised (no depth channel), through the C++ rasteriser. Same pixels and same
     channel gradients as `render_channels` (the rasteriser treats every channel independently).
     With `replay` (the default) each camera's blending weights are recorded on its first call
-    (`econsg_raster::record`, up to `replay_budget` bytes in all: `default_replay_budget()`) and the channels are composited
-    from them (`_ext._ReplayTiles`): the same bits again, without the exp and the row tests.
+    (`econsg_raster::record`, up to `replay_budget` bytes in all, by default
+    `default_replay_budget()`) and the channels are composited from them (`_ext._ReplayTiles`): the
+    same bits again, without the exp and the row tests.
     Falls back to `render_channels` where that C++ path is not what `render_channels` would use
     (another RENDER_BACKEND, CUDA tensors, no extension)."""
 
@@ -135,6 +136,7 @@ class FrozenRenderer:
         self.replay = replay
         self.replay_budget = int(default_replay_budget() if replay_budget is None else replay_budget)
         self.recorded_bytes = 0
+        self._budget_full = False  # a record did not fit: no more recording
         self._records: dict[int, tuple] = {}  # id(cam) -> (cam, record)
 
     def _direct(self) -> bool:
@@ -163,7 +165,8 @@ class FrozenRenderer:
                 hit = hit + (tuple(_ext.module().bin(*hit[1:], cam.width, cam.height)),)
             self._cache[id(cam)] = hit
         _, means2d, conics, opac, rect, order, binning = hit
-        record = self._record(cam, means2d, conics, opac, binning) if colors.shape[1] <= _ext.REPLAY_MAX_CHANNELS else None
+        fits = colors.shape[1] <= _ext.REPLAY_MAX_CHANNELS
+        record = self._record(cam, means2d, conics, opac, binning) if fits else None
         if record is not None:
             return _ext._ReplayTiles.apply(colors.float(), binning, record, cam.width, cam.height)
         out, _ = _ext._RasterizeTiles.apply(means2d, conics, opac, colors.float(), rect, order, cam.width, cam.height,
@@ -177,14 +180,14 @@ class FrozenRenderer:
         hit = self._records.get(id(cam))
         if hit is not None and hit[0] is cam:
             return hit[1]
-        if self.recorded_bytes >= self.replay_budget:
+        if self._budget_full or self.recorded_bytes >= self.replay_budget:
             return None
         from raster import _ext
 
         record = tuple(_ext.module().record(means2d, conics, opac, *binning, cam.width, cam.height))
         size = _ext.record_bytes(record)
         if self.recorded_bytes + size > self.replay_budget:
-            self.recorded_bytes = self.replay_budget  # full: no more recording
+            self._budget_full = True  # the views are alike in size: the next one would not fit either
             return None
         self.recorded_bytes += size
         self._records[id(cam)] = (cam, record)

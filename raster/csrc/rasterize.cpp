@@ -1126,10 +1126,11 @@ at::Tensor backward_features(at::Tensor means2d, at::Tensor conics, at::Tensor o
 // does and once as the feature-only backward does (no channels), keeping each drawn pair's weight as
 // that walk computes it: the forward's alpha T, and the backward's alpha T recovered by division
 // (they may differ in the last bit, so both are kept). `replay_forward` then composites features as
-// acc + w f, entry by entry in list order, and `replay_backward` sums w dL/dout per entry lane by lane
-// in the backward's row order, adds the lanes in its window's tree, and every Gaussian's entries in
-// tile order: the same expressions in the same order as the kernels, so the same bits (tests hold
-// them to torch.equal), without the exp, the powers and the row tests. Float only.
+// acc + w f, entry by entry in list order, and `replay_backward` sums w dL/dout per entry and tile
+// column in the backward's row order, adds the columns in the kernels' lane tree, and every
+// Gaussian's entries in tile order: the same expressions in the same order as the kernels, so the
+// same bits (tests/semantic/test_frozen_replay.py holds them to torch.equal), without the exp, the
+// powers and the row tests. Float only, up to 8 REPLAY_MAX_BLOCKS channels.
 
 namespace {
 
