@@ -138,8 +138,33 @@ REPLAY_MAX_CHANNELS = 32
 blocks of 8)."""
 
 
+class _RecordTiles(torch.autograd.Function):
+    """A fixed-geometry view's first step: `_RasterizeTiles`' forward and feature-only backward
+    (float32), which also record the view's pair weights (`ext.forward_record`, `backward_record`)
+    and hand them, once the backward has run, to `store(record)` for `_ReplayTiles`."""
+
+    @staticmethod
+    def forward(ctx, features, means2d, conics, opacities, binning, width, height, store):
+        ext = module()
+        features = features.detach().contiguous()
+        out, t_final, n_contrib, f_off, f_pix, f_w = ext.forward_record(means2d, conics, opacities, features,
+                                                                         *binning, width, height)
+        ctx.args = (means2d, conics, opacities, features, binning, t_final, n_contrib, (f_off, f_pix, f_w),
+                    width, height, store)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        means2d, conics, opacities, features, binning, t_final, n_contrib, forward, width, height, store = ctx.args
+        g_features, b_off, b_pix, b_w = module().backward_record(means2d, conics, opacities, features, *binning,
+                                                                 t_final, n_contrib, grad_out.contiguous(), width,
+                                                                 height)
+        store(forward + (b_off, b_pix, b_w))
+        return g_features, None, None, None, None, None, None, None
+
+
 class _ReplayTiles(torch.autograd.Function):
-    """Features [N, D] composited over one view's recorded pair weights (`ext.record` over
+    """Features [N, D] composited over one view's recorded pair weights (`_RecordTiles` over
     `binning`: fixed geometry, float32): the bits of `_RasterizeTiles`' output and of its
     feature-only gradient, without recomputing any alpha or transmittance."""
 
@@ -161,7 +186,7 @@ class _ReplayTiles(torch.autograd.Function):
 
 
 def record_bytes(record) -> int:
-    """Memory held by one `ext.record` result."""
+    """Memory held by one view's record (the six tensors `_RecordTiles` stores)."""
     return sum(t.numel() * t.element_size() for t in record)
 
 

@@ -123,10 +123,10 @@ class FrozenRenderer:
     each camera's projection, depth order, visibility and tile binning are computed once and kept,
     and only the channels are rasterised (no depth channel), through the C++ rasteriser. Same pixels and same
     channel gradients as `render_channels` (the rasteriser treats every channel independently).
-    With `replay` (the default) each camera's blending weights are recorded on its first call
-    (`econsg_raster::record`, up to `replay_budget` bytes in all, by default
-    `default_replay_budget()`) and the channels are composited from them (`_ext._ReplayTiles`): the
-    same bits again, without the exp and the row tests.
+    With `replay` (the default) each camera's blending weights are recorded by its first step's
+    kernels (`_ext._RecordTiles`, kept when its backward has run, up to `replay_budget` bytes in
+    all, by default `default_replay_budget()`) and the channels of later steps are composited from
+    them (`_ext._ReplayTiles`): the same bits again, without the exp and the row tests.
     Falls back to `render_channels` where that C++ path is not what `render_channels` would use
     (another RENDER_BACKEND, CUDA tensors, no extension)."""
 
@@ -165,30 +165,30 @@ class FrozenRenderer:
                 hit = hit + (tuple(_ext.module().bin(*hit[1:], cam.width, cam.height)),)
             self._cache[id(cam)] = hit
         _, means2d, conics, opac, rect, order, binning = hit
-        fits = colors.shape[1] <= _ext.REPLAY_MAX_CHANNELS
-        record = self._record(cam, means2d, conics, opac, binning) if fits else None
-        if record is not None:
-            return _ext._ReplayTiles.apply(colors.float(), binning, record, cam.width, cam.height)
-        out, _ = _ext._RasterizeTiles.apply(means2d, conics, opac, colors.float(), rect, order, cam.width, cam.height,
+        values = colors.float()
+        if self.replay and colors.shape[1] <= _ext.REPLAY_MAX_CHANNELS:
+            kept = self._records.get(id(cam))
+            if kept is not None and kept[0] is cam:
+                return _ext._ReplayTiles.apply(values, binning, kept[1], cam.width, cam.height)
+            if not self._budget_full and self.recorded_bytes < self.replay_budget and values.requires_grad \
+                    and torch.is_grad_enabled():
+                # the first step of this view: the kernels, which also record the pair weights
+                return _ext._RecordTiles.apply(values, means2d, conics, opac, binning, cam.width, cam.height,
+                                               lambda record: self._keep(cam, record))
+        out, _ = _ext._RasterizeTiles.apply(means2d, conics, opac, values, rect, order, cam.width, cam.height,
                                             binning)
         return out
 
-    def _record(self, cam: Camera, means2d: Tensor, conics: Tensor, opac: Tensor, binning: tuple):
-        """The camera's recorded pair weights, recorded now if the budget has room, or None."""
-        if not self.replay:
-            return None
-        hit = self._records.get(id(cam))
-        if hit is not None and hit[0] is cam:
-            return hit[1]
-        if self._budget_full or self.recorded_bytes >= self.replay_budget:
-            return None
+    def _keep(self, cam: Camera, record: tuple) -> None:
+        """Keeps a camera's record (from its first step's backward) if the budget has room."""
         from raster import _ext
 
-        record = tuple(_ext.module().record(means2d, conics, opac, *binning, cam.width, cam.height))
+        hit = self._records.get(id(cam))
+        if hit is not None and hit[0] is cam:
+            return  # already kept (the camera was rendered twice before a backward)
         size = _ext.record_bytes(record)
         if self.recorded_bytes + size > self.replay_budget:
             self._budget_full = True  # the views are alike in size: the next one would not fit either
-            return None
+            return
         self.recorded_bytes += size
         self._records[id(cam)] = (cam, record)
-        return record

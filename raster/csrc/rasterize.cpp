@@ -425,20 +425,40 @@ inline void with_channels(int D, F&& fn) {
   }
 }
 
-// A thread's record of the blending weights one walk over a view's lists computes (`record`): per
-// drawn (pixel, list entry) pair the pixel's place in its tile (row * 16 + column) and the weight,
-// entry by entry as the walk meets them.
+// A thread's record of the blending weights one walk over a view's lists computes (`forward_record`,
+// `backward_record`): per drawn (pixel, list entry) pair the pixel's place in its tile (row * 16 +
+// column) and the weight, entry by entry as the walk meets them.
 template <typename T>
 struct Rec {
-  std::vector<uint8_t> pix;
-  std::vector<T> w;
+  std::unique_ptr<uint8_t[]> pix;  // the first n hold pairs (the rest, up to cap, is room to write into)
+  std::unique_ptr<T[]> w;
+  size_t n = 0, cap = 0;
+  void grow(size_t need) {  // to at least `need`, without zeroing the room
+    const size_t room = std::max<size_t>({2 * cap, need, size_t(1) << 16});
+    std::unique_ptr<uint8_t[]> p(new uint8_t[room]);
+    std::unique_ptr<T[]> q(new T[room]);
+    if (n) {
+      std::memcpy(p.get(), pix.get(), n);
+      std::memcpy(q.get(), w.get(), n * sizeof(T));
+    }
+    pix = std::move(p);
+    w = std::move(q);
+    cap = room;
+  }
+  // every lane written, the end advanced past the drawn ones: no branch a lane
   template <int NL, typename I, typename V>
-  inline void add(int at, const I& ok, const V& wv) {
-    for (int i = 0; i < NL; ++i)
-      if (ok[i]) {
-        pix.push_back(uint8_t(at + i));
-        w.push_back(wv[i]);
-      }
+  __attribute__((always_inline)) inline void add(int at, const I& ok, const V& wv) {
+    if (n + NL > cap) [[unlikely]]
+      grow(n + NL);
+    uint8_t* const p = pix.get() + n;
+    T* const q = w.get() + n;
+    size_t k = 0;
+    for (int i = 0; i < NL; ++i) {
+      p[k] = uint8_t(at + i);
+      q[k] = wv[i];
+      k += ok[i] != 0;
+    }
+    n += k;
   }
 };
 
@@ -714,7 +734,7 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* fea
         const int nl = entry_window(b, x0, x1, s);
         rows_done += std::max(0, ry1 - ry0 + 1);
         lanes_done += int64_t(nl) * std::max(0, ry1 - ry0 + 1);
-        const size_t rec0 = REC ? st.rec->pix.size() : 0;
+        const size_t rec0 = REC ? st.rec->n : 0;
         if (nl == 8) {
           fwd_entry<T, 8, DC, REC>(st, s, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos1, alive);
         } else if (split) {
@@ -725,7 +745,7 @@ void forward_impl(const T* means2d, const T* conics, const T* opac, const T* fea
         }
         if constexpr (REC) {
           ri->start[k] = int64_t(rec0);
-          ri->count[k] = int64_t(st.rec->pix.size() - rec0);
+          ri->count[k] = int64_t(st.rec->n - rec0);
           ri->thread[k] = thread;
         }
       }
@@ -943,7 +963,7 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
         rows_done += std::max(0, ry1 - ry0 + 1);
         lanes_done += int64_t(nl) * std::max(0, ry1 - ry0 + 1);
         bool touched;
-        const size_t rec0 = REC ? st.rec->pix.size() : 0;
+        const size_t rec0 = REC ? st.rec->n : 0;
         if (nl == 8) {
           touched = bwd_entry<T, 8, DC, GEOM, REC>(st, w0, ry0, ry1, x0, y0, mx, my, ca, cb, cc, o, pmin, f, pos, s);
         } else if (split) {
@@ -965,7 +985,7 @@ void backward_impl(const T* means2d, const T* conics, const T* opac, const T* fe
         }
         if constexpr (REC) {
           ri->start[k] = int64_t(rec0);
-          ri->count[k] = int64_t(st.rec->pix.size() - rec0);
+          ri->count[k] = int64_t(st.rec->n - rec0);
           ri->thread[k] = thread;
         }
         if (!touched) std::fill(s, s + S, T(0));
@@ -1122,10 +1142,10 @@ at::Tensor backward_features(at::Tensor means2d, at::Tensor conics, at::Tensor o
 // ---- Record and replay: compositing fixed geometry many times (semantic/rendering.py FrozenRenderer)
 //
 // With the geometry fixed, the blending weight w = alpha T of every (pixel, list entry) pair is the
-// same at every step; only the features change. `record` walks a view's lists once as the forward
-// does and once as the feature-only backward does (no channels), keeping each drawn pair's weight as
-// that walk computes it: the forward's alpha T, and the backward's alpha T recovered by division
-// (they may differ in the last bit, so both are kept). `replay_forward` then composites features as
+// same at every step; only the features change. `forward_record` and `backward_record` are the
+// forward kernel and the feature-only backward kernel of a view's first step, which also keep each
+// drawn pair's weight as that walk computes it: the forward's alpha T, and the backward's alpha T
+// recovered by division (they may differ in the last bit, so both are kept). `replay_forward` then composites features as
 // acc + w f, entry by entry in list order, and `replay_backward` sums w dL/dout per entry and tile
 // column in the backward's row order, adds the columns in the kernels' lane tree, and every
 // Gaussian's entries in tile order: the same expressions in the same order as the kernels, so the
@@ -1151,8 +1171,8 @@ std::vector<at::Tensor> gather_records(const std::vector<Rec<T>>& recs, const st
   for (int64_t k = 0; k < E; ++k) {
     if (!count[k]) continue;
     const Rec<T>& r = recs[size_t(thread[k])];
-    std::memcpy(pix + off[k], r.pix.data() + start[k], size_t(count[k]));
-    std::memcpy(w + off[k], r.w.data() + start[k], size_t(count[k]) * sizeof(T));
+    std::memcpy(pix + off[k], r.pix.get() + start[k], size_t(count[k]));
+    std::memcpy(w + off[k], r.w.get() + start[k], size_t(count[k]) * sizeof(T));
   }
   return {off_t, pix_t, w_t};
 }
@@ -1321,50 +1341,71 @@ void replay_backward_impl(const float* g_out, int D, int64_t N, const int64_t* o
 
 }  // namespace
 
-// The pair weights of one view over a binning from `bin` -> (forward offsets [E + 1], pixels [P],
-// weights [P], backward offsets [E + 1], pixels [Q], weights [Q]); offsets index list entries.
-std::vector<at::Tensor> record(at::Tensor means2d, at::Tensor conics, at::Tensor opac, at::Tensor offsets,
-                               at::Tensor ids, at::Tensor boxes, int64_t W, int64_t H) {
-  for (auto* t : {&means2d, &conics, &opac, &offsets, &ids, &boxes}) check_cpu(*t, "input");
-  TORCH_CHECK(means2d.scalar_type() == at::kFloat && conics.scalar_type() == at::kFloat &&
-                  opac.scalar_type() == at::kFloat,
-              "raster ext: record takes float32 Gaussians");
+// forward_binned's (out, t_final, n_contrib), and the view's forward pair weights as it computes
+// them -> (offsets [E + 1] over the list entries, tile pixels [P], weights [P]). Float only.
+std::vector<at::Tensor> forward_record(at::Tensor means2d, at::Tensor conics, at::Tensor opac, at::Tensor feat,
+                                       at::Tensor offsets, at::Tensor ids, at::Tensor boxes, int64_t W, int64_t H) {
+  for (auto* t : {&means2d, &conics, &opac, &feat, &offsets, &ids, &boxes}) check_cpu(*t, "input");
   const int n_tx = int((W + TILE - 1) / TILE), n_ty = int((H + TILE - 1) / TILE);
-  const int64_t N = means2d.size(0);
+  TORCH_CHECK(means2d.scalar_type() == at::kFloat && conics.scalar_type() == at::kFloat &&
+                  opac.scalar_type() == at::kFloat && feat.scalar_type() == at::kFloat && feat.dim() == 2,
+              "raster ext: forward_record takes float32 Gaussians and features");
   TORCH_CHECK(offsets.scalar_type() == at::kLong && offsets.numel() == int64_t(n_tx) * n_ty + 1 &&
-                  ids.scalar_type() == at::kInt && boxes.scalar_type() == at::kInt && boxes.numel() == N * BOX,
+                  ids.scalar_type() == at::kInt && boxes.scalar_type() == at::kInt &&
+                  boxes.numel() == means2d.size(0) * BOX,
               "raster ext: the binning does not fit these Gaussians and this image size");
-  const int64_t E = offsets.data_ptr<int64_t>()[int64_t(n_tx) * n_ty];
-  const int nt = num_threads_();
-  auto t_final = at::empty({H, W}, means2d.options());
-  auto n_contrib = at::empty({H, W}, means2d.options().dtype(at::kInt));
-  const float* no_feat = nullptr;
-  std::vector<at::Tensor> out;
-  for (int pass = 0; pass < 2; ++pass) {
-    std::vector<Rec<float>> recs;
-    recs.resize(size_t(nt));
-    std::vector<int64_t> start(size_t(E), 0), count(size_t(E), 0);
-    std::vector<int32_t> thread(size_t(E), 0);
-    const RecIndex ri{start.data(), count.data(), thread.data()};
-    if (pass == 0) {
-      forward_impl<float, true>(means2d.data_ptr<float>(), conics.data_ptr<float>(), opac.data_ptr<float>(), no_feat,
-                                0, offsets.data_ptr<int64_t>(), ids.data_ptr<int32_t>(), boxes.data_ptr<int32_t>(),
-                                int(W), int(H), n_tx, n_ty, nullptr, t_final.data_ptr<float>(),
-                                n_contrib.data_ptr<int32_t>(), nullptr, nullptr, nullptr, recs.data(), &ri);
-    } else {
-      backward_impl<float, false, true>(means2d.data_ptr<float>(), conics.data_ptr<float>(), opac.data_ptr<float>(),
-                                        no_feat, 0, N, offsets.data_ptr<int64_t>(), ids.data_ptr<int32_t>(),
-                                        boxes.data_ptr<int32_t>(), t_final.data_ptr<float>(),
-                                        n_contrib.data_ptr<int32_t>(), nullptr, nullptr, int(W), int(H), n_tx, n_ty,
-                                        nullptr, nullptr, nullptr, nullptr, nullptr, recs.data(), &ri);
-    }
-    auto got = gather_records<float>(recs, start, count, thread, at::kFloat);
-    out.insert(out.end(), got.begin(), got.end());
-  }
-  return out;
+  const int D = int(feat.size(1));
+  const int64_t E = ids.numel();
+  auto out = at::empty({H, W, D}, feat.options());
+  auto t_final = at::empty({H, W}, feat.options());
+  auto n_contrib = at::empty({H, W}, feat.options().dtype(at::kInt));
+  std::vector<Rec<float>> recs(static_cast<size_t>(num_threads_()));
+  for (auto& r : recs) r.grow(size_t(32 * E / int64_t(recs.size())));  // about the pairs an entry draws
+  std::vector<int64_t> start(size_t(E), 0), count(size_t(E), 0);
+  std::vector<int32_t> thread(size_t(E), 0);
+  const RecIndex ri{start.data(), count.data(), thread.data()};
+  forward_impl<float, true>(means2d.data_ptr<float>(), conics.data_ptr<float>(), opac.data_ptr<float>(),
+                            feat.data_ptr<float>(), D, offsets.data_ptr<int64_t>(), ids.data_ptr<int32_t>(),
+                            boxes.data_ptr<int32_t>(), int(W), int(H), n_tx, n_ty, out.data_ptr<float>(),
+                            t_final.data_ptr<float>(), n_contrib.data_ptr<int32_t>(), nullptr, nullptr, nullptr,
+                            recs.data(), &ri);
+  auto got = gather_records<float>(recs, start, count, thread, at::kFloat);
+  return {out, t_final, n_contrib, got[0], got[1], got[2]};
 }
 
-// Features [N, D] composited over a `record`ed view -> [H, W, D], the bits of forward_binned's out.
+// backward_features' dL/dfeatures, and the view's backward pair weights as it recovers them ->
+// (g_features, offsets [E + 1], tile pixels [Q], weights [Q]). Float only.
+std::vector<at::Tensor> backward_record(at::Tensor means2d, at::Tensor conics, at::Tensor opac, at::Tensor feat,
+                                        at::Tensor offsets, at::Tensor ids, at::Tensor boxes, at::Tensor t_final,
+                                        at::Tensor n_contrib, at::Tensor g_out, int64_t W, int64_t H) {
+  for (auto* t : {&means2d, &conics, &opac, &feat, &offsets, &ids, &boxes, &t_final, &n_contrib}) check_cpu(*t, "input");
+  const int n_tx = int((W + TILE - 1) / TILE), n_ty = int((H + TILE - 1) / TILE);
+  const int64_t N = means2d.size(0);
+  const int D = int(feat.size(1));
+  TORCH_CHECK(means2d.scalar_type() == at::kFloat && feat.scalar_type() == at::kFloat,
+              "raster ext: backward_record takes float32 Gaussians and features");
+  TORCH_CHECK(offsets.numel() == int64_t(n_tx) * n_ty + 1 && boxes.numel() == N * BOX && t_final.numel() == W * H &&
+                  n_contrib.numel() == W * H && g_out.numel() == W * H * D,
+              "raster ext: backward_record's inputs do not fit these Gaussians and this image size");
+  const int64_t E = ids.numel();
+  auto g_feat = at::empty_like(feat);
+  std::vector<Rec<float>> recs(static_cast<size_t>(num_threads_()));
+  for (auto& r : recs) r.grow(size_t(32 * E / int64_t(recs.size())));  // about the pairs an entry draws
+  std::vector<int64_t> start(size_t(E), 0), count(size_t(E), 0);
+  std::vector<int32_t> thread(size_t(E), 0);
+  const RecIndex ri{start.data(), count.data(), thread.data()};
+  backward_impl<float, false, true>(means2d.data_ptr<float>(), conics.data_ptr<float>(), opac.data_ptr<float>(),
+                                    feat.data_ptr<float>(), D, N, offsets.data_ptr<int64_t>(), ids.data_ptr<int32_t>(),
+                                    boxes.data_ptr<int32_t>(), t_final.data_ptr<float>(),
+                                    n_contrib.data_ptr<int32_t>(), g_out.to(at::kFloat).contiguous().data_ptr<float>(),
+                                    nullptr, int(W), int(H), n_tx, n_ty, nullptr, nullptr, nullptr,
+                                    g_feat.data_ptr<float>(), nullptr, recs.data(), &ri);
+  auto got = gather_records<float>(recs, start, count, thread, at::kFloat);
+  return {g_feat, got[0], got[1], got[2]};
+}
+
+// Features [N, D] composited over a view's recorded forward weights -> [H, W, D], the bits of
+// forward_binned's out.
 at::Tensor replay_forward(at::Tensor feat, at::Tensor offsets, at::Tensor ids, at::Tensor off, at::Tensor pix,
                           at::Tensor w, int64_t W, int64_t H) {
   for (auto* t : {&feat, &offsets, &ids, &off, &pix, &w}) check_cpu(*t, "input");
@@ -1387,7 +1428,8 @@ at::Tensor replay_forward(at::Tensor feat, at::Tensor offsets, at::Tensor ids, a
   return out;
 }
 
-// dL/dout [H, W, D] over a `record`ed view -> dL/dfeatures [N, D], the bits of backward_features'.
+// dL/dout [H, W, D] over a view's recorded backward weights -> dL/dfeatures [N, D], the bits of
+// backward_features'.
 at::Tensor replay_backward(at::Tensor g_out, int64_t N, at::Tensor offsets, at::Tensor ids, at::Tensor off,
                            at::Tensor pix, at::Tensor w, int64_t W, int64_t H) {
   g_out = g_out.contiguous();
@@ -1677,7 +1719,8 @@ TORCH_LIBRARY(econsg_raster, m) {
   m.def("forward_binned", &forward_binned);
   m.def("backward", &backward);
   m.def("backward_features", &backward_features);
-  m.def("record", &record);
+  m.def("forward_record", &forward_record);
+  m.def("backward_record", &backward_record);
   m.def("replay_forward", &replay_forward);
   m.def("replay_backward", &replay_backward);
   m.def("composite_forward", &composite_forward);

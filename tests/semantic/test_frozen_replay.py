@@ -93,10 +93,16 @@ def test_the_budget_bounds_the_records_and_a_camera_past_it_gets_the_kernels():
             assert _same_bits(y0, y1) and _same_bits(g0, g1)
 
 
+def _first_step(frozen: FrozenRenderer, cam, channels: int) -> None:
+    """One step through `frozen` (forward and backward): what records the view."""
+    v = torch.zeros(frozen.geom.means.shape[0], channels, requires_grad=True)
+    frozen(v, cam).sum().backward()
+
+
 def test_the_records_hold_each_drawn_pair_once_with_its_weight():
     geom, cams = _scene(1200, 48, 40, seed=3)
     frozen = FrozenRenderer(geom)
-    frozen(torch.zeros(geom.means.shape[0], 2), cams[0])
+    _first_step(frozen, cams[0], 2)
     _, means2d, conics, opac, rect, order, binning = frozen._cache[id(cams[0])]
     f_off, f_pix, f_w, b_off, b_pix, b_w = frozen._records[id(cams[0])][1]
     n_entries = binning[1].numel()
@@ -118,7 +124,7 @@ def test_replay_takes_at_most_its_channel_blocks():
     kernel = FrozenRenderer(geom, replay=False)(wide, cams[0])
     assert _same_bits(frozen(wide, cams[0]), kernel)  # past the blocks: the kernels, nothing recorded
     assert frozen.recorded_bytes == 0
-    frozen(wide[:, :4], cams[0])
+    _first_step(frozen, cams[0], 4)
     _, _, _, _, _, _, binning = frozen._cache[id(cams[0])]
     record = frozen._records[id(cams[0])][1]
     with pytest.raises(RuntimeError, match="1 to 32 channels"):
@@ -141,3 +147,21 @@ def test_the_budget_comes_from_the_environment(monkeypatch):
         monkeypatch.setenv(rendering.REPLAY_ENV, bad)
         with pytest.raises(StageError, match="ECONSG_FIELD_REPLAY_MB"):
             FrozenRenderer(geom)
+
+
+def test_a_view_is_recorded_by_a_step_with_a_backward_and_kept_once():
+    geom, cams = _scene(900, 40, 32, seed=11)
+    frozen = FrozenRenderer(geom)
+    with torch.no_grad():  # no backward to come: the kernels, nothing recorded
+        frozen(torch.randn(900, 6), cams[0])
+    assert not frozen._records and frozen.recorded_bytes == 0
+    v = torch.randn(900, 6, requires_grad=True)
+    out = frozen(v, cams[0])
+    assert not frozen._records  # kept only once the backward has run
+    out.sum().backward()
+    assert len(frozen._records) == 1
+    # rendered twice before one backward: two records made, one kept
+    w = torch.randn(900, 6, requires_grad=True)
+    (frozen(w, cams[1]).sum() + frozen(w, cams[1]).sum()).backward()
+    assert len(frozen._records) == 2
+    assert frozen.recorded_bytes == sum(_ext.record_bytes(r) for _, r in frozen._records.values())
