@@ -1194,6 +1194,20 @@ inline LanesN<float, 8>::V fmadd8(float a, LanesN<float, 8>::V b, LanesN<float, 
 #endif
 }
 
+// One recording walk's state: a record per thread, and where each list entry's pairs went.
+struct Recording {
+  std::vector<Rec<float>> recs;
+  std::vector<int64_t> start, count;
+  std::vector<int32_t> thread;
+  RecIndex ri;
+  explicit Recording(int64_t E)
+      : recs(static_cast<size_t>(num_threads_())), start(size_t(E), 0), count(size_t(E), 0), thread(size_t(E), 0),
+        ri{start.data(), count.data(), thread.data()} {
+    for (auto& r : recs) r.grow(size_t(32 * E / int64_t(recs.size())));  // about the pairs an entry draws
+  }
+  std::vector<at::Tensor> gather() const { return gather_records<float>(recs, start, count, thread, at::kFloat); }
+};
+
 // Channels run in blocks of 8 floats (rows padded with zeros to 8 nb), one 8-lane vector op a block
 // and a pair: every lane the same product and sum as alone, the padding lanes dropped. NB > 0: the
 // block count as a constant (the channel counts with_channels unrolls), else `nb` at run time.
@@ -1202,6 +1216,11 @@ constexpr int REPLAY_MAX_BLOCKS = 4;  // up to 32 channels (raster/_ext.py REPLA
 template <int DC>
 constexpr int replay_blocks() {
   return DC > 0 ? (DC + 7) / 8 : 0;
+}
+
+template <int DC>
+inline int replay_stride(int D) {  // floats a padded row takes
+  return 8 * (DC > 0 ? replay_blocks<DC>() : (D + 7) / 8);
 }
 
 // rows [n][D] -> [n][8 nb] with zero padding
@@ -1222,7 +1241,7 @@ void replay_forward_impl(const float* feat, int D, int64_t N, const int64_t* off
                          float* out) {
   typedef LanesN<float, 8>::V V8;
   constexpr int NB = replay_blocks<DC>();
-  const int nb = NB > 0 ? NB : (D + 7) / 8, stride = 8 * nb;
+  const int stride = replay_stride<DC>(D), nb = stride / 8;
   const std::unique_ptr<float[]> fpad = padded_rows(feat, N, D, stride);
   const float* const fp = fpad.get();
   const int n_tiles = n_tx * n_ty;
@@ -1264,7 +1283,7 @@ void replay_backward_impl(const float* g_out, int D, int64_t N, const int64_t* o
                           float* g_feat) {
   typedef LanesN<float, 8>::V V8;
   constexpr int NB = replay_blocks<DC>();
-  const int nb = NB > 0 ? NB : (D + 7) / 8, stride = 8 * nb;
+  const int stride = replay_stride<DC>(D), nb = stride / 8;
   const std::unique_ptr<float[]> gpad = padded_rows(g_out, int64_t(H) * W, D, stride);
   const float* const gp = gpad.get();
   const int n_tiles = n_tx * n_ty;
@@ -1359,17 +1378,13 @@ std::vector<at::Tensor> forward_record(at::Tensor means2d, at::Tensor conics, at
   auto out = at::empty({H, W, D}, feat.options());
   auto t_final = at::empty({H, W}, feat.options());
   auto n_contrib = at::empty({H, W}, feat.options().dtype(at::kInt));
-  std::vector<Rec<float>> recs(static_cast<size_t>(num_threads_()));
-  for (auto& r : recs) r.grow(size_t(32 * E / int64_t(recs.size())));  // about the pairs an entry draws
-  std::vector<int64_t> start(size_t(E), 0), count(size_t(E), 0);
-  std::vector<int32_t> thread(size_t(E), 0);
-  const RecIndex ri{start.data(), count.data(), thread.data()};
+  Recording rec(E);
   forward_impl<float, true>(means2d.data_ptr<float>(), conics.data_ptr<float>(), opac.data_ptr<float>(),
                             feat.data_ptr<float>(), D, offsets.data_ptr<int64_t>(), ids.data_ptr<int32_t>(),
                             boxes.data_ptr<int32_t>(), int(W), int(H), n_tx, n_ty, out.data_ptr<float>(),
                             t_final.data_ptr<float>(), n_contrib.data_ptr<int32_t>(), nullptr, nullptr, nullptr,
-                            recs.data(), &ri);
-  auto got = gather_records<float>(recs, start, count, thread, at::kFloat);
+                            rec.recs.data(), &rec.ri);
+  auto got = rec.gather();
   return {out, t_final, n_contrib, got[0], got[1], got[2]};
 }
 
@@ -1389,18 +1404,14 @@ std::vector<at::Tensor> backward_record(at::Tensor means2d, at::Tensor conics, a
               "raster ext: backward_record's inputs do not fit these Gaussians and this image size");
   const int64_t E = ids.numel();
   auto g_feat = at::empty_like(feat);
-  std::vector<Rec<float>> recs(static_cast<size_t>(num_threads_()));
-  for (auto& r : recs) r.grow(size_t(32 * E / int64_t(recs.size())));  // about the pairs an entry draws
-  std::vector<int64_t> start(size_t(E), 0), count(size_t(E), 0);
-  std::vector<int32_t> thread(size_t(E), 0);
-  const RecIndex ri{start.data(), count.data(), thread.data()};
+  Recording rec(E);
   backward_impl<float, false, true>(means2d.data_ptr<float>(), conics.data_ptr<float>(), opac.data_ptr<float>(),
                                     feat.data_ptr<float>(), D, N, offsets.data_ptr<int64_t>(), ids.data_ptr<int32_t>(),
                                     boxes.data_ptr<int32_t>(), t_final.data_ptr<float>(),
                                     n_contrib.data_ptr<int32_t>(), g_out.to(at::kFloat).contiguous().data_ptr<float>(),
                                     nullptr, int(W), int(H), n_tx, n_ty, nullptr, nullptr, nullptr,
-                                    g_feat.data_ptr<float>(), nullptr, recs.data(), &ri);
-  auto got = gather_records<float>(recs, start, count, thread, at::kFloat);
+                                    g_feat.data_ptr<float>(), nullptr, rec.recs.data(), &rec.ri);
+  auto got = rec.gather();
   return {g_feat, got[0], got[1], got[2]};
 }
 
