@@ -8,9 +8,9 @@ torch.profiler records every op; they are grouped by name:
   sh colour      econsg_sh::*       (view-dependent colour, forward and backward)
   sort           the visibility filter and depth order before the rasteriser (econsg_raster::depth_order)
   raster fwd     econsg_raster::forward / composite_forward / bin  (tile binning and compositing);
-                 for the field (fixed geometry) record / replay_forward: each view's blending weights
-                 recorded on its first step, then the latents composited from them
-  raster bwd     econsg_raster::backward / composite_backward / replay_backward
+                 for the field (fixed geometry) also forward_record (a view's first step, which
+                 records its blending weights) and replay_forward (later steps, from the record)
+  raster bwd     econsg_raster::backward / composite_backward (backward_record among them) / replay_backward
   loss           econsg_losses::* for RGB; the field's cosine-CE and L2 for semantics
   optimizer      the Adam step (gaussians/adam.py's `adam_step` region, or torch's `Optimizer.step`)
   densification  densify_and_prune (its `densify` region), amortised over the iterations
@@ -75,7 +75,7 @@ def _category(name: str) -> str | None:
     if name.startswith("econsg_sh::"):
         return "sh colour"
     if name.startswith(("econsg_raster::forward", "econsg_raster::composite_forward", "econsg_raster::bin",
-                        "econsg_raster::record", "econsg_raster::replay_forward")):
+                        "econsg_raster::replay_forward")):  # forward_record starts with forward
         return "raster fwd"
     if name.startswith(("econsg_raster::backward", "econsg_raster::composite_backward", "econsg_raster::replay_backward")):
         return "raster bwd"

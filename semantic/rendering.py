@@ -5,6 +5,7 @@ background so that empty pixels carry no semantics."""
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -104,8 +105,6 @@ REPLAY_ENV = "ECONSG_FIELD_REPLAY_MB"
 def default_replay_budget() -> int:
     """REPLAY_BUDGET, or ECONSG_FIELD_REPLAY_MB MiB when that is set; a value that is not a
     non-negative number is a StageError naming the variable."""
-    import os
-
     text = os.environ.get(REPLAY_ENV, "").strip()
     if not text:
         return REPLAY_BUDGET
